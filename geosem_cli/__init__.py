@@ -1,0 +1,1 @@
+"""The `geosem` command: parses options, builds configs, calls `sim` and `model`, prints results."""

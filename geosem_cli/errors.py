@@ -1,0 +1,32 @@
+"""One-sentence errors for the user: raise UserError at the boundary, `geosem` prints it and exits 2."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+
+import typer
+
+
+class UserError(Exception):
+    """A mistake the user can fix (bad path, unknown task, ...). The message is one sentence."""
+
+
+@contextlib.contextmanager
+def user_errors():
+    """Turn UserError and the libraries' own input errors into `error: <sentence>` and exit 2."""
+    from geosem_common.schema import SchemaError
+
+    try:
+        yield
+    except (UserError, SchemaError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        raise typer.Exit(130) from None
+
+
+def fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    sys.exit(2)

@@ -1,0 +1,233 @@
+"""The dataset schema: written once by `sim` (collect), read by `model` (train, probe) and by eval.
+
+Layout (HDF5, the robomimic / LIBERO convention)::
+
+    /data                               attrs: see DATASET_ATTRS
+    /data/demo_<i>                      attrs: see EPISODE_ATTRS
+    /data/demo_<i>/actions              (T, ACTION_DIM) float32   see ACTION_CONVENTION
+    /data/demo_<i>/dones                (T,) uint8                1 on the last step
+    /data/demo_<i>/obs/<key>            see obs_keys(cameras)
+
+Per camera ``c`` (``third`` = fixed third-person, ``wrist`` = on the hand), per step:
+
+    <c>_rgb         (T, H, W, 3) uint8
+    <c>_depth       (T, H, W)    float32  metres along the optical axis, clipped to DEPTH_RANGE
+    <c>_seg         (T, H, W)    uint8    semantic class id, an index into the class table
+    <c>_instance    (T, H, W)    int16    instance id (MuJoCo body id of the object, -1 for none)
+    <c>_extrinsics  (T, 4, 4)    float32  camera-to-base transform (OpenCV camera axes:
+                                          x right, y down, z forward)
+
+Robot state, per step:
+
+    joint_pos       (T, 7)  float32  rad, Panda joints 1..7
+    gripper_opening (T, 1)  float32  m, distance between the finger pads (0 .. 0.08)
+    ee_pos          (T, 3)  float32  m, tool centre point in the robot base frame
+    ee_rot6d        (T, 6)  float32  first two columns of the TCP rotation matrix, column-major
+
+Step ``t`` holds the observation before action ``t`` is applied. Intrinsics are fixed per
+camera and stored in the dataset attrs. The class table (id -> name) is stored with the data;
+id 0 is always background.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+CAMERAS = ("third", "wrist")
+
+# Semantic classes. Fixed order so that ids mean the same in every dataset; the table is also
+# written into each file and checked on read.
+CLASS_NAMES: tuple[str, ...] = (
+    "background",
+    "table",
+    "mat",
+    "robot",
+    "cube",
+    "cylinder",
+    "ball",
+    "bowl",
+    "cup",
+)
+CLASS_IDS = {name: i for i, name in enumerate(CLASS_NAMES)}
+
+# Depth clip range (m): the far value is what an empty background pixel reads.
+DEPTH_RANGE = (0.01, 3.0)
+
+# Action: end-effector target pose in the robot base frame + gripper command.
+#   [0:3]  TCP target position (m)
+#   [3:9]  TCP target rotation, 6D = first two columns of the rotation matrix (Zhou et al. 2019),
+#          laid out as (r00, r10, r20, r01, r11, r21)
+#   [9]    gripper command: 0 = open, 1 = closed (a policy's value is thresholded at 0.5)
+ACTION_DIM = 10
+ACTION_CONVENTION = (
+    "absolute TCP target pose in the robot base frame: pos xyz (m), rot6d = first two columns "
+    "of the rotation matrix (r00,r10,r20,r01,r11,r21), gripper (0 open, 1 closed); 10 Hz"
+)
+
+STATE_KEYS = ("joint_pos", "gripper_opening", "ee_pos", "ee_rot6d")
+STATE_DIMS = {"joint_pos": 7, "gripper_opening": 1, "ee_pos": 3, "ee_rot6d": 6}
+STATE_DIM = sum(STATE_DIMS.values())
+
+IMAGE_MODALITIES = ("rgb", "depth", "seg", "instance", "extrinsics")
+_IMAGE_DTYPES = {
+    "rgb": np.uint8,
+    "depth": np.float32,
+    "seg": np.uint8,
+    "instance": np.int16,
+    "extrinsics": np.float32,
+}
+
+DATASET_ATTRS = (
+    "schema_version",  # int
+    "cameras",  # json list of camera names
+    "intrinsics",  # json {camera: [[fx,0,cx],[0,fy,cy],[0,0,1]]}
+    "resolution",  # json [H, W]
+    "class_names",  # json list, index = class id
+    "control_hz",  # float
+    "action_convention",  # str, ACTION_CONVENTION
+    "action_dim",  # int
+    "state_keys",  # json list
+    "total_steps",  # int
+)
+EPISODE_ATTRS = ("instruction", "seed", "task", "variant", "num_samples", "success")
+
+
+def obs_keys(cameras=CAMERAS) -> dict[str, type]:
+    """All observation keys of a complete dataset and their dtypes."""
+    keys = {f"{c}_{m}": _IMAGE_DTYPES[m] for c in cameras for m in IMAGE_MODALITIES}
+    keys.update({k: np.float32 for k in STATE_KEYS})
+    return keys
+
+
+def state_vector(obs: dict) -> np.ndarray:
+    """Concatenate the robot state in STATE_KEYS order: (..., STATE_DIM) float32."""
+    return np.concatenate([np.asarray(obs[k], np.float32) for k in STATE_KEYS], axis=-1)
+
+
+class SchemaError(ValueError):
+    """A dataset file does not match the schema; the message says what differs."""
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    path: Path
+    schema_version: int
+    cameras: tuple[str, ...]
+    resolution: tuple[int, int]
+    intrinsics: dict
+    class_names: tuple[str, ...]
+    control_hz: float
+    action_dim: int
+    episodes: tuple[str, ...]  # demo group names, sorted by index
+    lengths: tuple[int, ...]
+    has_depth: bool
+    has_seg: bool
+
+
+def _demo_index(name: str) -> int:
+    return int(name.split("_")[1])
+
+
+def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
+    """Check a dataset file against the schema and return its description.
+
+    require: modalities that must be present ("depth", "seg", "rgb"); a missing one raises
+    SchemaError naming it. Everything else in the schema must be present and well-typed.
+    """
+    import h5py
+
+    path = Path(path)
+    if not path.is_file():
+        raise SchemaError(f"dataset {path} does not exist")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise SchemaError(f"{path} is not a readable HDF5 file ({e})") from None
+    with f:
+        if "data" not in f:
+            raise SchemaError(f"{path} has no /data group: not a geosem dataset")
+        data = f["data"]
+        missing = [a for a in DATASET_ATTRS if a not in data.attrs]
+        if missing:
+            raise SchemaError(f"{path}: /data is missing attributes {missing} (incomplete file?)")
+        version = int(data.attrs["schema_version"])
+        if version != SCHEMA_VERSION:
+            raise SchemaError(f"{path}: schema version {version}, expected {SCHEMA_VERSION}")
+        cameras = tuple(json.loads(data.attrs["cameras"]))
+        class_names = tuple(json.loads(data.attrs["class_names"]))
+        if class_names != CLASS_NAMES:
+            raise SchemaError(f"{path}: class table {list(class_names)} != {list(CLASS_NAMES)}")
+        action_dim = int(data.attrs["action_dim"])
+        if action_dim != ACTION_DIM:
+            raise SchemaError(f"{path}: action_dim {action_dim}, expected {ACTION_DIM}")
+        res = tuple(json.loads(data.attrs["resolution"]))
+        episodes = sorted((k for k in data.keys() if k.startswith("demo_")), key=_demo_index)
+        if not episodes:
+            raise SchemaError(f"{path} holds no episodes")
+        expected = obs_keys(cameras)
+        lengths = []
+        present = set()
+        for name in episodes:
+            g = data[name]
+            miss = [a for a in EPISODE_ATTRS if a not in g.attrs]
+            if miss:
+                raise SchemaError(f"{path}: {name} is missing attributes {miss}")
+            if "actions" not in g or "obs" not in g or "dones" not in g:
+                raise SchemaError(f"{path}: {name} lacks actions, dones or obs")
+            T = int(g.attrs["num_samples"])
+            if g["actions"].shape != (T, ACTION_DIM):
+                raise SchemaError(
+                    f"{path}: {name}/actions has shape {g['actions'].shape}, expected {(T, ACTION_DIM)}"
+                )
+            obs = g["obs"]
+            for key, dtype in expected.items():
+                if key not in obs:
+                    continue
+                ds = obs[key]
+                if ds.shape[0] != T or ds.dtype != np.dtype(dtype):
+                    raise SchemaError(
+                        f"{path}: {name}/obs/{key} is {ds.dtype}{ds.shape}, expected {np.dtype(dtype)} with {T} steps"
+                    )
+                present.add(key)
+            lengths.append(T)
+        for key in STATE_KEYS + tuple(f"{c}_rgb" for c in cameras):
+            if key not in present:
+                raise SchemaError(f"{path}: observation {key!r} is missing")
+        has_depth = all(f"{c}_depth" in present for c in cameras)
+        has_seg = all(f"{c}_seg" in present for c in cameras)
+        for need in require:
+            ok = {"depth": has_depth, "seg": has_seg, "rgb": True}.get(need)
+            if ok is None:
+                raise ValueError(f"unknown modality {need!r}; expected one of depth, seg, rgb")
+            if not ok:
+                raise SchemaError(f"{path} has no {need} observations for every camera, which this run needs")
+        return DatasetInfo(
+            path=path,
+            schema_version=version,
+            cameras=cameras,
+            resolution=res,
+            intrinsics=json.loads(data.attrs["intrinsics"]),
+            class_names=class_names,
+            control_hz=float(data.attrs["control_hz"]),
+            action_dim=action_dim,
+            episodes=tuple(episodes),
+            lengths=tuple(lengths),
+            has_depth=has_depth,
+            has_seg=has_seg,
+        )
+
+
+def check_compatible(infos: list[DatasetInfo]) -> None:
+    """Several files feed one run only if cameras, resolution and control rate agree."""
+    first = infos[0]
+    for other in infos[1:]:
+        for field in ("cameras", "resolution", "control_hz", "class_names"):
+            a, b = getattr(first, field), getattr(other, field)
+            if a != b:
+                raise SchemaError(f"{other.path} has {field} {b}, but {first.path} has {a}")

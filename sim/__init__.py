@@ -1,0 +1,1 @@
+"""The MuJoCo world: Panda robot, scenes, tasks, scripted experts, cameras, episode recording."""
