@@ -1,0 +1,282 @@
+"""Deployment on the simulated robot: a fixed-rate control loop driving a policy over a socket.
+
+The loop is the one a real robot would run (the simulator stands in for the robot and its
+cameras): every tick of the task's control rate (10 Hz) it takes the next action from the current
+chunk, or, when the chunk is used up, sends the observation to the policy server and waits for a
+new chunk; then it applies the action and sleeps until the next tick. The policy runs in its own
+process (`sim.policy_server`), so the same client loop could talk to a policy on another machine.
+
+Measured per episode: the end-to-end latency of each request (observation sent -> chunk
+received), the policy's own inference time, and the loop's jitter (tick start times against the
+ideal schedule). Everything is logged to a rerun recording (`DeployLogger`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEPTH_RANGE
+from sim.evaluate import EXPERT, default_n_action_steps
+
+# --------------------------------------------------------------------------------------------
+# rerun logging
+
+
+def _class_colors() -> list[tuple[int, int, int]]:
+    """One fixed colour per semantic class; background black, the rest from matplotlib's tab10."""
+    from matplotlib import colormaps
+
+    tab = colormaps["tab10"]
+    colors = [(0, 0, 0)]
+    for i in range(1, len(CLASS_NAMES)):
+        r, g, b, _ = tab((i - 1) % 10)
+        colors.append((int(255 * r), int(255 * g), int(255 * b)))
+    return colors
+
+
+class DeployLogger:
+    """Writes one deployment episode to a rerun recording.
+
+    Entities (timeline "step" = control tick, and "time" = simulated seconds):
+        cameras/<cam>/rgb, cameras/<cam>/depth, cameras/<cam>/seg       every tick
+        world/ee/path (LineStrips3D), world/ee/position (Points3D)        every tick
+        world/action_chunk (LineStrips3D), world/action_chunk/points      each new chunk
+        plots/gripper/command, plots/gripper/opening (Scalars)            every tick
+        plots/latency_ms/end_to_end, plots/latency_ms/inference           each new chunk
+        plots/loop_period_ms                                              every tick
+        predictions/future_<k>/depth, predictions/future_<k>/seg          each new chunk, when the
+                                                                          policy has its aux heads
+    The annotation context (class id -> name, colour) is logged once at the root, so every
+    segmentation image, observed or predicted, shows class names.
+    """
+
+    def __init__(self, rrd: str | None = None, spawn: bool = False, application_id: str = "geosem_deploy"):
+        import rerun as rr
+
+        self.rr = rr
+        self.rec = rr.RecordingStream(application_id)
+        sinks = []
+        if rrd is not None:
+            sinks.append(rr.FileSink(str(rrd)))
+        if spawn:
+            rr.spawn(connect=False)  # start a viewer; a GrpcSink then streams to it
+            sinks.append(rr.GrpcSink())
+        self.enabled = bool(sinks)
+        if self.enabled:
+            self.rec.set_sinks(*sinks)
+        self.path: list[np.ndarray] = []
+
+    def start(self, task: str, variant: str, seed: int, instruction: str, policy: str) -> None:
+        if not self.enabled:
+            return
+        rr = self.rr
+        info = [rr.AnnotationInfo(id=i, label=name, color=c) for i, (name, c) in enumerate(zip(CLASS_NAMES, _class_colors()))]
+        self.rec.log("/", rr.AnnotationContext(info), static=True)
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # robot base frame
+        text = f"task: {task}  variant: {variant}  seed: {seed}\npolicy: {policy}\ninstruction: {instruction}"
+        self.rec.log("episode", rr.TextDocument(text), static=True)
+
+    def _time(self, step: int, hz: float) -> None:
+        self.rec.set_time("step", sequence=step)
+        self.rec.set_time("time", duration=step / hz)
+
+    def observation(self, step: int, hz: float, obs: dict) -> None:
+        if not self.enabled:
+            return
+        rr = self.rr
+        self._time(step, hz)
+        for cam in CAMERAS:
+            if f"{cam}_rgb" in obs:
+                self.rec.log(f"cameras/{cam}/rgb", rr.Image(obs[f"{cam}_rgb"]))
+            if f"{cam}_depth" in obs:
+                d = np.asarray(obs[f"{cam}_depth"], np.float32)
+                self.rec.log(f"cameras/{cam}/depth", rr.DepthImage(d, meter=1.0, depth_range=DEPTH_RANGE))
+            if f"{cam}_seg" in obs:
+                self.rec.log(f"cameras/{cam}/seg", rr.SegmentationImage(np.asarray(obs[f"{cam}_seg"], np.uint8)))
+        ee = np.asarray(obs["ee_pos"], np.float32)
+        self.path.append(ee)
+        self.rec.log("world/ee/position", rr.Points3D([ee], radii=0.008, colors=[(255, 140, 0)]))
+        if len(self.path) >= 2:
+            self.rec.log("world/ee/path", rr.LineStrips3D([np.stack(self.path)], radii=0.002, colors=[(255, 140, 0)]))
+        self.rec.log("plots/gripper/opening", rr.Scalars(float(np.asarray(obs["gripper_opening"]).reshape(-1)[0])))
+
+    def chunk(self, step: int, hz: float, chunk: np.ndarray, n_exec: int, latency_s: float, roundtrip_s: float, aux) -> None:
+        if not self.enabled:
+            return
+        rr = self.rr
+        self._time(step, hz)
+        pos = chunk[:, :3]  # (n, 3) TCP targets, m, robot base frame
+        self.rec.log("world/action_chunk", rr.LineStrips3D([pos], radii=0.003, colors=[(30, 144, 255)]))
+        colors = [(30, 144, 255) if i < n_exec else (160, 160, 160) for i in range(len(pos))]  # executed vs not
+        self.rec.log("world/action_chunk/points", rr.Points3D(pos, radii=0.005, colors=colors))
+        self.rec.log("plots/latency_ms/end_to_end", rr.Scalars(1e3 * roundtrip_s))
+        self.rec.log("plots/latency_ms/inference", rr.Scalars(1e3 * latency_s))
+        if aux:
+            self._aux(aux)
+
+    def _aux(self, aux: dict) -> None:
+        rr = self.rr
+        depth, seg = aux.get("depth"), aux.get("seg")
+        for k in range(len(depth) if depth is not None else 0):  # depth: (K, H, W) m
+            self.rec.log(f"predictions/future_{k + 1}/depth", rr.DepthImage(np.asarray(depth[k], np.float32), meter=1.0))
+        for k in range(len(seg) if seg is not None else 0):  # seg: (K, H, W) class ids
+            self.rec.log(f"predictions/future_{k + 1}/seg", rr.SegmentationImage(np.asarray(seg[k], np.uint8)))
+
+    def action(self, step: int, hz: float, action: np.ndarray, period_s: float | None) -> None:
+        if not self.enabled:
+            return
+        rr = self.rr
+        self._time(step, hz)
+        self.rec.log("plots/gripper/command", rr.Scalars(float(action[9])))
+        if period_s is not None:
+            self.rec.log("plots/loop_period_ms", rr.Scalars(1e3 * period_s))
+
+    def close(self) -> None:
+        if self.enabled:
+            self.rec.flush()
+            self.rec.disconnect()
+
+
+# --------------------------------------------------------------------------------------------
+# The control loop
+
+
+@dataclass
+class DeployReport:
+    task: str
+    variant: str
+    seed: int
+    success: bool
+    steps: int
+    failure: str | None
+    control_hz: float
+    roundtrip_s: list = field(default_factory=list)  # per request, observation sent -> chunk back
+    inference_s: list = field(default_factory=list)  # per request, inside the policy
+    tick_error_s: list = field(default_factory=list)  # per tick, start time - scheduled start
+    periods_s: list = field(default_factory=list)  # per tick, time since the previous tick
+    overruns: int = 0  # ticks that started late by more than a whole period
+
+    def summary(self) -> dict:
+        def stats_ms(xs):
+            if not xs:
+                return None
+            a = 1e3 * np.asarray(xs)
+            return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+        period = 1.0 / self.control_hz
+        jitter = [abs(p - period) for p in self.periods_s]
+        return {
+            "success": self.success,
+            "steps": self.steps,
+            "failure": self.failure,
+            "requests": len(self.roundtrip_s),
+            "end_to_end_ms": stats_ms(self.roundtrip_s),
+            "inference_ms": stats_ms(self.inference_s),
+            "period_jitter_ms": stats_ms(jitter),
+            "overruns": self.overruns,
+        }
+
+    def format(self) -> str:
+        s = self.summary()
+        outcome = "success" if self.success else f"failure ({self.failure})"
+        lines = [f"{self.task}/{self.variant} seed {self.seed}: {outcome} after {self.steps} steps"]
+        for name, key in (("end-to-end latency", "end_to_end_ms"), ("policy inference", "inference_ms")):
+            if s[key]:
+                lines.append(f"  {name}: median {s[key]['median']:.1f} ms, p95 {s[key]['p95']:.1f} ms over {s['requests']} requests")
+        if s["period_jitter_ms"]:
+            j = s["period_jitter_ms"]
+            lines.append(
+                f"  loop at {self.control_hz:g} Hz: period jitter median {j['median']:.1f} ms, p95 {j['p95']:.1f} ms, "
+                f"{self.overruns} overrun ticks"
+            )
+        return "\n".join(lines)
+
+
+def run_deploy(
+    task: str,
+    variant: str,
+    seed: int,
+    policy,
+    n_action_steps: int | None = None,
+    *,
+    logger: DeployLogger | None = None,
+    resolution: int = 96,
+    max_steps: int | None = None,
+    realtime: bool = True,
+    label: str = "",
+) -> DeployReport:
+    """Run one episode at the task's control rate and return its outcome and timings.
+
+    policy: a PolicyClient (or any policy; EXPERT for the scripted expert, which reads the
+    simulator's privileged state and so runs in this process). realtime=False skips the sleeps
+    (the same actions, as fast as the machine allows; for tests).
+    """
+    from sim.env import SimulationDiverged, make_env
+
+    env = make_env(task, variant=variant, resolution=resolution)
+    hz = float(getattr(env, "control_hz", 10.0))
+    period = 1.0 / hz
+    limit = max_steps if max_steps is not None else int(env.max_steps)
+    obs = env.reset(seed)
+    actor = env.expert() if policy is EXPERT or policy == EXPERT else policy
+    actor.reset()
+    report = DeployReport(task, variant, int(seed), False, 0, None, hz)
+    if logger is not None:
+        logger.start(task, variant, seed, str(env.instruction), label)
+        logger.observation(0, hz, obs)
+
+    queue: list[np.ndarray] = []
+    done = False
+    next_tick = time.perf_counter()
+    last_tick = None
+    while not done and report.steps < limit:
+        tick = time.perf_counter()
+        report.tick_error_s.append(tick - next_tick)
+        if last_tick is not None:
+            report.periods_s.append(tick - last_tick)
+        last_tick = tick
+        step = report.steps
+        if not queue:
+            t0 = time.perf_counter()
+            chunk = np.asarray(actor.act(obs), dtype=np.float32).reshape(-1, ACTION_DIM)
+            roundtrip = time.perf_counter() - t0
+            inference = getattr(actor, "last_latency_s", None)
+            report.roundtrip_s.append(roundtrip)
+            report.inference_s.append(float(inference) if inference is not None else roundtrip)
+            if not np.all(np.isfinite(chunk)):
+                report.failure = f"policy returned non-finite actions at step {step}"
+                break
+            n = n_action_steps if n_action_steps is not None else default_n_action_steps(len(chunk))
+            queue = list(chunk[: min(n, len(chunk))])
+            if logger is not None:
+                logger.chunk(step, hz, chunk, len(queue), report.inference_s[-1], roundtrip, getattr(actor, "last_aux", None))
+        action = queue.pop(0)
+        try:
+            obs, done, _ = env.step(action)
+        except SimulationDiverged as e:
+            report.failure = f"simulation diverged at step {step}: {e}"
+            break
+        report.steps += 1
+        if logger is not None:
+            logger.action(step, hz, action, report.periods_s[-1] if report.periods_s else None)
+            logger.observation(report.steps, hz, obs)
+        # Keep the schedule: sleep to the next tick; after an overrun, restart the schedule from
+        # now instead of firing a burst of late ticks (a robot would see that burst as a jump).
+        next_tick += period
+        now = time.perf_counter()
+        if now > next_tick + period:
+            report.overruns += 1
+            next_tick = now
+        elif realtime and next_tick > now:
+            time.sleep(next_tick - now)
+        if not realtime:
+            next_tick = time.perf_counter()
+
+    if report.failure is None:
+        report.success = bool(env.success())
+        if not report.success:
+            report.failure = f"step limit ({limit}) reached" if report.steps >= limit else "episode ended without success"
+    return report
