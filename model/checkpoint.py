@@ -1,0 +1,180 @@
+"""Checkpoint layout, atomic writes, the `last` pointer, export and loading (docs/architecture.md).
+
+    RUN_DIR/checkpoints/step_NNNNNNN/   config.json, model.safetensors (EMA, incl. aux heads),
+                                        autoencoder.safetensors, stats.json, training_state.pt
+    RUN_DIR/checkpoints/last            text file naming the newest complete step folder
+    RUN_DIR/export/                     config.json, model.safetensors (no aux heads),
+                                        autoencoder.safetensors, stats.json
+
+A step folder is written under a temporary name and renamed when complete, and `last` is
+replaced atomically afterwards, so an interrupted save never leaves a folder that looks complete.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from geosem_common.schema import SchemaError
+
+CONFIG = "config.json"
+MODEL = "model.safetensors"
+AUTOENCODER = "autoencoder.safetensors"
+STATS = "stats.json"
+TRAINING_STATE = "training_state.pt"
+LAST = "last"
+REQUIRED = (CONFIG, MODEL, AUTOENCODER, STATS)
+
+
+class CheckpointError(SchemaError):
+    """A checkpoint is missing, damaged or made for another layout; the message is one sentence.
+
+    A SchemaError so that every `geosem` command reports it as a user error.
+    """
+
+
+def step_dir_name(step: int) -> str:
+    return f"step_{step:07d}"
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _save_folder(folder: Path, config: dict, model_sd: dict, ae_sd: dict, stats: dict, extra=None) -> None:
+    """Write a complete checkpoint folder atomically (temp folder + rename)."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    tmp = folder.with_name(folder.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    (tmp / CONFIG).write_text(json.dumps(config, indent=2))
+    (tmp / STATS).write_text(json.dumps(stats, indent=2))
+    save_file({k: v.detach().contiguous().cpu() for k, v in model_sd.items()}, str(tmp / MODEL))
+    save_file({k: v.detach().contiguous().cpu() for k, v in ae_sd.items()}, str(tmp / AUTOENCODER))
+    if extra is not None:
+        import torch
+
+        torch.save(extra, tmp / TRAINING_STATE)
+    if folder.exists():
+        shutil.rmtree(folder)
+    tmp.rename(folder)
+
+
+def save_step(
+    run_dir: Path,
+    step: int,
+    config: dict,
+    model_sd: dict,
+    ae_sd: dict,
+    stats: dict,
+    training_state: dict,
+    keep: int = 3,
+) -> Path:
+    """Write checkpoints/step_NNNNNNN, point `last` at it and keep the newest `keep` folders."""
+    root = Path(run_dir) / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    folder = root / step_dir_name(step)
+    _save_folder(folder, config, model_sd, ae_sd, stats, extra=training_state)
+    _write_text_atomic(root / LAST, folder.name + "\n")
+    steps = sorted(p for p in root.glob("step_*") if p.is_dir() and not p.name.endswith(".partial"))
+    for old in steps[:-keep] if keep > 0 else []:
+        if old != folder:
+            shutil.rmtree(old, ignore_errors=True)
+    return folder
+
+
+def export(step_folder: Path, out: Path, drop_prefixes: tuple[str, ...]) -> Path:
+    """A deployable copy of a step folder: no training state, no tensors under drop_prefixes."""
+    ck = load(step_folder)
+    model_sd = {k: v for k, v in ck.model.items() if not k.startswith(drop_prefixes)}
+    config = dict(ck.config)
+    config["exported_from"] = str(Path(ck.folder).resolve())
+    _save_folder(Path(out), config, model_sd, ck.autoencoder, ck.stats)
+    return Path(out)
+
+
+def last_step_folder(run_dir: Path) -> Path | None:
+    """The folder `checkpoints/last` names, or None when the run has no checkpoint yet."""
+    pointer = Path(run_dir) / "checkpoints" / LAST
+    if not pointer.is_file():
+        return None
+    folder = pointer.parent / pointer.read_text().strip()
+    if not folder.is_dir():
+        raise CheckpointError(f"{pointer} names {folder.name}, which does not exist (damaged run folder?)")
+    return folder
+
+
+def resolve(path: Path) -> Path:
+    """A run folder (its `last`, else its export), a step folder or an export folder -> the folder."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    if (path / MODEL).is_file() or ((path / CONFIG).is_file() and (path / STATS).is_file()):
+        return path
+    last = last_step_folder(path)
+    if last is not None:
+        return last
+    if (path / "export" / MODEL).is_file():
+        return path / "export"
+    raise CheckpointError(
+        f"{path} is neither a run folder with checkpoints/last, a step folder nor an export folder"
+    )
+
+
+@dataclass
+class Checkpoint:
+    folder: Path
+    config: dict
+    model: dict  # name -> tensor
+    autoencoder: dict
+    stats: dict
+    has_training_state: bool
+
+
+def load(path: Path, map_location: str = "cpu") -> Checkpoint:
+    """Load any checkpoint form; a missing or unreadable file is a one-sentence CheckpointError."""
+    from safetensors.torch import load_file
+
+    folder = resolve(path)
+    missing = [name for name in REQUIRED if not (folder / name).is_file()]
+    if missing:
+        raise CheckpointError(f"checkpoint {folder} is missing {', '.join(missing)}")
+    try:
+        config = json.loads((folder / CONFIG).read_text())
+        stats = json.loads((folder / STATS).read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"checkpoint {folder} has an unreadable JSON file ({e.msg})") from None
+    try:
+        model_sd = load_file(str(folder / MODEL), device=map_location)
+        ae_sd = load_file(str(folder / AUTOENCODER), device=map_location)
+    except Exception as e:  # safetensors raises its own error types for truncated headers
+        raise CheckpointError(f"checkpoint {folder} has damaged weights ({type(e).__name__}: {e})") from None
+    return Checkpoint(folder, config, model_sd, ae_sd, stats, (folder / TRAINING_STATE).is_file())
+
+
+def load_training_state(folder: Path) -> dict:
+    import torch
+
+    path = Path(folder) / TRAINING_STATE
+    if not path.is_file():
+        raise CheckpointError(f"{folder} has no {TRAINING_STATE}: an export cannot be resumed")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise CheckpointError(f"{path} is damaged ({type(e).__name__})") from None
+
+
+def check_layout(config: dict, cameras, action_dim: int, state_dim: int) -> None:
+    """Refuse a checkpoint trained for another camera set, action or state size."""
+    layout = config.get("layout", {})
+    want = {"cameras": list(cameras), "action_dim": int(action_dim), "state_dim": int(state_dim)}
+    diff = [f"{k} {layout.get(k)} (needed {v})" for k, v in want.items() if layout.get(k) != v]
+    if diff:
+        raise CheckpointError(f"this checkpoint was trained for another layout: {'; '.join(diff)}")

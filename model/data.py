@@ -1,0 +1,414 @@
+"""Training data: datasets in memory, the train/validation split, normalization and windows.
+
+Everything a run reads is loaded once into flat numpy arrays indexed by a global frame number
+(episodes concatenated in file order), so a batch is a handful of fancy-indexing operations and
+never touches HDF5 inside the training loop. The per-step cost of data is then negligible next to
+the network (measured in bench/train_throughput.py).
+
+A training window starting at frame t of an episode of length T holds (the layout of the reference
+design, world-action-model-facts.md: 32 actions and video frames 0, 4, ..., 32)::
+
+    current frame      t
+    K future frames    t + s, t + 2s, ..., t + K s       s = frame_stride (H / K in the presets: the action rate)
+    action chunk       t, t + 1, ..., t + H - 1
+    state              t
+
+An index past T - 1 is clamped to the last valid step (the last frame or action repeated) and
+masked out, so every start t in 0..T-1 is a valid window and episode ends are learned from
+(diffusion_policy pads the same way).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from geosem_common import schema
+
+# A dimension whose range over the training data is below this is treated as constant: it
+# normalizes to 0 and unnormalizes back to its value (a fixed rot6d entry of top-down grasps).
+CONSTANT_SPAN = 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+
+
+@dataclass
+class FrameStore:
+    """All frames of the run's datasets, episodes concatenated: N frames, E episodes.
+
+    rgb:     (N, Hm, Wm, 3) uint8   camera mosaic at the dataset resolution
+    depth:   (N, Ho, Wo) float32    depth mosaic (m) at the auxiliary resolution, or None
+    seg:     (N, Ho, Wo) uint8      semantic class mosaic at the auxiliary resolution, or None
+    state:   (N, S) float32         schema.state_vector order
+    actions: (N, A) float32         schema action convention
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray | None
+    seg: np.ndarray | None
+    state: np.ndarray
+    actions: np.ndarray
+    episode_start: np.ndarray  # (E,) int64, first global frame of each episode
+    episode_length: np.ndarray  # (E,) int64
+    episode_instruction: np.ndarray  # (E,) int64, index into `instructions`
+    instructions: list[str]
+    episode_names: list[str]  # "<file>:<demo_i>", for messages and split records
+    cameras: tuple[str, ...]
+    control_hz: float
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_start)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.state)
+
+    def frames_of(self, episode_ids) -> np.ndarray:
+        """Global frame indices of the given episodes, in order."""
+        ids = np.asarray(episode_ids, np.int64)
+        if len(ids) == 0:
+            return np.zeros(0, np.int64)
+        return np.concatenate(
+            [np.arange(self.episode_start[e], self.episode_start[e] + self.episode_length[e]) for e in ids]
+        )
+
+
+def required_modalities(variant_needs_depth: bool, variant_needs_seg: bool) -> tuple[str, ...]:
+    need = ("rgb",)
+    if variant_needs_depth:
+        need += ("depth",)
+    if variant_needs_seg:
+        need += ("seg",)
+    return need
+
+
+def validate_datasets(paths, require: tuple[str, ...] = ()) -> list[schema.DatasetInfo]:
+    """schema.validate every file and check they can feed one run; raises SchemaError."""
+    if not paths:
+        raise schema.SchemaError("no dataset given: pass at least one file written by `geosem collect`")
+    infos = [schema.validate(p, require=require) for p in paths]
+    schema.check_compatible(infos)
+    return infos
+
+
+def load_frames(
+    paths,
+    require: tuple[str, ...] = (),
+    image_size: tuple[int, int] | None = None,
+    aux_size: tuple[int, int] | None = None,
+    load_depth: bool = True,
+    load_seg: bool = True,
+) -> FrameStore:
+    """Read every episode of every file into one FrameStore.
+
+    image_size: per-camera (H, W) the autoencoder sees, None keeps the dataset resolution;
+    aux_size: (Ho, Wo) of the whole depth/seg mosaic the auxiliary heads predict. Depth and
+    segmentation are only read when the caller asks (a variant without heads never pays for them).
+    Mosaics come from model.preprocess, the same code the policy runs on live observations.
+    """
+    import h5py
+    import torch
+
+    from model.preprocess import aux_map_size, mosaic_images, mosaic_maps
+
+    infos = validate_datasets([Path(p) for p in paths], require=require)
+    cameras = infos[0].cameras
+    with_depth = load_depth and all(i.has_depth for i in infos)
+    with_seg = load_seg and all(i.has_seg for i in infos)
+    map_size = aux_map_size(aux_size, len(cameras)) if aux_size is not None else None
+    rgb, depth, seg, state, actions = [], [], [], [], []
+    starts, lengths, instr_ids, names = [], [], [], []
+    instructions: list[str] = []
+    offset = 0
+    with torch.no_grad():
+        for info in infos:
+            with h5py.File(info.path, "r") as f:
+                for name, T in zip(info.episodes, info.lengths):
+                    g = f["data"][name]
+                    obs = g["obs"]
+                    views = [obs[f"{c}_rgb"][()] for c in cameras]
+                    m = mosaic_images(views, size=image_size, cameras=cameras)  # (T, 3, H, n*W) in [0, 1]
+                    # kept as uint8 HWC: exact when the dataset is already at image_size
+                    rgb.append((m * 255).round_().to(torch.uint8).permute(0, 2, 3, 1).numpy())  # (T, H, n*W, 3)
+                    if with_depth:
+                        d = mosaic_maps([obs[f"{c}_depth"][()] for c in cameras], map_size, "depth", cameras)
+                        depth.append(d.numpy().astype(np.float32))  # (T, Ho, Wo) m
+                    if with_seg:
+                        s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], map_size, "seg", cameras)
+                        seg.append(s.numpy().astype(np.uint8))  # (T, Ho, Wo) class ids
+                    state.append(schema.state_vector({k: obs[k][()] for k in schema.STATE_KEYS}))
+                    actions.append(np.asarray(g["actions"][()], np.float32))
+                    text = str(g.attrs["instruction"])
+                    if text not in instructions:
+                        instructions.append(text)
+                    instr_ids.append(instructions.index(text))
+                    starts.append(offset)
+                    lengths.append(T)
+                    names.append(f"{info.path.name}:{name}")
+                    offset += T
+    return FrameStore(
+        rgb=np.concatenate(rgb),
+        depth=np.concatenate(depth) if with_depth else None,
+        seg=np.concatenate(seg) if with_seg else None,
+        state=np.concatenate(state).astype(np.float32),
+        actions=np.concatenate(actions).astype(np.float32),
+        episode_start=np.asarray(starts, np.int64),
+        episode_length=np.asarray(lengths, np.int64),
+        episode_instruction=np.asarray(instr_ids, np.int64),
+        instructions=instructions,
+        episode_names=names,
+        cameras=tuple(cameras),
+        control_hz=infos[0].control_hz,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Split
+
+
+def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic train / held-out split of episode ids from the run seed.
+
+    At least one validation episode whenever val_fraction > 0 and there are two or more
+    episodes; the training set is never empty.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction ({val_fraction}) must be in [0, 1)")
+    order = np.random.default_rng([int(seed), 0x5B11]).permutation(num_episodes)
+    n_val = int(round(val_fraction * num_episodes))
+    if val_fraction > 0 and num_episodes >= 2:
+        n_val = max(1, n_val)
+    n_val = min(n_val, num_episodes - 1)
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
+# --------------------------------------------------------------------------------------------
+# Normalization
+
+
+@dataclass
+class NormStats:
+    """Min/max normalization to [-1, 1] (the reference normalizes actions by min/max)."""
+
+    action_min: np.ndarray
+    action_max: np.ndarray
+    state_min: np.ndarray
+    state_max: np.ndarray
+
+    @staticmethod
+    def _center_half(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        half = (hi - lo) / 2
+        # constant dims: unit half-range, so they map to 0 and back to their value exactly
+        half = np.where(half < CONSTANT_SPAN / 2, 1.0, half).astype(np.float32)
+        return ((hi + lo) / 2).astype(np.float32), half
+
+    def normalize_actions(self, a):
+        c, h = self._center_half(self.action_min, self.action_max)
+        return ((a - c) / h).astype(np.float32)
+
+    def unnormalize_actions(self, a):
+        c, h = self._center_half(self.action_min, self.action_max)
+        return (a * h + c).astype(np.float32)
+
+    def normalize_state(self, s):
+        c, h = self._center_half(self.state_min, self.state_max)
+        return ((s - c) / h).astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return {k: np.asarray(getattr(self, k), np.float64).tolist() for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NormStats":
+        return cls(**{k: np.asarray(d[k], np.float32) for k in cls.__dataclass_fields__})
+
+
+def compute_stats(store: FrameStore, episode_ids) -> NormStats:
+    """Per-dimension min/max of actions and state over the given (training) episodes."""
+    frames = store.frames_of(episode_ids)
+    a, s = store.actions[frames], store.state[frames]
+    return NormStats(a.min(0), a.max(0), s.min(0), s.max(0))
+
+
+# --------------------------------------------------------------------------------------------
+# Windows
+
+
+@dataclass(frozen=True)
+class WindowSpec:
+    """H-step action chunk and K future frames `stride` steps apart (ModelConfig's chunk_size,
+    future_frames, frame_stride; stride = H / K puts the last future frame at t + H)."""
+
+    chunk: int
+    n_future: int
+    stride: int
+
+    def __post_init__(self):
+        if min(self.chunk, self.n_future, self.stride) < 1:
+            raise ValueError(
+                f"chunk ({self.chunk}), n_future ({self.n_future}) and stride ({self.stride}) must be >= 1"
+            )
+
+    @property
+    def frame_offsets(self) -> np.ndarray:
+        """(K,) offsets of the future frames from t: s, 2s, ..., K s."""
+        return self.stride * np.arange(1, self.n_future + 1, dtype=np.int64)
+
+
+def window_index(store: FrameStore, starts: np.ndarray, spec: WindowSpec) -> dict:
+    """Global indices and masks of windows starting at the given global frames.
+
+    Returns frames (B, K), frame_mask (B, K), act (B, H), action_mask (B, H), episode (B,).
+    """
+    starts = np.asarray(starts, np.int64)
+    # episode of each start: episodes are contiguous and sorted by start
+    ep = np.searchsorted(store.episode_start, starts, side="right") - 1
+    last = store.episode_start[ep] + store.episode_length[ep] - 1  # (B,)
+    fut = starts[:, None] + spec.frame_offsets[None, :]  # (B, K)
+    act = starts[:, None] + np.arange(spec.chunk)[None, :]  # (B, H)
+    return {
+        "frames": np.minimum(fut, last[:, None]),
+        "frame_mask": fut <= last[:, None],
+        "act": np.minimum(act, last[:, None]),
+        "action_mask": act <= last[:, None],
+        "episode": ep,
+    }
+
+
+@dataclass
+class LatentCache:
+    """Normalized latents of every frame's mosaic, from the frozen autoencoder.
+
+    latents: (N, C, h, w) float32, already (z - mean) / std with the AE's per-channel stats.
+    """
+
+    latents: np.ndarray
+
+    def save(self, path: Path) -> None:
+        path = Path(path)
+        tmp = path.with_suffix(".tmp.npy")
+        np.save(tmp, self.latents)
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path, num_frames: int) -> "LatentCache | None":
+        """The cached latents, or None when absent or for another number of frames."""
+        path = Path(path)
+        if not path.is_file():
+            return None
+        z = np.load(path, mmap_mode=None)
+        return cls(z) if len(z) == num_frames else None
+
+
+@dataclass
+class TextTable:
+    """Frozen text-encoder token states, one row per distinct instruction.
+
+    tokens (I, L, Dt) float32, mask (I, L) bool.
+    """
+
+    tokens: np.ndarray
+    mask: np.ndarray
+
+
+def assemble_batch(
+    store: FrameStore,
+    starts: np.ndarray,
+    spec: WindowSpec,
+    stats: NormStats,
+    latents: LatentCache,
+    text: TextTable,
+    with_depth: bool,
+    with_seg: bool,
+) -> dict[str, np.ndarray]:
+    """The batch of docs/architecture.md for windows starting at `starts`, as numpy arrays."""
+    w = window_index(store, starts, spec)
+    cur = np.asarray(starts, np.int64)[:, None]  # (B, 1)
+    frames = np.concatenate([cur, w["frames"]], axis=1)  # (B, 1+K)
+    instr = store.episode_instruction[w["episode"]]  # (B,)
+    batch = {
+        "latents": latents.latents[frames],  # (B, 1+K, C, h, w)
+        "frame_mask": w["frame_mask"],  # (B, K)
+        "actions": stats.normalize_actions(store.actions[w["act"]]),  # (B, H, A)
+        "action_mask": w["action_mask"],  # (B, H)
+        "state": stats.normalize_state(store.state[cur[:, 0]]),  # (B, S)
+        "text": text.tokens[instr],  # (B, L, Dt)
+        "text_mask": text.mask[instr],  # (B, L)
+    }
+    if with_depth:
+        batch["depth"] = store.depth[w["frames"]]  # (B, K, Ho, Wo)
+    if with_seg:
+        batch["seg"] = store.seg[w["frames"]].astype(np.int64)  # (B, K, Ho, Wo)
+    return batch
+
+
+# --------------------------------------------------------------------------------------------
+# Sampling
+
+
+@dataclass
+class EpochSampler:
+    """Seeded shuffling of window starts in epochs; a position (epoch, offset) resumes it exactly.
+
+    Each global batch of `batch_size` starts is drawn from the epoch's permutation; with several
+    processes, rank r takes every world-th element of the global batch (DistributedSampler's
+    interleaving), so the union over ranks is the single-process batch.
+    """
+
+    starts: np.ndarray  # (M,) candidate global frames
+    batch_size: int
+    seed: int
+    rank: int = 0
+    world: int = 1
+    epoch: int = 0
+    offset: int = 0
+    _perm: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size ({self.batch_size}) must be >= 1")
+        if self.batch_size % self.world:
+            raise ValueError(f"batch_size ({self.batch_size}) must be divisible by the world size ({self.world})")
+        if len(self.starts) == 0:
+            raise ValueError("no training windows: the training split is empty")
+
+    def _permutation(self) -> np.ndarray:
+        if self._perm is None:
+            self._perm = np.random.default_rng([int(self.seed), int(self.epoch)]).permutation(len(self.starts))
+        return self._perm
+
+    def next_global(self) -> np.ndarray:
+        """The next global batch of starts (batch_size,), crossing epochs when needed."""
+        out = []
+        need = self.batch_size
+        while need:
+            perm = self._permutation()
+            take = perm[self.offset : self.offset + need]
+            out.append(take)
+            need -= len(take)
+            self.offset += len(take)
+            if self.offset >= len(perm):
+                self.epoch, self.offset, self._perm = self.epoch + 1, 0, None
+        return self.starts[np.concatenate(out)]
+
+    def next(self) -> np.ndarray:
+        """This rank's share of the next global batch (batch_size / world,)."""
+        return self.next_global()[self.rank :: self.world]
+
+    def state_dict(self) -> dict:
+        return {"epoch": self.epoch, "offset": self.offset}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.epoch, self.offset, self._perm = int(d["epoch"]), int(d["offset"]), None
+
+
+def save_json_atomic(path: Path, obj) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    tmp.replace(path)
