@@ -1,0 +1,194 @@
+"""Scripted experts: waypoints in TCP space, executed by the environment's IK.
+
+An expert is a generator of motion segments. Each segment's goal is computed when the segment
+starts, from the simulator state at that moment (privileged access: true object poses), so a
+cube that slid while the gripper approached is still grasped where it is. The expert implements
+the policy protocol and returns one action per call.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator
+
+import numpy as np
+
+from geosem_common.schema import ACTION_DIM
+from sim import scene as S
+from sim.robot import rot6d
+
+# Motion limits of the scripted TCP: ~0.25 m/s in free space, slower near the objects, and
+# ~1 rad/s of rotation; at 10 Hz these are per-step increments.
+FAST, SLOW = 0.025, 0.012  # m per control step
+TURN = 0.10  # rad per control step
+TOP_DOWN = np.diag([1.0, -1.0, -1.0])  # TCP z down, the Panda's home orientation
+APPROACH_HEIGHT = 0.10  # above an object's grasp point before descending
+CARRY_CLEARANCE = 0.08  # above the container rim while carrying
+
+
+def rotz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotx(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _angle_between(r1: np.ndarray, r2: np.ndarray) -> float:
+    cos = (np.trace(r1.T @ r2) - 1) / 2
+    return float(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _slerp_matrix(r1: np.ndarray, r2: np.ndarray, frac: float) -> np.ndarray:
+    """Rotation a fraction of the way from r1 to r2 (axis-angle of the relative rotation)."""
+    rel = r1.T @ r2
+    angle = _angle_between(r1, r2)
+    if angle < 1e-9:
+        return r2.copy()
+    axis = np.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
+    norm = np.linalg.norm(axis)
+    if norm < 1e-9:  # 180 degrees: any perpendicular axis
+        w, v = np.linalg.eigh(rel + rel.T)
+        axis = v[:, -1]
+    else:
+        axis = axis / norm
+    a = angle * frac
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return r1 @ (np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k)
+
+
+def grasp_yaw(env, obj: int, current_yaw: float) -> float:
+    """Hand yaw that closes the fingers across two faces of a cube (any yaw for a round object)."""
+    kind = env.episode.layout.objects[obj].kind
+    if kind != "cube":
+        return current_yaw
+    mat = env.object_mat(obj)
+    cube_yaw = float(np.arctan2(mat[1, 0], mat[0, 0]))
+    # A cube is symmetric under 90 degree turns: take the grasp yaw closest to the current one.
+    delta = (cube_yaw - current_yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
+    return current_yaw + delta
+
+
+class ScriptedExpert:
+    """Follows the task's script; `act` returns a (1, ACTION_DIM) chunk."""
+
+    def __init__(self, env, script):
+        self.env = env
+        self._script_fn = script
+        self.reset()
+
+    def reset(self) -> None:
+        pos, rot = self.env.tcp_pose()
+        self.pos, self.rot, self.grip = pos, rot, 0.0
+        self._queue: Iterator[tuple[np.ndarray, np.ndarray, float]] = self._run()
+
+    def _action(self) -> np.ndarray:
+        a = np.zeros(ACTION_DIM, np.float32)
+        a[:3], a[3:9], a[9] = self.pos, rot6d(self.rot), self.grip
+        return a
+
+    def act(self, observation: dict) -> np.ndarray:
+        try:
+            self.pos, self.rot, self.grip = next(self._queue)
+        except StopIteration:
+            pass  # the script is over: hold the last pose
+        return self._action()[None]
+
+    # --- segments ------------------------------------------------------------------------------
+    def move(self, pos, rot=None, speed: float = FAST, grip: float | None = None, settle: int = 0):
+        """Straight line to pos (and rotation) at `speed` m per step, then `settle` steps of waiting."""
+        pos = np.asarray(pos, np.float64)
+        rot = self.rot if rot is None else rot
+        grip = self.grip if grip is None else grip
+        start_pos, start_rot = self.pos.copy(), self.rot.copy()
+        dist = float(np.linalg.norm(pos - start_pos))
+        n = max(1, int(np.ceil(max(dist / speed, _angle_between(start_rot, rot) / TURN))))
+        for k in range(1, n + 1):
+            f = k / n
+            yield start_pos + (pos - start_pos) * f, _slerp_matrix(start_rot, rot, f), grip
+        for _ in range(settle):
+            yield pos, rot, grip
+
+    def hold(self, steps: int, grip: float | None = None):
+        grip = self.grip if grip is None else grip
+        for _ in range(steps):
+            yield self.pos, self.rot, grip
+
+    def _run(self):
+        for item in self._script_fn(self):
+            yield item
+            self.pos, self.rot, self.grip = item
+
+
+def _yaw_of(rot: np.ndarray) -> float:
+    return float(np.arctan2(rot[1, 0], rot[0, 0]))
+
+
+def pick_and_place(ex: ScriptedExpert, obj: int, container: int):
+    """Top-down grasp of a cube or cylinder, carry above the container, release over its centre."""
+    env = ex.env
+    spec = env.episode.layout.objects[obj]
+    half = S.CUBE_HALF if spec.kind == "cube" else S.CYLINDER_HALF
+    p = env.object_pos(obj)
+    yaw = grasp_yaw(env, obj, _yaw_of(ex.rot))
+    rot = rotz(yaw) @ TOP_DOWN
+    # Grasp a little below the centre of a cylinder (taller), at the centre of a cube.
+    grasp_z = p[2] - (0.006 if spec.kind == "cylinder" else 0.0)
+    safe_z = max(ex.pos[2], env.episode.layout.mat_top + 0.18)
+    yield from ex.move([ex.pos[0], ex.pos[1], safe_z], speed=FAST)
+    yield from ex.move([p[0], p[1], grasp_z + APPROACH_HEIGHT], rot, speed=FAST, grip=0.0, settle=1)
+    p = env.object_pos(obj)  # re-read: the object may have been nudged
+    yield from ex.move([p[0], p[1], grasp_z], speed=SLOW, settle=2)
+    yield from ex.hold(4, grip=1.0)
+    bowl = env.object_pos(container)
+    carry_z = bowl[2] + S.BOWL_WALL_HEIGHT + CARRY_CLEARANCE + half
+    yield from ex.move([p[0], p[1], carry_z], speed=SLOW)
+    yield from ex.move([bowl[0], bowl[1], carry_z], speed=FAST, settle=2)
+    yield from ex.move([bowl[0], bowl[1], bowl[2] + S.BOWL_WALL_HEIGHT + half + 0.015], speed=SLOW, settle=1)
+    yield from ex.hold(4, grip=0.0)
+    yield from ex.move([bowl[0], bowl[1], carry_z + 0.03], speed=FAST)
+
+
+def script_pick_place(ex: ScriptedExpert):
+    for goal in ex.env.episode.goals:
+        yield from pick_and_place(ex, goal.obj, goal.container)
+    yield from ex.hold(30)
+
+
+def script_pour(ex: ScriptedExpert):
+    """Grasp the cup's upper half from above, carry it beside the bowl and tilt it about the hand x axis."""
+    env, ep = ex.env, ex.env.episode
+    cup = env.object_pos(ep.cup)
+    bowl = [i for i, o in enumerate(ep.layout.objects) if o.kind == "bowl"][0]
+    bowl_pos = env.object_pos(bowl)
+    grasp_z = cup[2] + S.CUP_HEIGHT - 0.03
+    # Fingers close along the hand y axis; the tilt about hand x swings the cup's mouth toward
+    # hand -y. Turn the hand so that direction points from the cup toward the bowl.
+    to_bowl = bowl_pos[:2] - cup[:2]
+    pour_dir = to_bowl / max(np.linalg.norm(to_bowl), 1e-6)
+    yaw = float(np.arctan2(pour_dir[1], pour_dir[0])) - np.pi / 2
+    yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
+    rot = rotz(yaw) @ TOP_DOWN
+    safe_z = max(ex.pos[2], ep.layout.mat_top + 0.2)
+    yield from ex.move([ex.pos[0], ex.pos[1], safe_z])
+    yield from ex.move([cup[0], cup[1], grasp_z + APPROACH_HEIGHT], rot, grip=0.0, settle=1)
+    yield from ex.move([cup[0], cup[1], grasp_z], speed=SLOW, settle=2)
+    yield from ex.hold(5, grip=1.0)
+    lift_z = bowl_pos[2] + S.BOWL_WALL_HEIGHT + 0.08
+    yield from ex.move([cup[0], cup[1], lift_z], speed=SLOW)
+    # Stand off from the bowl centre against the pour direction: as the cup tilts its mouth
+    # swings forward by about its height.
+    stand = bowl_pos[:2] - pour_dir * 0.045
+    yield from ex.move([stand[0], stand[1], lift_z], speed=FAST, settle=2)
+    tilted = rot @ rotx(np.deg2rad(-120.0))
+    yield from ex.move([stand[0], stand[1], lift_z], tilted, speed=FAST)
+    yield from ex.hold(25)
+
+
+SCRIPTS = {"easy-pick": script_pick_place, "multi-pick": script_pick_place,
+           "multi-goal": script_pick_place, "pick-pour": script_pour}
+
+
+def make_expert(env) -> ScriptedExpert:
+    return ScriptedExpert(env, SCRIPTS[env.episode.task])
