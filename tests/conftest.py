@@ -1,0 +1,41 @@
+"""Shared fixtures: small real datasets collected with the project's own writer.
+
+`tiny_dataset` is 4 easy-pick episodes at 48x48 (both cameras, every modality), collected once
+per test session; training and probe tests read it like any user dataset.
+`tiny_dataset_factory(task=..., episodes=..., resolution=..., variant=..., seed=...)` collects
+(and caches for the session) other small datasets.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, as the CLI does
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset_factory(tmp_path_factory):
+    from sim.collect import CollectConfig, collect
+
+    cache: dict = {}
+
+    def make(task: str = "easy-pick", episodes: int = 4, resolution: int = 48, variant: str = "base",
+             seed: int = 0):
+        key = (task, episodes, resolution, variant, seed)
+        if key not in cache:
+            folder = tmp_path_factory.mktemp("datasets")
+            out = folder / f"{task}-{variant}-{episodes}x{resolution}-s{seed}.hdf5"
+            collect(CollectConfig(task, episodes, out, variant=variant, workers=1, seed=seed,
+                                  resolution=resolution))
+            cache[key] = out
+        return cache[key]
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tiny_dataset_factory):
+    """Path of a 4-episode easy-pick dataset at 48x48 (base variant, seed 0)."""
+    return tiny_dataset_factory()
