@@ -41,7 +41,8 @@ class DeployLogger:
     """Writes one deployment episode to a rerun recording.
 
     Entities (timeline "step" = control tick, and "time" = simulated seconds):
-        cameras/<cam>/rgb, cameras/<cam>/depth, cameras/<cam>/seg       every tick
+        world/cameras/<cam> (Transform3D + Pinhole)                       every tick (the wrist moves)
+        world/cameras/<cam>/rgb, .../depth, .../seg                       every tick
         world/ee/path (LineStrips3D), world/ee/position (Points3D)        every tick
         world/action_chunk (LineStrips3D), world/action_chunk/points      each new chunk
         plots/gripper/command, plots/gripper/opening (Scalars)            every tick
@@ -50,7 +51,8 @@ class DeployLogger:
         predictions/future_<k>/depth, predictions/future_<k>/seg          each new chunk, when the
                                                                           policy has its aux heads
     The annotation context (class id -> name, colour) is logged once at the root, so every
-    segmentation image, observed or predicted, shows class names.
+    segmentation image, observed or predicted, shows class names. Images sit under their camera's
+    pinhole, so the 3D view shows each camera's frustum with its image in the robot's base frame.
     """
 
     def __init__(self, rrd: str | None = None, spawn: bool = False, application_id: str = "geosem_deploy"):
@@ -68,11 +70,13 @@ class DeployLogger:
         if self.enabled:
             self.rec.set_sinks(*sinks)
         self.path: list[np.ndarray] = []
+        self.intrinsics: dict[str, np.ndarray] = {}
 
-    def start(self, task: str, variant: str, seed: int, instruction: str, policy: str) -> None:
+    def start(self, task: str, variant: str, seed: int, instruction: str, policy: str, intrinsics=None) -> None:
         if not self.enabled:
             return
         rr = self.rr
+        self.intrinsics = {c: np.asarray(k, np.float64) for c, k in (intrinsics or {}).items()}
         info = [rr.AnnotationInfo(id=i, label=name, color=c) for i, (name, c) in enumerate(zip(CLASS_NAMES, _class_colors()))]
         self.rec.log("/", rr.AnnotationContext(info), static=True)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # robot base frame
@@ -89,13 +93,22 @@ class DeployLogger:
         rr = self.rr
         self._time(step, hz)
         for cam in CAMERAS:
-            if f"{cam}_rgb" in obs:
-                self.rec.log(f"cameras/{cam}/rgb", rr.Image(obs[f"{cam}_rgb"]))
+            if f"{cam}_rgb" not in obs:
+                continue
+            root = f"world/cameras/{cam}"
+            h, w = obs[f"{cam}_rgb"].shape[:2]
+            if f"{cam}_extrinsics" in obs:
+                T = np.asarray(obs[f"{cam}_extrinsics"], np.float64)  # (4, 4) camera-to-base, OpenCV axes
+                self.rec.log(root, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+            if cam in self.intrinsics:
+                self.rec.log(root, rr.Pinhole(image_from_camera=self.intrinsics[cam], resolution=[w, h],
+                                              camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
+            self.rec.log(f"{root}/rgb", rr.Image(obs[f"{cam}_rgb"]))
             if f"{cam}_depth" in obs:
                 d = np.asarray(obs[f"{cam}_depth"], np.float32)
-                self.rec.log(f"cameras/{cam}/depth", rr.DepthImage(d, meter=1.0, depth_range=DEPTH_RANGE))
+                self.rec.log(f"{root}/depth", rr.DepthImage(d, meter=1.0, depth_range=DEPTH_RANGE))
             if f"{cam}_seg" in obs:
-                self.rec.log(f"cameras/{cam}/seg", rr.SegmentationImage(np.asarray(obs[f"{cam}_seg"], np.uint8)))
+                self.rec.log(f"{root}/seg", rr.SegmentationImage(np.asarray(obs[f"{cam}_seg"], np.uint8)))
         ee = np.asarray(obs["ee_pos"], np.float32)
         self.path.append(ee)
         self.rec.log("world/ee/position", rr.Points3D([ee], radii=0.008, colors=[(255, 140, 0)]))
@@ -214,10 +227,10 @@ def run_deploy(
     simulator's privileged state and so runs in this process). realtime=False skips the sleeps
     (the same actions, as fast as the machine allows; for tests).
     """
-    from sim.env import SimulationDiverged, make_env
+    from sim.env import CONTROL_HZ, SimulationDiverged, make_env
 
     env = make_env(task, variant=variant, resolution=resolution)
-    hz = float(getattr(env, "control_hz", 10.0))
+    hz = float(getattr(env, "control_hz", CONTROL_HZ))
     period = 1.0 / hz
     limit = max_steps if max_steps is not None else int(env.max_steps)
     obs = env.reset(seed)
@@ -225,7 +238,7 @@ def run_deploy(
     actor.reset()
     report = DeployReport(task, variant, int(seed), False, 0, None, hz)
     if logger is not None:
-        logger.start(task, variant, seed, str(env.instruction), label)
+        logger.start(task, variant, seed, str(env.instruction), label, getattr(env, "intrinsics", None))
         logger.observation(0, hz, obs)
 
     queue: list[np.ndarray] = []

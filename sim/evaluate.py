@@ -364,7 +364,9 @@ class EpisodeRunner:
         )
         if frames:
             name = f"{_slug(job.policy)}_{job.task}_{job.variant}_{job.index:03d}.mp4"
-            hz = float(getattr(self.env(job.task, job.variant), "control_hz", 10.0))
+            from sim.env import CONTROL_HZ
+
+            hz = float(getattr(self.env(job.task, job.variant), "control_hz", CONTROL_HZ))
             record.video = str(write_video(frames, self.video_dir / name, fps=hz))
         return record
 

@@ -1,0 +1,314 @@
+"""Closed-loop evaluation: statistics, seeds, determinism, resume, failures, workers, the CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from geosem_common.schema import ACTION_DIM
+from sim.evaluate import (
+    EXPERT,
+    EpisodeJob,
+    EpisodeRunner,
+    EvalConfig,
+    EvalResumeError,
+    default_n_action_steps,
+    evaluate,
+    format_table,
+    plan_jobs,
+    run_episode,
+    summarize,
+    wilson_interval,
+)
+from sim.seeds import episode_seed, split_of
+
+TASK = "easy-pick"
+
+
+@pytest.fixture(autouse=True)
+def _egl(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+
+
+# --- statistics -------------------------------------------------------------------------------
+
+
+def test_wilson_interval_matches_published_values():
+    # Reference values of the 95% Wilson score interval (Brown, Cai & DasGupta 2001, Table 1 style).
+    np.testing.assert_allclose(wilson_interval(5, 10), (0.2366, 0.7634), atol=1e-4)
+    np.testing.assert_allclose(wilson_interval(45, 50), (0.7864, 0.9565), atol=1e-4)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = wilson_interval(10, 10)
+    assert lo == pytest.approx(0.7225, abs=1e-4) and hi == pytest.approx(1.0)
+    # k successes and n-k failures are mirror images.
+    for k in range(0, 11):
+        a, b = wilson_interval(k, 10), wilson_interval(10 - k, 10)
+        assert a[0] == pytest.approx(1 - b[1]) and a[1] == pytest.approx(1 - b[0])
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(11, 10)
+
+
+def test_default_replan_follows_the_reference_ratio():
+    assert default_n_action_steps(32) == 10  # Fast-WAM: predict 32, execute 10
+    assert default_n_action_steps(16) == 5
+    assert default_n_action_steps(1) == 1
+
+
+def test_config_rejects_bad_values_with_the_value():
+    with pytest.raises(ValueError, match="unknown task"):
+        EvalConfig(tasks=("no-such-task",))
+    with pytest.raises(ValueError, match=r"unknown variant.*'b3'"):
+        EvalConfig(tasks=(TASK,), variants=("base", "b3"))
+    with pytest.raises(ValueError, match=r"episodes \(0\)"):
+        EvalConfig(tasks=(TASK,), episodes=0)
+    with pytest.raises(ValueError, match=r"n_action_steps \(0\)"):
+        EvalConfig(tasks=(TASK,), n_action_steps=0)
+
+
+# --- seeds and determinism --------------------------------------------------------------------
+
+
+def test_eval_seeds_never_overlap_training_seeds():
+    config = EvalConfig(tasks=(TASK, "multi-pick"), variants=("base", "b1"), episodes=200, seed=0)
+    jobs = plan_jobs(config, ["a", "b"])
+    eval_seeds = {j.seed for j in jobs}
+    assert all(split_of(s) == "eval" for s in eval_seeds)
+    train = {episode_seed(base, i, "train") for base in range(5) for i in range(500)}
+    assert not eval_seeds & train
+    # Every policy and every (task, variant) cell sees the same seeds: side-by-side comparison.
+    by_policy = {p: sorted((j.task, j.variant, j.seed) for j in jobs if j.policy == p) for p in ("a", "b")}
+    assert by_policy["a"] == by_policy["b"]
+    assert len(eval_seeds) == 200
+
+
+def test_same_seed_gives_the_same_episode():
+    from sim.env import make_env
+
+    env = make_env(TASK, resolution=32)
+    seed = episode_seed(3, 0, "eval")
+    runs = []
+    for s in (seed, seed, episode_seed(3, 1, "eval")):
+        frames = []
+        rec = run_episode(TASK, "base", s, EXPERT, env=env, max_steps=12, frames=frames)
+        runs.append((rec, np.stack(frames)))
+    (a, fa), (b, fb), (c, fc) = runs
+    assert (a.steps, a.success, a.instruction) == (b.steps, b.success, b.instruction)
+    np.testing.assert_array_equal(fa, fb)
+    assert not np.array_equal(fa, fc)  # another seed, another scene
+
+
+# --- the scripted expert through the harness ---------------------------------------------------
+
+
+def test_expert_evaluation_succeeds_like_collection():
+    """The harness drives the expert as collection does: it succeeds on unseen evaluation seeds.
+
+    The simulator's own expert tests show >= 95% success on easy-pick; three eval seeds must all
+    succeed (a broken loop, e.g. skipping actions, fails them) within the task's step limit.
+    """
+    config = EvalConfig(tasks=(TASK,), variants=("base",), episodes=3, seed=11, resolution=32)
+    result = evaluate(config, {EXPERT: EXPERT}, None, progress=False)
+    assert [r.success for r in result.records] == [True, True, True], [r.failure for r in result.records]
+    from sim.tasks import TASKS
+
+    assert all(0 < r.steps < TASKS[TASK].max_steps for r in result.records)
+    assert result.summary[EXPERT]["average"]["success_rate"] == 1.0
+
+
+# --- resume --------------------------------------------------------------------------------------
+
+
+def _short(**kw):
+    base = dict(tasks=(TASK,), variants=("base", "d"), episodes=2, seed=5, resolution=32, max_steps=6)
+    base.update(kw)
+    return EvalConfig(**base)
+
+
+def _outcome(records):
+    return sorted((r.policy, r.task, r.variant, r.index, r.seed, r.success, r.steps, r.failure) for r in records)
+
+
+def test_interrupted_evaluation_continues_where_it_stopped(tmp_path):
+    config = _short()
+    first = evaluate(config, {EXPERT: EXPERT}, tmp_path / "a", progress=False, max_new_episodes=3)
+    assert first.interrupted and len(first.records) == 3
+    saved = json.loads((tmp_path / "a" / "eval_info.json").read_text())
+    assert len(saved["episodes"]) == 3
+    kept = {(r["variant"], r["seed"]): r["wall_s"] for r in saved["episodes"]}
+
+    second = evaluate(config, {EXPERT: EXPERT}, tmp_path / "a", progress=False)
+    assert not second.interrupted and len(second.records) == 4
+    # The three finished episodes were not run again (their timings are the stored ones) ...
+    again = {(r.variant, r.seed): r.wall_s for r in second.records}
+    assert all(again[k] == v for k, v in kept.items())
+    # ... and the result equals an uninterrupted evaluation.
+    whole = evaluate(config, {EXPERT: EXPERT}, tmp_path / "b", progress=False)
+    assert _outcome(second.records) == _outcome(whole.records)
+    stored = json.loads((tmp_path / "a" / "eval_info.json").read_text())["aggregates"][EXPERT]["cells"]
+    fresh = summarize(whole.records)[EXPERT]["cells"]
+    for cell in ("easy-pick/base", "easy-pick/d"):
+        keys = ("episodes", "successes", "ci95", "mean_steps", "failures")
+        assert {k: stored[cell][k] for k in keys} == {k: fresh[cell][k] for k in keys}
+
+
+def test_resume_refuses_another_protocol(tmp_path):
+    evaluate(_short(episodes=1, variants=("base",)), {EXPERT: EXPERT}, tmp_path, progress=False)
+    with pytest.raises(EvalResumeError, match="n_action_steps=None there but 3 now"):
+        evaluate(_short(episodes=1, variants=("base",), n_action_steps=3), {EXPERT: EXPERT}, tmp_path, progress=False)
+
+
+# --- failures ------------------------------------------------------------------------------------
+
+
+class _DivergesAt:
+    """A real environment whose physics 'diverges' at a given step (as MuJoCo's NaN check would)."""
+
+    def __init__(self, env, at: int):
+        self.env, self.at, self.t = env, at, 0
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, seed):
+        self.t = 0
+        return self.env.reset(seed)
+
+    def step(self, action):
+        from sim.env import SimulationDiverged
+
+        self.t += 1
+        if self.t == self.at:
+            raise SimulationDiverged("non-finite qacc")
+        return self.env.step(action)
+
+
+def test_diverging_simulation_fails_the_episode_and_evaluation_goes_on(monkeypatch, tmp_path):
+    import sim.env
+
+    real = sim.env.make_env
+    monkeypatch.setattr(sim.env, "make_env", lambda task, variant="base", resolution=96: _DivergesAt(real(task, variant, resolution), 3))
+    config = _short(variants=("base",), max_steps=10)
+    result = evaluate(config, {EXPERT: EXPERT}, tmp_path, progress=False)
+    assert len(result.records) == 2
+    for r in result.records:
+        assert not r.success and r.steps == 2 and r.failure.startswith("simulation diverged at step 2")
+    assert result.summary[EXPERT]["cells"]["easy-pick/base"]["failures"] == {"simulation diverged": 2}
+
+
+class _NaNPolicy:
+    def reset(self):
+        pass
+
+    def act(self, obs):
+        chunk = np.zeros((4, ACTION_DIM), np.float32)
+        chunk[1, 0] = np.nan
+        return chunk
+
+
+def test_non_finite_actions_fail_the_episode():
+    rec = run_episode(TASK, "base", episode_seed(0, 0, "eval"), _NaNPolicy(), resolution=32, max_steps=5)
+    assert not rec.success and rec.steps == 0 and "non-finite actions" in rec.failure
+
+
+class _CountingPolicy:
+    """Holds the arm still and counts how often it is asked: checks the replanning cadence."""
+
+    def __init__(self, chunk: int):
+        self.chunk, self.calls = chunk, 0
+
+    def reset(self):
+        self.calls = 0
+
+    def act(self, obs):
+        self.calls += 1
+        a = np.zeros((self.chunk, ACTION_DIM), np.float32)
+        a[:, :3] = obs["ee_pos"]
+        a[:, 3:9] = obs["ee_rot6d"]
+        return a
+
+
+def test_executes_a_third_of_each_chunk_then_replans():
+    policy = _CountingPolicy(chunk=32)
+    rec = run_episode(TASK, "base", episode_seed(0, 0, "eval"), policy, resolution=32, max_steps=25)
+    assert rec.steps == 25 and rec.inferences == 3 == policy.calls  # 10 + 10 + 5
+    rec = run_episode(TASK, "base", episode_seed(0, 0, "eval"), _CountingPolicy(32), 4, resolution=32, max_steps=10)
+    assert rec.inferences == 3  # 4 + 4 + 2
+    assert rec.failure == "step limit (10) reached"
+
+
+# --- workers, videos, table -------------------------------------------------------------------
+
+
+def test_two_workers_give_the_same_episodes_as_one(tmp_path):
+    config = _short(episodes=2, variants=("base",), max_steps=8)
+    one = evaluate(config, {EXPERT: EXPERT}, None, progress=False)
+    config.workers = 2
+    two = evaluate(config, {EXPERT: EXPERT}, tmp_path, progress=False)
+    assert _outcome(one.records) == _outcome(two.records)
+
+
+def test_videos_of_the_first_episodes(tmp_path):
+    import cv2
+
+    config = _short(episodes=2, variants=("base",), videos=1, max_steps=5)
+    result = evaluate(config, {EXPERT: EXPERT}, tmp_path, progress=False)
+    with_video = [r for r in result.records if r.video]
+    assert [r.index for r in with_video] == [0]
+    cap = cv2.VideoCapture(with_video[0].video)
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok and n == with_video[0].steps + 1  # the first observation, then one per step
+    assert frame.shape == (3 * 32, 3 * 2 * 32, 3)  # both cameras side by side, upscaled 3x
+
+
+def test_table_has_a_row_per_policy_and_the_average(tmp_path):
+    from sim.evaluate import EpisodeRecord
+
+    recs = []
+    for policy, wins in (("ckpt-a", (1, 1, 0, 1)), ("ckpt-b", (1, 0, 0, 0))):
+        for variant, w in zip(("base", "base", "d", "d"), wins):
+            recs.append(EpisodeRecord(policy, TASK, variant, len(recs), len(recs), bool(w), 3, None if w else "x"))
+    summary = summarize(recs)
+    assert summary["ckpt-a"]["average"]["success_rate"] == pytest.approx((1.0 + 0.5) / 2)
+    table = format_table(summary, [TASK], ["base", "d"], ["ckpt-a", "ckpt-b"])
+    lines = table.splitlines()
+    assert lines[0].split() == ["policy", "easy-pick", "easy-pick-d", "average"]
+    row_b = next(line for line in lines if line.startswith("ckpt-b"))
+    lo, hi = wilson_interval(1, 2)
+    assert f"50.0 [{100 * lo:.0f},{100 * hi:.0f}]" in row_b and "0.0 [0," in row_b
+
+
+def test_cli_eval_expert_writes_records(tmp_path):
+    from typer.testing import CliRunner
+
+    from geosem_cli.main import app
+
+    out = tmp_path / "ev"
+    res = CliRunner().invoke(app, ["eval", "--policy", "expert", "--task", TASK, "--variant", "base,b2",
+                                   "--episodes", "1", "--max-steps", "4", "--resolution", "32",
+                                   "--out", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "easy-pick-b2" in res.output and "expert" in res.output
+    info = json.loads((out / "eval_info.json").read_text())
+    assert {(e["variant"], e["steps"]) for e in info["episodes"]} == {("base", 4), ("b2", 4)}
+    for e in info["episodes"]:
+        assert set(e) >= {"policy", "task", "variant", "seed", "success", "steps", "latency_ms_median", "failure"}
+
+
+def test_cli_eval_refuses_bad_input_in_one_sentence(tmp_path):
+    from typer.testing import CliRunner
+
+    from geosem_cli.main import app
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["eval", "--policy", "expert", "--task", "fly-away", "--episodes", "1"])
+    assert res.exit_code == 2 and "unknown task" in res.output and len(res.output.strip().splitlines()) == 1
+    res = runner.invoke(app, ["eval", "--task", TASK])
+    assert res.exit_code == 2 and "nothing to evaluate" in res.output
+    res = runner.invoke(app, ["eval", str(tmp_path / "missing"), "--task", TASK, "--episodes", "1"])
+    assert res.exit_code == 2 and "does not exist" in res.output and len(res.output.strip().splitlines()) == 1
