@@ -10,7 +10,9 @@ same way for every checkpoint:
 2. `cluster_metrics`: silhouette score of the held-out tokens, k-nearest-neighbour accuracy with
    training-episode tokens as the reference set and held-out-episode tokens as the queries, and
    the accuracy of a linear (logistic-regression) probe fitted on training tokens only. The
-   majority-class rate of the query set is reported next to them as the chance level.
+   majority-class rate of the query set is reported next to them as the chance level. Tabletop
+   images are mostly table, so plain accuracy starts high; the balanced accuracy (mean recall
+   per class, chance = 1 / classes) is reported too and is the one to compare.
 3. `embed_2d` + `plot_embeddings`: the figure, PCA by default (fast, deterministic), t-SNE on
    request.
 
@@ -118,7 +120,8 @@ def cluster_metrics(
     if len(fit_y) < 2 or len(query_y) < 1 or len(np.unique(fit_y)) < 2:
         # Nothing to separate: every metric is undefined rather than perfect.
         out.update(silhouette=float("nan"), knn_acc=float("nan"), knn_bal_acc=float("nan"),
-                   linear_acc=float("nan"), linear_bal_acc=float("nan"), chance_acc=float("nan"))
+                   linear_acc=float("nan"), linear_bal_acc=float("nan"), chance_acc=float("nan"),
+                   chance_bal_acc=float("nan"))
         return out
     keep = _subsample(len(fit_y), cfg.max_fit_tokens, rng)
     fit_x, fit_y = fit_x[keep], fit_y[keep]
@@ -145,6 +148,8 @@ def cluster_metrics(
         linear_acc=float((lin_pred == query_y).mean()),
         linear_bal_acc=float(balanced_accuracy_score(query_y, lin_pred)),
         chance_acc=float((query_y == majority).mean()),
+        # Balanced accuracy of any constant or label-blind guess is 1 / (classes in the query set).
+        chance_bal_acc=float(1.0 / len(np.unique(query_y))),
     )
     return out
 

@@ -34,7 +34,7 @@ from model.clustering import ClusterConfig, balanced_pick, cluster_metrics, embe
 
 PROBES = ("linear", "conv")
 DEPTH_METRICS = ("abs_rel", "rmse", "delta1", "delta2", "delta3")
-CLUSTER_METRICS = ("silhouette", "knn_acc", "linear_acc", "chance_acc")
+CLUSTER_METRICS = ("silhouette", "knn_acc", "knn_bal_acc", "linear_acc", "linear_bal_acc", "chance_acc")
 # Bumped whenever the extraction path changes what a cached token means.
 EXTRACTION_VERSION = 1
 
@@ -771,7 +771,7 @@ def run_probe(
     report = {
         "dataset": str(info.path),
         "config": _config_dict(cfg),
-        "samples": samples.to_dict() | {"train": int(len(samples.train_idx)), "heldout": int(len(held))},
+        "samples": samples.to_dict() | {"num_train": int(len(samples.train_idx)), "num_heldout": int(len(held))},
         "depth_resolution": list(targets.depth.shape[1:]) if targets.depth is not None else None,
         "skipped": skipped,
         "checkpoints": [_result_dict(r) for r in results],
@@ -819,8 +819,10 @@ def format_table(report: dict) -> str:
     cols = [("AbsRel", "depth", "abs_rel", "{:.3f}"), ("RMSE", "depth", "rmse", "{:.3f}"),
             ("d<1.25", "depth", "delta1", "{:.3f}"), ("d<1.25^2", "depth", "delta2", "{:.3f}"),
             ("d<1.25^3", "depth", "delta3", "{:.3f}"), ("silh", "cluster", "silhouette", "{:.3f}"),
-            ("kNN", "cluster", "knn_acc", "{:.3f}"), ("linear", "cluster", "linear_acc", "{:.3f}"),
-            ("chance", "cluster", "chance_acc", "{:.3f}"), ("kept", "cluster", "tokens_kept", "{}")]
+            ("kNN", "cluster", "knn_acc", "{:.3f}"), ("kNN-bal", "cluster", "knn_bal_acc", "{:.3f}"),
+            ("lin", "cluster", "linear_acc", "{:.3f}"), ("lin-bal", "cluster", "linear_bal_acc", "{:.3f}"),
+            ("chance", "cluster", "chance_acc", "{:.3f}"), ("bal-chance", "cluster", "chance_bal_acc", "{:.3f}"),
+            ("kept", "cluster", "kept_fraction", "{:.2f}")]
     rows = []
     for ck in report["checkpoints"]:
         for layer, entry in ck["layers"].items():

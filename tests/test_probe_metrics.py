@@ -99,6 +99,7 @@ def test_cluster_metrics_high_on_planted_classes_and_chance_when_shuffled():
     bad = C.cluster_metrics(fx, rng.permutation(fy), qx, rng.permutation(qy), cfg)
     assert abs(bad["knn_acc"] - 0.25) < 0.12
     assert abs(bad["linear_acc"] - 0.25) < 0.12
+    assert abs(bad["knn_bal_acc"] - bad["chance_bal_acc"]) < 0.12
     assert abs(bad["silhouette"]) < 0.05
 
 
