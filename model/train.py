@@ -186,26 +186,6 @@ class NonFiniteLoss(RuntimeError):
 # Run configuration
 
 
-def build_run_config(data_paths, model_cfg, train_cfg: TrainConfig, variant: str, preset: str, infos) -> dict:
-    """The resolved config written to RUN_DIR/config.json and into every checkpoint."""
-    first = infos[0]
-    return {
-        "variant": variant,
-        "preset": preset,
-        "data": [str(Path(p).resolve()) for p in data_paths],
-        "layout": {
-            "cameras": list(first.cameras),
-            "resolution": list(first.resolution),
-            "action_dim": schema.ACTION_DIM,
-            "state_dim": schema.STATE_DIM,
-            "control_hz": first.control_hz,
-            "schema_version": schema.SCHEMA_VERSION,
-        },
-        "model": asdict(model_cfg),
-        "train": asdict(train_cfg),
-    }
-
-
 def model_config_from(run_config: dict):
     from model.config import ModelConfig
 
@@ -458,7 +438,8 @@ def validate(model, data: WAMData, cfg: TrainConfig, device) -> dict:
             grip_err += np.abs(pred[..., 9] - true[..., 9])[m].sum()
             grip_acc += ((pred[..., 9] > 0.5) == (true[..., 9] > 0.5))[m].sum()
             n_act += int(m.sum())
-            heads = dense_predictions(model, b)
+            heads = dense_predictions(model, b["latents"][:, 0], b["latents"][:, 1:], b["state"], b["text"],
+                                      b["text_mask"])
             fm = b["frame_mask"].cpu().numpy()  # (B, K)
             if "depth" in heads and "depth" in b:
                 dp, dt = heads["depth"].float().cpu().numpy()[fm], b["depth"].cpu().numpy()[fm]  # (n, Ho, Wo)
@@ -473,32 +454,56 @@ def validate(model, data: WAMData, cfg: TrainConfig, device) -> dict:
                     union[c] += np.logical_or(sp == c, st == c).sum()
     model.train()
     n = len(starts)
-    metrics = {f"val_{k}": v / n for k, v in sums.items()}
+    metrics = {f"val_{k}": float(v / n) for k, v in sums.items()}
     metrics.update({
-        "val_action_pos_err_m": pos_err / max(n_act, 1),
-        "val_action_rot6d_err": rot_err / max(n_act, 1),
-        "val_action_gripper_err": grip_err / max(n_act, 1),
-        "val_action_gripper_acc": grip_acc / max(n_act, 1),
+        "val_action_pos_err_m": float(pos_err / max(n_act, 1)),
+        "val_action_rot6d_err": float(rot_err / max(n_act, 1)),
+        "val_action_gripper_err": float(grip_err / max(n_act, 1)),
+        "val_action_gripper_acc": float(grip_acc / max(n_act, 1)),
     })
     if absrel_n:
-        metrics["val_depth_absrel"] = absrel_sum / absrel_n
+        metrics["val_depth_absrel"] = float(absrel_sum / absrel_n)
     if seg_total:
         present = union > 0
-        metrics["val_seg_pixel_acc"] = seg_hits / seg_total
+        metrics["val_seg_pixel_acc"] = float(seg_hits / seg_total)
         metrics["val_seg_miou"] = float((inter[present] / union[present]).mean())
     return metrics
 
 
-def dense_predictions(model, batch: dict) -> dict[str, torch.Tensor]:
-    """The aux heads' future depth (m) and class maps for a batch, when the model has heads."""
-    if not hasattr(model, "predict_dense"):
+@torch.no_grad()
+def dense_predictions(model, latent0, future, state, text, text_mask) -> dict[str, torch.Tensor]:
+    """The aux heads on given future latents: {"depth": (B, K, Ho, Wo) m, "seg": (B, K, Ho, Wo)}.
+
+    The future latents enter clean (noise level 0, the end point of denoising): validation feeds
+    the demonstration's, the policy its imagined ones. Video tokens never attend to action
+    tokens (first-frame-causal mask), so the action input is irrelevant here and is pure noise.
+    Empty when the model has no dense heads.
+    """
+    from model.preprocess import denormalize_depth
+
+    if getattr(model, "dense", None) is None:
         return {}
-    return model.predict_dense(batch)
+    cfg = model.config
+    B, K = future.shape[:2]
+    video = torch.cat([latent0[:, None], future], dim=1)  # (B, 1+K, C, h, w)
+    zeros = video.new_zeros(B)
+    actions = torch.randn(B, cfg.chunk_size, cfg.action_dim, device=video.device)
+    taps = cfg.dense_taps
+    *_, tapped = model._joint(video, zeros, actions, torch.ones_like(zeros), state, text, text_mask, taps)
+    pred = model.dense([tapped[t] for t in taps], K)
+    out = {}
+    if "depth" in pred:
+        out["depth"] = denormalize_depth(pred["depth"])  # (B, K, Ho, Wo) m
+    if "seg" in pred:
+        out["seg"] = pred["seg"].argmax(2)  # (B, K, Ho, Wo) class ids
+    return out
 
 
-def training_only_prefixes(model) -> tuple[str, ...]:
+def training_only_prefixes(model=None) -> tuple[str, ...]:
     """State-dict prefixes of the auxiliary heads, which an export leaves out."""
-    return tuple(getattr(model, "training_only_prefixes", lambda: ())())
+    from model.wam import TRAINING_ONLY_PREFIXES
+
+    return tuple(TRAINING_ONLY_PREFIXES)
 
 
 def variant_needs(model_cfg) -> tuple[bool, bool]:
@@ -734,3 +739,114 @@ def _gather_rng(dist: Dist):
     out = [None] * dist.world
     tdist.all_gather_object(out, state)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Resolving a run config from a preset, a variant, a config file and key=value overrides
+
+
+class ConfigError(ValueError):
+    """A config key or value the user gave is wrong; the message is one sentence."""
+
+
+def parse_value(text: str):
+    """`3e-4` -> 0.0003, `[64,64]` -> [64, 64], `true` -> True, anything else stays a string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _set_path(d: dict, path: list[str], value) -> None:
+    for p in path[:-1]:
+        d = d.setdefault(p, {})
+        if not isinstance(d, dict):
+            raise ConfigError(f"config key {'.'.join(path)} goes inside a value that is not a section")
+    d[path[-1]] = value
+
+
+def qualify_key(key: str) -> list[str]:
+    """`lr` -> [train, lr]; `depth` -> [model, depth]; `autoencoder.latent_channels` -> [model, ...]."""
+    from model.config import ModelConfig
+
+    parts = key.split(".")
+    if parts[0] in ("train", "model"):
+        section, rest = parts[0], parts[1:]
+    elif parts[0] in {f.name for f in fields(TrainConfig)}:
+        section, rest = "train", parts
+    elif parts[0] in {f.name for f in fields(ModelConfig)}:
+        section, rest = "model", parts
+    else:
+        raise ConfigError(f"unknown config key {key!r}: expected a TrainConfig or ModelConfig field "
+                          "(e.g. lr=3e-4, depth=6, autoencoder.latent_channels=16)")
+    known = {f.name for f in fields(TrainConfig if section == "train" else ModelConfig)}
+    if not rest or rest[0] not in known:
+        raise ConfigError(f"unknown config key {key!r}: {section} has no field {rest[0] if rest else ''!r}")
+    return [section] + rest
+
+
+def deep_merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def resolve_run_config(data_paths, variant: str, preset: str, file_config: dict | None = None,
+                       overrides: dict | None = None) -> dict:
+    """The validated run config (without its data layout) from preset/variant, file and overrides.
+
+    The model section starts from model.config.make_config(preset, variant), the train section
+    from TRAIN_PRESETS[preset]; a file config (the same layout as RUN_DIR/config.json, or any
+    part of it) is merged over them, then the overrides (dotted keys).
+    """
+    from model.config import make_config
+
+    try:
+        model_cfg = make_config(preset, variant)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    cfg = {"variant": variant, "preset": preset, "data": [str(Path(p).resolve()) for p in data_paths],
+           "model": model_cfg.to_dict(), "train": asdict(train_config_for(preset))}
+    extra = {k: v for k, v in (file_config or {}).items() if k in ("model", "train")}
+    cfg = deep_merge(cfg, extra)
+    for key, value in (overrides or {}).items():
+        _set_path(cfg, qualify_key(key), value)
+    return validate_run_config(cfg)
+
+
+def validate_run_config(cfg: dict) -> dict:
+    """Build both dataclasses from the dict (their __post_init__ checks) and return the normal form."""
+    from model.config import ModelConfig
+
+    try:
+        model_cfg = ModelConfig.from_dict(cfg["model"])
+        unknown = sorted(set(cfg["train"]) - {f.name for f in fields(TrainConfig)})
+        if unknown:
+            raise ValueError(f"train config has unknown fields {unknown}")
+        train_cfg = TrainConfig(**cfg["train"])
+    except (TypeError, ValueError) as e:
+        raise ConfigError(str(e)) from None
+    return {**cfg, "model": model_cfg.to_dict(), "train": asdict(train_cfg)}
+
+
+def add_layout(cfg: dict) -> dict:
+    """Validate the datasets against the variant and record the data layout in the config."""
+    model_cfg = model_config_from(cfg)
+    infos = D.validate_datasets(cfg["data"], require=D.required_modalities(*variant_needs(model_cfg)))
+    if tuple(infos[0].cameras) != tuple(model_cfg.cameras):
+        raise schema.SchemaError(
+            f"{infos[0].path} has cameras {list(infos[0].cameras)}, but the model expects {list(model_cfg.cameras)}"
+        )
+    first = infos[0]
+    cfg = dict(cfg)
+    cfg["layout"] = {
+        "cameras": list(first.cameras),
+        "resolution": list(first.resolution),
+        "action_dim": schema.ACTION_DIM,
+        "state_dim": schema.STATE_DIM,
+        "control_hz": first.control_hz,
+        "schema_version": schema.SCHEMA_VERSION,
+        "episodes": int(sum(len(i.episodes) for i in infos)),
+    }
+    return cfg

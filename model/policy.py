@@ -1,0 +1,190 @@
+"""WAMPolicy: a trained checkpoint behind the policy protocol (geosem_common/policy.py).
+
+    policy = WAMPolicy("runs/geosem")           # run folder, step folder or export folder
+    policy.reset()
+    chunk = policy.act(observation)             # (n_action_steps, ACTION_DIM) float32
+    full = policy.predict_chunk(observation)    # (H, ACTION_DIM), the whole predicted chunk
+    policy.last_latency_s                       # seconds inside the last act / predict_chunk
+    policy.last_aux                             # {"depth": (K, Ho, Wo) m, "seg": (K, Ho, Wo)} or None
+
+One call: mosaic the cameras (model.preprocess, as in training), encode with the frozen
+autoencoder and normalize the latent, normalize the state, look up the cached instruction
+states, run GeoSemWAM.predict_actions (video expert once with K/V cache, then Euler steps on
+the action tokens), unnormalize to the schema's action convention.
+
+The auxiliary heads' future depth / segmentation are not on this path; `last_aux` computes them
+for the last observation when it is read (deploy-sim shows them), and only when the checkpoint
+still has its heads (a step folder; an export has none).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geosem_common import schema
+from model import checkpoint as ckpt
+from model.data import NormStats
+
+# The reference executes 10 of 32 predicted actions before replanning (LIBERO protocol,
+# world-action-model-facts.md): the same fraction of our chunk.
+EXECUTE_FRACTION = 10 / 32
+
+
+def default_n_action_steps(chunk: int) -> int:
+    return max(1, int(round(chunk * EXECUTE_FRACTION)))
+
+
+class WAMPolicy:
+    def __init__(self, path, n_action_steps: int | None = None, device: str = "cpu", steps: int | None = None,
+                 seed: int | None = None):
+        self.path = str(path)
+        self.device = torch.device(device)
+        loaded = ckpt.load(Path(path), map_location="cpu")
+        self.folder = loaded.folder
+        self.config = loaded.config
+        self.model_cfg = _model_config(loaded.config, loaded.folder)
+        ckpt.check_layout(loaded.config, self.model_cfg.cameras, schema.ACTION_DIM, schema.STATE_DIM)
+        self.model, self.has_aux = _build_model(self.model_cfg, loaded.model, loaded.folder)
+        self.model.to(self.device).eval()
+        self.autoencoder = _build_autoencoder(self.model_cfg, loaded.autoencoder, loaded.folder).to(self.device).eval()
+        self.stats = NormStats.from_dict(loaded.stats)
+        self.chunk_size = int(self.model_cfg.chunk_size)
+        if n_action_steps is not None and not 1 <= n_action_steps <= self.chunk_size:
+            raise ValueError(f"n_action_steps ({n_action_steps}) must be in [1, chunk_size ({self.chunk_size})]")
+        self.n_action_steps = int(n_action_steps or default_n_action_steps(self.chunk_size))
+        self.steps = steps
+        self.variant = loaded.config.get("variant", self.model_cfg.variant)
+        self.preset = loaded.config.get("preset", self.model_cfg.preset)
+        self.step = _step_of(loaded.folder)
+        layout = loaded.config.get("layout", {})
+        self.resolution = int(layout.get("resolution", self.model_cfg.image_size)[0])
+        self.cameras = tuple(self.model_cfg.cameras)
+        # seeded noise makes a deployed policy reproducible; None draws from torch's global RNG
+        self._gen = torch.Generator(device=self.device).manual_seed(seed) if seed is not None else None
+        self._text_encoder = None
+        self._text: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._last_inputs: dict | None = None
+        self._last_aux: dict | None = None
+        self.last_latency_s: float | None = None
+
+    # -- the protocol ------------------------------------------------------------------------
+    def reset(self) -> None:
+        self._last_inputs = None
+        self._last_aux = None
+
+    def act(self, observation: dict) -> np.ndarray:
+        return self.predict_chunk(observation)[: self.n_action_steps]
+
+    @torch.no_grad()
+    def predict_chunk(self, observation: dict, noise: torch.Tensor | None = None) -> np.ndarray:
+        """The whole predicted chunk (H, ACTION_DIM) float32 in the schema's action convention.
+
+        noise: (1, H, ACTION_DIM) initial action noise; None draws it (seeded when seed was given).
+        """
+        t0 = time.perf_counter()
+        inputs = self.encode_observation(observation)
+        if noise is None and self._gen is not None:
+            noise = torch.randn((1, self.chunk_size, schema.ACTION_DIM), generator=self._gen, device=self.device)
+        pred = self.model.predict_actions(
+            inputs["latent0"], inputs["state"], inputs["text"], inputs["text_mask"], noise=noise, steps=self.steps
+        )  # (1, H, A) normalized
+        chunk = self.stats.unnormalize_actions(pred[0].float().cpu().numpy())  # (H, A)
+        self._last_inputs, self._last_aux = inputs, None
+        self.last_latency_s = time.perf_counter() - t0
+        return chunk.astype(np.float32)
+
+    # -- pieces --------------------------------------------------------------------------------
+    def encode_observation(self, observation: dict) -> dict[str, torch.Tensor]:
+        """Observation -> the network's inputs: latent0 (1, C, h, w), state (1, S), text, text_mask."""
+        from model.preprocess import observation_mosaic
+
+        missing = [k for k in schema.STATE_KEYS if k not in observation]
+        if missing or "instruction" not in observation:
+            raise KeyError(f"observation lacks {missing + ([] if 'instruction' in observation else ['instruction'])}")
+        img = observation_mosaic(observation, size=self.model_cfg.image_size, cameras=self.cameras)  # (1, 3, H, nW)
+        latent0 = self.autoencoder.encode_normalized(img.to(self.device))  # (1, C, h, w)
+        state = self.stats.normalize_state(schema.state_vector(observation))[None]  # (1, S)
+        text, mask = self.instruction_states(str(observation["instruction"]))
+        return {"latent0": latent0, "state": torch.from_numpy(state).to(self.device), "text": text, "text_mask": mask}
+
+    def instruction_states(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """(1, L, Dt), (1, L) token states of an instruction, encoded once and cached."""
+        if instruction not in self._text:
+            if self._text_encoder is None:
+                from model.text import TextEncoder
+
+                self._text_encoder = TextEncoder(device=self.device)
+            states, mask = self._text_encoder([instruction])
+            self._text[instruction] = (states.to(self.device), mask.to(self.device))
+        return self._text[instruction]
+
+    @property
+    def last_aux(self) -> dict | None:
+        """Future depth (m) and class maps the heads predict for the last observation, or None."""
+        if not self.has_aux or self._last_inputs is None:
+            return None
+        if self._last_aux is None:
+            self._last_aux = self.imagine_dense(self._last_inputs)
+        return self._last_aux
+
+    @torch.no_grad()
+    def imagine_dense(self, inputs: dict) -> dict | None:
+        """Imagine the K future latents (joint video + action denoising, the reference's slower
+        mode), then decode the heads on them: {"depth": (K, Ho, Wo) m, "seg": (K, Ho, Wo)}."""
+        from model.train import dense_predictions
+
+        if self.model.video_head is None:
+            return None
+        args = (inputs["latent0"], inputs["state"], inputs["text"], inputs["text_mask"])
+        future = self.model.imagine(*args, steps=self.steps)["latents"]  # (1, K, C, h, w)
+        out = dense_predictions(self.model, args[0], future, *args[1:])
+        return {k: v[0].cpu().numpy() for k, v in out.items()}
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def _model_config(config: dict, folder: Path):
+    from model.config import ModelConfig
+
+    try:
+        return ModelConfig.from_dict(config["model"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ckpt.CheckpointError(f"{folder}/config.json holds no valid model config ({e})") from None
+
+
+def _build_model(cfg, state_dict: dict, folder: Path):
+    """The network with exactly the checkpoint's tensors; an export (no heads) loads fine."""
+    from model.train import build_wam, training_only_prefixes
+
+    model = build_wam(cfg)
+    prefixes = training_only_prefixes(model)
+    has_aux = any(k.startswith(prefixes) for k in state_dict) if prefixes else False
+    result = model.load_state_dict(state_dict, strict=False)
+    missing = [k for k in result.missing_keys if not (prefixes and k.startswith(prefixes))]
+    if missing or result.unexpected_keys:
+        raise ckpt.CheckpointError(
+            f"{folder}/model.safetensors does not fit its config ({len(missing)} missing, "
+            f"{len(result.unexpected_keys)} unexpected tensors, e.g. {(missing + result.unexpected_keys)[:2]})"
+        )
+    return model, has_aux
+
+
+def _build_autoencoder(cfg, state_dict: dict, folder: Path):
+    from model.train import build_autoencoder
+
+    ae = build_autoencoder(cfg)
+    try:
+        ae.load_state_dict(state_dict)
+    except RuntimeError as e:
+        raise ckpt.CheckpointError(f"{folder}/autoencoder.safetensors does not fit its config ({str(e)[:120]})") from None
+    return ae.requires_grad_(False)
+
+
+def _step_of(folder: Path) -> int | None:
+    name = Path(folder).name
+    return int(name.split("_")[1]) if name.startswith("step_") else None
