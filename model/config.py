@@ -1,0 +1,352 @@
+"""Configuration of the GeoSem-WAM network: one dataclass per component, named presets, variants.
+
+    cfg = make_config("tiny", "geosem")                       # the default CPU model
+    cfg = make_config("small", "rgb", chunk_size=32)          # overrides by field name
+    cfg = make_config("wan2.2-5b", "geosem")                  # the paper's sizes (GPU / meta device)
+
+Overrides go to ModelConfig fields; `autoencoder`, `flow` and `dense` take a dict of their own
+fields, `loss` a variant name or a dict of weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, STATE_DIM
+
+
+def _pair(v) -> tuple[int, int]:
+    if isinstance(v, int):
+        return (v, v)
+    return (int(v[0]), int(v[1]))
+
+
+@dataclass
+class AutoencoderConfig:
+    """Convolutional image autoencoder standing in for the frozen Wan VAE (no weights here).
+
+    Wan2.2's VAE compresses 16x spatially into 48 channels; ours compresses by `downsample`
+    (a power of two, one stride-2 stage per factor 2) into `latent_channels`.
+    """
+
+    latent_channels: int = 8
+    downsample: int = 8
+    widths: tuple[int, ...] = (24, 48, 64)  # one width per stride-2 stage, encoder order
+    image_channels: int = 3
+
+    def __post_init__(self):
+        self.widths = tuple(int(w) for w in self.widths)
+        n = self.downsample.bit_length() - 1
+        if self.downsample < 2 or 2**n != self.downsample:
+            raise ValueError(f"autoencoder downsample ({self.downsample}) must be a power of two >= 2")
+        if len(self.widths) != n:
+            raise ValueError(
+                f"autoencoder widths {self.widths} must have one entry per stride-2 stage "
+                f"({n} for downsample {self.downsample})"
+            )
+        if self.latent_channels < 1 or min(self.widths) < 1:
+            raise ValueError(
+                f"autoencoder latent_channels ({self.latent_channels}) and widths {self.widths} must be positive"
+            )
+
+    @property
+    def num_stages(self) -> int:
+        return len(self.widths)
+
+
+@dataclass
+class LossWeights:
+    """lambda_rgb, lambda_geo, lambda_sem, lambda_act of the paper's unified objective (Eq. L).
+
+    A zero weight switches the term off entirely: it is not computed, its head is not built, and
+    with rgb = geo = sem = 0 no future frame enters the network at all (the `plain` baseline).
+    """
+
+    rgb: float = 1.0
+    geo: float = 1.0
+    sem: float = 1.0
+    act: float = 1.0
+
+    def __post_init__(self):
+        for name in ("rgb", "geo", "sem", "act"):
+            v = float(getattr(self, name))
+            if v < 0:
+                raise ValueError(f"loss weight lambda_{name} ({v}) must be >= 0")
+            setattr(self, name, v)
+        if self.act == 0:
+            raise ValueError("loss weight lambda_act (0.0) must be > 0: the model is a policy")
+
+    @property
+    def uses_future(self) -> bool:
+        """Whether future frames are needed (video loss or an auxiliary head is on)."""
+        return self.rgb > 0 or self.geo > 0 or self.sem > 0
+
+
+# (lambda_rgb, lambda_geo, lambda_sem, lambda_act). rgb is the Fast-WAM baseline; plain is the
+# no-world-model baseline (Fast-WAM's "no video co-training" ablation).
+VARIANTS: dict[str, tuple[float, float, float, float]] = {
+    "rgb": (1.0, 0.0, 0.0, 1.0),
+    "geo": (1.0, 1.0, 0.0, 1.0),
+    "sem": (1.0, 0.0, 1.0, 1.0),
+    "geosem": (1.0, 1.0, 1.0, 1.0),
+    "plain": (0.0, 0.0, 0.0, 1.0),
+}
+
+
+def variant_weights(variant: str) -> LossWeights:
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+    return LossWeights(*VARIANTS[variant])
+
+
+@dataclass
+class FlowConfig:
+    """Rectified flow: x_s = (1 - s) x + s eps, target v = eps - x (world-action-model-facts.md)."""
+
+    video_shift: float = 5.0  # shifted-uniform noise levels, shift 5 in the reference code
+    action_shift: float = 5.0
+    sample_steps: int = 10  # Euler steps at inference (reference: 10, no guidance)
+    sample_shift: float = 5.0  # the inference schedule uses the same shift (reference scheduler)
+    bell_weight: bool = True  # the reference's per-sample bell-curve loss weight
+
+    def __post_init__(self):
+        for name in ("video_shift", "action_shift", "sample_shift"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"flow {name} ({getattr(self, name)}) must be > 0")
+        if self.sample_steps < 1:
+            raise ValueError(f"flow sample_steps ({self.sample_steps}) must be >= 1")
+
+
+@dataclass
+class DenseHeadConfig:
+    """DPT-style auxiliary heads (training only).
+
+    taps: indices (0-based) of the MoT blocks whose video tokens feed the head; empty means four
+    evenly spaced blocks, ((i+1)*L)//4 - 1, as DPT taps ViT-L at blocks 5, 11, 17, 23 of 24.
+    features: channel width of the reassembled volumes and of the fusion path.
+    """
+
+    taps: tuple[int, ...] = ()
+    features: int = 32
+    reassemble_channels: tuple[int, ...] = (16, 32, 48, 64)  # per tap, fine to coarse (DPT: 96..768)
+
+    def __post_init__(self):
+        self.taps = tuple(int(t) for t in self.taps)
+        self.reassemble_channels = tuple(int(c) for c in self.reassemble_channels)
+        if self.features < 1:
+            raise ValueError(f"dense features ({self.features}) must be positive")
+
+
+@dataclass
+class ModelConfig:
+    """The whole network. Image sizes are per camera (H, W); cameras are side by side."""
+
+    preset: str = "tiny"
+    cameras: tuple[str, ...] = CAMERAS
+    image_size: tuple[int, int] = (96, 96)
+    autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)
+    patch_size: int = 2
+    # video expert
+    depth: int = 4
+    video_dim: int = 128
+    video_ffn: int = 512
+    # action expert: same depth and head layout, narrower (facts sheet)
+    action_dim_model: int = 64
+    action_ffn: int = 256
+    heads: int = 4
+    head_dim: int = 32
+    # conditioning
+    text_dim: int = 384  # MiniLM-L6 hidden size
+    time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
+    rope_theta: float = 10000.0
+    # data layout
+    action_dim: int = ACTION_DIM
+    state_dim: int = STATE_DIM
+    chunk_size: int = 16  # H actions per chunk
+    future_frames: int = 2  # K future latent frames
+    frame_stride: int = 8  # future frame k is observation t + k * frame_stride
+    # auxiliary targets
+    num_classes: int = len(CLASS_NAMES)
+    aux_size: tuple[int, int] = (48, 96)  # (Ho, Wo) of the whole mosaic for depth / seg targets
+    dense: DenseHeadConfig = field(default_factory=DenseHeadConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+    variant: str = "geosem"
+
+    def __post_init__(self):
+        self.cameras = tuple(self.cameras)
+        self.image_size = _pair(self.image_size)
+        self.aux_size = _pair(self.aux_size)
+        if isinstance(self.autoencoder, dict):
+            self.autoencoder = AutoencoderConfig(**self.autoencoder)
+        if isinstance(self.dense, dict):
+            self.dense = DenseHeadConfig(**self.dense)
+        if isinstance(self.flow, dict):
+            self.flow = FlowConfig(**self.flow)
+        if isinstance(self.loss, dict):
+            self.loss = LossWeights(**self.loss)
+        if not self.cameras:
+            raise ValueError("cameras () must name at least one camera")
+        total = self.autoencoder.downsample * self.patch_size
+        h, w = self.image_size
+        if h % total or w % total:
+            raise ValueError(
+                f"image_size {self.image_size} must be divisible by autoencoder downsample x patch_size "
+                f"({self.autoencoder.downsample} x {self.patch_size} = {total})"
+            )
+        if self.head_dim % 2 or self.head_dim // 6 < 1:
+            raise ValueError(f"head_dim ({self.head_dim}) must be even and >= 6 for the 3D RoPE split")
+        for name in ("depth", "video_dim", "video_ffn", "action_dim_model", "action_ffn", "heads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} ({getattr(self, name)}) must be positive")
+        if self.chunk_size < 1 or self.future_frames < 1 or self.frame_stride < 1:
+            raise ValueError(
+                f"chunk_size ({self.chunk_size}), future_frames ({self.future_frames}) and "
+                f"frame_stride ({self.frame_stride}) must be >= 1"
+            )
+        taps = self.dense_taps
+        if any(t < 0 or t >= self.depth for t in taps):
+            raise ValueError(f"dense taps {taps} must be block indices in [0, {self.depth})")
+        if len(self.dense.reassemble_channels) != len(taps):
+            raise ValueError(
+                f"dense reassemble_channels {self.dense.reassemble_channels} needs one entry per tap {taps}"
+            )
+        if self.loss.uses_future and self.future_frames < 1:
+            raise ValueError("variant with a world-model loss needs future_frames >= 1")
+
+    # derived sizes -----------------------------------------------------------------------
+    @property
+    def mosaic_size(self) -> tuple[int, int]:
+        """(H, W) of the image the autoencoder sees: cameras side by side."""
+        return (self.image_size[0], self.image_size[1] * len(self.cameras))
+
+    @property
+    def latent_size(self) -> tuple[int, int]:
+        d = self.autoencoder.downsample
+        H, W = self.mosaic_size
+        return (H // d, W // d)
+
+    @property
+    def token_grid(self) -> tuple[int, int]:
+        """(gh, gw) video tokens per frame; columns split evenly among the cameras."""
+        h, w = self.latent_size
+        return (h // self.patch_size, w // self.patch_size)
+
+    @property
+    def tokens_per_frame(self) -> int:
+        gh, gw = self.token_grid
+        return gh * gw
+
+    @property
+    def attn_dim(self) -> int:
+        return self.heads * self.head_dim
+
+    @property
+    def dense_taps(self) -> tuple[int, ...]:
+        if self.dense.taps:
+            return self.dense.taps
+        return tuple(((i + 1) * self.depth) // 4 - 1 for i in range(4)) if self.depth >= 4 else tuple(
+            range(self.depth)
+        )
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"model config has unknown fields {unknown}")
+        return cls(**d)
+
+
+# Named size presets (DiT's DiT_models). Parameter counts (video expert + action expert +
+# embeddings = inference path; dense heads apart) as printed by bench/param_counts.py:
+#   tiny       ~1.5M inference path (+ ~0.3M geosem heads), AE ~0.3M; 72 tokens per frame
+#   small      ~12M inference path; 6 layers, 256 / 128 wide
+#   wan2.2-5b  ~5.0B video expert + ~1.0B action expert (facts sheet: 30 x 3072, 24 x 128 heads,
+#              FFN 14336 as Wan2.2-TI2V-5B; action expert 1024 wide, FFN 4096, QKV 1024 -> 3072)
+PRESETS: dict[str, dict] = {
+    # 2 cameras at 96 px -> 96 x 192 mosaic -> 12 x 24 latent -> 6 x 12 = 72 tokens per frame.
+    "tiny": dict(
+        image_size=(96, 96),
+        autoencoder=dict(latent_channels=8, downsample=8, widths=(24, 48, 64)),
+        patch_size=2,
+        depth=4,
+        video_dim=128,
+        video_ffn=512,
+        action_dim_model=64,
+        action_ffn=256,
+        heads=4,
+        head_dim=32,
+        chunk_size=16,
+        future_frames=2,
+        frame_stride=8,
+        aux_size=(48, 96),
+        dense=dict(features=32, reassemble_channels=(16, 32, 48, 64)),
+    ),
+    "small": dict(
+        image_size=(128, 128),
+        autoencoder=dict(latent_channels=16, downsample=8, widths=(32, 64, 128)),
+        patch_size=2,
+        depth=6,
+        video_dim=256,
+        video_ffn=1024,
+        action_dim_model=128,
+        action_ffn=512,
+        heads=8,
+        head_dim=32,
+        chunk_size=32,
+        future_frames=2,
+        frame_stride=16,
+        aux_size=(64, 128),
+        dense=dict(features=64, reassemble_channels=(32, 64, 96, 128)),
+    ),
+    # The paper's backbone: Wan2.2-TI2V-5B (30 layers, 3072 hidden, 24 heads x 128, FFN 14336),
+    # 16x VAE with 48 channels + patch 2; chunk 32 with 2 future latent frames (facts sheet).
+    "wan2.2-5b": dict(
+        image_size=(256, 256),
+        autoencoder=dict(latent_channels=48, downsample=16, widths=(64, 128, 256, 512)),
+        patch_size=2,
+        depth=30,
+        video_dim=3072,
+        video_ffn=14336,
+        action_dim_model=1024,
+        action_ffn=4096,
+        heads=24,
+        head_dim=128,
+        time_freq_dim=256,
+        chunk_size=32,
+        future_frames=2,
+        frame_stride=16,
+        aux_size=(128, 256),
+        dense=dict(features=256, reassemble_channels=(256, 512, 1024, 1024)),
+    ),
+}
+
+
+def make_config(preset: str = "tiny", variant: str = "geosem", **overrides) -> ModelConfig:
+    """Build a validated ModelConfig from a preset, a variant and field overrides."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    kw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PRESETS[preset].items()}
+    for key in ("autoencoder", "dense", "flow"):
+        if key in overrides and isinstance(overrides[key], dict):
+            kw[key] = {**kw.get(key, {}), **overrides.pop(key)}
+    loss = overrides.pop("loss", None)
+    if isinstance(loss, str):
+        variant, loss = loss, None
+    weights = variant_weights(variant)
+    if isinstance(loss, dict):
+        weights = LossWeights(**{**dataclasses.asdict(weights), **loss})
+    elif isinstance(loss, LossWeights):
+        weights = loss
+    known = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"unknown model config fields {unknown}; expected some of {sorted(known)}")
+    kw.update(overrides)
+    return ModelConfig(preset=preset, variant=variant, loss=weights, **kw)

@@ -1,0 +1,145 @@
+"""DPT-style dense auxiliary heads (training only): depth and semantics of the future frames.
+
+The paper's contribution (Sec. "Dense Structured World Supervision"): video tokens of the future
+frames t+1..t+K are taken from several intermediate MoT blocks, reassembled into multi-scale
+(time, height, width) volumes, fused coarse-to-fine with upsampling, and decoded by a geometry
+head and a semantic head. This follows DPT (Ranftl et al. 2021, "Vision Transformers for Dense
+Prediction"): Reassemble (project, resample to 4x, 2x, 1x, 1/2x of the token grid, 3x3 conv),
+then RefineNet-style fusion blocks (residual conv units, add, upsample 2x), extended to 3D as the
+paper says. The 3D convolutions are factorized into a spatial (1, 3, 3) and a temporal (3, 1, 1)
+kernel (R(2+1)D, Tran et al. 2018) to keep the heads cheap on a CPU.
+
+Output resolution: the fusion path ends at 8x the token grid (DPT: half the input image); the
+heads then resize to `ModelConfig.aux_size` (Ho, Wo) of the whole camera mosaic, where the
+depth / segmentation targets live. For `tiny` (6 x 12 token grid) both are 48 x 96.
+
+Shapes: B batch, K future frames, gh x gw token grid, Dv video width, F fusion features.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def _resize(x: torch.Tensor, size) -> torch.Tensor:
+    """(B, C, K, h, w) -> (B, C, K, *size), bilinear in space, time untouched."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    B, C, K, h, w = x.shape
+    y = F.interpolate(x.transpose(1, 2).reshape(B * K, C, h, w), size=tuple(size), mode="bilinear", align_corners=False)
+    return y.reshape(B, K, C, *size).transpose(1, 2)
+
+
+class Conv2p1d(nn.Module):
+    """Factorized 3D convolution: spatial (1, 3, 3) then temporal (3, 1, 1)."""
+
+    def __init__(self, cin: int, cout: int, bias: bool = True):
+        super().__init__()
+        self.spatial = nn.Conv3d(cin, cout, (1, 3, 3), padding=(0, 1, 1), bias=bias)
+        self.temporal = nn.Conv3d(cout, cout, (3, 1, 1), padding=(1, 0, 0), bias=bias)
+
+    def forward(self, x):
+        return self.temporal(self.spatial(x))
+
+
+class ResidualConvUnit3d(nn.Module):
+    def __init__(self, features: int):
+        super().__init__()
+        self.conv1 = Conv2p1d(features, features)
+        self.conv2 = Conv2p1d(features, features)
+
+    def forward(self, x):
+        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+
+
+class Reassemble3d(nn.Module):
+    """Tokens of one tap -> a (B, c, K, s*gh, s*gw) volume (DPT Reassemble_s, 'ignore' readout)."""
+
+    def __init__(self, dim: int, channels: int, features: int, scale: float):
+        super().__init__()
+        self.project = nn.Conv3d(dim, channels, 1)
+        if scale > 1:
+            s = int(scale)
+            self.resample = nn.ConvTranspose3d(channels, channels, (1, s, s), stride=(1, s, s))
+        elif scale < 1:
+            self.resample = nn.Conv3d(channels, channels, (1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1))
+        else:
+            self.resample = nn.Identity()
+        self.out = nn.Conv3d(channels, features, (1, 3, 3), padding=(0, 1, 1), bias=False)
+
+    def forward(self, tokens: torch.Tensor, frames: int, grid: tuple[int, int]) -> torch.Tensor:
+        B, _, D = tokens.shape
+        gh, gw = grid
+        x = tokens.reshape(B, frames, gh, gw, D).permute(0, 4, 1, 2, 3)  # (B, Dv, K, gh, gw)
+        return self.out(self.resample(self.project(x)))  # (B, F, K, s*gh, s*gw)
+
+
+class FusionBlock3d(nn.Module):
+    """DPT FeatureFusionBlock: out = up2(rcu2(path + rcu1(skip))), then a 1x1x1 projection."""
+
+    def __init__(self, features: int):
+        super().__init__()
+        self.rcu1 = ResidualConvUnit3d(features)
+        self.rcu2 = ResidualConvUnit3d(features)
+        self.out = nn.Conv3d(features, features, 1)
+
+    def forward(self, path: torch.Tensor | None, skip: torch.Tensor) -> torch.Tensor:
+        x = skip if path is None else _resize(path, skip.shape[-2:]) + self.rcu1(skip)
+        x = self.rcu2(x)
+        return self.out(_resize(x, (2 * x.shape[-2], 2 * x.shape[-1])))  # (B, F, K, 2h, 2w)
+
+
+class DenseHead(nn.Module):
+    """DPT output head: conv, resize to the aux resolution, conv, ReLU, 1x1 to `out` channels."""
+
+    def __init__(self, features: int, out: int, size: tuple[int, int]):
+        super().__init__()
+        self.size = tuple(size)
+        hidden = max(features // 2, 8)
+        self.conv1 = nn.Conv3d(features, hidden, (1, 3, 3), padding=(0, 1, 1))
+        self.conv2 = nn.Conv3d(hidden, hidden, (1, 3, 3), padding=(0, 1, 1))
+        self.conv3 = nn.Conv3d(hidden, out, 1)
+
+    def forward(self, x):
+        x = _resize(self.conv1(x), self.size)  # (B, F/2, K, Ho, Wo)
+        return self.conv3(F.relu(self.conv2(x)))  # (B, out, K, Ho, Wo)
+
+
+class DenseHeads(nn.Module):
+    """Shared reassemble + fusion neck, and the geometry and/or semantic heads that are on."""
+
+    def __init__(self, cfg, geometry: bool, semantic: bool):
+        super().__init__()
+        if not (geometry or semantic):
+            raise ValueError("DenseHeads needs at least one of the geometry and semantic heads")
+        self.taps = cfg.dense_taps
+        self.grid = cfg.token_grid
+        feats = cfg.dense.features
+        n = len(self.taps)
+        # DPT resamples its four taps to 4x, 2x, 1x, 1/2x of the token grid (fine to coarse).
+        scales = [2.0 ** (2 - i) for i in range(n)]
+        self.reassemble = nn.ModuleList(
+            Reassemble3d(cfg.video_dim, c, feats, s) for c, s in zip(cfg.dense.reassemble_channels, scales)
+        )
+        self.fusion = nn.ModuleList(FusionBlock3d(feats) for _ in range(n))
+        self.geometry = DenseHead(feats, 1, cfg.aux_size) if geometry else None
+        self.semantic = DenseHead(feats, cfg.num_classes, cfg.aux_size) if semantic else None
+
+    def forward(self, taps: list[torch.Tensor], frames: int) -> dict[str, torch.Tensor]:
+        """taps: one (B, K*gh*gw, Dv) future-frame token tensor per tap block, in tap order.
+
+        Returns {"depth": (B, K, Ho, Wo) normalized depth in [0, 1], "seg": (B, K, classes, Ho, Wo)
+        logits} for the heads that exist.
+        """
+        vols = [r(t, frames, self.grid) for r, t in zip(self.reassemble, taps)]
+        path = None
+        for fuse, vol in zip(reversed(self.fusion), reversed(vols)):  # coarse to fine
+            path = fuse(path, vol)  # (B, F, K, h_i, w_i)
+        out = {}
+        if self.geometry is not None:
+            out["depth"] = torch.sigmoid(self.geometry(path)[:, 0])  # (B, K, Ho, Wo)
+        if self.semantic is not None:
+            out["seg"] = self.semantic(path).transpose(1, 2)  # (B, K, classes, Ho, Wo)
+        return out

@@ -1,0 +1,106 @@
+"""Small building blocks shared by the experts: norms, timestep features, RoPE, patchify.
+
+Shapes: B batch, N tokens, D model width, nh heads, hd head width, G timestep groups.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class RMSNorm(nn.Module):
+    """RMSNorm with a learned scale; Wan applies it to Q and K over the whole attention width."""
+
+    def __init__(self, dim: int, eps: float = 1e-6):
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(dim))
+
+    def forward(self, x):
+        return F.rms_norm(x, (x.shape[-1],), self.weight, self.eps)
+
+
+def modulate(x, shift, scale):
+    return x * (1 + scale) + shift
+
+
+def timestep_features(s: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal features of the noise level: s in [0, 1] is scaled to t = 1000 s as in Wan/DiT.
+
+    (...,) -> (..., dim), cos then sin halves (Wan's sinusoidal_embedding_1d order).
+    """
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=s.device) / half)
+    args = (1000.0 * s.float())[..., None] * freqs  # (..., half)
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+class FeedForward(nn.Module):
+    def __init__(self, dim: int, hidden: int):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x):
+        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))  # Wan's FFN: Linear-GELU(tanh)-Linear
+
+
+# Rotary position embedding ------------------------------------------------------------------
+def rope_split(head_dim: int) -> tuple[int, int, int]:
+    """Channels of each head given to (time, height, width): Wan's split d - 4(d//6), 2(d//6), 2(d//6)."""
+    hw = 2 * (head_dim // 6)
+    return head_dim - 2 * hw, hw, hw
+
+
+def _rope_angles(pos: torch.Tensor, dim: int, theta: float) -> torch.Tensor:
+    """(N,) positions -> (N, dim/2) angles."""
+    inv = 1.0 / theta ** (torch.arange(0, dim, 2, dtype=torch.float64, device=pos.device) / dim)
+    return (pos.double()[:, None] * inv).float()
+
+
+def rope_3d(positions: torch.Tensor, head_dim: int, theta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 3) integer (t, h, w) positions -> cos, sin of shape (N, head_dim/2)."""
+    dt, dh, dw = rope_split(head_dim)
+    ang = torch.cat(
+        [
+            _rope_angles(positions[:, 0], dt, theta),
+            _rope_angles(positions[:, 1], dh, theta),
+            _rope_angles(positions[:, 2], dw, theta),
+        ],
+        dim=-1,
+    )  # (N, hd/2)
+    return ang.cos(), ang.sin()
+
+
+def rope_1d(positions: torch.Tensor, head_dim: int, theta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N,) positions -> cos, sin (N, head_dim/2) over all channels of the head."""
+    ang = _rope_angles(positions, head_dim, theta)
+    return ang.cos(), ang.sin()
+
+
+def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotate channel pairs (2i, 2i+1). x (B, nh, N, hd); cos, sin (N, hd/2)."""
+    x2 = x.unflatten(-1, (-1, 2))  # (B, nh, N, hd/2, 2)
+    a, b = x2[..., 0], x2[..., 1]
+    return torch.stack([a * cos - b * sin, a * sin + b * cos], dim=-1).flatten(-2)
+
+
+# Patchify -----------------------------------------------------------------------------------
+def patchify(z: torch.Tensor, p: int) -> torch.Tensor:
+    """Latents (B, F, C, h, w) -> tokens (B, F*gh*gw, C*p*p), frame-major then row-major."""
+    B, Fr, C, h, w = z.shape
+    gh, gw = h // p, w // p
+    x = z.reshape(B, Fr, C, gh, p, gw, p).permute(0, 1, 3, 5, 2, 4, 6)  # (B, F, gh, gw, C, p, p)
+    return x.reshape(B, Fr * gh * gw, C * p * p)
+
+
+def unpatchify(x: torch.Tensor, frames: int, channels: int, grid: tuple[int, int], p: int) -> torch.Tensor:
+    """Tokens (B, F*gh*gw, C*p*p) -> latents (B, F, C, gh*p, gw*p)."""
+    B = x.shape[0]
+    gh, gw = grid
+    z = x.reshape(B, frames, gh, gw, channels, p, p).permute(0, 1, 4, 2, 5, 3, 6)  # (B, F, C, gh, p, gw, p)
+    return z.reshape(B, frames, channels, gh * p, gw * p)

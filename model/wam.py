@@ -1,0 +1,398 @@
+"""GeoSem-WAM: the MoT world action model, its training objective and its inference modes.
+
+    model = GeoSemWAM(make_config("tiny", "geosem"))
+    losses = model(batch)                       # {"rgb", "geo", "sem", "act", "loss"}
+    actions = model.predict_actions(latent0, state, text, text_mask)   # deployable path
+    out = model.imagine(latent0, state, text, text_mask)               # joint video + actions
+
+Joint token sequence (video expert stream first, then the action expert stream):
+
+    [ frame 0: gh*gw tokens | state: 1 token | frames 1..K: K*gh*gw tokens | actions: H tokens ]
+      CUR, t = 0 (clean)      CUR, t = 0        FUT, t = s_video             ACT, t = s_action
+
+The robot state token belongs to the video expert's CUR group: every group attends to CUR, so
+both experts see it, and CUR never attends outside itself, so it does not break the K/V cache.
+Its 3D RoPE position is (t = -1, 0, 0), just before frame 0, so it does not share a rotation
+with the top-left patch.
+
+The deployable path is: video expert once over CUR (prefill, per-layer K/V cached), then H action
+tokens alone for `sample_steps` Euler steps. Dense heads (`dense.*`) are training only and not
+in `inference_state_dict()`.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from . import flow
+from .config import ModelConfig
+from .dpt import DenseHeads
+from .layers import patchify, rope_1d, rope_3d, unpatchify
+from .mot import ACT, CUR, FUT, FinalLayer, MoTBlock, Stream, TextProjection, TimeEmbedding, attention_mask
+from .preprocess import normalize_depth
+
+TRAINING_ONLY_PREFIXES = ("dense.",)
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Per-sample mean of x (B, M) over the True entries of mask (B, M) -> (B,), and validity (B,)."""
+    if mask is None:
+        return x.mean(1), torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
+    m = mask.to(x.dtype)
+    n = m.sum(1)
+    return (x * m).sum(1) / n.clamp_min(1.0), n > 0
+
+
+def _batch_mean(per_sample: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    w = valid.to(per_sample.dtype) if weight is None else weight * valid.to(per_sample.dtype)
+    return (per_sample * w).sum() / valid.to(per_sample.dtype).sum().clamp_min(1.0)
+
+
+class GeoSemWAM(nn.Module):
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        cfg = self.config = config
+        C, p = cfg.autoencoder.latent_channels, cfg.patch_size
+        Dv, Da = cfg.video_dim, cfg.action_dim_model
+        # Inputs. The patch embedding is a linear map of p x p latent patches (Wan: Conv3d (1, 2, 2)).
+        self.patch_embed = nn.Linear(C * p * p, Dv)
+        self.state_embed = nn.Linear(cfg.state_dim, Dv)
+        self.action_embed = nn.Linear(cfg.action_dim, Da)
+        # Per-expert conditioning.
+        self.video_time = TimeEmbedding(cfg.time_freq_dim, Dv)
+        self.action_time = TimeEmbedding(cfg.time_freq_dim, Da)
+        self.video_text = TextProjection(cfg.text_dim, Dv)
+        self.action_text = TextProjection(cfg.text_dim, Da)
+        # Trunk.
+        self.blocks = nn.ModuleList(MoTBlock(cfg) for _ in range(cfg.depth))
+        # Heads. The video head exists only when the video loss does; dense heads only for geo / sem.
+        self.action_head = FinalLayer(Da, cfg.action_dim)
+        self.video_head = FinalLayer(Dv, C * p * p) if cfg.loss.rgb > 0 else None
+        geo, sem = cfg.loss.geo > 0, cfg.loss.sem > 0
+        self.dense = DenseHeads(cfg, geometry=geo, semantic=sem) if (geo or sem) else None
+        self._build_positions()
+        self.initialize_weights()
+
+    # ----------------------------------------------------------------------------------------
+    def _build_positions(self):
+        cfg = self.config
+        gh, gw = cfg.token_grid
+        frames = 1 + cfg.future_frames
+        t, i, j = torch.meshgrid(torch.arange(frames), torch.arange(gh), torch.arange(gw), indexing="ij")
+        video_pos = torch.stack([t, i, j], -1).reshape(-1, 3)  # (F*gh*gw, 3) frame-major like patchify
+        state_pos = torch.tensor([[-1, 0, 0]])
+        cos_v, sin_v = rope_3d(video_pos, cfg.head_dim, cfg.rope_theta)
+        cos_s, sin_s = rope_3d(state_pos, cfg.head_dim, cfg.rope_theta)
+        cos_a, sin_a = rope_1d(torch.arange(cfg.chunk_size), cfg.head_dim, cfg.rope_theta)
+        # Non-persistent: derived from the config, never stored in a checkpoint.
+        for name, val in dict(cos_v=cos_v, sin_v=sin_v, cos_s=cos_s, sin_s=sin_s, cos_a=cos_a, sin_a=sin_a).items():
+            self.register_buffer(f"rope_{name}", val, persistent=False)
+
+    def initialize_weights(self):
+        # Linear layers: Xavier uniform, zero bias (DiT / Wan init).
+        def _basic(m):
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+
+        for mod in (self.patch_embed, self.state_embed, self.action_embed, self.video_text, self.action_text, self.blocks):
+            mod.apply(_basic)
+        # Timestep MLPs: N(0, 0.02) as in DiT.
+        for te in (self.video_time, self.action_time):
+            for m in te.mlp:
+                if isinstance(m, nn.Linear):
+                    nn.init.normal_(m.weight, std=0.02)
+                    nn.init.zeros_(m.bias)
+            # adaLN-Zero: the modulation projections start at zero, so every gate is 0 and every
+            # adaLN-gated branch (self-attention, FFN) starts as the identity (DiT Sec. 3.2).
+            nn.init.zeros_(te.proj.weight)
+            nn.init.zeros_(te.proj.bias)
+        for blk in self.blocks:
+            for e in (blk.video, blk.action):
+                nn.init.zeros_(e.modulation)
+                # The cross-attention branch is not gated (Wan), so zero its output projection
+                # instead: it too starts as a no-op.
+                nn.init.zeros_(e.cross_o.weight)
+                nn.init.zeros_(e.cross_o.bias)
+        # Output heads start at zero velocity (DiT zero-inits its final layer).
+        for head in (self.action_head, self.video_head):
+            if head is not None:
+                nn.init.zeros_(head.modulation)
+                nn.init.zeros_(head.linear.weight)
+                nn.init.zeros_(head.linear.bias)
+        # Dense heads keep PyTorch's default conv init (DPT trains its heads from scratch so).
+
+    # ----------------------------------------------------------------------------------------
+    @property
+    def token_grid(self) -> tuple[int, int]:
+        """(gh, gw) video tokens per frame, row-major in `video_tokens` outputs."""
+        return self.config.token_grid
+
+    @property
+    def camera_columns(self) -> dict[str, slice]:
+        """Token-grid columns of each camera (cameras side by side in the mosaic)."""
+        gw, n = self.config.token_grid[1], len(self.config.cameras)
+        per = gw // n
+        return {c: slice(i * per, (i + 1) * per) for i, c in enumerate(self.config.cameras)}
+
+    def inference_state_dict(self) -> dict[str, torch.Tensor]:
+        """The tensors of the deployable model: everything but the training-only dense heads."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(TRAINING_ONLY_PREFIXES)}
+
+    def load_inference_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Load an exported (dense-head-free) state dict; dense heads, if any, keep their values."""
+        missing, unexpected = self.load_state_dict(state, strict=False)
+        missing = [k for k in missing if not k.startswith(TRAINING_ONLY_PREFIXES)]
+        if missing or unexpected:
+            raise KeyError(f"state dict does not match the model: missing {missing[:5]}, unexpected {unexpected[:5]}")
+
+    def num_parameters(self, inference_only: bool = False) -> int:
+        return sum(
+            p.numel() for n, p in self.named_parameters() if not (inference_only and n.startswith(TRAINING_ONLY_PREFIXES))
+        )
+
+    # Token construction ---------------------------------------------------------------------
+    def _text_contexts(self, text, text_mask):
+        ctx_v, ctx_a = self.video_text(text), self.action_text(text)  # (B, L, Dv), (B, L, Da)
+        attn = text_mask[:, None, None, :].bool()  # (B, 1, 1, L) key padding for cross-attention
+        return ctx_v, ctx_a, attn
+
+    def _video_stream(self, video_latents, state, s_video, ctx_v) -> Stream:
+        """video_latents (B, F, C, h, w) with frame 0 clean -> video Stream over [frame 0, state, frames 1..]."""
+        cfg = self.config
+        B, Fr = video_latents.shape[:2]
+        N = cfg.tokens_per_frame
+        x = self.patch_embed(patchify(video_latents, cfg.patch_size))  # (B, F*N, Dv)
+        st = self.state_embed(state)[:, None]  # (B, 1, Dv)
+        x = torch.cat([x[:, :N], st, x[:, N:]], dim=1)  # (B, F*N + 1, Dv)
+        cos = torch.cat([self.rope_cos_v[:N], self.rope_cos_s, self.rope_cos_v[N : Fr * N]])
+        sin = torch.cat([self.rope_sin_v[:N], self.rope_sin_s, self.rope_sin_v[N : Fr * N]])
+        if Fr == 1:
+            _, mod = self.video_time(torch.zeros(B, 1, device=x.device))  # (B, 1, 6, Dv)
+            return Stream(x, mod, None, (cos, sin), ctx_v)
+        levels = torch.stack([torch.zeros_like(s_video), s_video], dim=1)  # (B, 2): CUR clean, FUT noisy
+        _, mod = self.video_time(levels)  # (B, 2, 6, Dv)
+        index = torch.cat(
+            [torch.zeros(N + 1, dtype=torch.long), torch.ones((Fr - 1) * N, dtype=torch.long)]
+        ).to(x.device)  # (F*N + 1,) per-token timestep group
+        return Stream(x, mod, index, (cos, sin), ctx_v)
+
+    def _action_stream(self, actions_noisy, s_action, ctx_a):
+        H = actions_noisy.shape[1]
+        x = self.action_embed(actions_noisy)  # (B, H, Da)
+        emb, mod = self.action_time(s_action[:, None])  # (B, 1, Da), (B, 1, 6, Da): one level per sample
+        return Stream(x, mod, None, (self.rope_cos_a[:H], self.rope_sin_a[:H]), ctx_a), emb
+
+    def _check_chunk(self, H):
+        if H > self.config.chunk_size:
+            raise ValueError(f"action chunk length {H} exceeds the model's chunk_size {self.config.chunk_size}")
+
+    # Joint pass (training, imagine) ---------------------------------------------------------
+    def _joint(self, video_latents, s_video, actions_noisy, s_action, state, text, text_mask, taps=()):
+        """Full MoT pass. video_latents (B, 1+K, C, h, w) with frame 0 clean.
+
+        Returns (video out (B, K*N, Dv) future tokens, action out (B, H, Da), action time emb,
+        video time emb of FUT, {tap: (B, K*N, Dv)}).
+        """
+        cfg = self.config
+        N, Fr = cfg.tokens_per_frame, video_latents.shape[1]
+        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask)
+        vs = self._video_stream(video_latents, state, s_video, ctx_v)
+        as_, emb_a = self._action_stream(actions_noisy, s_action, ctx_a)
+        Nv, H = vs.x.shape[1], as_.x.shape[1]
+        groups = torch.cat(
+            [
+                torch.full((N + 1,), CUR),
+                torch.full((Nv - N - 1,), FUT),
+                torch.full((H,), ACT),
+            ]
+        ).to(vs.x.device)
+        mask = attention_mask(groups)  # (Nv + H, Nv + H)
+        tapped = {}
+        for i, blk in enumerate(self.blocks):
+            xv, xa, _ = blk(i, vs, as_, tmask, mask=mask)
+            vs.x, as_.x = xv, xa
+            if i in taps:
+                tapped[i] = xv[:, N + 1 :]
+        emb_v = None
+        if Fr > 1:
+            emb_v, _ = self.video_time(s_video[:, None])  # (B, 1, Dv)
+        return vs.x[:, N + 1 :], as_.x, emb_a, emb_v, tapped
+
+    def joint_velocity(self, latent0, future_noisy, s_video, actions_noisy, s_action, state, text, text_mask):
+        """Velocities of the full joint forward: (video (B, K, C, h, w) or None, actions (B, H, A))."""
+        video = torch.cat([latent0[:, None], future_noisy], dim=1)  # (B, 1+K, C, h, w)
+        xv, xa, emb_a, emb_v, _ = self._joint(video, s_video, actions_noisy, s_action, state, text, text_mask)
+        v_act = self.action_head(xa, emb_a)  # (B, H, A)
+        v_vid = None
+        if self.video_head is not None:
+            cfg = self.config
+            v_vid = unpatchify(
+                self.video_head(xv, emb_v),
+                future_noisy.shape[1],
+                cfg.autoencoder.latent_channels,
+                cfg.token_grid,
+                cfg.patch_size,
+            )
+        return v_vid, v_act
+
+    # Training objective ---------------------------------------------------------------------
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Losses of one batch.
+
+        batch: latents (B, 1+K, C, h, w) normalized AE latents (frame 0 = current);
+        frame_mask (B, K) bool; actions (B, H, A) in [-1, 1]; action_mask (B, H) bool;
+        state (B, S) in [-1, 1]; text (B, L, Dt), text_mask (B, L) bool;
+        depth (B, K, Ho, Wo) metres (geo on); seg (B, K, Ho, Wo) long (sem on).
+        Returns {"rgb", "geo", "sem", "act", "loss"}; terms switched off are 0 and not computed.
+        """
+        cfg, w = self.config, self.config.loss
+        lat, actions = batch["latents"], batch["actions"]
+        B, Fr = lat.shape[:2]
+        K = Fr - 1
+        self._check_chunk(actions.shape[1])
+        dev = lat.device
+        zero = lat.new_zeros(())
+        out = {"rgb": zero, "geo": zero, "sem": zero}
+        # Actions: one shifted-uniform level per sample, independent of the video level (facts sheet).
+        s_a = flow.sample_levels(B, cfg.flow.action_shift, device=dev)
+        eps_a = torch.randn_like(actions)
+        a_noisy = flow.interpolate(actions, eps_a, s_a)
+        if w.uses_future:
+            if K < 1 or K > cfg.future_frames:
+                raise ValueError(f"batch has {K} future frames; this model needs 1..{cfg.future_frames}")
+            s_v = flow.sample_levels(B, cfg.flow.video_shift, device=dev)
+            z_fut = lat[:, 1:]
+            eps_v = torch.randn_like(z_fut)
+            video = torch.cat([lat[:, :1], flow.interpolate(z_fut, eps_v, s_v)], dim=1)  # frame 0 stays clean
+        else:
+            # plain: no future frame enters the network, so no video or dense loss can exist.
+            s_v, video = None, lat[:, :1]
+        taps = cfg.dense_taps if self.dense is not None else ()
+        xv, xa, emb_a, emb_v, tapped = self._joint(
+            video, s_v, a_noisy, s_a, batch["state"], batch["text"], batch["text_mask"], taps
+        )
+        # Action flow loss: MSE per step, padded steps masked, bell weight per sample.
+        err_a = (self.action_head(xa, emb_a) - flow.velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
+        per, valid = _masked_mean(err_a, batch.get("action_mask"))
+        out["act"] = _batch_mean(per, valid, self._weight(s_a, cfg.flow.action_shift))
+        frame_mask = batch.get("frame_mask")
+        if frame_mask is not None:
+            frame_mask = frame_mask[:, :K]
+        if self.video_head is not None:
+            v = unpatchify(
+                self.video_head(xv, emb_v), K, cfg.autoencoder.latent_channels, cfg.token_grid, cfg.patch_size
+            )  # (B, K, C, h, w)
+            err_v = (v - flow.velocity_target(z_fut, eps_v)).pow(2).flatten(2).mean(-1)  # (B, K)
+            per, valid = _masked_mean(err_v, frame_mask)
+            out["rgb"] = _batch_mean(per, valid, self._weight(s_v, cfg.flow.video_shift))
+        if self.dense is not None:
+            out.update(self._dense_losses(batch, [tapped[t] for t in taps], K, frame_mask))
+        out["loss"] = w.rgb * out["rgb"] + w.geo * out["geo"] + w.sem * out["sem"] + w.act * out["act"]
+        return out
+
+    def _weight(self, s, shift):
+        return flow.bell_weight(s, shift) if self.config.flow.bell_weight else None
+
+    def _dense_losses(self, batch, taps, K, frame_mask) -> dict[str, torch.Tensor]:
+        """Paper Eq. L_geo / L_sem: per-frame L1 / pixel-wise CE, averaged over the K future frames."""
+        pred = self.dense(taps, K)
+        out = {}
+        if "depth" in pred:
+            if "depth" not in batch:
+                raise KeyError("the geometry loss is on but the batch has no 'depth' (B, K, Ho, Wo)")
+            target = normalize_depth(batch["depth"][:, :K])
+            self._check_aux(target, "depth")
+            err = (pred["depth"] - target).abs().flatten(2).mean(-1)  # (B, K)
+            out["geo"] = _batch_mean(*_masked_mean(err, frame_mask))
+        if "seg" in pred:
+            if "seg" not in batch:
+                raise KeyError("the semantic loss is on but the batch has no 'seg' (B, K, Ho, Wo)")
+            target = batch["seg"][:, :K].long()
+            self._check_aux(target, "seg")
+            logits = pred["seg"]  # (B, K, classes, Ho, Wo)
+            ce = F.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1), reduction="none")  # (B*K, Ho, Wo)
+            err = ce.reshape(target.shape).flatten(2).mean(-1)  # (B, K)
+            out["sem"] = _batch_mean(*_masked_mean(err, frame_mask))
+        return out
+
+    def _check_aux(self, target, name):
+        if tuple(target.shape[-2:]) != tuple(self.config.aux_size):
+            raise ValueError(
+                f"batch {name} maps are {tuple(target.shape[-2:])}, expected the aux size {self.config.aux_size}"
+            )
+
+    # Inference ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def prefill(self, latent0, state, text, text_mask, collect=()):
+        """Run the video expert once over CUR (frame 0 + state).
+
+        Returns (cache, outputs): cache = {"kv": per-layer (k, v) (B, nh, N+1, hd), "ctx": per-layer
+        action cross-attention (k, v), "text_mask"}; outputs = {layer: (B, N+1, Dv)} for `collect`.
+        """
+        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask)
+        vs = self._video_stream(latent0[:, None], state, None, ctx_v)
+        kvs, outputs = [], {}
+        for i, blk in enumerate(self.blocks):
+            xv, _, kv = blk(i, vs, None, tmask)  # CUR attends to CUR only: no mask needed
+            vs.x = xv
+            kvs.append(kv)
+            if i in collect:
+                outputs[i] = xv
+        ctx = [blk.action.context_kv(ctx_a) for blk in self.blocks]  # computed once for all Euler steps
+        return {"kv": kvs, "ctx": ctx, "text_mask": tmask}, outputs
+
+    def action_velocity(self, actions_noisy, s_action, cache) -> torch.Tensor:
+        """Action-expert velocity (B, H, A) against a prefill cache; s_action (B,)."""
+        as_, emb = self._action_stream(actions_noisy, s_action, cache["ctx"])
+        for i, blk in enumerate(self.blocks):
+            _, xa, _ = blk(i, None, as_, cache["text_mask"], kv_prefix=cache["kv"][i])
+            as_.x = xa
+        return self.action_head(as_.x, emb)
+
+    @torch.no_grad()
+    def predict_actions(self, latent0, state, text, text_mask, noise=None, steps=None) -> torch.Tensor:
+        """The deployable path: (B, C, h, w) current latent -> (B, H, A) normalized action chunk."""
+        cfg = self.config
+        cache, _ = self.prefill(latent0, state, text, text_mask)
+        B = latent0.shape[0]
+        x = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=latent0.device)
+        self._check_chunk(x.shape[1])
+        steps = steps or cfg.flow.sample_steps
+        return flow.euler_sample(lambda a, s: self.action_velocity(a, s, cache), x, steps, cfg.flow.sample_shift)
+
+    @torch.no_grad()
+    def imagine(self, latent0, state, text, text_mask, noise=None, video_noise=None, steps=None) -> dict:
+        """Joint denoising of the K future latents and the actions (the reference's slower 'joint'
+        mode). Returns {"actions": (B, H, A), "latents": (B, K, C, h, w) normalized}."""
+        cfg = self.config
+        if self.video_head is None:
+            raise ValueError(f"imagine needs the video head, which variant {cfg.variant!r} (lambda_rgb = 0) lacks")
+        B = latent0.shape[0]
+        C, (h, w) = cfg.autoencoder.latent_channels, cfg.latent_size
+        a = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=latent0.device)
+        z = video_noise if video_noise is not None else torch.randn(B, cfg.future_frames, C, h, w, device=latent0.device)
+        self._check_chunk(a.shape[1])
+        steps = steps or cfg.flow.sample_steps
+        levels = flow.sample_schedule(steps, cfg.flow.sample_shift, device=latent0.device)
+        for i in range(steps):
+            s = levels[i].expand(B)
+            v_vid, v_act = self.joint_velocity(latent0, z, s, a, s, state, text, text_mask)
+            ds = levels[i + 1] - levels[i]
+            z, a = z + ds * v_vid, a + ds * v_act
+        return {"actions": a, "latents": z}
+
+    @torch.no_grad()
+    def video_tokens(self, latent0, state, text, text_mask, layers) -> dict[int, torch.Tensor]:
+        """Current-frame video tokens after each requested block: {layer: (B, N, Dv)}, N = gh*gw
+        row-major over `token_grid` (state token excluded). No noise, no future frames."""
+        layers = sorted({int(i) for i in layers})
+        bad = [i for i in layers if not 0 <= i < self.config.depth]
+        if bad:
+            raise ValueError(f"layers {bad} are not block indices in [0, {self.config.depth})")
+        N = self.config.tokens_per_frame
+        _, outputs = self.prefill(latent0, state, text, text_mask, collect=layers)
+        return {i: outputs[i][:, :N] for i in layers}
