@@ -662,6 +662,10 @@ def run(run_dir: Path, run_config: dict, resume: bool = False, progress: bool = 
     bar = tqdm(total=cfg.steps, initial=step, desc=f"wam {run_config.get('variant', '')}",
                disable=not (progress and dist.main), dynamic_ncols=True)
     curve, terms, last_val, folder = [], {}, {}, last
+    if step == 0 and dist.main:
+        # the untrained model's validation: the baseline every later record is compared with
+        log.write({"stage": "wam", "split": "val", "step": 0, **validate(ema.model, data, cfg, device)})
+    _barrier(dist)
     t_loop, samples = time.perf_counter(), 0
     while step < end:
         batch = to_torch(data.batch(sampler.next()), device)

@@ -1,0 +1,187 @@
+"""The trainer end to end on tiny configs: losses fall, resume == uninterrupted, bad input, plain."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from geosem_common import schema
+from model import checkpoint as ckpt
+from model import train as T
+from test_data_pipeline import write_synthetic
+
+torch.set_num_threads(1)
+
+# A network a few hundred times smaller than `tiny`: 32 px cameras, 8 tokens per frame.
+TINY_MODEL = {
+    "image_size": [32, 32], "aux_size": [16, 32], "depth": 2, "video_dim": 32, "video_ffn": 64,
+    "action_dim_model": 32, "action_ffn": 64, "heads": 2, "head_dim": 16, "chunk_size": 8,
+    "future_frames": 2, "frame_stride": 4,
+    "autoencoder": {"latent_channels": 4, "downsample": 8, "widths": [8, 8, 8]},
+    "dense": {"features": 8, "reassemble_channels": [4, 4]},
+}
+TINY_TRAIN = {"steps": 12, "ae_steps": 10, "batch_size": 8, "ae_batch_size": 8, "log_every": 1, "val_every": 1000,
+              "ckpt_every": 6, "val_windows": 16, "lr": 1e-3, "ae_lr": 2e-3, "num_threads": 1}
+
+
+def tiny_config(data, variant="geosem", **train):
+    overrides = {f"model.{k}": v for k, v in TINY_MODEL.items()}
+    overrides.update({f"train.{k}": v for k, v in {**TINY_TRAIN, **train}.items()})
+    return T.add_layout(T.resolve_run_config([data], variant, "tiny", None, overrides))
+
+
+def wam_records(run_dir, split=None):
+    recs = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [r for r in recs if r.get("stage") == "wam" and r.get("split") == split]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("data") / "synth.hdf5", episodes=6, length=14)
+
+
+@pytest.fixture(scope="module")
+def geosem_run(data, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("runs") / "geosem"
+    summary = T.run(run_dir, tiny_config(data, steps=40, val_every=40, ckpt_every=20), progress=False)
+    return run_dir, summary
+
+
+def test_training_lowers_every_loss_term(geosem_run):
+    run_dir, summary = geosem_run
+    val = wam_records(run_dir, "val")
+    first, last = val[0], val[-1]
+    assert first["step"] == 0 and last["step"] == 40
+    for term in ("val_rgb", "val_geo", "val_sem", "val_act", "val_loss"):
+        assert last[term] < first[term], (term, first[term], last[term])
+    # validation reports the sampled chunk's error in metres and the heads' dense metrics
+    for key in ("val_action_pos_err_m", "val_action_gripper_err", "val_depth_absrel", "val_seg_pixel_acc",
+                "val_seg_miou"):
+        assert math.isfinite(last[key])
+    recs = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    ae = [r for r in recs if r.get("stage") == "autoencoder" and "loss" in r]
+    assert ae[-1]["loss"] < ae[0]["loss"] and math.isfinite(summary.ae_psnr)
+    train = wam_records(run_dir)
+    assert [r["step"] for r in train] == list(range(1, 41))
+    assert all({"rgb", "geo", "sem", "act", "lr", "samples_per_s"} <= set(r) for r in train)
+
+
+def test_run_folder_layout_and_stats(geosem_run):
+    run_dir, summary = geosem_run
+    last = ckpt.last_step_folder(run_dir)
+    assert last.name == "step_0000040" and summary.checkpoint == last
+    for name in ckpt.REQUIRED + (ckpt.TRAINING_STATE,):
+        assert (last / name).is_file()
+    stats = json.loads((last / ckpt.STATS).read_text())
+    assert len(stats["action_min"]) == schema.ACTION_DIM and len(stats["state_max"]) == schema.STATE_DIM
+    assert len(stats["latent_mean"]) == TINY_MODEL["autoencoder"]["latent_channels"]
+    assert set(stats["split"]["train"]).isdisjoint(stats["split"]["val"]) and stats["split"]["val"]
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["layout"]["cameras"] == list(schema.CAMERAS) and saved["train"]["steps"] == 40
+    assert (run_dir / "export" / ckpt.MODEL).is_file() and not (run_dir / "export" / ckpt.TRAINING_STATE).exists()
+
+
+def test_resumed_run_reproduces_the_uninterrupted_loss_curve(data, tmp_path):
+    cfg = tiny_config(data)
+    full = T.run(tmp_path / "full", cfg, progress=False)
+    T.run(tmp_path / "cut", cfg, progress=False, stop_after=6)
+    assert ckpt.last_step_folder(tmp_path / "cut").name == "step_0000006"
+    resumed = T.run(tmp_path / "cut", cfg, resume=True, progress=False)
+    a = [(r["step"], r["loss"], r["act"], r["rgb"]) for r in wam_records(tmp_path / "full")]
+    b = [(r["step"], r["loss"], r["act"], r["rgb"]) for r in wam_records(tmp_path / "cut")]
+    assert len(a) == 12 and a == b  # bit-identical: same data order, noise and optimizer state
+    fa = ckpt.load(tmp_path / "full" / "checkpoints" / "step_0000012").model
+    fb = ckpt.load(tmp_path / "cut" / "checkpoints" / "step_0000012").model
+    assert all(torch.equal(fa[k], fb[k]) for k in fa)
+    assert resumed.steps == full.steps == 12
+
+
+def test_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(data, tmp_path, monkeypatch):
+    real = T.build_wam
+
+    class Poisoned(torch.nn.Module):
+        """The real network, whose loss turns NaN from the 5th call on."""
+
+        def __init__(self, cfg):
+            super().__init__()
+            self.inner, self.calls = real(cfg), 0
+            self.config = self.inner.config
+
+        @property
+        def dense(self):
+            return self.inner.dense
+
+        def forward(self, batch):
+            out = self.inner(batch)
+            self.calls += 1
+            if self.calls >= 5 and self.training:
+                out = {**out, "loss": out["loss"] * float("nan")}
+            return out
+
+        def predict_actions(self, *a, **k):
+            return self.inner.predict_actions(*a, **k)
+
+        def _joint(self, *a, **k):
+            return self.inner._joint(*a, **k)
+
+    monkeypatch.setattr(T, "build_wam", Poisoned)
+    run_dir = tmp_path / "nan"
+    with pytest.raises(T.NonFiniteLoss, match=r"non-finite at step 4; the last good checkpoint is .*step_0000004"):
+        T.run(run_dir, tiny_config(data, ckpt_every=2), progress=False)
+    last = ckpt.last_step_folder(run_dir)
+    assert last.name == "step_0000004"
+    assert all(torch.isfinite(v).all() for v in ckpt.load(last).model.values())
+
+
+def test_geosem_export_has_exactly_the_tensors_of_an_rgb_export(data, geosem_run, tmp_path):
+    run_dir, _ = geosem_run
+    T.run(tmp_path / "rgb", tiny_config(data, "rgb", steps=2, ckpt_every=2), progress=False)
+    geo = ckpt.load(run_dir / "export").model
+    rgb = ckpt.load(tmp_path / "rgb" / "export").model
+    assert {k: tuple(v.shape) for k, v in geo.items()} == {k: tuple(v.shape) for k, v in rgb.items()}
+    # while the geosem step folder still has its heads
+    full = ckpt.load(run_dir).model
+    assert any(k.startswith("dense.") for k in full) and not any(k.startswith("dense.") for k in geo)
+
+
+def test_plain_computes_no_video_or_aux_loss_and_needs_no_depth(tmp_path):
+    path = write_synthetic(tmp_path / "rgb_only.hdf5", episodes=5, depth=False, seg=False)
+    with pytest.raises(schema.SchemaError, match="no depth"):
+        tiny_config(path, "geosem")
+    run_dir = tmp_path / "plain"
+    T.run(run_dir, tiny_config(path, "plain", steps=6, ckpt_every=6), progress=False)
+    recs = wam_records(run_dir)
+    assert len(recs) == 6
+    assert all(r["rgb"] == 0.0 and r["geo"] == 0.0 and r["sem"] == 0.0 and r["loss"] == r["act"] > 0 for r in recs)
+    sd = ckpt.load(run_dir).model
+    assert not any(k.startswith(("dense.", "video_head.")) for k in sd)
+    # the trainer never hands the network future-frame targets it could learn from
+    data = T.prepare_data(json.loads((run_dir / "config.json").read_text()), [path], None, T.Dist(), progress=False)[0]
+    assert not data.with_depth and not data.with_seg and data.store.depth is None
+
+
+def test_plain_video_parameters_get_gradient_only_through_the_action_loss(tmp_path):
+    path = write_synthetic(tmp_path / "d.hdf5", episodes=4)
+    cfg = tiny_config(path, "plain", ae_steps=0)
+    data = T.prepare_data(cfg, [path], None, T.Dist(), progress=False)[0]
+    wam = T.build_wam(T.model_config_from(cfg))
+    batch = T.to_torch(data.batch(np.arange(8)), "cpu")
+    out = wam(batch)
+    out["loss"].backward()
+    g1 = {n: p.grad.clone() for n, p in wam.named_parameters() if p.grad is not None}
+    # changing the future frames changes nothing: they never enter the network
+    wam.zero_grad()
+    batch["latents"][:, 1:] = torch.randn_like(batch["latents"][:, 1:]) * 10
+    torch.manual_seed(0)
+    wam(batch)["loss"]
+    torch.manual_seed(0)
+    out_a = wam(batch)["loss"]
+    batch["latents"][:, 1:] = 0
+    torch.manual_seed(0)
+    out_b = wam(batch)["loss"]
+    assert torch.equal(out_a, out_b)
+    assert any("blocks" in n for n in g1)  # the video expert learns, through the actions
