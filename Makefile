@@ -1,0 +1,21 @@
+# Fresh machine: `make demo` sets up and runs the main job; `make test` sets up and runs the tests.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+export MUJOCO_GL ?= egl
+
+.PHONY: setup test demo bench
+
+$(PY): pyproject.toml scripts/setup.sh
+	bash scripts/setup.sh
+	@touch $(PY)
+
+setup: $(PY)
+
+test: $(PY)
+	$(PY) -m pytest tests
+
+demo: $(PY)
+	bash scripts/demo.sh
+
+bench: $(PY)
+	for f in bench/*.py; do echo "== $$f"; $(PY) $$f; done
