@@ -1,0 +1,109 @@
+"""WAMPolicy on a trained tiny run of a real collected dataset: every checkpoint form, the
+observation path equal to the training path, the chunk convention, the aux heads."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from geosem_common import schema
+from geosem_common.policy import Policy
+from model import checkpoint as ckpt
+from model import train as T
+from model.policy import WAMPolicy, default_n_action_steps
+from test_train_loop import tiny_config
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_dataset, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("policy") / "run"
+    T.run(run_dir, tiny_config(tiny_dataset, steps=6, ckpt_every=6), progress=False)
+    return run_dir, tiny_dataset
+
+
+def observation(path, demo="demo_0", t=3):
+    with h5py.File(path) as f:
+        g = f["data"][demo]
+        obs = {k: g["obs"][k][t] for k in g["obs"]}
+        obs["instruction"] = str(g.attrs["instruction"])
+        return obs, g["actions"][t]
+
+
+def test_policy_loads_every_checkpoint_form_and_follows_the_protocol(trained):
+    run_dir, data = trained
+    obs, _ = observation(data)
+    for path in (run_dir, ckpt.last_step_folder(run_dir), run_dir / "export"):
+        policy = WAMPolicy(path)
+        assert isinstance(policy, Policy)
+        policy.reset()
+        chunk = policy.act(obs)
+        assert chunk.shape == (default_n_action_steps(8), schema.ACTION_DIM) and chunk.dtype == np.float32
+        assert policy.last_latency_s > 0
+    assert default_n_action_steps(32) == 10  # the reference executes 10 of 32
+    assert WAMPolicy(run_dir, n_action_steps=8).act(obs).shape == (8, schema.ACTION_DIM)
+    with pytest.raises(ValueError, match="n_action_steps \\(9\\)"):
+        WAMPolicy(run_dir, n_action_steps=9)
+
+
+def test_inference_inputs_equal_the_training_inputs(trained):
+    """The policy's latent of a raw observation is the cached training latent of that frame."""
+    run_dir, data = trained
+    cfg = T.validate_run_config(__import__("json").loads((run_dir / "config.json").read_text()))
+    wam_data, _, _ = T.prepare_data(cfg, [data], run_dir, T.Dist(),
+                                    stats=ckpt.load(run_dir).stats, ae=WAMPolicy(run_dir).autoencoder, progress=False)
+    policy = WAMPolicy(run_dir)
+    obs, _ = observation(data, "demo_1", 5)
+    inputs = policy.encode_observation(obs)
+    frame = int(wam_data.store.episode_start[1]) + 5
+    # mosaics are kept as uint8 in training; that rounding is the only difference
+    np.testing.assert_allclose(inputs["latent0"][0].numpy(), wam_data.latents.latents[frame], atol=0.05)
+    np.testing.assert_allclose(inputs["state"][0].numpy(), wam_data.stats.normalize_state(wam_data.store.state[frame]),
+                               atol=1e-6)
+
+
+def test_predicted_chunk_is_the_unnormalized_model_output_for_the_same_noise(trained):
+    run_dir, data = trained
+    policy = WAMPolicy(run_dir)
+    obs, _ = observation(data)
+    noise = torch.randn(1, 8, schema.ACTION_DIM, generator=torch.Generator().manual_seed(0))
+    chunk = policy.predict_chunk(obs, noise=noise)
+    inputs = policy.encode_observation(obs)
+    raw = policy.model.predict_actions(inputs["latent0"], inputs["state"], inputs["text"], inputs["text_mask"],
+                                       noise=noise)[0].numpy()
+    np.testing.assert_allclose(chunk, policy.stats.unnormalize_actions(raw), atol=1e-5)
+    assert not np.allclose(chunk, policy.predict_chunk(obs, noise=noise * -1))
+    # seeded policies repeat themselves
+    a, b = WAMPolicy(run_dir, seed=3), WAMPolicy(run_dir, seed=3)
+    np.testing.assert_array_equal(a.act(obs), b.act(obs))
+
+
+def test_aux_predictions_only_when_the_checkpoint_has_heads(trained):
+    run_dir, data = trained
+    obs, _ = observation(data)
+    full = WAMPolicy(run_dir)
+    full.act(obs)
+    aux = full.last_aux
+    assert full.has_aux and aux["depth"].shape == (2, 16, 32) and aux["seg"].shape == (2, 16, 32)
+    assert schema.DEPTH_RANGE[0] <= aux["depth"].min() and aux["depth"].max() <= schema.DEPTH_RANGE[1]
+    assert aux["seg"].max() < len(schema.CLASS_NAMES)
+    exported = WAMPolicy(run_dir / "export")
+    exported.act(obs)
+    assert not exported.has_aux and exported.last_aux is None
+
+
+def test_checkpoint_for_another_layout_is_refused(trained, tmp_path):
+    import json
+    import shutil
+
+    run_dir, _ = trained
+    bad = tmp_path / "bad"
+    shutil.copytree(run_dir / "export", bad)
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["layout"]["action_dim"] = 7
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ckpt.CheckpointError, match="another layout: action_dim 7"):
+        WAMPolicy(bad)
