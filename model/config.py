@@ -128,7 +128,7 @@ class DenseHeadConfig:
     """
 
     taps: tuple[int, ...] = ()
-    features: int = 32
+    features: int = 16
     reassemble_channels: tuple[int, ...] = (16, 32, 48, 64)  # per tap, fine to coarse (DPT: 96..768)
 
     def __post_init__(self):
@@ -286,7 +286,7 @@ PRESETS: dict[str, dict] = {
         future_frames=2,
         frame_stride=8,
         aux_size=(48, 96),
-        dense=dict(features=32, reassemble_channels=(16, 32, 48, 64)),
+        dense=dict(features=16, reassemble_channels=(16, 32, 48, 64)),
     ),
     "small": dict(
         image_size=(128, 128),

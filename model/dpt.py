@@ -9,9 +9,11 @@ then RefineNet-style fusion blocks (residual conv units, add, upsample 2x), exte
 paper says. The 3D convolutions are factorized into a spatial (1, 3, 3) and a temporal (3, 1, 1)
 kernel (R(2+1)D, Tran et al. 2018) to keep the heads cheap on a CPU.
 
-Output resolution: the fusion path ends at 8x the token grid (DPT: half the input image); the
-heads then resize to `ModelConfig.aux_size` (Ho, Wo) of the whole camera mosaic, where the
-depth / segmentation targets live. For `tiny` (6 x 12 token grid) both are 48 x 96.
+Output resolution: the fusion path ends at 4x the token grid (DPT upsamples once more, to half
+the input image; we leave that step to the head's resize, which measured a quarter of the head's
+cost at tiny sizes); the heads then resize to `ModelConfig.aux_size` (Ho, Wo) of the whole camera
+mosaic, where the depth / segmentation targets live. For `tiny` (6 x 12 token grid) that is
+24 x 48 inside the fusion and 48 x 96 out (48 x 48 per camera).
 
 Shapes: B batch, K future frames, gh x gw token grid, Dv video width, F fusion features.
 """
@@ -77,22 +79,27 @@ class Reassemble3d(nn.Module):
 
 
 class FusionBlock3d(nn.Module):
-    """DPT FeatureFusionBlock: out = up2(rcu2(path + rcu1(skip))), then a 1x1x1 projection."""
+    """DPT FeatureFusionBlock: out = rcu2(up(path) + rcu1(skip)), then a 1x1x1 projection.
 
-    def __init__(self, features: int):
+    The path from the coarser level is upsampled to this level's size on entry (DPT upsamples
+    2x on exit; same result, except that the finest level is not upsampled here).
+    """
+
+    def __init__(self, features: int, coarsest: bool = False):
         super().__init__()
-        self.rcu1 = ResidualConvUnit3d(features)
+        # The coarsest block has no incoming path, so its skip unit would never run (DPT's
+        # refinenet4 carries an unused one; dropping it keeps every parameter trained).
+        self.rcu1 = None if coarsest else ResidualConvUnit3d(features)
         self.rcu2 = ResidualConvUnit3d(features)
         self.out = nn.Conv3d(features, features, 1)
 
     def forward(self, path: torch.Tensor | None, skip: torch.Tensor) -> torch.Tensor:
-        x = skip if path is None else _resize(path, skip.shape[-2:]) + self.rcu1(skip)
-        x = self.rcu2(x)
-        return self.out(_resize(x, (2 * x.shape[-2], 2 * x.shape[-1])))  # (B, F, K, 2h, 2w)
+        x = skip if self.rcu1 is None else _resize(path, skip.shape[-2:]) + self.rcu1(skip)
+        return self.out(self.rcu2(x))  # (B, F, K, h, w) at the skip's size
 
 
 class DenseHead(nn.Module):
-    """DPT output head: conv, resize to the aux resolution, conv, ReLU, 1x1 to `out` channels."""
+    """DPT output head: conv F -> F/2, resize to the aux resolution, conv, ReLU, 1x1 to `out`."""
 
     def __init__(self, features: int, out: int, size: tuple[int, int]):
         super().__init__()
@@ -104,7 +111,7 @@ class DenseHead(nn.Module):
 
     def forward(self, x):
         x = _resize(self.conv1(x), self.size)  # (B, F/2, K, Ho, Wo)
-        return self.conv3(F.relu(self.conv2(x)))  # (B, out, K, Ho, Wo)
+        return self.conv3(F.relu(self.conv2(F.relu(x))))  # (B, out, K, Ho, Wo)
 
 
 class DenseHeads(nn.Module):
@@ -123,7 +130,7 @@ class DenseHeads(nn.Module):
         self.reassemble = nn.ModuleList(
             Reassemble3d(cfg.video_dim, c, feats, s) for c, s in zip(cfg.dense.reassemble_channels, scales)
         )
-        self.fusion = nn.ModuleList(FusionBlock3d(feats) for _ in range(n))
+        self.fusion = nn.ModuleList(FusionBlock3d(feats, coarsest=(i == n - 1)) for i in range(n))
         self.geometry = DenseHead(feats, 1, cfg.aux_size) if geometry else None
         self.semantic = DenseHead(feats, cfg.num_classes, cfg.aux_size) if semantic else None
 

@@ -51,9 +51,9 @@ def bell_weight(s: torch.Tensor, shift: float, grid: int = 1000) -> torch.Tensor
     return ((_bell(s.double()) - lo) / mean).to(s.dtype)
 
 
-def sample_schedule(steps: int, shift: float, device=None) -> torch.Tensor:
+def sample_schedule(steps: int, shift: float, device=None, dtype=torch.float32) -> torch.Tensor:
     """(steps + 1,) decreasing levels from 1 to 0: uniform in u, then shifted (reference scheduler)."""
-    return shift_levels(torch.linspace(1.0, 0.0, steps + 1, device=device), shift)
+    return shift_levels(torch.linspace(1.0, 0.0, steps + 1, device=device, dtype=dtype), shift)
 
 
 def euler_sample(velocity, x: torch.Tensor, steps: int, shift: float) -> torch.Tensor:
@@ -61,7 +61,7 @@ def euler_sample(velocity, x: torch.Tensor, steps: int, shift: float) -> torch.T
 
     velocity(x, s) takes s as a (B,) tensor and returns a tensor shaped like x.
     """
-    levels = sample_schedule(steps, shift, device=x.device)
+    levels = sample_schedule(steps, shift, device=x.device, dtype=x.dtype)
     for i in range(steps):
         s = levels[i].expand(x.shape[0])
         x = x + (levels[i + 1] - levels[i]) * velocity(x, s)

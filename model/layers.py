@@ -34,8 +34,9 @@ def timestep_features(s: torch.Tensor, dim: int, max_period: float = 10000.0) ->
     (...,) -> (..., dim), cos then sin halves (Wan's sinusoidal_embedding_1d order).
     """
     half = dim // 2
-    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=s.device) / half)
-    args = (1000.0 * s.float())[..., None] * freqs  # (..., half)
+    dtype = s.dtype if s.is_floating_point() else torch.float32
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=dtype, device=s.device) / half)
+    args = (1000.0 * s.to(dtype))[..., None] * freqs  # (..., half)
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
 

@@ -96,16 +96,28 @@ class TextProjection(nn.Module):
 class Stream:
     """One expert's tokens entering a block.
 
-    x (B, N, D); mod (B, G, 6, D) per-group adaLN base; index (N,) long mapping tokens to groups
-    (None: G == 1 broadcast); rope (cos, sin) each (N, hd/2); ctx text (B, L, D) projected to
-    this expert, or a per-block list of precomputed cross-attention (k, v).
+    x (B, N, D); mod (B, G, 6, D) adaLN base per timestep group; sizes: the G contiguous group
+    lengths along N (None: G == 1, broadcast); rope (cos, sin) each (N, hd/2); ctx: text
+    (B, L, D) projected to this expert, or a per-block list of precomputed cross-attention (k, v).
     """
 
     x: torch.Tensor
     mod: torch.Tensor
-    index: torch.Tensor | None
+    sizes: tuple[int, ...] | None
     rope: tuple[torch.Tensor, torch.Tensor]
     ctx: object
+
+
+def _per_group(fn, sizes, *tensors):
+    """Apply fn(x_segment, g) on the contiguous token groups of x (the first tensor) and re-join.
+
+    Modulating per group with (B, 1, D) vectors avoids materializing (B, N, 6, D) per-token
+    modulation, which profiling showed cost as much as the FFN at tiny sizes.
+    """
+    if sizes is None:
+        return fn(*tensors, 0)
+    parts = [t.split(sizes, dim=1) for t in tensors]
+    return torch.cat([fn(*ps, g) for g, ps in enumerate(zip(*parts))], dim=1)
 
 
 class ExpertBlock(nn.Module):
@@ -132,14 +144,11 @@ class ExpertBlock(nn.Module):
         return t.unflatten(-1, (self.heads, self.head_dim)).transpose(1, 2)  # (B, nh, N, hd)
 
     def modulation_of(self, s: Stream) -> tuple[torch.Tensor, ...]:
-        mod = s.mod + self.modulation  # (B, G, 6, D)
-        if s.index is not None:
-            mod = mod[:, s.index]  # (B, N, 6, D)
-        return mod.unbind(-2)  # 6 x (B, N or 1, D)
+        return (s.mod + self.modulation).unbind(-2)  # 6 x (B, G, D): shift, scale, gate (attn, FFN)
 
     def attn_inputs(self, s: Stream, mod) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         shift, scale = mod[0], mod[1]
-        h = modulate(self.norm1(s.x), shift, scale)  # (B, N, D)
+        h = _per_group(lambda x, g: modulate(x, shift[:, g : g + 1], scale[:, g : g + 1]), s.sizes, self.norm1(s.x))
         cos, sin = s.rope
         q = apply_rope(self._heads(self.q_norm(self.q(h))), cos, sin)  # (B, nh, N, hd)
         k = apply_rope(self._heads(self.k_norm(self.k(h))), cos, sin)
@@ -152,12 +161,15 @@ class ExpertBlock(nn.Module):
 
     def attn_outputs(self, s: Stream, mod, o: torch.Tensor, ctx_kv, text_mask) -> torch.Tensor:
         """o (B, nh, N, hd) from the joint attention -> updated x (B, N, D)."""
-        x = s.x + self.o(o.transpose(1, 2).flatten(2)) * mod[2]
+        gate_a, gate_f = mod[2], mod[5]
+        y = self.o(o.transpose(1, 2).flatten(2))  # (B, N, D)
+        x = s.x + _per_group(lambda t, g: t * gate_a[:, g : g + 1], s.sizes, y)
         ck, cv = ctx_kv
         cq = self._heads(self.cross_q_norm(self.cross_q(self.norm_cross(x))))  # (B, nh, N, hd)
         c = F.scaled_dot_product_attention(cq, ck, cv, attn_mask=text_mask)  # (B, nh, N, hd)
         x = x + self.cross_o(c.transpose(1, 2).flatten(2))
-        return x + self.ffn(modulate(self.norm2(x), mod[3], mod[4])) * mod[5]
+        h = _per_group(lambda t, g: modulate(t, mod[3][:, g : g + 1], mod[4][:, g : g + 1]), s.sizes, self.norm2(x))
+        return x + _per_group(lambda t, g: t * gate_f[:, g : g + 1], s.sizes, self.ffn(h))
 
 
 class MoTBlock(nn.Module):

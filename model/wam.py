@@ -171,14 +171,11 @@ class GeoSemWAM(nn.Module):
         cos = torch.cat([self.rope_cos_v[:N], self.rope_cos_s, self.rope_cos_v[N : Fr * N]])
         sin = torch.cat([self.rope_sin_v[:N], self.rope_sin_s, self.rope_sin_v[N : Fr * N]])
         if Fr == 1:
-            _, mod = self.video_time(torch.zeros(B, 1, device=x.device))  # (B, 1, 6, Dv)
+            _, mod = self.video_time(torch.zeros(B, 1, device=x.device, dtype=x.dtype))  # (B, 1, 6, Dv)
             return Stream(x, mod, None, (cos, sin), ctx_v)
         levels = torch.stack([torch.zeros_like(s_video), s_video], dim=1)  # (B, 2): CUR clean, FUT noisy
         _, mod = self.video_time(levels)  # (B, 2, 6, Dv)
-        index = torch.cat(
-            [torch.zeros(N + 1, dtype=torch.long), torch.ones((Fr - 1) * N, dtype=torch.long)]
-        ).to(x.device)  # (F*N + 1,) per-token timestep group
-        return Stream(x, mod, index, (cos, sin), ctx_v)
+        return Stream(x, mod, (N + 1, (Fr - 1) * N), (cos, sin), ctx_v)  # per-token timestep groups
 
     def _action_stream(self, actions_noisy, s_action, ctx_a):
         H = actions_noisy.shape[1]
@@ -359,7 +356,7 @@ class GeoSemWAM(nn.Module):
         cfg = self.config
         cache, _ = self.prefill(latent0, state, text, text_mask)
         B = latent0.shape[0]
-        x = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=latent0.device)
+        x = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=latent0.device, dtype=latent0.dtype)
         self._check_chunk(x.shape[1])
         steps = steps or cfg.flow.sample_steps
         return flow.euler_sample(lambda a, s: self.action_velocity(a, s, cache), x, steps, cfg.flow.sample_shift)
@@ -373,11 +370,11 @@ class GeoSemWAM(nn.Module):
             raise ValueError(f"imagine needs the video head, which variant {cfg.variant!r} (lambda_rgb = 0) lacks")
         B = latent0.shape[0]
         C, (h, w) = cfg.autoencoder.latent_channels, cfg.latent_size
-        a = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=latent0.device)
-        z = video_noise if video_noise is not None else torch.randn(B, cfg.future_frames, C, h, w, device=latent0.device)
+        a = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=latent0.device, dtype=latent0.dtype)
+        z = video_noise if video_noise is not None else torch.randn(B, cfg.future_frames, C, h, w, device=latent0.device, dtype=latent0.dtype)
         self._check_chunk(a.shape[1])
         steps = steps or cfg.flow.sample_steps
-        levels = flow.sample_schedule(steps, cfg.flow.sample_shift, device=latent0.device)
+        levels = flow.sample_schedule(steps, cfg.flow.sample_shift, device=latent0.device, dtype=latent0.dtype)
         for i in range(steps):
             s = levels[i].expand(B)
             v_vid, v_act = self.joint_velocity(latent0, z, s, a, s, state, text, text_mask)

@@ -1,0 +1,343 @@
+"""GeoSemWAM behaviour: mask semantics, cached == joint, variants, heads, shapes, exports."""
+
+import pytest
+import torch
+
+from model.config import make_config
+from model.mot import ACT, CUR, FUT, attention_mask
+from model.wam import GeoSemWAM
+
+torch.set_num_threads(1)
+
+
+def small_cfg(variant="geosem", **kw):
+    base = dict(
+        image_size=(32, 32),
+        autoencoder=dict(latent_channels=4, downsample=4, widths=(8, 8)),
+        patch_size=2,
+        depth=4,
+        video_dim=32,
+        video_ffn=64,
+        action_dim_model=16,
+        action_ffn=32,
+        heads=2,
+        head_dim=12,
+        time_freq_dim=32,
+        chunk_size=6,
+        future_frames=2,
+        aux_size=(16, 32),
+        dense=dict(features=8, reassemble_channels=(4, 4, 8, 8)),
+    )
+    base.update(kw)
+    return make_config("tiny", variant, **base)
+
+
+def make_batch(cfg, B=3, L=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    K, C = cfg.future_frames, cfg.autoencoder.latent_channels
+    h, w = cfg.latent_size
+    Ho, Wo = cfg.aux_size
+    return dict(
+        latents=torch.randn(B, 1 + K, C, h, w, generator=g),
+        frame_mask=torch.ones(B, K, dtype=torch.bool),
+        actions=torch.rand(B, cfg.chunk_size, cfg.action_dim, generator=g) * 2 - 1,
+        action_mask=torch.ones(B, cfg.chunk_size, dtype=torch.bool),
+        state=torch.rand(B, cfg.state_dim, generator=g) * 2 - 1,
+        text=torch.randn(B, L, cfg.text_dim, generator=g),
+        text_mask=torch.ones(B, L, dtype=torch.bool),
+        depth=torch.rand(B, K, Ho, Wo, generator=g) * 2.0 + 0.1,
+        seg=torch.randint(0, cfg.num_classes, (B, K, Ho, Wo), generator=g),
+    )
+
+
+def randomize(model, seed=0, scale=0.2):
+    """Break the zero init (adaLN-Zero makes a fresh model the identity) so tests see real mixing."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn(p.shape, generator=g, dtype=p.dtype) * scale)
+    return model
+
+
+def inputs(batch):
+    return batch["latents"][:, 0], batch["state"], batch["text"], batch["text_mask"]
+
+
+# Mask ------------------------------------------------------------------------------------------
+def test_mask_entry_by_entry():
+    groups = torch.tensor([CUR, CUR, FUT, FUT, FUT, ACT, ACT])
+    m = attention_mask(groups)
+    allowed = {(CUR, CUR), (FUT, CUR), (FUT, FUT), (ACT, CUR), (ACT, ACT)}
+    for i, gq in enumerate(groups.tolist()):
+        for j, gk in enumerate(groups.tolist()):
+            assert bool(m[i, j]) == ((gq, gk) in allowed), (i, j, gq, gk)
+
+
+def test_current_frame_ignores_future_and_actions():
+    """First-frame causality in the network itself: CUR outputs do not move when FUT / ACT do."""
+    cfg = small_cfg("rgb")
+    model = randomize(GeoSemWAM(cfg).double()).eval()
+    b = {k: (v.double() if v.is_floating_point() else v) for k, v in make_batch(cfg).items()}
+    N = cfg.tokens_per_frame
+    s = torch.full((3,), 0.5, dtype=torch.float64)
+    args = (b["state"], b["text"], b["text_mask"])
+    ref = model._joint(b["latents"], s, b["actions"], s, *args, taps=(0, 1, 2, 3))
+    lat2 = b["latents"].clone()
+    lat2[:, 1:] += 1.0
+    out2 = model._joint(lat2, s, b["actions"] + 1.0, s, *args, taps=(0, 1, 2, 3))
+    # future tokens change (they see their own frames), actions change (they see their own tokens)
+    assert not torch.allclose(ref[0], out2[0])
+    assert not torch.allclose(ref[1], out2[1])
+    # the CUR group, compared through video_tokens of a prefill, equals the joint pass's CUR
+    cur = model.video_tokens(b["latents"][:, 0], *args, layers=[3])[3]
+    lat3 = b["latents"].clone()
+    lat3[:, 1:] = torch.randn_like(lat3[:, 1:])
+    xv_full = _joint_cur_tokens(model, lat3, b["actions"] * -1, s, args)
+    torch.testing.assert_close(cur, xv_full, atol=1e-10, rtol=0)
+
+
+def _joint_cur_tokens(model, lat, actions, s, args):
+    """Current-frame tokens after the last block of a full joint pass (hooked from the blocks)."""
+    N = model.config.tokens_per_frame
+    seen = {}
+
+    def hook(_m, _inp, out):
+        seen["xv"] = out[0]
+
+    h = model.blocks[-1].register_forward_hook(hook)
+    try:
+        model._joint(lat, s, actions, s, *args)
+    finally:
+        h.remove()
+    return seen["xv"][:, :N]
+
+
+def test_actions_ignore_future_frames():
+    cfg = small_cfg("rgb")
+    model = randomize(GeoSemWAM(cfg).double()).eval()
+    b = {k: (v.double() if v.is_floating_point() else v) for k, v in make_batch(cfg).items()}
+    lat0, st, tx, tm = inputs(b)
+    s = torch.full((3,), 0.3, dtype=torch.float64)
+    fut = b["latents"][:, 1:]
+    _, va = model.joint_velocity(lat0, fut, s, b["actions"], s, st, tx, tm)
+    _, vb = model.joint_velocity(lat0, fut * 3 + 1, s, b["actions"], s, st, tx, tm)
+    torch.testing.assert_close(va, vb, atol=1e-12, rtol=0)
+    # but they do depend on the current frame and on the state token
+    _, vc = model.joint_velocity(lat0 + 0.5, fut, s, b["actions"], s, st, tx, tm)
+    _, vd = model.joint_velocity(lat0, fut, s, b["actions"], s, st * -1, tx, tm)
+    assert (va - vc).abs().max() > 1e-4 and (va - vd).abs().max() > 1e-4
+
+
+# Cached == joint -------------------------------------------------------------------------------
+@pytest.mark.parametrize("steps", [1, 4])
+def test_cached_prediction_equals_joint_forward(steps):
+    from model import flow
+
+    cfg = small_cfg("geosem")
+    model = randomize(GeoSemWAM(cfg).double()).eval()
+    b = {k: (v.double() if v.is_floating_point() else v) for k, v in make_batch(cfg).items()}
+    lat0, st, tx, tm = inputs(b)
+    noise = torch.randn(3, cfg.chunk_size, cfg.action_dim, dtype=torch.float64)
+    cached = model.predict_actions(lat0, st, tx, tm, noise=noise, steps=steps)
+    # Same Euler schedule, but every velocity from the full joint forward with (noisy) future frames.
+    levels = flow.sample_schedule(steps, cfg.flow.sample_shift, dtype=torch.float64)
+    a = noise.clone()
+    fut = torch.randn_like(b["latents"][:, 1:])
+    with torch.no_grad():
+        for i in range(steps):
+            s = levels[i].expand(3)
+            _, v = model.joint_velocity(lat0, fut, s, a, s, st, tx, tm)
+            a = a + (levels[i + 1] - levels[i]) * v
+    torch.testing.assert_close(cached, a, atol=1e-10, rtol=0)
+    assert cached.abs().max() > 0.1  # a real prediction, not a zero-init artefact
+    # imagine (joint video + action denoising) gives the same actions: actions never see FUT.
+    imag = model.imagine(lat0, st, tx, tm, noise=noise, steps=steps)
+    torch.testing.assert_close(imag["actions"], cached, atol=1e-10, rtol=0)
+    assert imag["latents"].shape == b["latents"][:, 1:].shape
+
+
+def test_cached_equals_joint_float32():
+    cfg = small_cfg("rgb")
+    model = randomize(GeoSemWAM(cfg)).eval()
+    b = make_batch(cfg)
+    lat0, st, tx, tm = inputs(b)
+    noise = torch.randn(3, cfg.chunk_size, cfg.action_dim)
+    cached = model.predict_actions(lat0, st, tx, tm, noise=noise, steps=3)
+    imag = model.imagine(lat0, st, tx, tm, noise=noise, steps=3)
+    torch.testing.assert_close(imag["actions"], cached, atol=1e-5, rtol=1e-5)
+
+
+# Variants, losses and gradients ----------------------------------------------------------------
+def _grads(model, batch, seed=0):
+    torch.manual_seed(seed)
+    model.zero_grad()
+    out = model(batch)
+    out["loss"].backward()
+    return out
+
+
+def test_plain_computes_no_video_or_dense_loss():
+    cfg = small_cfg("plain")
+    model = randomize(GeoSemWAM(cfg))
+    assert model.video_head is None and model.dense is None
+    b = make_batch(cfg)
+    del b["depth"], b["seg"]  # plain needs neither
+    # no future frame may enter the network: watch the patch embedding's input size
+    seen = []
+    h = model.patch_embed.register_forward_hook(lambda m, i, o: seen.append(i[0].shape[1]))
+    out = _grads(model, b)
+    h.remove()
+    assert seen == [cfg.tokens_per_frame]
+    assert out["rgb"].item() == 0 and out["geo"].item() == 0 and out["sem"].item() == 0
+    assert not out["rgb"].requires_grad
+    torch.testing.assert_close(out["loss"], out["act"])
+    # the video expert still learns, through the action objective only
+    assert model.blocks[0].video.q.weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize(
+    "variant,geo,sem",
+    [("rgb", False, False), ("geo", True, False), ("sem", False, True), ("geosem", True, True)],
+)
+def test_dense_heads_exist_and_train_only_when_on(variant, geo, sem):
+    cfg = small_cfg(variant)
+    model = randomize(GeoSemWAM(cfg))
+    has_geo = model.dense is not None and model.dense.geometry is not None
+    has_sem = model.dense is not None and model.dense.semantic is not None
+    assert (has_geo, has_sem) == (geo, sem)
+    b = make_batch(cfg)
+    out = _grads(model, b)
+    assert (out["geo"].item() > 0) == geo and (out["sem"].item() > 0) == sem
+    if model.dense is not None:
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.dense.parameters())
+
+
+@pytest.mark.parametrize("term", ["geo", "sem"])
+def test_dense_loss_reaches_the_backbone(term):
+    """The auxiliary loss alone puts gradient into the video expert's tapped blocks (and not into
+    the action expert, whose tokens the dense head never sees)."""
+    cfg = small_cfg("geosem", loss={"rgb": 0.0, "geo": float(term == "geo"), "sem": float(term == "sem")})
+    model = randomize(GeoSemWAM(cfg))
+    out = model(make_batch(cfg))
+    out[term].backward()
+    assert model.blocks[1].video.ffn.fc1.weight.grad.abs().sum() > 0
+    assert model.action_embed.weight.grad is None or model.action_embed.weight.grad.abs().sum() == 0
+
+
+def test_dense_heads_change_nothing_on_inference_path():
+    cfg_g, cfg_r = small_cfg("geosem"), small_cfg("rgb")
+    torch.manual_seed(0)
+    geosem = randomize(GeoSemWAM(cfg_g)).eval()
+    rgb = GeoSemWAM(cfg_r).eval()
+    exported = geosem.inference_state_dict()
+    assert set(exported) == set(rgb.state_dict())  # an exported geosem model == an rgb model's tensors
+    assert not any(k.startswith("dense.") for k in exported)
+    rgb.load_inference_state_dict(exported)
+    b = make_batch(cfg_g)
+    noise = torch.randn(3, cfg_g.chunk_size, cfg_g.action_dim)
+    a_g = geosem.predict_actions(*inputs(b), noise=noise)
+    a_r = rgb.predict_actions(*inputs(b), noise=noise)
+    torch.testing.assert_close(a_g, a_r, atol=0, rtol=0)
+    # and the dense heads are never run at inference
+    calls = []
+    h = geosem.dense.register_forward_hook(lambda *a: calls.append(1))
+    geosem.predict_actions(*inputs(b), noise=noise)
+    geosem.video_tokens(*inputs(b), layers=[1])
+    h.remove()
+    assert calls == []
+
+
+def test_masks_are_honoured():
+    """Targets at padded future frames do not count; the action mask is applied."""
+    cfg = small_cfg("geosem")
+    model = randomize(GeoSemWAM(cfg))
+    b = make_batch(cfg)
+    b2 = dict(b, frame_mask=torch.tensor([[True, False]] * 3))
+    b3 = {k: v.clone() for k, v in b2.items()}
+    b3["seg"][:, 1] = 0
+    b3["depth"][:, 1] = 2.9
+    losses = []
+    for batch in (b, b2, b3):
+        torch.manual_seed(1)
+        losses.append(model(batch))
+    for k in ("geo", "sem"):
+        torch.testing.assert_close(losses[1][k], losses[2][k])
+        assert not torch.allclose(losses[0][k], losses[1][k])
+    torch.manual_seed(1)
+    part = model(dict(b, action_mask=torch.arange(cfg.chunk_size)[None].expand(3, -1) < 2))
+    assert not torch.allclose(part["act"], losses[0]["act"])
+    torch.manual_seed(1)
+    none = model(dict(b, action_mask=torch.zeros(3, cfg.chunk_size, dtype=torch.bool)))
+    assert none["act"].item() == 0.0
+
+
+def test_loss_decreases_on_a_fixed_batch():
+    cfg = small_cfg("geosem")
+    torch.manual_seed(0)
+    model = GeoSemWAM(cfg)
+    b = make_batch(cfg, B=4)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for step in range(30):
+        torch.manual_seed(0)  # the same noise draw every step: the model can memorize it
+        out = model(b)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        losses.append(out["loss"].item())
+    assert sum(losses[-3:]) / 3 < 0.8 * sum(losses[:3]) / 3
+
+
+# Shapes ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(),
+        dict(cameras=("third",), aux_size=(16, 16)),
+        dict(cameras=("third", "wrist", "left"), aux_size=(8, 24)),
+        dict(chunk_size=3, future_frames=1),
+        dict(depth=2, dense=dict(reassemble_channels=(4, 4))),
+        dict(patch_size=1, image_size=(16, 24), aux_size=(16, 48)),
+    ],
+)
+def test_shapes(kw):
+    cfg = small_cfg("geosem", **kw)
+    model = randomize(GeoSemWAM(cfg))
+    b = make_batch(cfg, B=2)
+    out = model(b)
+    assert set(out) == {"rgb", "geo", "sem", "act", "loss"} and torch.isfinite(out["loss"])
+    model.eval()
+    a = model.predict_actions(*inputs(b), steps=2)
+    assert a.shape == (2, cfg.chunk_size, cfg.action_dim)
+    toks = model.video_tokens(*inputs(b), layers=[0, cfg.depth - 1])
+    gh, gw = model.token_grid
+    assert set(toks) == {0, cfg.depth - 1} and toks[0].shape == (2, gh * gw, cfg.video_dim)
+    cols = model.camera_columns
+    assert list(cols) == list(cfg.cameras) and cols[cfg.cameras[-1]].stop == gw
+    imag = model.imagine(*inputs(b), steps=2)
+    assert imag["latents"].shape == (2, cfg.future_frames, cfg.autoencoder.latent_channels, *cfg.latent_size)
+
+
+def test_tiny_and_small_presets_build_and_run():
+    for preset in ("tiny", "small"):
+        cfg = make_config(preset, "geosem")
+        model = GeoSemWAM(cfg)
+        b = make_batch(cfg, B=1, L=4)
+        out = model(b)
+        assert torch.isfinite(out["loss"])
+        assert model.dense is not None and cfg.tokens_per_frame <= 128
+
+
+def test_video_tokens_rejects_bad_layers():
+    cfg = small_cfg("rgb")
+    model = GeoSemWAM(cfg)
+    with pytest.raises(ValueError, match=r"\[7\]"):
+        model.video_tokens(*inputs(make_batch(cfg)), layers=[7])
+
+
+def test_missing_aux_target_is_reported():
+    cfg = small_cfg("geo")
+    b = make_batch(cfg)
+    del b["depth"]
+    with pytest.raises(KeyError, match="depth"):
+        GeoSemWAM(cfg)(b)
