@@ -60,7 +60,7 @@ def deploy_command(
             else:
                 from geosem_cli.eval import checkpoint_policy
 
-                server = PolicyServer(functools.partial(checkpoint_policy, checkpoint, device))
+                server = PolicyServer(functools.partial(checkpoint_policy, checkpoint, device, n_action_steps))
                 try:
                     server.start()  # a bad checkpoint raises its CheckpointError here
                 except PolicyServerError as e:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEPTH_RANGE
-from sim.evaluate import EXPERT, default_n_action_steps
+from sim.evaluate import EXPERT, actions_to_execute, reset_policy
 
 # --------------------------------------------------------------------------------------------
 # rerun logging
@@ -235,7 +235,7 @@ def run_deploy(
     limit = max_steps if max_steps is not None else int(env.max_steps)
     obs = env.reset(seed)
     actor = env.expert() if policy is EXPERT or policy == EXPERT else policy
-    actor.reset()
+    reset_policy(actor, seed)
     report = DeployReport(task, variant, int(seed), False, 0, None, hz)
     if logger is not None:
         logger.start(task, variant, seed, str(env.instruction), label, getattr(env, "intrinsics", None))
@@ -262,10 +262,14 @@ def run_deploy(
             if not np.all(np.isfinite(chunk)):
                 report.failure = f"policy returned non-finite actions at step {step}"
                 break
-            n = n_action_steps if n_action_steps is not None else default_n_action_steps(len(chunk))
-            queue = list(chunk[: min(n, len(chunk))])
+            queue = list(chunk[: actions_to_execute(actor, len(chunk), n_action_steps)])
             if logger is not None:
-                logger.chunk(step, hz, chunk, len(queue), report.inference_s[-1], roundtrip, getattr(actor, "last_aux", None))
+                # Draw the whole predicted chunk when the policy tells it (it may return only the
+                # part it wants executed).
+                predicted = getattr(actor, "last_predicted", None)
+                predicted = chunk if predicted is None else np.asarray(predicted, np.float32).reshape(-1, ACTION_DIM)
+                logger.chunk(step, hz, predicted, len(queue), report.inference_s[-1], roundtrip,
+                             getattr(actor, "last_aux", None))
         action = queue.pop(0)
         try:
             obs, done, _ = env.step(action)

@@ -22,6 +22,7 @@ never imports ``model``: the CLI builds the factories.
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import os
@@ -166,6 +167,32 @@ class EpisodeRecord:
         return (self.policy, self.task, self.variant, self.seed)
 
 
+def reset_policy(policy, seed: int) -> None:
+    """reset() before an episode; a policy whose reset takes a seed gets the episode's, so that a
+    stochastic policy (flow-matching noise) replays an episode identically in any worker and order."""
+    try:
+        params = inspect.signature(policy.reset).parameters
+    except (TypeError, ValueError):
+        params = {}
+    if "seed" in params:
+        policy.reset(seed=int(seed))
+    else:
+        policy.reset()
+
+
+def actions_to_execute(policy, chunk_len: int, n_action_steps: int | None) -> int:
+    """How many actions of a returned chunk to execute before replanning.
+
+    An explicit n_action_steps wins. A policy with its own ``n_action_steps`` (WAMPolicy) already
+    cut its chunk to it, so all of it runs; otherwise a third of the chunk (the reference's 10/32).
+    """
+    if n_action_steps is not None:
+        return min(n_action_steps, chunk_len)
+    if isinstance(getattr(policy, "n_action_steps", None), int):
+        return chunk_len
+    return default_n_action_steps(chunk_len)
+
+
 def _finite_state(obs: dict) -> bool:
     return all(np.all(np.isfinite(np.asarray(obs[k], np.float64))) for k in STATE_KEYS if k in obs)
 
@@ -212,8 +239,8 @@ def run_episode(
 ) -> EpisodeRecord:
     """Run one closed-loop episode and return its record.
 
-    policy: an object with reset() and act(obs) -> (n, ACTION_DIM), or EXPERT for the scripted
-    expert of this episode. env: an environment to reuse (made for task/variant when None).
+    policy: an object with reset() (or reset(seed=...)) and act(obs) -> (n, ACTION_DIM), or EXPERT
+    for the scripted expert of this episode. env: an environment to reuse (made for task/variant when None).
     frames: a list that receives one video frame per observation when given.
     A simulation that diverges, or a policy that returns non-finite actions, ends the episode as
     a failure with the reason in ``failure``; other exceptions propagate.
@@ -234,7 +261,7 @@ def run_episode(
     obs = env.reset(seed)
     sim_s += time.perf_counter() - t0
     actor = env.expert() if policy is EXPERT or policy == EXPERT else policy
-    actor.reset()
+    reset_policy(actor, seed)
     if frames is not None:
         frames.append(_video_frame(obs))
 
@@ -250,8 +277,7 @@ def run_episode(
         if not np.all(np.isfinite(chunk)):
             failure = f"policy returned non-finite actions at step {steps}"
             break
-        n = n_action_steps if n_action_steps is not None else default_n_action_steps(len(chunk))
-        for action in chunk[: min(n, len(chunk))]:
+        for action in chunk[: actions_to_execute(actor, len(chunk), n_action_steps)]:
             t0 = time.perf_counter()
             try:
                 obs, done, info = env.step(action)

@@ -8,8 +8,9 @@ pickled and unpickling untrusted bytes would execute code.
 Messages (dicts; arrays are numpy, every reply carries ``ok``)::
 
     {"op": "hello"}              -> {"ok": True, "version": 1, "info": {...}}
-    {"op": "reset"}              -> {"ok": True}
-    {"op": "act", "obs": OBS}    -> {"ok": True, "chunk": (n, ACTION_DIM) float32,
+    {"op": "reset", "seed": int|None} -> {"ok": True}
+    {"op": "act", "obs": OBS}    -> {"ok": True, "chunk": (n, ACTION_DIM) float32 to execute,
+                                     "predicted": (H, ACTION_DIM) float32, the whole chunk,
                                      "latency_s": float (inside the policy),
                                      "aux": {"depth": (K, H, W), "seg": (K, H, W)} or None}
     {"op": "close"}              -> {"ok": True}; the server exits
@@ -56,6 +57,18 @@ def _aux_of(policy) -> dict | None:
     return None
 
 
+def _predict(policy, obs: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(whole predicted chunk, the part to execute). A policy with predict_chunk and its own
+    n_action_steps (WAMPolicy: act = predict_chunk[:n_action_steps]) shows its whole chunk;
+    any other policy's act() result is both."""
+    n = getattr(policy, "n_action_steps", None)
+    if hasattr(policy, "predict_chunk") and isinstance(n, int):
+        full = np.asarray(policy.predict_chunk(obs), dtype=np.float32)
+        return full, full[:n]
+    chunk = np.asarray(policy.act(obs), dtype=np.float32)
+    return chunk, chunk
+
+
 def handle(policy, message: dict) -> dict:
     """Answer one request; the policy's own exceptions become error replies."""
     op = message.get("op") if isinstance(message, dict) else None
@@ -63,13 +76,18 @@ def handle(policy, message: dict) -> dict:
         if op == "hello":
             return {"ok": True, "version": PROTOCOL_VERSION, "info": _policy_info(policy)}
         if op == "reset":
-            policy.reset()
+            from sim.evaluate import reset_policy
+
+            if message.get("seed") is None:
+                policy.reset()
+            else:
+                reset_policy(policy, message["seed"])
             return {"ok": True}
         if op == "act":
             t0 = time.perf_counter()
-            chunk = np.asarray(policy.act(message["obs"]), dtype=np.float32)
+            predicted, chunk = _predict(policy, message["obs"])
             latency = time.perf_counter() - t0
-            return {"ok": True, "chunk": chunk, "latency_s": latency, "aux": _aux_of(policy)}
+            return {"ok": True, "chunk": chunk, "predicted": predicted, "latency_s": latency, "aux": _aux_of(policy)}
         if op == "close":
             return {"ok": True}
         return {"ok": False, "error": f"unknown request {op!r}; expected hello, reset, act or close"}
@@ -224,10 +242,14 @@ class PolicyClient:
         self.last_latency_s: float | None = None
         self.last_roundtrip_s: float | None = None
         self.last_aux: dict | None = None
+        self.last_predicted: np.ndarray | None = None
         hello = self._request({"op": "hello"})
         if hello.get("version") != PROTOCOL_VERSION:
             raise PolicyServerError(f"server speaks protocol {hello.get('version')}, this client {PROTOCOL_VERSION}")
         self.info = hello["info"]
+        # The served policy's own replanning cadence, if it has one: its chunks arrive cut to it.
+        n = self.info.get("n_action_steps")
+        self.n_action_steps = int(n) if isinstance(n, int) else None
 
     def _request(self, message: dict) -> dict:
         self.conn.send(message)
@@ -240,8 +262,8 @@ class PolicyClient:
             raise PolicyServerError(reply.get("error", "the policy server answered with an error"))
         return reply
 
-    def reset(self) -> None:
-        self._request({"op": "reset"})
+    def reset(self, seed: int | None = None) -> None:
+        self._request({"op": "reset", "seed": seed})
 
     def act(self, observation: dict) -> np.ndarray:
         t0 = time.perf_counter()
@@ -249,6 +271,7 @@ class PolicyClient:
         self.last_roundtrip_s = time.perf_counter() - t0
         self.last_latency_s = float(reply["latency_s"])
         self.last_aux = reply.get("aux")
+        self.last_predicted = reply.get("predicted")
         return reply["chunk"]
 
     def close_server(self) -> None:
