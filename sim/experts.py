@@ -156,33 +156,45 @@ def script_pick_place(ex: ScriptedExpert):
     yield from ex.hold(30)
 
 
+def roty(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+POUR_TILT = np.deg2rad(115.0)  # past 90 degrees the cup's wall slopes down and the balls roll out
+MOUTH_OFFSET = 0.012  # grasp just under the rim (pad half height 9 mm): the balls pass the palm
+POUR_HEIGHT = 0.16  # TCP above the bowl rim while pouring; lower poses put joint 6 at its limit
+
+
 def script_pour(ex: ScriptedExpert):
-    """Grasp the cup's upper half from above, carry it beside the bowl and tilt it about the hand x axis."""
+    """Grasp the cup just under its rim from above, hold it beside the bowl centre, tilt it sideways.
+
+    The hand is turned so that the fingers close along world x, and the tilt is a rotation about
+    world x, i.e. about the finger axis: the mouth then swings out between the fingers, not into
+    one of them, and the pads' torsional friction (condim 4) holds the cup's ~0.03 N m. Of the
+    tilts tried with the IK, only this sideways one has continuous joint paths over the whole
+    workspace (tilting forward or back runs joint 6 into its limit).
+    """
     env, ep = ex.env, ex.env.episode
     cup = env.object_pos(ep.cup)
     bowl = [i for i, o in enumerate(ep.layout.objects) if o.kind == "bowl"][0]
     bowl_pos = env.object_pos(bowl)
-    grasp_z = cup[2] + S.CUP_HEIGHT - 0.03
-    # Fingers close along the hand y axis; the tilt about hand x swings the cup's mouth toward
-    # hand -y. Turn the hand so that direction points from the cup toward the bowl.
-    to_bowl = bowl_pos[:2] - cup[:2]
-    pour_dir = to_bowl / max(np.linalg.norm(to_bowl), 1e-6)
-    yaw = float(np.arctan2(pour_dir[1], pour_dir[0])) - np.pi / 2
-    yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
-    rot = rotz(yaw) @ TOP_DOWN
+    grasp_z = cup[2] + S.CUP_HEIGHT - MOUTH_OFFSET
+    rot = rotz(np.pi / 2) @ TOP_DOWN  # joint 7 near -0.8 rad, far from its limits
     safe_z = max(ex.pos[2], ep.layout.mat_top + 0.2)
     yield from ex.move([ex.pos[0], ex.pos[1], safe_z])
     yield from ex.move([cup[0], cup[1], grasp_z + APPROACH_HEIGHT], rot, grip=0.0, settle=1)
     yield from ex.move([cup[0], cup[1], grasp_z], speed=SLOW, settle=2)
     yield from ex.hold(5, grip=1.0)
-    lift_z = bowl_pos[2] + S.BOWL_WALL_HEIGHT + 0.08
-    yield from ex.move([cup[0], cup[1], lift_z], speed=SLOW)
-    # Stand off from the bowl centre against the pour direction: as the cup tilts its mouth
-    # swings forward by about its height.
-    stand = bowl_pos[:2] - pour_dir * 0.045
-    yield from ex.move([stand[0], stand[1], lift_z], speed=FAST, settle=2)
-    tilted = rot @ rotx(np.deg2rad(-120.0))
-    yield from ex.move([stand[0], stand[1], lift_z], tilted, speed=FAST)
+    rim = bowl_pos[2] + S.BOWL_WALL_HEIGHT
+    pour_z = rim + POUR_HEIGHT
+    yield from ex.move([cup[0], cup[1], pour_z], speed=SLOW)
+    # Stand on the side of the bowl nearer the workspace centre line; the mouth swings over it.
+    side = 1.0 if bowl_pos[1] < 0 else -1.0  # +1: stand at +y of the bowl, mouth swings to -y
+    stand = [bowl_pos[0], bowl_pos[1] + side * (MOUTH_OFFSET + 0.01), pour_z]
+    yield from ex.move(stand, speed=FAST, settle=2)
+    tilted = rotx(side * POUR_TILT) @ rot
+    yield from ex.move(stand, tilted, speed=FAST)
     yield from ex.hold(25)
 
 
