@@ -26,6 +26,7 @@ import os
 import pickle
 import threading
 import time
+from multiprocessing import AuthenticationError
 from multiprocessing.connection import Client, Listener
 
 import numpy as np
@@ -121,8 +122,8 @@ def serve(factory, host: str, port: int, authkey: bytes, ready) -> None:
         while True:
             try:
                 conn = listener.accept()
-            except (OSError, EOFError):
-                continue  # a client that failed authentication; wait for the next
+            except (AuthenticationError, OSError, EOFError):
+                continue  # a client without the key, or one that hung up during the handshake
             with conn:
                 while True:
                     try:

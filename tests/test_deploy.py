@@ -1,0 +1,191 @@
+"""deploy-sim: the policy server/client interface, the control loop and its rerun recording."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES
+from sim.evaluate import EXPERT
+from sim.policy_server import PolicyServer, PolicyServerError, handle
+from sim.seeds import episode_seed
+
+TASK = "easy-pick"
+
+
+@pytest.fixture(autouse=True)
+def _egl(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+
+
+class ReachPolicy:
+    """A deterministic stand-in for a trained policy: depends on the whole observation.
+
+    Its chunk moves the TCP towards a point derived from the images and the state, so a chunk
+    that went through the socket with a damaged observation would differ.
+    """
+
+    chunk_size = 12
+
+    def __init__(self, gain: float = 0.5):
+        self.gain = gain
+        self.calls = 0
+        self.seed = None
+
+    def reset(self, seed: int | None = None):
+        self.calls = 0
+        self.seed = seed
+
+    def act(self, obs):
+        self.calls += 1
+        ee = np.asarray(obs["ee_pos"], np.float64)
+        shade = np.asarray(obs["third_rgb"], np.float64).mean((0, 1)) / 255.0 - 0.5  # (3,)
+        depth = float(np.asarray(obs["wrist_depth"]).mean())
+        target = ee + 0.02 * shade + 0.001 * depth + 0.001 * len(obs["instruction"])
+        steps = np.linspace(1.0 / self.chunk_size, 1.0, self.chunk_size)[:, None]  # (n, 1)
+        chunk = np.zeros((self.chunk_size, ACTION_DIM), np.float32)
+        chunk[:, :3] = ee + self.gain * steps * (target - ee)
+        chunk[:, 3:9] = obs["ee_rot6d"]
+        chunk[:, 9] = float(self.calls % 2)
+        H = np.asarray(obs["third_depth"]).shape[0]
+        self.last_aux = {"depth": np.full((2, H, H), depth, np.float32), "seg": np.ones((2, H, H), np.uint8)}
+        return chunk
+
+
+class BrokenFactory:
+    def __call__(self):
+        raise ValueError("checkpoint /nowhere does not exist")
+
+
+def _observation(seed_index: int = 0, resolution: int = 32):
+    from sim.env import make_env
+
+    env = make_env(TASK, resolution=resolution)
+    return env.reset(episode_seed(0, seed_index, "eval"))
+
+
+def test_server_and_client_agree_on_a_chunk():
+    obs = _observation()
+    direct = ReachPolicy().act(obs)
+    with PolicyServer(ReachPolicy) as server:
+        client = server.client(timeout_s=60)
+        assert client.info["class"] == "ReachPolicy" and client.info["chunk_size"] == 12
+        client.reset(seed=7)
+        served = client.act(obs)
+        assert served.dtype == np.float32 and served.shape == (12, ACTION_DIM)
+        np.testing.assert_array_equal(served, direct)
+        np.testing.assert_array_equal(client.last_predicted, direct)
+        assert client.last_aux["depth"].shape == (2, 32, 32)
+        assert 0 < client.last_latency_s <= client.last_roundtrip_s
+        # The server keeps the policy's state between requests, like an in-process policy.
+        np.testing.assert_array_equal(client.act(obs)[:, 9], np.zeros(12))  # second call: calls % 2 == 0
+        other = client.act(_observation(1))
+        assert not np.array_equal(other[:, :3], direct[:, :3])
+
+
+def test_server_reports_a_failing_policy_as_its_own_exception():
+    with pytest.raises(ValueError, match="does not exist"):
+        PolicyServer(BrokenFactory(), start_timeout_s=60).start()
+
+
+def test_server_rejects_unknown_requests_and_clients_without_the_key():
+    reply = handle(ReachPolicy(), {"op": "teleport"})
+    assert not reply["ok"] and "unknown request 'teleport'" in reply["error"]
+    reply = handle(ReachPolicy(), {"op": "act", "obs": {}})  # an observation without keys
+    assert not reply["ok"] and "KeyError" in reply["error"]
+    from multiprocessing import AuthenticationError
+    from multiprocessing.connection import Client
+
+    with PolicyServer(ReachPolicy) as server:
+        with pytest.raises(AuthenticationError):
+            Client(server.address, authkey=b"not the key")
+        # the server survives the intruder and still answers its own client
+        assert server.client(timeout_s=60).info["class"] == "ReachPolicy"
+
+
+def _entities(path):
+    from rerun.chunk import RrdReader
+
+    chunks = RrdReader(str(path)).stream().to_chunks()
+    rows: dict[str, int] = {}
+    columns: dict[str, set] = {}
+    for c in chunks:
+        rows[c.entity_path] = rows.get(c.entity_path, 0) + c.num_rows
+        columns.setdefault(c.entity_path, set()).update(c.to_record_batch().schema.names)
+    return rows, columns, chunks
+
+
+def test_deploy_recording_has_the_expected_entities(tmp_path):
+    from sim.deploy import DeployLogger, run_deploy
+
+    rrd = tmp_path / "deploy.rrd"
+    logger = DeployLogger(str(rrd))
+    with PolicyServer(ReachPolicy) as server:
+        client = server.client(timeout_s=60)
+        report = run_deploy(TASK, "base", episode_seed(0, 0, "eval"), client, n_action_steps=4,
+                            logger=logger, resolution=32, max_steps=6, realtime=False)
+    logger.close()
+    assert report.steps == 6 and not report.success and report.failure == "step limit (6) reached"
+    assert len(report.roundtrip_s) == 2  # 4 + 2 actions: two requests
+
+    rows, columns, chunks = _entities(rrd)
+    for cam in CAMERAS:
+        for mod in ("rgb", "depth", "seg"):
+            assert rows[f"/world/cameras/{cam}/{mod}"] == 7  # the first observation + one per step
+        assert any("Pinhole" in name for name in columns[f"/world/cameras/{cam}"])
+    assert "DepthImage:meter" in columns["/world/cameras/third/depth"]
+    assert "SegmentationImage:buffer" in columns["/world/cameras/wrist/seg"]
+    assert "LineStrips3D:strips" in columns["/world/ee/path"]
+    assert rows["/world/action_chunk"] == 2 and "Points3D:positions" in columns["/world/action_chunk/points"]
+    assert rows["/plots/gripper/command"] == 6
+    assert rows["/plots/latency_ms/end_to_end"] == 2 and rows["/plots/latency_ms/inference"] == 2
+    for k in (1, 2):
+        assert rows[f"/predictions/future_{k}/depth"] == 2 and rows[f"/predictions/future_{k}/seg"] == 2
+    # The class table reaches the viewer: every class name is in the annotation context.
+    root = next(c for c in chunks if c.entity_path == "/" and "AnnotationContext:context" in c.to_record_batch().schema.names)
+    context = str(root.to_record_batch().column("AnnotationContext:context").to_pylist())
+    assert all(name in context for name in CLASS_NAMES)
+
+
+def test_deploy_expert_runs_at_the_control_rate_and_reports_jitter(tmp_path):
+    from sim.deploy import run_deploy
+
+    report = run_deploy(TASK, "base", episode_seed(0, 2, "eval"), EXPERT, resolution=32, max_steps=8, realtime=True)
+    assert report.steps == 8 and len(report.periods_s) == 7
+    # Sleeping to the schedule: the average tick is one period (0.1 s) whatever the step cost,
+    # unless the machine is too loaded to keep up, which the overrun count says.
+    if report.overruns == 0:
+        assert np.mean(report.periods_s) == pytest.approx(0.1, abs=0.03)
+    s = report.summary()
+    assert s["requests"] == 8 and s["period_jitter_ms"]["median"] >= 0
+    text = report.format()
+    assert "end-to-end latency" in text and "jitter" in text
+
+
+def test_cli_deploy_sim_expert_writes_a_recording(tmp_path):
+    from typer.testing import CliRunner
+
+    from geosem_cli.main import app
+
+    rrd = tmp_path / "run.rrd"
+    res = CliRunner().invoke(app, ["deploy-sim", "--policy", "expert", "--task", TASK, "--max-steps", "3",
+                                   "--resolution", "32", "--no-realtime", "--rrd", str(rrd)])
+    assert res.exit_code == 0, res.output
+    assert "after 3 steps" in res.output and "latency" in res.output and rrd.stat().st_size > 0
+    rows, _, _ = _entities(rrd)
+    assert rows["/world/cameras/third/rgb"] == 4
+
+
+def test_cli_deploy_sim_refuses_bad_input_in_one_sentence(tmp_path):
+    from typer.testing import CliRunner
+
+    from geosem_cli.main import app
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["deploy-sim", "--task", TASK])
+    assert res.exit_code == 2 and "exactly one of CHECKPOINT or --policy expert" in res.output
+    res = runner.invoke(app, ["deploy-sim", "--policy", "expert", "--task", TASK, "--variant", "b7"])
+    assert res.exit_code == 2 and "unknown variant 'b7'" in res.output
+    res = runner.invoke(app, ["deploy-sim", str(tmp_path / "nothing"), "--task", TASK])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    assert len(res.output.strip().splitlines()) == 1
