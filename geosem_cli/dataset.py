@@ -1,7 +1,115 @@
-"""(being written)"""
+"""`geosem dataset info PATH` and `geosem dataset view PATH --episode I --rrd OUT.rrd`."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
+from geosem_cli.errors import UserError, user_errors
+
+
+def summarize(path: Path, max_frames: int = 2000) -> dict:
+    """Episodes, steps, instructions and the class histogram (pixel share per class).
+
+    The histogram reads every k-th frame so that it stays fast on a large file (at most
+    max_frames frames per camera).
+    """
+    import json
+
+    import h5py
+    import numpy as np
+
+    from geosem_common.schema import CLASS_NAMES, validate
+
+    info = validate(path)
+    counts = np.zeros(len(CLASS_NAMES), np.int64)
+    instructions: dict[str, int] = {}
+    tasks: dict[str, int] = {}
+    successes = 0
+    total = sum(info.lengths)
+    stride = max(1, total // max_frames)
+    with h5py.File(path, "r") as f:
+        for name in info.episodes:
+            g = f["data"][name]
+            text = str(g.attrs["instruction"])
+            instructions[text] = instructions.get(text, 0) + 1
+            key = f"{g.attrs['task']}/{g.attrs['variant']}"
+            tasks[key] = tasks.get(key, 0) + 1
+            successes += bool(g.attrs["success"])
+            if info.has_seg:
+                for cam in info.cameras:
+                    seg = g["obs"][f"{cam}_seg"][::stride]
+                    counts += np.bincount(seg.reshape(-1), minlength=len(CLASS_NAMES))[: len(CLASS_NAMES)]
+        attrs = dict(f["data"].attrs)
+    share = counts / max(counts.sum(), 1)
+    return {
+        "path": str(path),
+        "episodes": len(info.episodes),
+        "steps": int(total),
+        "mean_length": float(np.mean(info.lengths)),
+        "successes": successes,
+        "cameras": list(info.cameras),
+        "resolution": list(info.resolution),
+        "control_hz": info.control_hz,
+        "tasks": tasks,
+        "instructions": instructions,
+        "class_share": {n: float(s) for n, s in zip(CLASS_NAMES, share)} if info.has_seg else None,
+        "action_convention": str(attrs.get("action_convention", "")),
+        "intrinsics": json.loads(attrs["intrinsics"]),
+    }
+
 
 def register(app: typer.Typer) -> None:
-    pass
+    sub = typer.Typer(help="Look at a dataset: a summary, or one episode as a rerun recording.",
+                      no_args_is_help=True)
+    app.add_typer(sub, name="dataset")
+
+    @sub.command()
+    def info(path: Path = typer.Argument(..., help="Dataset file (.hdf5)."),
+             instructions: int = typer.Option(10, help="How many distinct instructions to print.")) -> None:
+        """Episodes, steps, instructions and the semantic class histogram."""
+        with user_errors():
+            s = summarize(path)
+            typer.echo(f"{s['path']}: {s['episodes']} episodes, {s['steps']} steps "
+                       f"(mean {s['mean_length']:.1f}), {s['successes']} successful")
+            typer.echo(f"cameras {', '.join(s['cameras'])} at {s['resolution'][0]}x{s['resolution'][1]}, "
+                       f"{s['control_hz']:g} Hz")
+            typer.echo("tasks: " + ", ".join(f"{k} ({v})" for k, v in s["tasks"].items()))
+            texts = sorted(s["instructions"].items(), key=lambda kv: -kv[1])
+            typer.echo(f"instructions ({len(texts)} distinct):")
+            for text, n in texts[:instructions]:
+                typer.echo(f"  {n:4d}  {text}")
+            if s["class_share"] is None:
+                typer.echo("no segmentation in this file")
+            else:
+                typer.echo("class histogram (share of pixels, both cameras):")
+                for name, share in s["class_share"].items():
+                    typer.echo(f"  {name:<10} {100 * share:6.2f}%")
+
+    @sub.command()
+    def view(path: Path = typer.Argument(..., help="Dataset file (.hdf5)."),
+             episode: int = typer.Option(0, "--episode", "-e", help="Episode index (demo_<i>)."),
+             rrd: Path = typer.Option(..., "--rrd", help="Output rerun recording (.rrd).")) -> None:
+        """Write one episode to a rerun recording: RGB, depth, segmentation, state and action curves."""
+        with user_errors():
+            import h5py
+
+            from geosem_common.schema import validate
+            from sim.visualize import log_episode
+
+            info = validate(path)
+            if not 0 <= episode < len(info.episodes):
+                raise UserError(f"--episode must be between 0 and {len(info.episodes) - 1} for {path}, got {episode}")
+            parent = rrd.parent if str(rrd.parent) else Path(".")
+            if not parent.is_dir():
+                raise UserError(f"cannot write {rrd}: the directory {parent} does not exist")
+            import rerun as rr
+
+            rec = rr.RecordingStream("geosem-dataset")
+            rec.save(str(rrd))
+            with h5py.File(path, "r") as f:
+                steps = log_episode(rec, f["data"][info.episodes[episode]], info.intrinsics, info.resolution,
+                                    info.cameras)
+            rec.flush()
+            typer.echo(f"wrote {info.episodes[episode]} ({steps} steps) to {rrd}; open it with `rerun {rrd}`")
