@@ -383,6 +383,22 @@ class GeoSemWAM(nn.Module):
         return {"actions": a, "latents": z}
 
     @torch.no_grad()
+    def predict_dense(self, latent0, future, state, text, text_mask, s_video=None) -> dict[str, torch.Tensor]:
+        """The dense heads on given future latents (B, K, C, h, w), at noise level s_video (B,)
+        (default 0: clean, the end point of denoising). Returns {"depth": (B, K, Ho, Wo) normalized
+        depth in [0, 1], "seg": (B, K, classes, Ho, Wo) logits} for the heads that exist; {} if none.
+        Video tokens never attend to actions, so no action input is needed (a zero chunk fills it)."""
+        if self.dense is None:
+            return {}
+        cfg = self.config
+        B, K = future.shape[:2]
+        s = s_video if s_video is not None else future.new_zeros(B)
+        video = torch.cat([latent0[:, None], future], dim=1)  # (B, 1+K, C, h, w)
+        actions = future.new_zeros(B, cfg.chunk_size, cfg.action_dim)
+        *_, tapped = self._joint(video, s, actions, future.new_ones(B), state, text, text_mask, cfg.dense_taps)
+        return self.dense([tapped[t] for t in cfg.dense_taps], K)
+
+    @torch.no_grad()
     def video_tokens(self, latent0, state, text, text_mask, layers) -> dict[int, torch.Tensor]:
         """Current-frame video tokens after each requested block: {layer: (B, N, Dv)}, N = gh*gw
         row-major over `token_grid` (state token excluded). No noise, no future frames."""
