@@ -146,7 +146,9 @@ class PandaEnv:
 
     def _check_finite(self) -> None:
         d = self.data
-        bad = int(d.warning[self._mj.mjtWarning.mjWARN_BADQACC].number)
+        w = self._mj.mjtWarning
+        # MuJoCo resets the state itself when it meets a non-finite value and counts a warning.
+        bad = sum(int(d.warning[k].number) for k in (w.mjWARN_BADQPOS, w.mjWARN_BADQVEL, w.mjWARN_BADQACC))
         if bad or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
             raise SimulationDiverged(f"simulation diverged at step {self.t} of seed {self.episode.seed}")
 

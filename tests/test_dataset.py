@@ -1,0 +1,81 @@
+"""Dataset files: write -> read round trip, layout for fast window reads, damage detection, the CLI."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DATASET_ATTRS, SchemaError, validate
+from sim.env import make_env
+from sim.recording import DatasetWriter, record_episode
+
+
+def test_round_trip_keeps_every_array(tmp_path):
+    env = make_env("easy-pick", "base", 24)
+    try:
+        rec = record_episode(env, seed=21)
+    finally:
+        env.close()
+    assert rec.success
+    path = tmp_path / "rt.hdf5"
+    w = DatasetWriter(path, 24, CAMERAS)
+    w.add(rec)
+    w.close()
+    info = validate(path, require=("depth", "seg"))
+    assert info.lengths == (rec.num_samples,) and info.resolution == (24, 24)
+    with h5py.File(path, "r") as f:
+        g = f["data/demo_0"]
+        np.testing.assert_array_equal(g["actions"][()], rec.actions)
+        for key, value in rec.obs.items():
+            np.testing.assert_array_equal(g["obs"][key][()], value, err_msg=key)
+        assert g["dones"][()].tolist() == [0] * (rec.num_samples - 1) + [1]
+        assert g.attrs["instruction"] == rec.attrs["instruction"] and g.attrs["seed"] == 21
+    # the first observation of each step precedes its action: action 0 moves from obs 0's pose
+    assert np.linalg.norm(rec.actions[0, :3] - rec.obs["ee_pos"][0]) < 0.05
+
+
+def test_layout_supports_fast_random_windows(tiny_dataset):
+    with h5py.File(tiny_dataset, "r") as f:
+        attrs = f["data"].attrs
+        assert all(a in attrs for a in DATASET_ATTRS)
+        assert json.loads(attrs["class_names"]) == list(CLASS_NAMES)
+        g = f["data/demo_0/obs"]
+        for cam in CAMERAS:
+            for m in ("rgb", "depth", "seg", "instance"):
+                ds = g[f"{cam}_{m}"]
+                assert ds.chunks[0] == 1 and ds.chunks[1:] == ds.shape[1:]
+                assert ds.compression == "lzf"
+        assert f["data/demo_0/actions"].shape[1] == ACTION_DIM
+
+
+def test_schema_check_names_what_is_damaged(tiny_dataset, tmp_path):
+    broken = tmp_path / "broken.hdf5"
+    broken.write_bytes(tiny_dataset.read_bytes())
+    with h5py.File(broken, "a") as f:
+        for name in f["data"]:
+            del f[f"data/{name}/obs/third_rgb"]
+    with pytest.raises(SchemaError, match="third_rgb"):
+        validate(broken)
+    incomplete = tmp_path / "incomplete.hdf5"
+    incomplete.write_bytes(tiny_dataset.read_bytes())
+    with h5py.File(incomplete, "a") as f:
+        del f["data"].attrs["total_steps"]
+    with pytest.raises(SchemaError, match="total_steps"):
+        validate(incomplete)
+
+
+def test_dataset_info_and_view(tiny_dataset, tmp_path):
+    from geosem_cli.main import app
+
+    runner = CliRunner()
+    result = runner.invoke(app, ["dataset", "info", str(tiny_dataset)])
+    assert result.exit_code == 0, result.output
+    assert "4 episodes" in result.output and "mat" in result.output and "bowl" in result.output
+    rrd = tmp_path / "ep.rrd"
+    result = runner.invoke(app, ["dataset", "view", str(tiny_dataset), "--episode", "1", "--rrd", str(rrd)])
+    assert result.exit_code == 0, result.output
+    assert rrd.read_bytes()[:4] == b"RRF2" and rrd.stat().st_size > 10_000
+    result = runner.invoke(app, ["dataset", "view", str(tiny_dataset), "--episode", "7", "--rrd", str(rrd)])
+    assert result.exit_code == 2 and "between 0 and 3" in result.output
