@@ -107,6 +107,8 @@ def cluster_metrics(
     fit_x (Nf, D), fit_y (Nf,): tokens of training episodes (kNN reference set, probe fit set).
     query_x (Nq, D), query_y (Nq,): tokens of held-out episodes, only ever predicted.
     """
+    import warnings
+
     from sklearn.linear_model import LogisticRegression
     from sklearn.metrics import balanced_accuracy_score, silhouette_score
     from sklearn.neighbors import KNeighborsClassifier
@@ -136,6 +138,12 @@ def cluster_metrics(
     values, counts = np.unique(fit_y, return_counts=True)
     majority = values[counts.argmax()]
 
+    with warnings.catch_warnings():
+        # A class present in the fit set but absent from the held-out episodes is expected here.
+        warnings.filterwarnings("ignore", message="y_pred contains classes not in y_true")
+        knn_bal = float(balanced_accuracy_score(query_y, knn_pred))
+        lin_bal = float(balanced_accuracy_score(query_y, lin_pred))
+
     sil = float("nan")
     if len(np.unique(query_y)) >= 2:
         pick = _subsample(len(query_y), cfg.max_silhouette_tokens, rng)
@@ -144,9 +152,9 @@ def cluster_metrics(
     out.update(
         silhouette=sil,
         knn_acc=float((knn_pred == query_y).mean()),
-        knn_bal_acc=float(balanced_accuracy_score(query_y, knn_pred)),
+        knn_bal_acc=knn_bal,
         linear_acc=float((lin_pred == query_y).mean()),
-        linear_bal_acc=float(balanced_accuracy_score(query_y, lin_pred)),
+        linear_bal_acc=lin_bal,
         chance_acc=float((query_y == majority).mean()),
         # Balanced accuracy of any constant or label-blind guess is 1 / (classes in the query set).
         chance_bal_acc=float(1.0 / len(np.unique(query_y))),

@@ -429,8 +429,11 @@ def fit_depth_probe(
     else:
         module = Conv(D, grid, out_size, cfg.conv_channels)
         last = module.out
-    # Start at the mean training log depth so the first steps learn structure, not the offset.
+    # Start as the constant mean training log depth (zero weights, DiT-style zero-init output):
+    # random initial weights would add a log-depth error of std ~0.6 that a short probe run
+    # never fully removes, and the first steps should learn structure, not undo noise.
     with torch.no_grad():
+        last.weight.zero_()
         last.bias.fill_(float(y_all[mask_all].mean()) if mask_all.any() else 0.0)
     opt = torch.optim.AdamW(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 0xD3])
@@ -450,8 +453,34 @@ def fit_depth_probe(
     return FittedDepthProbe(module, mean, std, losses)
 
 
+def camera_metrics(pred: np.ndarray, gt: np.ndarray, cameras) -> dict[str, dict]:
+    """depth_metrics per camera: the mosaic's width splits evenly among `cameras`, in order.
+
+    The wrist camera sees the fingers a few centimetres away, where a small error is a large
+    relative one, so its AbsRel is usually far above the third-person camera's.
+    """
+    W, n = gt.shape[-1], len(cameras)
+    return {c: depth_metrics(pred[..., i * W // n : (i + 1) * W // n], gt[..., i * W // n : (i + 1) * W // n])
+            for i, c in enumerate(cameras)}
+
+
+def depth_prior(train_depth: np.ndarray) -> np.ndarray:
+    """The token-free baseline: per-pixel geometric mean of the training depth maps (Ho, Wo).
+
+    It already knows the fixed scene layout and where the wrist camera sees its fingers; a probe
+    only shows that tokens encode depth when it beats this prior on held-out frames.
+    """
+    valid = valid_depth(train_depth)
+    logd = np.log(np.clip(train_depth, *schema.DEPTH_RANGE))
+    count = valid.sum(0)
+    overall = float(logd[valid].mean()) if valid.any() else 0.0
+    mean = np.where(count > 0, (logd * valid).sum(0) / np.maximum(count, 1), overall)
+    return np.exp(mean).astype(np.float32)
+
+
 def probe_depth(
-    tokens: np.ndarray, grid, depth: np.ndarray, samples: SampleSet, cfg: DepthProbeConfig, progress=None
+    tokens: np.ndarray, grid, depth: np.ndarray, samples: SampleSet, cfg: DepthProbeConfig, progress=None,
+    cameras=None,
 ) -> tuple[dict, np.ndarray]:
     """Fit on training-episode samples, score on held-out ones -> (metrics, held-out predictions)."""
     tr, te = samples.train_idx, samples.heldout_idx
@@ -459,6 +488,8 @@ def probe_depth(
     pred = probe.predict(tokens[te])  # (S_held, Ho, Wo)
     metrics = depth_metrics(pred, depth[te])
     metrics["train_loss_last"] = float(np.mean(probe.losses[-20:]))
+    if cameras:
+        metrics["per_camera"] = camera_metrics(pred, depth[te], cameras)
     return metrics, pred
 
 
@@ -569,8 +600,9 @@ def default_cache_dir() -> Path:
 class TokenExtractor:
     """Current-frame video tokens of a frozen checkpoint, exactly as its policy would compute them.
 
-    The observation goes through the deployed policy's own preprocessing (mosaic, autoencoder,
-    normalization, text encoder); `video_tokens` then runs the video expert on the clean current
+    Each observation goes through the deployed policy's own preprocessing
+    (`WAMPolicy.encode_observation`: mosaic, autoencoder, latent and state normalization, cached
+    instruction states); `GeoSemWAM.video_tokens` then runs the video expert on the clean current
     frame only, so no future frame and no noise enter (world-action-model-facts.md: current-frame
     tokens attend only to current-frame tokens).
     """
@@ -582,7 +614,10 @@ class TokenExtractor:
         self.name = str(path)
         self.device = device
         self.fingerprint = checkpoint_fingerprint(self.folder)
-        config = json.loads((self.folder / ck.CONFIG).read_text())
+        try:
+            config = json.loads((self.folder / ck.CONFIG).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ck.CheckpointError(f"checkpoint {self.folder} has no readable {ck.CONFIG} ({e})") from None
         self.model_config = _model_config(config, self.folder)
         self.num_layers = int(self.model_config.depth)
         self._policy = None
@@ -600,16 +635,33 @@ class TokenExtractor:
 
         policy = self._load()
         chunks: dict[int, list[np.ndarray]] = {layer: [] for layer in layers}
-        grid = None
         with torch.no_grad():
             for i in range(0, len(observations), batch):
                 obs = observations[i : i + batch]
-                out, grid = policy.video_tokens(obs, layers)  # {layer: (B, N, D)}, (h, w)
+                inputs = [policy.encode_observation(o) for o in obs]
+                latent0 = torch.cat([x["latent0"] for x in inputs])  # (B, C, h, w)
+                state = torch.cat([x["state"] for x in inputs])  # (B, S)
+                text, mask = _pad_text([x["text"] for x in inputs], [x["text_mask"] for x in inputs])
+                out = policy.model.video_tokens(latent0, state, text, mask, layers)  # {layer: (B, N, D)}
                 for layer in layers:
                     chunks[layer].append(out[layer].float().cpu().numpy())
                 if progress is not None:
                     progress.update(len(obs))
-        return {layer: np.concatenate(chunks[layer]) for layer in layers}, tuple(grid)
+        return {layer: np.concatenate(chunks[layer]) for layer in layers}, tuple(policy.model.token_grid)
+
+
+def _pad_text(states: list, masks: list):
+    """Per-sample (1, L_i, Dt) states and (1, L_i) masks -> (B, L, Dt), (B, L) padded with False,
+    so samples with instructions of different lengths share one forward."""
+    import torch
+
+    L = max(s.shape[1] for s in states)
+    out_s = torch.zeros(len(states), L, states[0].shape[-1], dtype=states[0].dtype, device=states[0].device)
+    out_m = torch.zeros(len(states), L, dtype=torch.bool, device=states[0].device)
+    for i, (s, m) in enumerate(zip(states, masks)):
+        out_s[i, : s.shape[1]] = s[0]
+        out_m[i, : m.shape[1]] = m[0].bool()
+    return out_s, out_m
 
 
 def _model_config(config: dict, folder: Path):
@@ -741,7 +793,8 @@ def run_probe(
             entry = {}
             if targets.depth is not None:
                 pb = bar(total=cfg.depth.steps, desc=f"depth probe {res.name} L{layer}") if bar else None
-                entry["depth"], pred = probe_depth(tok, feats.grid, targets.depth, samples, cfg.depth, pb)
+                entry["depth"], pred = probe_depth(tok, feats.grid, targets.depth, samples, cfg.depth, pb,
+                                                   cameras=info.cameras)
                 if pb is not None:
                     pb.close()
                 if layer == res.figure_layer:
@@ -768,12 +821,19 @@ def run_probe(
         figures["layers"] = "probe_layers.png"
         plot_layer_curves(results, out / figures["layers"])
 
+    prior = None
+    if targets.depth is not None:
+        tr = samples.train_idx
+        prior_pred = np.broadcast_to(depth_prior(targets.depth[tr]), targets.depth[held].shape)
+        prior = depth_metrics(prior_pred, targets.depth[held])
+        prior["per_camera"] = camera_metrics(prior_pred, targets.depth[held], info.cameras)
     report = {
         "dataset": str(info.path),
         "config": _config_dict(cfg),
         "samples": samples.to_dict() | {"num_train": int(len(samples.train_idx)), "num_heldout": int(len(held))},
         "depth_resolution": list(targets.depth.shape[1:]) if targets.depth is not None else None,
         "skipped": skipped,
+        "depth_prior": prior,
         "checkpoints": [_result_dict(r) for r in results],
         "figures": figures,
         "seconds": round(time.perf_counter() - t0, 2),
@@ -831,6 +891,13 @@ def format_table(report: dict) -> str:
                 v = entry.get(part, {}).get(key)
                 cells.append("-" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v))
             rows.append(cells)
+    if report.get("depth_prior"):
+        prior = report["depth_prior"]
+        cells = ["(per-pixel mean depth)", "-", "-"]
+        for _, part, key, fmt in cols:
+            v = prior.get(key) if part == "depth" else None
+            cells.append("-" if v is None else fmt.format(v))
+        rows.append(cells)
     header = ["checkpoint", "layer", "grid"] + [c[0] for c in cols]
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
     line = lambda cells: "  ".join(c.ljust(w) if i < 3 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))  # noqa: E731

@@ -137,6 +137,9 @@ def test_informative_backbone_beats_noise_on_identical_samples(scenes, tmp_path)
     assert good["figure_layer"] == 2 and noise["figure_layer"] == 1  # the middle of 4 and of 3 blocks
     g, n = good["layers"]["2"], noise["layers"]["1"]
     assert g["depth"]["abs_rel"] < 0.7 * n["depth"]["abs_rel"], (g["depth"], n["depth"])
+    # The informative tokens also beat the token-free per-pixel prior (boxes move between frames).
+    assert g["depth"]["abs_rel"] < 0.7 * report["depth_prior"]["abs_rel"]
+    assert set(g["depth"]["per_camera"]) == set(schema.CAMERAS)
     # Mostly-table images make plain accuracy start near 1: the balanced accuracy separates them.
     assert g["cluster"]["knn_bal_acc"] > n["cluster"]["knn_bal_acc"] + 0.3, (g["cluster"], n["cluster"])
     assert g["cluster"]["linear_bal_acc"] > n["cluster"]["linear_bal_acc"] + 0.3
@@ -158,6 +161,7 @@ def test_informative_backbone_beats_noise_on_identical_samples(scenes, tmp_path)
         assert (out / fig).stat().st_size > 5000
     table = P.format_table(report)
     assert "good" in table and "noise" in table and "AbsRel" in table and "kNN" in table
+    assert "per-pixel mean" in table
 
 
 def test_same_seed_same_numbers_and_cache_skips_extraction(scenes, tmp_path):

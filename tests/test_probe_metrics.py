@@ -42,6 +42,22 @@ def test_depth_metrics_ignore_clipped_pixels():
     assert m["abs_rel"] == pytest.approx(0.0)
 
 
+def test_depth_prior_is_per_pixel_geometric_mean_of_valid_training_pixels():
+    d = np.stack([np.full((2, 3), 0.5, np.float32), np.full((2, 3), 2.0, np.float32)])
+    d[1, 0, 0] = schema.DEPTH_RANGE[1]  # invalid in the second map: only the first counts there
+    prior = P.depth_prior(d)
+    assert prior[0, 0] == pytest.approx(0.5)
+    assert prior[1, 1] == pytest.approx(1.0)  # sqrt(0.5 * 2.0)
+
+
+def test_camera_metrics_split_the_mosaic_width():
+    gt = np.ones((1, 2, 4), np.float32)
+    pred = gt.copy()
+    pred[..., 2:] = 2.0  # the second camera is off by 100%
+    m = P.camera_metrics(pred, gt, ("third", "wrist"))
+    assert m["third"]["abs_rel"] == pytest.approx(0.0) and m["wrist"]["abs_rel"] == pytest.approx(1.0)
+
+
 # ------------------------------------------------------------------------------------------
 # token labelling
 
