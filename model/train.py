@@ -669,13 +669,10 @@ def run(run_dir: Path, run_config: dict, resume: bool = False, progress: bool = 
     t_loop, samples = time.perf_counter(), 0
     while step < end:
         batch = to_torch(data.batch(sampler.next()), device)
-        out = model(batch)
-        loss = out["loss"]
-        if not _all_finite(loss, dist):
+        out = forward_backward(model, opt, batch, dist)
+        if out is None:
             where = f"the last good checkpoint is {folder}" if folder else "no checkpoint was written yet"
             raise NonFiniteLoss(f"the training loss became non-finite at step {step}; {where}")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(wam.parameters(), cfg.grad_clip)
         opt.step()
         sched.step()
@@ -711,6 +708,19 @@ def run(run_dir: Path, run_config: dict, resume: bool = False, progress: bool = 
     if dist.main:
         log.write({"stage": "summary", "step": step, "wall_s": wall, "ae_psnr": ae_psnr, **terms, **last_val})
     return summary
+
+
+def forward_backward(model, opt, batch: dict, dist: Dist) -> dict | None:
+    """Losses and gradients of this rank's share of the global batch (DDP averages them).
+
+    None, with no gradient computed, when the loss is non-finite on any rank.
+    """
+    out = model(batch)
+    if not _all_finite(out["loss"], dist):
+        return None
+    opt.zero_grad(set_to_none=True)
+    out["loss"].backward()
+    return out
 
 
 def _all_finite(loss: torch.Tensor, dist: Dist) -> bool:

@@ -1,0 +1,158 @@
+"""Training throughput: samples/s per variant and preset, geosem / rgb step-time ratio, MFU.
+
+    python bench/train_throughput.py --data /path/easy-pick.hdf5 --variants rgb,geosem,plain
+    python bench/train_throughput.py                     # synthetic data at the preset resolution
+
+Prints, per (preset, variant): samples/s, ms per step split into batch assembly / forward /
+backward / optimizer + EMA, model FLOPs per step (torch's FlopCounterMode over forward +
+backward), MFU against the matmul peak measured here (2048 x 2048 fp32), and the top operators of
+a torch.profiler trace. Also the autoencoder stage's step time. The machine may be shared with
+other jobs: figures are the median over steps and vary by a few tens of percent between runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+
+def matmul_peak_gflops(n: int = 2048, reps: int = 10) -> float:
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(2):
+        a @ b
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t)
+    return 2 * n**3 / min(times) / 1e9
+
+
+def step_flops(wam, batch) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc:
+        wam(batch)["loss"].backward()
+    wam.zero_grad(set_to_none=True)
+    return float(fc.get_total_flops())
+
+
+def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: int, profile: bool) -> dict:
+    from model import train as T
+    from model.ema import EMA
+
+    cfg = T.resolve_run_config([data_path], variant, preset, None, {"train.ae_steps": 0, "train.batch_size": batch_size})
+    cfg = T.add_layout(cfg)
+    data, _, _ = T.prepare_data(cfg, [data_path], None, T.Dist(), progress=False)
+    tc = T.train_config_from(cfg)
+    torch.manual_seed(0)
+    wam = T.build_wam(T.model_config_from(cfg))
+    opt = T.make_optimizer(wam, tc)
+    ema = EMA(wam, tc.ema_decay)
+    sampler = __import__("model.data", fromlist=["EpochSampler"]).EpochSampler(
+        data.store.frames_of(data.train_eps), batch_size, 0)
+    parts = {"batch": [], "forward": [], "backward": [], "optimizer": []}
+    for i in range(steps + 2):
+        t0 = time.perf_counter()
+        batch = T.to_torch(data.batch(sampler.next()), "cpu")
+        t1 = time.perf_counter()
+        loss = wam(batch)["loss"]
+        t2 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(wam.parameters(), tc.grad_clip)
+        t3 = time.perf_counter()
+        opt.step()
+        ema.update(wam)
+        t4 = time.perf_counter()
+        if i >= 2:  # the first steps pay for allocations
+            for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+                parts[k].append(v)
+    med = {k: float(np.median(v)) for k, v in parts.items()}
+    step_s = sum(med.values())
+    flops = step_flops(wam, T.to_torch(data.batch(sampler.next()), "cpu"))
+    top = []
+    if profile:
+        from torch.profiler import ProfilerActivity, profile as prof
+
+        with prof(activities=[ProfilerActivity.CPU]) as p:
+            for _ in range(3):
+                b = T.to_torch(data.batch(sampler.next()), "cpu")
+                wam(b)["loss"].backward()
+                opt.step()
+                opt.zero_grad(set_to_none=True)
+        events = sorted(p.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+        total = sum(e.self_cpu_time_total for e in events)
+        top = [(e.key, e.self_cpu_time_total / total) for e in events[:8]]
+    return {"step_s": step_s, "parts": med, "samples_per_s": batch_size / step_s, "flops": flops, "top": top,
+            "params": sum(p.numel() for p in wam.parameters())}
+
+
+def bench_autoencoder(data_path, preset: str, batch_size: int, steps: int = 5) -> float:
+    from model import data as D
+    from model import train as T
+
+    cfg = T.add_layout(T.resolve_run_config([data_path], "rgb", preset, None, {}))
+    mc = T.model_config_from(cfg)
+    store = D.load_frames([data_path], image_size=mc.image_size, load_depth=False, load_seg=False)
+    ae = T.build_autoencoder(mc)
+    opt = torch.optim.AdamW(ae.parameters(), lr=1e-3)
+    times = []
+    for i in range(steps + 1):
+        x = T.mosaic_to_tensor(store.rgb[np.random.default_rng(i).integers(0, store.num_frames, batch_size)], "cpu")
+        t = time.perf_counter()
+        loss, _ = ae.reconstruction_loss(x)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times[1:]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=None, help="dataset file; default: synthetic at 96 px")
+    ap.add_argument("--presets", default="tiny")
+    ap.add_argument("--variants", default="rgb,geosem,plain")
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-profile", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    data = args.data
+    if data is None:
+        from test_data_pipeline import write_synthetic
+
+        data = write_synthetic(Path(tempfile.mkdtemp()) / "synth.hdf5", episodes=8, length=40, res=96)
+    peak = matmul_peak_gflops()
+    print(f"threads {args.threads}; matmul peak (2048x2048 fp32) {peak:.0f} GFLOP/s; data {data}")
+    print("(shared machine: other jobs may be running; compare figures from the same invocation)")
+    results = {}
+    for preset in args.presets.split(","):
+        ae_s = bench_autoencoder(data, preset, args.batch_size)
+        print(f"\n[{preset}] autoencoder stage: {1e3 * ae_s:.0f} ms/step at batch {args.batch_size}")
+        for variant in args.variants.split(","):
+            r = bench_variant(data, preset, variant, args.steps, args.batch_size, not args.no_profile)
+            results[(preset, variant)] = r
+            mfu = r["flops"] / r["step_s"] / (peak * 1e9)
+            parts = ", ".join(f"{k} {1e3 * v:.0f}" for k, v in r["parts"].items())
+            print(f"[{preset} {variant}] {r['params'] / 1e6:.2f}M params  {r['samples_per_s']:.0f} samples/s  "
+                  f"{1e3 * r['step_s']:.0f} ms/step ({parts} ms)  {r['flops'] / 1e9:.1f} GFLOP/step  MFU {100 * mfu:.1f}%")
+            for name, frac in r["top"]:
+                print(f"      {100 * frac:5.1f}%  {name}")
+        if (preset, "rgb") in results and (preset, "geosem") in results:
+            ratio = results[(preset, "geosem")]["step_s"] / results[(preset, "rgb")]["step_s"]
+            print(f"[{preset}] step-time ratio geosem / rgb = {ratio:.2f} (target <= 1.3)")
+
+
+if __name__ == "__main__":
+    main()
