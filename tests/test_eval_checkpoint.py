@@ -1,0 +1,168 @@
+"""eval and deploy-sim with a real (one-step) trained checkpoint: WAMPolicy through the harness,
+the server, the CLI and its refusals. The run is trained once for the module (~30 s on 2 cores)."""
+
+from __future__ import annotations
+
+import functools
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from geosem_common.schema import ACTION_DIM
+
+TASK = "easy-pick"
+
+# Training the run and spawning the policy server (torch import + checkpoint load) take tens of
+# seconds on a loaded 2-core machine; `-m "not slow"` skips this module.
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def run_dir(tiny_dataset, tmp_path_factory):
+    import torch
+
+    from model import train as T
+
+    torch.set_num_threads(1)
+    config = T.resolve_run_config([tiny_dataset], "geosem", "tiny", None,
+                                  {"steps": 1, "ae_steps": 1, "batch_size": 2, "val_windows": 2})
+    config = T.add_layout(config)
+    out = tmp_path_factory.mktemp("eval_run") / "run"
+    T.run(out, config, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def policy(run_dir):
+    from geosem_cli.eval import checkpoint_policy
+
+    return checkpoint_policy(str(run_dir))
+
+
+def _obs(policy, index=0):
+    from sim.env import make_env
+    from sim.seeds import episode_seed
+
+    return make_env(TASK, resolution=policy.resolution).reset(episode_seed(0, index, "eval"))
+
+
+def test_checkpoint_policy_is_seeded_per_episode(policy):
+    obs = _obs(policy)
+    policy.reset(seed=5)
+    a = policy.act(obs)
+    policy.act(obs)  # the generator moves on within an episode ...
+    policy.reset(seed=5)
+    b = policy.act(obs)  # ... and a reset with the episode's seed starts it over
+    policy.reset(seed=6)
+    c = policy.act(obs)
+    assert a.shape == (policy.n_action_steps, ACTION_DIM) == (5, ACTION_DIM)  # 16-step chunk, a third run
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_checkpoint_episode_replays_identically(policy):
+    from sim.env import make_env
+    from sim.evaluate import run_episode
+    from sim.seeds import episode_seed
+
+    env = make_env(TASK, resolution=policy.resolution)
+    seed = episode_seed(1, 0, "eval")
+    runs = []
+    for _ in range(2):
+        frames = []
+        rec = run_episode(TASK, "base", seed, policy, env=env, max_steps=6, frames=frames)
+        runs.append((rec, np.stack(frames)))
+    assert runs[0][0].inferences == 2 == runs[1][0].inferences  # 5 + 1 actions
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+
+
+def test_served_checkpoint_matches_the_direct_call(run_dir, policy):
+    from geosem_cli.eval import checkpoint_policy
+    from sim.policy_server import PolicyServer
+
+    obs = _obs(policy, 1)
+    policy.reset(seed=9)
+    direct = policy.predict_chunk(obs)
+    with PolicyServer(functools.partial(checkpoint_policy, str(run_dir), "cpu")) as server:
+        client = server.client(timeout_s=300)
+        assert client.n_action_steps == 5 and client.info["resolution"] == policy.resolution
+        client.reset(seed=9)
+        served = client.act(obs)
+        np.testing.assert_allclose(client.last_predicted, direct, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(served, direct[:5], rtol=0, atol=1e-6)
+        # A step folder still has its training heads: their future depth and classes come along.
+        aux = client.last_aux
+        assert aux is not None and aux["depth"].ndim == 3 and aux["seg"].shape == aux["depth"].shape
+
+
+def test_cli_compares_a_checkpoint_and_the_expert_on_identical_seeds(run_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from geosem_cli.main import app
+
+    out = tmp_path / "ev"
+    res = CliRunner().invoke(app, ["eval", str(run_dir), "--policy", "expert", "--task", TASK, "--episodes", "2",
+                                   "--max-steps", "6", "--out", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    rows = [line.split()[0] for line in res.output.splitlines() if line.strip()]
+    assert "expert" in rows and str(run_dir) in rows
+    info = json.loads((out / "eval_info.json").read_text())
+    seeds = {label: sorted(e["seed"] for e in info["episodes"] if e["policy"] == label) for label in ("expert", str(run_dir))}
+    assert seeds["expert"] == seeds[str(run_dir)] and len(seeds["expert"]) == 2
+    ck = [e for e in info["episodes"] if e["policy"] == str(run_dir)]
+    assert all(e["inferences"] == 2 and e["latency_ms_median"] > 0 for e in ck)
+    assert info["policies"][str(run_dir)]["chunk_size"] == 16
+    assert info["config"]["resolution"] == 48  # taken from the checkpoint, not the default 96
+
+
+def test_cli_refuses_damaged_or_mismatched_checkpoints(run_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from geosem_cli.main import app
+
+    runner = CliRunner()
+
+    def refuse(path, *extra):
+        res = runner.invoke(app, ["eval", str(path), "--task", TASK, "--episodes", "1", *extra])
+        assert res.exit_code == 2, res.output
+        assert len(res.output.strip().splitlines()) == 1 and res.output.startswith("error: ")
+        return res.output
+
+    other = tmp_path / "other_layout"
+    shutil.copytree(run_dir / "export", other)
+    cfg = json.loads((other / "config.json").read_text())
+    cfg["layout"]["action_dim"] = 7
+    (other / "config.json").write_text(json.dumps(cfg))
+    assert "another layout: action_dim 7 (needed 10)" in refuse(other)
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(run_dir / "export", damaged)
+    weights = damaged / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:1000])
+    assert "damaged weights" in refuse(damaged)
+
+    assert "n_action_steps (99)" in refuse(run_dir, "--n-action-steps", "99")
+
+
+def test_cli_deploy_sim_serves_the_checkpoint(run_dir, tmp_path):
+    from rerun.chunk import RrdReader
+    from typer.testing import CliRunner
+
+    from geosem_cli.main import app
+
+    rrd = tmp_path / "ck.rrd"
+    res = CliRunner().invoke(app, ["deploy-sim", str(run_dir), "--task", TASK, "--max-steps", "5",
+                                   "--no-realtime", "--rrd", str(rrd)])
+    assert res.exit_code == 0, res.output
+    assert "policy server at 127.0.0.1:" in res.output and "end-to-end latency" in res.output
+    rows: dict[str, int] = {}
+    points = []
+    for c in RrdReader(str(rrd)).stream().to_chunks():
+        rows[c.entity_path] = rows.get(c.entity_path, 0) + c.num_rows
+        if c.entity_path == "/world/action_chunk/points":
+            points += c.to_record_batch().column("Points3D:positions").to_pylist()
+    assert rows["/world/cameras/wrist/rgb"] == 6
+    assert rows["/predictions/future_1/depth"] == 1 and rows["/predictions/future_2/seg"] == 1
+    assert len(points) == 1 and len(points[0]) == 16  # the whole predicted chunk is drawn
