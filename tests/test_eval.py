@@ -119,6 +119,35 @@ def test_expert_evaluation_succeeds_like_collection():
     assert result.summary[EXPERT]["average"]["success_rate"] == 1.0
 
 
+def test_expert_through_the_harness_replays_the_collected_demos(tiny_dataset):
+    """On the collection's own seeds, the harness's expert episodes are the demos: same outcome,
+    same length, same actions (a harness that drops, repeats or reorders actions fails this)."""
+    import h5py
+
+    from sim.env import make_env
+
+    with h5py.File(tiny_dataset, "r") as f:
+        demos = [(int(g.attrs["seed"]), int(g.attrs["num_samples"]), bool(g.attrs["success"]), g["actions"][()])
+                 for g in (f["data"][k] for k in sorted(f["data"]) if k.startswith("demo_"))]
+        resolution = int(json.loads(f["data"].attrs["resolution"])[0])
+    env = make_env(TASK, resolution=resolution)
+    for seed, length, success, actions in demos[:2]:
+        executed = []
+        real_step = env.step
+
+        def step(action, real_step=real_step, executed=executed):
+            executed.append(np.array(action, np.float32))
+            return real_step(action)
+
+        env.step = step
+        try:
+            rec = run_episode(TASK, "base", seed, EXPERT, env=env)
+        finally:
+            env.step = real_step
+        assert (rec.success, rec.steps) == (success, length)
+        np.testing.assert_array_equal(np.stack(executed), actions)
+
+
 # --- resume --------------------------------------------------------------------------------------
 
 
