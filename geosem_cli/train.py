@@ -110,7 +110,7 @@ def _resume_config(out: Path, data, variant, preset, file_config, overrides) -> 
     for name, value in (("variant", variant), ("preset", preset)):
         if value is not None and value != saved[name]:
             raise UserError(f"--resume with {name} {value!r}, but the run was trained with {saved[name]!r}")
-    new = T.deep_merge(saved, {k: v for k, v in file_config.items() if k in ("model", "train")})
+    new = T.deep_merge(json.loads(json.dumps(saved)), {k: v for k, v in file_config.items() if k in ("model", "train")})
     for key, value in overrides.items():
         T._set_path(new, T.qualify_key(key), value)
     new = {**T.validate_run_config(new), "layout": saved.get("layout", {})}

@@ -823,7 +823,7 @@ def resolve_run_config(data_paths, variant: str, preset: str, file_config: dict 
     cfg = {"variant": variant, "preset": preset, "data": [str(Path(p).resolve()) for p in data_paths],
            "model": model_cfg.to_dict(), "train": asdict(train_config_for(preset))}
     extra = {k: v for k, v in (file_config or {}).items() if k in ("model", "train")}
-    cfg = deep_merge(cfg, extra)
+    cfg = deep_merge(cfg, json.loads(json.dumps(extra)))  # a copy: overrides never edit the caller's dicts
     for key, value in (overrides or {}).items():
         _set_path(cfg, qualify_key(key), value)
     return validate_run_config(cfg)
