@@ -58,16 +58,39 @@ def _slerp_matrix(r1: np.ndarray, r2: np.ndarray, frac: float) -> np.ndarray:
     return r1 @ (np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k)
 
 
-def grasp_yaw(env, obj: int, current_yaw: float) -> float:
-    """Hand yaw that closes the fingers across two faces of a cube (any yaw for a round object)."""
-    kind = env.episode.layout.objects[obj].kind
-    if kind != "cube":
-        return current_yaw
-    mat = env.object_mat(obj)
-    cube_yaw = float(np.arctan2(mat[1, 0], mat[0, 0]))
-    # A cube is symmetric under 90 degree turns: take the grasp yaw closest to the current one.
-    delta = (cube_yaw - current_yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
-    return current_yaw + delta
+FINGER_REACH = 0.06  # m from the TCP axis to the outside of an open finger pad
+
+
+def _finger_clearance(env, obj: int, yaw: float) -> float:
+    """Smallest gap between the open fingers (at this hand yaw) and any other object's footprint."""
+    p = env.object_pos(obj)[:2]
+    hand_y = rotz(yaw)[:2, 1]
+    fingers = (p + FINGER_REACH * hand_y, p - FINGER_REACH * hand_y)
+    gaps = [np.inf]
+    for k, other in enumerate(env.episode.layout.objects):
+        if k == obj or other.kind == "ball":
+            continue
+        q = env.object_pos(k)[:2]
+        gaps += [float(np.linalg.norm(f - q)) - S.FOOTPRINT[other.kind] for f in fingers]
+    return min(gaps)
+
+
+def grasp_yaw(env, obj: int) -> float:
+    """Hand yaw for a top-down grasp: across two faces of a cube, clear of the neighbours.
+
+    Candidates stay within 90 degrees of the home orientation (joint 7 far from its limits):
+    for a cube its two face-aligned yaws, for a round object a fan of yaws. Among them the one
+    whose open fingers keep farthest from other objects wins; a finger landing on a bowl's rim
+    next to the target was the expert's main failure in multi-object scenes.
+    """
+    if env.episode.layout.objects[obj].kind == "cube":
+        mat = env.object_mat(obj)
+        base = (float(np.arctan2(mat[1, 0], mat[0, 0])) + np.pi / 4) % (np.pi / 2) - np.pi / 4
+        candidates = [base, base + np.pi / 2 if base < 0 else base - np.pi / 2]
+    else:
+        candidates = list(np.linspace(-np.pi / 2, np.pi / 2, 7))
+    # prefer clearance; among nearly equal clearances, the smaller turn
+    return max(candidates, key=lambda y: (round(min(_finger_clearance(env, obj, y), 0.03), 3), -abs(y)))
 
 
 class ScriptedExpert:
@@ -131,7 +154,7 @@ def pick_and_place(ex: ScriptedExpert, obj: int, container: int):
     spec = env.episode.layout.objects[obj]
     half = S.CUBE_HALF if spec.kind == "cube" else S.CYLINDER_HALF
     p = env.object_pos(obj)
-    yaw = grasp_yaw(env, obj, _yaw_of(ex.rot))
+    yaw = grasp_yaw(env, obj)
     rot = rotz(yaw) @ TOP_DOWN
     # Grasp a little below the centre of a cylinder (taller), at the centre of a cube.
     grasp_z = p[2] - (0.006 if spec.kind == "cylinder" else 0.0)
