@@ -41,6 +41,9 @@ class TrainConfig:
     ae_steps: int = 1500  # autoencoder optimizer steps (stage 1)
     batch_size: int = 32  # global batch (split across DDP ranks)
     ae_batch_size: int = 32
+    # The autoencoder is fully convolutional: it trains on random square crops of the mosaics
+    # (0 = whole mosaics). A 48 px crop costs 1/8 of a 96 x 192 mosaic per sample.
+    ae_crop: int = 48
     lr: float = 1e-4  # reference default; presets may override (see TRAIN_PRESETS)
     ae_lr: float = 1e-3
     betas: tuple[float, float] = (0.9, 0.95)
@@ -63,6 +66,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "ae_batch_size", "log_every", "val_every", "ckpt_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} ({getattr(self, name)}) must be >= 1")
+        if self.ae_crop < 0:
+            raise ValueError(f"ae_crop ({self.ae_crop}) must be >= 0 (0 trains on whole mosaics)")
         if self.ae_steps < 0:
             raise ValueError(f"ae_steps ({self.ae_steps}) must be >= 0")
         if not (self.lr > 0 and self.ae_lr > 0):
@@ -280,7 +285,7 @@ def train_autoencoder(ae, store: D.FrameStore, train_eps, val_eps, cfg: TrainCon
     for step in bar:
         idx = gen.choice(frames, size=cfg.ae_batch_size, replace=len(frames) < cfg.ae_batch_size)
         idx = idx[dist.rank :: dist.world][:per_rank]
-        x = mosaic_to_tensor(store.rgb[idx], device)  # (B, 3, Hm, Wm)
+        x = random_crops(mosaic_to_tensor(store.rgb[idx], device), cfg.ae_crop, ae.downsample, gen)  # (B, 3, c, c)
         loss, _ = ae.reconstruction_loss(x)
         if not _all_finite(loss, dist):
             raise NonFiniteLoss(f"the autoencoder loss became non-finite at step {step}; lower ae_lr")
@@ -301,6 +306,18 @@ def train_autoencoder(ae, store: D.FrameStore, train_eps, val_eps, cfg: TrainCon
     if dist.main:
         log.write({"stage": "autoencoder", "split": "val", "psnr": value})
     return value
+
+
+def random_crops(x: torch.Tensor, size: int, align: int, gen: np.random.Generator) -> torch.Tensor:
+    """(B, 3, H, W) -> (B, 3, size, size) random crops at offsets on the latent grid (multiples of
+    `align`), so the encoder sees patches exactly as it sees them inside a whole mosaic."""
+    H, W = x.shape[-2:]
+    size = (min(size, H, W) // align) * align
+    if size <= 0 or (size == H and size == W):
+        return x
+    ys = gen.integers(0, (H - size) // align + 1, len(x)) * align
+    xs = gen.integers(0, (W - size) // align + 1, len(x)) * align
+    return torch.stack([img[:, y : y + size, c : c + size] for img, y, c in zip(x, ys, xs)])
 
 
 def _average_gradients(module, dist: Dist) -> None:
