@@ -724,12 +724,13 @@ class CheckpointResult:
     layers: dict[int, dict] = field(default_factory=dict)  # layer -> {"depth": {...}, "cluster": {...}}
     extracted: bool = True
     figure_layer: int | None = None
+    seconds: dict = field(default_factory=dict)  # wall time of extraction, depth probe, clustering
 
 
 def _label(name: str) -> str:
-    p = Path(name)
-    parts = [x for x in p.parts if x not in ("checkpoints", "export")]
-    return "/".join(parts[-2:]) if len(parts) >= 2 else p.name
+    """The checkpoint as the user named it: unique where the folder names are not
+    (runA/export and runB/export)."""
+    return str(name).rstrip("/") or str(name)
 
 
 def run_probe(
@@ -784,13 +785,16 @@ def run_probe(
     results: list[CheckpointResult] = []
     preds_for_figure, panels = [], []
     for ex, layers in zip(extractors, plan):
+        t_ex = time.perf_counter()
         feats, extracted = features_for(ex, layers, samples, skey, get_obs, cache, cfg.extract_batch, bar)
         res = CheckpointResult(_label(ex.name), ex.fingerprint, feats.num_layers, feats.grid,
                                int(next(iter(feats.tokens.values())).shape[-1]), extracted=extracted)
+        res.seconds = {"extract": time.perf_counter() - t_ex, "depth": 0.0, "cluster": 0.0}
         res.figure_layer = layers[len(layers) // 2] if cfg.layer == "all" else layers[0]
         for layer in layers:
             tok = feats.tokens[layer]
             entry = {}
+            t_d = time.perf_counter()
             if targets.depth is not None:
                 pb = bar(total=cfg.depth.steps, desc=f"depth probe {res.name} L{layer}") if bar else None
                 entry["depth"], pred = probe_depth(tok, feats.grid, targets.depth, samples, cfg.depth, pb,
@@ -799,10 +803,13 @@ def run_probe(
                     pb.close()
                 if layer == res.figure_layer:
                     preds_for_figure.append(pred)
+            t_c = time.perf_counter()
+            res.seconds["depth"] += t_c - t_d
             if targets.seg is not None:
                 entry["cluster"], panel = probe_clusters(tok, feats.grid, targets.seg, samples, cfg.cluster)
                 if layer == res.figure_layer:
                     panels.append((f"{res.name} (layer {layer})", *panel))
+            res.seconds["cluster"] += time.perf_counter() - t_c
             res.layers[layer] = entry
         results.append(res)
 
@@ -857,6 +864,7 @@ def _result_dict(r: CheckpointResult) -> dict:
         "extracted": r.extracted,
         "figure_layer": r.figure_layer,
         "layers": {str(k): v for k, v in r.layers.items()},
+        "seconds": {k: round(v, 2) for k, v in r.seconds.items()},
     }
 
 
