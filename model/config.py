@@ -32,7 +32,7 @@ class AutoencoderConfig:
 
     latent_channels: int = 8
     downsample: int = 8
-    widths: tuple[int, ...] = (24, 48, 64)  # one width per stride-2 stage, encoder order
+    widths: tuple[int, ...] = (16, 32, 64)  # one width per stride-2 stage, encoder order
     image_channels: int = 3
 
     def __post_init__(self):
@@ -273,7 +273,7 @@ PRESETS: dict[str, dict] = {
     # 2 cameras at 96 px -> 96 x 192 mosaic -> 12 x 24 latent -> 6 x 12 = 72 tokens per frame.
     "tiny": dict(
         image_size=(96, 96),
-        autoencoder=dict(latent_channels=8, downsample=8, widths=(24, 48, 64)),
+        autoencoder=dict(latent_channels=8, downsample=8, widths=(16, 32, 64)),
         patch_size=2,
         depth=4,
         video_dim=128,

@@ -63,10 +63,10 @@ def _rope_angles(pos: torch.Tensor, dim: int, theta: float) -> torch.Tensor:
     return (pos.double()[:, None] * inv).float()
 
 
-def rope_3d(positions: torch.Tensor, head_dim: int, theta: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(N, 3) integer (t, h, w) positions -> cos, sin of shape (N, head_dim/2)."""
+def rope_3d(positions: torch.Tensor, head_dim: int, theta: float) -> torch.Tensor:
+    """(N, 3) integer (t, h, w) positions -> rotation angles (N, head_dim/2)."""
     dt, dh, dw = rope_split(head_dim)
-    ang = torch.cat(
+    return torch.cat(
         [
             _rope_angles(positions[:, 0], dt, theta),
             _rope_angles(positions[:, 1], dh, theta),
@@ -74,20 +74,26 @@ def rope_3d(positions: torch.Tensor, head_dim: int, theta: float) -> tuple[torch
         ],
         dim=-1,
     )  # (N, hd/2)
-    return ang.cos(), ang.sin()
 
 
-def rope_1d(positions: torch.Tensor, head_dim: int, theta: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(N,) positions -> cos, sin (N, head_dim/2) over all channels of the head."""
-    ang = _rope_angles(positions, head_dim, theta)
-    return ang.cos(), ang.sin()
+def rope_1d(positions: torch.Tensor, head_dim: int, theta: float) -> torch.Tensor:
+    """(N,) positions -> rotation angles (N, head_dim/2) over all channels of the head."""
+    return _rope_angles(positions, head_dim, theta)
 
 
-def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate channel pairs (2i, 2i+1). x (B, nh, N, hd); cos, sin (N, hd/2)."""
-    x2 = x.unflatten(-1, (-1, 2))  # (B, nh, N, hd/2, 2)
-    a, b = x2[..., 0], x2[..., 1]
-    return torch.stack([a * cos - b * sin, a * sin + b * cos], dim=-1).flatten(-2)
+def rope_rotations(angles: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Angles (N, hd/2) -> unit complex rotations (N, 1, hd/2) in the complex type matching dtype."""
+    a = angles.to(dtype)
+    return torch.polar(torch.ones_like(a), a)[:, None, :]
+
+
+def apply_rope(x: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+    """Rotate channel pairs (2i, 2i+1) as complex numbers (Wan's rope_apply).
+
+    x (B, N, nh, hd) contiguous in the last dim; rot (N, 1, hd/2) complex -> (B, N, nh, hd).
+    """
+    xc = torch.view_as_complex(x.unflatten(-1, (-1, 2)))  # (B, N, nh, hd/2) complex
+    return torch.view_as_real(xc * rot).flatten(-2)
 
 
 # Patchify -----------------------------------------------------------------------------------

@@ -97,27 +97,35 @@ class Stream:
     """One expert's tokens entering a block.
 
     x (B, N, D); mod (B, G, 6, D) adaLN base per timestep group; sizes: the G contiguous group
-    lengths along N (None: G == 1, broadcast); rope (cos, sin) each (N, hd/2); ctx: text
+    lengths along N (None: G == 1, broadcast); rope: complex rotations (N, 1, hd/2); ctx: text
     (B, L, D) projected to this expert, or a per-block list of precomputed cross-attention (k, v).
     """
 
     x: torch.Tensor
     mod: torch.Tensor
     sizes: tuple[int, ...] | None
-    rope: tuple[torch.Tensor, torch.Tensor]
+    rope: torch.Tensor
     ctx: object
 
 
-def _per_group(fn, sizes, *tensors):
-    """Apply fn(x_segment, g) on the contiguous token groups of x (the first tensor) and re-join.
+def _per_group(x, sizes, fn, *vectors):
+    """fn(x, *vectors) with per-group (B, G, D) vectors on the G contiguous token groups of x.
 
     Modulating per group with (B, 1, D) vectors avoids materializing (B, N, 6, D) per-token
     modulation, which profiling showed cost as much as the FFN at tiny sizes.
     """
     if sizes is None:
-        return fn(*tensors, 0)
-    parts = [t.split(sizes, dim=1) for t in tensors]
-    return torch.cat([fn(*ps, g) for g, ps in enumerate(zip(*parts))], dim=1)
+        return fn(x, *vectors)
+    parts = x.split(sizes, dim=1)
+    return torch.cat([fn(p, *(v[:, g : g + 1] for v in vectors)) for g, p in enumerate(parts)], dim=1)
+
+
+def _modulate(x, shift, scale1):
+    return torch.addcmul(shift, x, scale1)  # x * (1 + scale) + shift, scale1 = 1 + scale
+
+
+def _gate(y, gate):
+    return y * gate
 
 
 class ExpertBlock(nn.Module):
@@ -126,13 +134,14 @@ class ExpertBlock(nn.Module):
     def __init__(self, dim: int, ffn: int, heads: int, head_dim: int):
         super().__init__()
         inner = heads * head_dim
-        self.heads, self.head_dim = heads, head_dim
+        self.heads, self.head_dim, self.inner = heads, head_dim, inner
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
-        self.q, self.k, self.v = nn.Linear(dim, inner), nn.Linear(dim, inner), nn.Linear(dim, inner)
+        self.qkv = nn.Linear(dim, 3 * inner)  # Q, K, V fused in one matmul (DiT / timm layout)
         self.q_norm, self.k_norm = RMSNorm(inner), RMSNorm(inner)
         self.o = nn.Linear(inner, dim)
         self.norm_cross = nn.LayerNorm(dim, eps=1e-6)  # Wan: cross_attn_norm=True (affine)
-        self.cross_q, self.cross_k, self.cross_v = nn.Linear(dim, inner), nn.Linear(dim, inner), nn.Linear(dim, inner)
+        self.cross_q = nn.Linear(dim, inner)
+        self.cross_kv = nn.Linear(dim, 2 * inner)
         self.cross_q_norm, self.cross_k_norm = RMSNorm(inner), RMSNorm(inner)
         self.cross_o = nn.Linear(inner, dim)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
@@ -144,32 +153,32 @@ class ExpertBlock(nn.Module):
         return t.unflatten(-1, (self.heads, self.head_dim)).transpose(1, 2)  # (B, nh, N, hd)
 
     def modulation_of(self, s: Stream) -> tuple[torch.Tensor, ...]:
-        return (s.mod + self.modulation).unbind(-2)  # 6 x (B, G, D): shift, scale, gate (attn, FFN)
+        """6 x (B, G, D): shift, 1 + scale, gate for attention, then the same for the FFN."""
+        m = (s.mod + self.modulation).unbind(-2)
+        return m[0], m[1] + 1, m[2], m[3], m[4] + 1, m[5]
 
     def attn_inputs(self, s: Stream, mod) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        shift, scale = mod[0], mod[1]
-        h = _per_group(lambda x, g: modulate(x, shift[:, g : g + 1], scale[:, g : g + 1]), s.sizes, self.norm1(s.x))
-        cos, sin = s.rope
-        q = apply_rope(self._heads(self.q_norm(self.q(h))), cos, sin)  # (B, nh, N, hd)
-        k = apply_rope(self._heads(self.k_norm(self.k(h))), cos, sin)
-        v = self._heads(self.v(h))
-        return q, k, v
+        h = _per_group(self.norm1(s.x), s.sizes, _modulate, mod[0], mod[1])  # (B, N, D)
+        q, k, v = self.qkv(h).split(self.inner, dim=-1)  # 3 x (B, N, nh*hd)
+        q = apply_rope(self.q_norm(q).unflatten(-1, (self.heads, self.head_dim)), s.rope).transpose(1, 2)
+        k = apply_rope(self.k_norm(k).unflatten(-1, (self.heads, self.head_dim)), s.rope).transpose(1, 2)
+        return q, k, self._heads(v)  # (B, nh, N, hd) each
 
     def context_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Projected text (B, L, D) -> cross-attention k, v (B, nh, L, hd)."""
-        return self._heads(self.cross_k_norm(self.cross_k(ctx))), self._heads(self.cross_v(ctx))
+        k, v = self.cross_kv(ctx).split(self.inner, dim=-1)
+        return self._heads(self.cross_k_norm(k)), self._heads(v)
 
     def attn_outputs(self, s: Stream, mod, o: torch.Tensor, ctx_kv, text_mask) -> torch.Tensor:
         """o (B, nh, N, hd) from the joint attention -> updated x (B, N, D)."""
-        gate_a, gate_f = mod[2], mod[5]
         y = self.o(o.transpose(1, 2).flatten(2))  # (B, N, D)
-        x = s.x + _per_group(lambda t, g: t * gate_a[:, g : g + 1], s.sizes, y)
+        x = s.x + _per_group(y, s.sizes, _gate, mod[2])
         ck, cv = ctx_kv
         cq = self._heads(self.cross_q_norm(self.cross_q(self.norm_cross(x))))  # (B, nh, N, hd)
         c = F.scaled_dot_product_attention(cq, ck, cv, attn_mask=text_mask)  # (B, nh, N, hd)
         x = x + self.cross_o(c.transpose(1, 2).flatten(2))
-        h = _per_group(lambda t, g: modulate(t, mod[3][:, g : g + 1], mod[4][:, g : g + 1]), s.sizes, self.norm2(x))
-        return x + _per_group(lambda t, g: t * gate_f[:, g : g + 1], s.sizes, self.ffn(h))
+        h = _per_group(self.norm2(x), s.sizes, _modulate, mod[3], mod[4])
+        return x + _per_group(self.ffn(h), s.sizes, _gate, mod[5])
 
 
 class MoTBlock(nn.Module):

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from . import flow
 from .config import ModelConfig
 from .dpt import DenseHeads
-from .layers import patchify, rope_1d, rope_3d, unpatchify
+from .layers import patchify, rope_1d, rope_3d, rope_rotations, unpatchify
 from .mot import ACT, CUR, FUT, FinalLayer, MoTBlock, Stream, TextProjection, TimeEmbedding, attention_mask
 from .preprocess import normalize_depth
 
@@ -83,12 +83,13 @@ class GeoSemWAM(nn.Module):
         t, i, j = torch.meshgrid(torch.arange(frames), torch.arange(gh), torch.arange(gw), indexing="ij")
         video_pos = torch.stack([t, i, j], -1).reshape(-1, 3)  # (F*gh*gw, 3) frame-major like patchify
         state_pos = torch.tensor([[-1, 0, 0]])
-        cos_v, sin_v = rope_3d(video_pos, cfg.head_dim, cfg.rope_theta)
-        cos_s, sin_s = rope_3d(state_pos, cfg.head_dim, cfg.rope_theta)
-        cos_a, sin_a = rope_1d(torch.arange(cfg.chunk_size), cfg.head_dim, cfg.rope_theta)
-        # Non-persistent: derived from the config, never stored in a checkpoint.
-        for name, val in dict(cos_v=cos_v, sin_v=sin_v, cos_s=cos_s, sin_s=sin_s, cos_a=cos_a, sin_a=sin_a).items():
-            self.register_buffer(f"rope_{name}", val, persistent=False)
+        # Angles (not complex rotations) as buffers so that .double() / .to() convert them; the
+        # rotations are built once per forward. Non-persistent: derived from the config.
+        self.register_buffer("rope_video", rope_3d(video_pos, cfg.head_dim, cfg.rope_theta), persistent=False)
+        self.register_buffer("rope_state", rope_3d(state_pos, cfg.head_dim, cfg.rope_theta), persistent=False)
+        self.register_buffer(
+            "rope_action", rope_1d(torch.arange(cfg.chunk_size), cfg.head_dim, cfg.rope_theta), persistent=False
+        )
 
     def initialize_weights(self):
         # Linear layers: Xavier uniform, zero bias (DiT / Wan init).
@@ -158,6 +159,8 @@ class GeoSemWAM(nn.Module):
     def _text_contexts(self, text, text_mask):
         ctx_v, ctx_a = self.video_text(text), self.action_text(text)  # (B, L, Dv), (B, L, Da)
         attn = text_mask[:, None, None, :].bool()  # (B, 1, 1, L) key padding for cross-attention
+        if bool(attn.all()):
+            attn = None  # nothing padded: unmasked attention is the same and cheaper
         return ctx_v, ctx_a, attn
 
     def _video_stream(self, video_latents, state, s_video, ctx_v) -> Stream:
@@ -168,20 +171,22 @@ class GeoSemWAM(nn.Module):
         x = self.patch_embed(patchify(video_latents, cfg.patch_size))  # (B, F*N, Dv)
         st = self.state_embed(state)[:, None]  # (B, 1, Dv)
         x = torch.cat([x[:, :N], st, x[:, N:]], dim=1)  # (B, F*N + 1, Dv)
-        cos = torch.cat([self.rope_cos_v[:N], self.rope_cos_s, self.rope_cos_v[N : Fr * N]])
-        sin = torch.cat([self.rope_sin_v[:N], self.rope_sin_s, self.rope_sin_v[N : Fr * N]])
+        ang = torch.cat([self.rope_video[:N], self.rope_state, self.rope_video[N : Fr * N]])  # (F*N + 1, hd/2)
+        rot = rope_rotations(ang, x.dtype)
         if Fr == 1:
             _, mod = self.video_time(torch.zeros(B, 1, device=x.device, dtype=x.dtype))  # (B, 1, 6, Dv)
-            return Stream(x, mod, None, (cos, sin), ctx_v)
+            return Stream(x, mod, None, rot, ctx_v)
         levels = torch.stack([torch.zeros_like(s_video), s_video], dim=1)  # (B, 2): CUR clean, FUT noisy
         _, mod = self.video_time(levels)  # (B, 2, 6, Dv)
-        return Stream(x, mod, (N + 1, (Fr - 1) * N), (cos, sin), ctx_v)  # per-token timestep groups
+        return Stream(x, mod, (N + 1, (Fr - 1) * N), rot, ctx_v)  # per-token timestep groups
 
-    def _action_stream(self, actions_noisy, s_action, ctx_a):
+    def _action_stream(self, actions_noisy, s_action, ctx_a, rot=None):
         H = actions_noisy.shape[1]
         x = self.action_embed(actions_noisy)  # (B, H, Da)
         emb, mod = self.action_time(s_action[:, None])  # (B, 1, Da), (B, 1, 6, Da): one level per sample
-        return Stream(x, mod, None, (self.rope_cos_a[:H], self.rope_sin_a[:H]), ctx_a), emb
+        if rot is None:
+            rot = rope_rotations(self.rope_action[:H], x.dtype)
+        return Stream(x, mod, None, rot, ctx_a), emb
 
     def _check_chunk(self, H):
         if H > self.config.chunk_size:
@@ -340,11 +345,12 @@ class GeoSemWAM(nn.Module):
             if i in collect:
                 outputs[i] = xv
         ctx = [blk.action.context_kv(ctx_a) for blk in self.blocks]  # computed once for all Euler steps
-        return {"kv": kvs, "ctx": ctx, "text_mask": tmask}, outputs
+        rot = rope_rotations(self.rope_action, ctx_a.dtype)
+        return {"kv": kvs, "ctx": ctx, "text_mask": tmask, "rope": rot}, outputs
 
     def action_velocity(self, actions_noisy, s_action, cache) -> torch.Tensor:
         """Action-expert velocity (B, H, A) against a prefill cache; s_action (B,)."""
-        as_, emb = self._action_stream(actions_noisy, s_action, cache["ctx"])
+        as_, emb = self._action_stream(actions_noisy, s_action, cache["ctx"], cache["rope"][: actions_noisy.shape[1]])
         for i, blk in enumerate(self.blocks):
             _, xa, _ = blk(i, None, as_, cache["text_mask"], kv_prefix=cache["kv"][i])
             as_.x = xa

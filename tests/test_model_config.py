@@ -84,7 +84,7 @@ def test_wan_preset_builds_on_meta_with_reference_sizes():
     # Wan2.2-TI2V-5B: ~5B; the reference action expert: ~1B.
     assert 4.8e9 < video < 5.2e9, video
     assert 0.95e9 < action < 1.1e9, action
-    assert model.blocks[0].action.q.weight.shape == (3072, 1024)  # QKV project 1024 -> 3072
+    assert model.blocks[0].action.qkv.weight.shape == (3 * 3072, 1024)  # Q, K, V each project 1024 -> 3072
     assert model.num_parameters(inference_only=True) == video + action
     assert 0 < dense < 0.02 * video
 

@@ -192,7 +192,7 @@ def test_plain_computes_no_video_or_dense_loss():
     assert not out["rgb"].requires_grad
     torch.testing.assert_close(out["loss"], out["act"])
     # the video expert still learns, through the action objective only
-    assert model.blocks[0].video.q.weight.grad.abs().sum() > 0
+    assert model.blocks[0].video.qkv.weight.grad.abs().sum() > 0
 
 
 @pytest.mark.parametrize(
