@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEPTH_RANGE
-from sim.evaluate import EXPERT, actions_to_execute, reset_policy
+from sim.evaluate import actions_to_execute, is_expert, reset_policy
 
 # --------------------------------------------------------------------------------------------
 # rerun logging
@@ -234,7 +234,7 @@ def run_deploy(
     period = 1.0 / hz
     limit = max_steps if max_steps is not None else int(env.max_steps)
     obs = env.reset(seed)
-    actor = env.expert() if policy is EXPERT or policy == EXPERT else policy
+    actor = env.expert() if is_expert(policy) else policy
     reset_policy(actor, seed)
     report = DeployReport(task, variant, int(seed), False, 0, None, hz)
     if logger is not None:

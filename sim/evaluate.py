@@ -167,6 +167,10 @@ class EpisodeRecord:
         return (self.policy, self.task, self.variant, self.seed)
 
 
+def is_expert(policy) -> bool:
+    return isinstance(policy, str) and policy == EXPERT
+
+
 def reset_policy(policy, seed: int) -> None:
     """reset() before an episode; a policy whose reset takes a seed gets the episode's, so that a
     stochastic policy (flow-matching noise) replays an episode identically in any worker and order."""
@@ -260,7 +264,7 @@ def run_episode(
     t0 = time.perf_counter()
     obs = env.reset(seed)
     sim_s += time.perf_counter() - t0
-    actor = env.expert() if policy is EXPERT or policy == EXPERT else policy
+    actor = env.expert() if is_expert(policy) else policy
     reset_policy(actor, seed)
     if frames is not None:
         frames.append(_video_frame(obs))
@@ -364,7 +368,7 @@ class EpisodeRunner:
     def policy(self, label: str):
         if label not in self.policies:
             factory = self.factories[label]
-            self.policies[label] = EXPERT if factory == EXPERT else factory()
+            self.policies[label] = EXPERT if is_expert(factory) else factory()
         return self.policies[label]
 
     def env(self, task: str, variant: str):
