@@ -107,7 +107,7 @@ def _run(task, episodes, out, variant, workers, seed, resolution, mode):
         cfg = CollectConfig(task, episodes, out, variant, workers, seed, resolution, mode)
         summary = collect(cfg, progress)
     except SchemaError as e:
-        raise UserError(f"cannot append to {out}: {e}") from None
+        raise UserError(f"cannot append: {e}") from None
     except RuntimeError as e:
         raise UserError(str(e)) from None
     finally:
