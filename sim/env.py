@@ -95,7 +95,7 @@ class PandaEnv:
     def reset(self, seed: int) -> dict:
         mj = self._mj
         self.episode = sample_episode(self.config.task, self.config.variant, int(seed))
-        xml = S.scene_mjcf(self.episode.layout, self.config.resolution)
+        xml = S.scene_mjcf(self.episode.layout)
         self.model = mj.MjModel.from_xml_string(xml)
         self.data = mj.MjData(self.model)
         mj.mj_resetDataKeyframe(self.model, self.data, 0)

@@ -144,10 +144,6 @@ class ScriptedExpert:
             self.pos, self.rot, self.grip = item
 
 
-def _yaw_of(rot: np.ndarray) -> float:
-    return float(np.arctan2(rot[1, 0], rot[0, 0]))
-
-
 def pick_and_place(ex: ScriptedExpert, obj: int, container: int):
     """Top-down grasp of a cube or cylinder, carry above the container, release over its centre."""
     env = ex.env

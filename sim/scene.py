@@ -176,7 +176,7 @@ MAX_RESOLUTION = 512  # offscreen framebuffer size
 MIN_RESOLUTION = 16
 
 
-def scene_mjcf(layout: EpisodeLayout, resolution: int = 96) -> str:
+def scene_mjcf(layout: EpisodeLayout) -> str:
     """The complete MJCF of one episode."""
     assets, robot_body, robot_extra = robot_mjcf(WRIST_CAMERA)
     top = layout.table_top
@@ -189,7 +189,8 @@ def scene_mjcf(layout: EpisodeLayout, resolution: int = 96) -> str:
         mat_material = ""
         mat_attr = f'rgba="{MAT_RGBA[layout.variant]}"'
     objects = "".join(object_mjcf(i, o, layout.mat_top) for i, o in enumerate(layout.objects))
-    znear, zfar = 0.01, DEPTH_RANGE[1] + 1.0  # fractions of extent are set below
+    # statistic extent is 1, so znear / zfar are in metres; zfar beyond the depth clip range
+    znear, zfar = 0.01, DEPTH_RANGE[1] + 1.0
     third = THIRD_CAMERA
     return f"""
 <mujoco model="geosem">
