@@ -568,16 +568,18 @@ def format_table(summary: dict, tasks: Iterable[str], variants: Iterable[str], l
     cols = [(t, v) for t in tasks for v in variants]
     header = ["policy"] + [column_name(t, v) for t, v in cols] + ["average"]
 
-    def cell(stats: dict | None) -> str:
+    def cell(stats: dict | None, digits: int = 0) -> str:
+        # Whole percents in the cells (50 episodes give steps of 2%), one decimal for the average,
+        # as in the paper's table.
         if not stats or not stats["episodes"]:
             return "-"
         lo, hi = stats["ci95"]
-        return f"{100 * stats['success_rate']:.1f} [{100 * lo:.0f},{100 * hi:.0f}]"
+        return f"{100 * stats['success_rate']:.{digits}f} [{100 * lo:.0f},{100 * hi:.0f}]"
 
     rows = []
     for label in labels:
         s = summary.get(label, {"cells": {}, "average": None})
-        row = [label] + [cell(s["cells"].get(f"{t}/{v}")) for t, v in cols] + [cell(s["average"])]
+        row = [label] + [cell(s["cells"].get(f"{t}/{v}")) for t, v in cols] + [cell(s["average"], 1)]
         rows.append(row)
     widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
 

@@ -309,7 +309,8 @@ def test_table_has_a_row_per_policy_and_the_average(tmp_path):
     assert lines[0].split() == ["policy", "easy-pick", "easy-pick-d", "average"]
     row_b = next(line for line in lines if line.startswith("ckpt-b"))
     lo, hi = wilson_interval(1, 2)
-    assert f"50.0 [{100 * lo:.0f},{100 * hi:.0f}]" in row_b and "0.0 [0," in row_b
+    assert f"50 [{100 * lo:.0f},{100 * hi:.0f}]" in row_b and " 0 [0," in row_b
+    assert row_b.split()[-2] == "25.0"  # the average: mean of 50% and 0%
 
 
 def test_cli_eval_expert_writes_records(tmp_path):
