@@ -220,11 +220,13 @@ def mosaic_to_tensor(rgb: np.ndarray, device) -> torch.Tensor:
 class MetricsLog:
     path: Path | None
 
+    t0: float = field(default_factory=time.time)
+
     def write(self, record: dict) -> None:
         if self.path is None:
             return
         with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
+            f.write(json.dumps({**record, "elapsed_s": round(time.time() - self.t0, 3)}) + "\n")
 
 
 @dataclass
