@@ -180,10 +180,11 @@ class GeoSemWAM(nn.Module):
         _, mod = self.video_time(levels)  # (B, 2, 6, Dv)
         return Stream(x, mod, (N + 1, (Fr - 1) * N), rot, ctx_v)  # per-token timestep groups
 
-    def _action_stream(self, actions_noisy, s_action, ctx_a, rot=None):
+    def _action_stream(self, actions_noisy, s_action, ctx_a, rot=None, time=None):
         H = actions_noisy.shape[1]
         x = self.action_embed(actions_noisy)  # (B, H, Da)
-        emb, mod = self.action_time(s_action[:, None])  # (B, 1, Da), (B, 1, 6, Da): one level per sample
+        # (B, 1, Da), (B, 1, 6, Da): one level per sample; `time` passes them precomputed
+        emb, mod = time if time is not None else self.action_time(s_action[:, None])
         if rot is None:
             rot = rope_rotations(self.rope_action[:H], x.dtype)
         return Stream(x, mod, None, rot, ctx_a), emb
@@ -348,26 +349,37 @@ class GeoSemWAM(nn.Module):
         rot = rope_rotations(self.rope_action, ctx_a.dtype)
         return {"kv": kvs, "ctx": ctx, "text_mask": tmask, "rope": rot}, outputs
 
-    def action_velocity(self, actions_noisy, s_action, cache) -> torch.Tensor:
-        """Action-expert velocity (B, H, A) against a prefill cache; s_action (B,)."""
-        as_, emb = self._action_stream(actions_noisy, s_action, cache["ctx"], cache["rope"][: actions_noisy.shape[1]])
+    def action_velocity(self, actions_noisy, s_action, cache, time=None) -> torch.Tensor:
+        """Action-expert velocity (B, H, A) against a prefill cache; s_action (B,), or `time` =
+        its precomputed action time embedding and modulation."""
+        rot = cache["rope"][: actions_noisy.shape[1]]
+        as_, emb = self._action_stream(actions_noisy, s_action, cache["ctx"], rot, time)
         for i, blk in enumerate(self.blocks):
             _, xa, _ = blk(i, None, as_, cache["text_mask"], kv_prefix=cache["kv"][i])
             as_.x = xa
         return self.action_head(as_.x, emb)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_actions(self, latent0, state, text, text_mask, noise=None, steps=None) -> torch.Tensor:
-        """The deployable path: (B, C, h, w) current latent -> (B, H, A) normalized action chunk."""
+        """The deployable path: (B, C, h, w) current latent -> (B, H, A) normalized action chunk.
+
+        Euler from s = 1 to 0 on the shifted schedule (flow.sample_schedule), as flow.euler_sample,
+        with the action time embeddings of all steps computed in one batch up front.
+        """
         cfg = self.config
         cache, _ = self.prefill(latent0, state, text, text_mask)
-        B = latent0.shape[0]
-        x = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=latent0.device, dtype=latent0.dtype)
+        B, dev, dt = latent0.shape[0], latent0.device, latent0.dtype
+        x = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=dev, dtype=dt)
         self._check_chunk(x.shape[1])
         steps = steps or cfg.flow.sample_steps
-        return flow.euler_sample(lambda a, s: self.action_velocity(a, s, cache), x, steps, cfg.flow.sample_shift)
+        levels = flow.sample_schedule(steps, cfg.flow.sample_shift, device=dev, dtype=dt)  # (steps + 1,)
+        emb, mod = self.action_time(levels[:-1, None, None].expand(steps, B, 1))  # (steps, B, 1, Da), (steps, B, 1, 6, Da)
+        for i in range(steps):
+            v = self.action_velocity(x, None, cache, time=(emb[i], mod[i]))
+            x = x + (levels[i + 1] - levels[i]) * v
+        return x
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def imagine(self, latent0, state, text, text_mask, noise=None, video_noise=None, steps=None) -> dict:
         """Joint denoising of the K future latents and the actions (the reference's slower 'joint'
         mode). Returns {"actions": (B, H, A), "latents": (B, K, C, h, w) normalized}."""
