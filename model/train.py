@@ -37,8 +37,8 @@ from model.ema import EMA
 class TrainConfig:
     """Everything about optimization and bookkeeping; the network lives in ModelConfig."""
 
-    steps: int = 6000  # WAM optimizer steps
-    ae_steps: int = 1500  # autoencoder optimizer steps (stage 1)
+    steps: int = 1200  # WAM optimizer steps
+    ae_steps: int = 1000  # autoencoder optimizer steps (stage 1)
     batch_size: int = 32  # global batch (split across DDP ranks)
     ae_batch_size: int = 32
     # The autoencoder is fully convolutional: it trains on random square crops of the mosaics
@@ -84,9 +84,14 @@ class TrainConfig:
             raise ValueError(f"val_fraction ({self.val_fraction}) must be in [0, 1)")
 
 
-# Per-preset training defaults (measured on the 2-core machine, docs/training.md).
+# Per-preset training defaults. `tiny` is sized for about 30 minutes on the 2-core CPU with 50
+# easy-pick demos (docs/training.md, "The tiny budget"): a geosem step is 26.8 GFLOP at batch 16
+# (FlopCounterMode) and the trunk runs at ~7% of the 300 GFLOP/s matmul peak (bench/
+# train_throughput.py), ~1.3 s/step; an AE step on 48 px crops is 6 GFLOP at batch 32. The lr is
+# above the reference's 1e-4, which fine-tunes a pretrained 5B model over tens of thousands of
+# steps; a 2M model from scratch in ~1k steps needs a larger one (nanoGPT-scale models use 6e-4..1e-3).
 TRAIN_PRESETS: dict[str, dict] = {
-    "tiny": dict(steps=6000, ae_steps=1500, batch_size=32, lr=3e-4),
+    "tiny": dict(steps=1200, ae_steps=1000, batch_size=16, lr=5e-4, val_every=300, ckpt_every=300),
 }
 
 # Config keys a resume may change: they extend or re-pace the run without changing what it learns.
