@@ -1,5 +1,5 @@
 """eval and deploy-sim with a real (one-step) trained checkpoint: WAMPolicy through the harness,
-the server, the CLI and its refusals. The run is trained once for the module (~30 s on 2 cores)."""
+the server, the CLI and its refusals. The run is trained once for the module (a minute or more on a loaded 2-core machine)."""
 
 from __future__ import annotations
 
@@ -78,13 +78,17 @@ def test_checkpoint_episode_replays_identically(policy):
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
 
 
-def test_served_checkpoint_matches_the_direct_call(run_dir, policy):
+def test_served_checkpoint_matches_the_direct_call_and_drives_deploy(run_dir, policy, tmp_path):
+    """One server for both checks: starting one (torch import, checkpoint load) is the slow part."""
     from geosem_cli.eval import checkpoint_policy
+    from sim.deploy import DeployLogger, run_deploy
     from sim.policy_server import PolicyServer
+    from sim.seeds import episode_seed
 
     obs = _obs(policy, 1)
     policy.reset(seed=9)
     direct = policy.predict_chunk(obs)
+    rrd = tmp_path / "ck.rrd"
     with PolicyServer(functools.partial(checkpoint_policy, str(run_dir), "cpu")) as server:
         client = server.client(timeout_s=300)
         assert client.n_action_steps == 5 and client.info["resolution"] == policy.resolution
@@ -95,6 +99,25 @@ def test_served_checkpoint_matches_the_direct_call(run_dir, policy):
         # A step folder still has its training heads: their future depth and classes come along.
         aux = client.last_aux
         assert aux is not None and aux["depth"].ndim == 3 and aux["seg"].shape == aux["depth"].shape
+
+        logger = DeployLogger(str(rrd))
+        report = run_deploy(TASK, "base", episode_seed(0, 0, "eval"), client, logger=logger,
+                            resolution=policy.resolution, max_steps=7, realtime=False, label=str(run_dir))
+        logger.close()
+    assert report.steps == 7 and len(report.roundtrip_s) == 2  # 5 + 2 actions
+    assert all(r >= i for r, i in zip(report.roundtrip_s, report.inference_s))
+
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    points = []
+    for c in RrdReader(str(rrd)).stream().to_chunks():
+        rows[c.entity_path] = rows.get(c.entity_path, 0) + c.num_rows
+        if c.entity_path == "/world/action_chunk/points":
+            points += c.to_record_batch().column("Points3D:positions").to_pylist()
+    assert rows["/world/cameras/wrist/rgb"] == 8
+    assert rows["/predictions/future_1/depth"] == 2 and rows["/predictions/future_2/seg"] == 2
+    assert [len(p) for p in points] == [16, 16]  # the whole predicted chunk is drawn, not only the executed 5
 
 
 def test_cli_compares_a_checkpoint_and_the_expert_on_identical_seeds(run_dir, tmp_path):
@@ -144,25 +167,3 @@ def test_cli_refuses_damaged_or_mismatched_checkpoints(run_dir, tmp_path):
     assert "damaged weights" in refuse(damaged)
 
     assert "n_action_steps (99)" in refuse(run_dir, "--n-action-steps", "99")
-
-
-def test_cli_deploy_sim_serves_the_checkpoint(run_dir, tmp_path):
-    from rerun.chunk import RrdReader
-    from typer.testing import CliRunner
-
-    from geosem_cli.main import app
-
-    rrd = tmp_path / "ck.rrd"
-    res = CliRunner().invoke(app, ["deploy-sim", str(run_dir), "--task", TASK, "--max-steps", "5",
-                                   "--no-realtime", "--rrd", str(rrd)])
-    assert res.exit_code == 0, res.output
-    assert "policy server at 127.0.0.1:" in res.output and "end-to-end latency" in res.output
-    rows: dict[str, int] = {}
-    points = []
-    for c in RrdReader(str(rrd)).stream().to_chunks():
-        rows[c.entity_path] = rows.get(c.entity_path, 0) + c.num_rows
-        if c.entity_path == "/world/action_chunk/points":
-            points += c.to_record_batch().column("Points3D:positions").to_pylist()
-    assert rows["/world/cameras/wrist/rgb"] == 6
-    assert rows["/predictions/future_1/depth"] == 1 and rows["/predictions/future_2/seg"] == 1
-    assert len(points) == 1 and len(points[0]) == 16  # the whole predicted chunk is drawn
