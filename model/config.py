@@ -265,10 +265,12 @@ class ModelConfig:
 
 # Named size presets (DiT's DiT_models). Parameter counts (video expert + action expert +
 # embeddings = inference path; dense heads apart) as printed by bench/param_counts.py:
-#   tiny       ~1.5M inference path (+ ~0.3M geosem heads), AE ~0.3M; 72 tokens per frame
-#   small      ~12M inference path; 6 layers, 256 / 128 wide
-#   wan2.2-5b  ~5.0B video expert + ~1.0B action expert (facts sheet: 30 x 3072, 24 x 128 heads,
-#              FFN 14336 as Wan2.2-TI2V-5B; action expert 1024 wide, FFN 4096, QKV 1024 -> 3072)
+#   tiny       1.29M video + 0.48M action = 1.76M inference path (+ 0.14M geosem dense heads),
+#              AE 0.25M; 72 tokens per frame
+#   small      7.06M video + 2.60M action = 9.66M (+ 1.21M dense heads), AE 1.0M; 128 tokens per frame
+#   wan2.2-5b  4.988B video expert + 1.017B action expert (+ 39M dense heads). Facts sheet:
+#              30 x 3072, 24 x 128 heads, FFN 14336 as Wan2.2-TI2V-5B; action expert 1024 wide,
+#              FFN 4096, QKV 1024 -> 3072
 PRESETS: dict[str, dict] = {
     # 2 cameras at 96 px -> 96 x 192 mosaic -> 12 x 24 latent -> 6 x 12 = 72 tokens per frame.
     "tiny": dict(
