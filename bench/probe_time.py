@@ -33,7 +33,7 @@ def make_checkpoint(folder: Path, data: Path, steps: int) -> Path:
 
     cfg = T.resolve_run_config([data], "geosem", "tiny", overrides={
         "train.steps": steps, "train.ae_steps": steps, "train.batch_size": 8, "train.ae_batch_size": 8,
-        "train.val_every": 10**6, "train.ckpt_every": 10**6})
+        "train.val_every": 10**6, "train.ckpt_every": 10**6, "train.val_windows": 8})
     run = folder / "run"
     T.run(run, T.add_layout(cfg), progress=False)
     return run
@@ -43,7 +43,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, help="dataset (default: collect 12 easy-pick episodes at 96 px)")
     ap.add_argument("--checkpoint", type=Path, help="checkpoint (default: a tiny run trained for --train-steps)")
-    ap.add_argument("--train-steps", type=int, default=20)
+    ap.add_argument("--train-steps", type=int, default=5)
     ap.add_argument("--samples", type=int, default=None, help="default: geosem probe's default")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's choice)")
     args = ap.parse_args()

@@ -82,3 +82,20 @@ def test_cli_on_real_checkpoint(tiny_run, tiny_dataset, tmp_path):
     report = json.loads((tmp_path / "o" / "probe.json").read_text())
     assert report["samples"]["num_train"] + report["samples"]["num_heldout"] == 24
     assert (tmp_path / "o" / "probe_depth.png").is_file() and (tmp_path / "o" / "probe_clusters.png").is_file()
+
+
+def test_batched_extraction_equals_one_observation_at_a_time(tiny_run, tiny_dataset):
+    """Batching (and padding instructions of different lengths) must not change a token: each
+    must be what the deployed policy computes for that observation alone."""
+    info = P.schema.validate(tiny_dataset)
+    samples = P.select_samples(info, 6, 0.5, 0)
+    obs = P.read_observations(info.path, samples, info.cameras)
+    obs[0] = dict(obs[0], instruction="pick up the cube and lift it well above the table, slowly")
+    ex = P.TokenExtractor(tiny_run)
+    batched, grid = ex.extract(obs, [1, 3], batch=6)
+    single, _ = ex.extract(obs, [1, 3], batch=1)
+    assert grid == (3, 6) and batched[1].shape == (6, 18, 128)
+    for layer in (1, 3):
+        np.testing.assert_allclose(batched[layer], single[layer], rtol=1e-4, atol=1e-5)
+    # Tokens depend on the observation: two different frames do not give the same tokens.
+    assert not np.allclose(single[3][1], single[3][2])
