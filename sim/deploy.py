@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEPTH_RANGE
-from sim.evaluate import actions_to_execute, is_expert, reset_policy
+from sim.evaluate import actions_to_execute, divergence_reason, is_expert, reset_policy
 
 # --------------------------------------------------------------------------------------------
 # rerun logging
@@ -274,7 +274,7 @@ def run_deploy(
         try:
             obs, done, _ = env.step(action)
         except SimulationDiverged as e:
-            report.failure = f"simulation diverged at step {step}: {e}"
+            report.failure = divergence_reason(step, e)
             break
         report.steps += 1
         if logger is not None:

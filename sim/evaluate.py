@@ -197,6 +197,12 @@ def actions_to_execute(policy, chunk_len: int, n_action_steps: int | None) -> in
     return default_n_action_steps(chunk_len)
 
 
+def divergence_reason(step: int, error: Exception) -> str:
+    # sim.env's own message already reads "simulation diverged at step t of seed s"
+    text = str(error)
+    return text if text.startswith("simulation diverged") else f"simulation diverged at step {step}: {text}"
+
+
 def _finite_state(obs: dict) -> bool:
     return all(np.all(np.isfinite(np.asarray(obs[k], np.float64))) for k in STATE_KEYS if k in obs)
 
@@ -286,7 +292,7 @@ def run_episode(
             try:
                 obs, done, info = env.step(action)
             except SimulationDiverged as e:
-                failure = f"simulation diverged at step {steps}: {e}"
+                failure = divergence_reason(steps, e)
             sim_s += time.perf_counter() - t0
             if failure is None and not _finite_state(obs):
                 failure = f"simulation diverged at step {steps}: non-finite robot state"
