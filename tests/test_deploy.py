@@ -7,7 +7,7 @@ import pytest
 
 from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES
 from sim.evaluate import EXPERT
-from sim.policy_server import PolicyServer, PolicyServerError, handle
+from sim.policy_server import PolicyServer, handle
 from sim.seeds import episode_seed
 
 TASK = "easy-pick"

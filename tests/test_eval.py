@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import pytest
@@ -11,8 +10,6 @@ import pytest
 from geosem_common.schema import ACTION_DIM
 from sim.evaluate import (
     EXPERT,
-    EpisodeJob,
-    EpisodeRunner,
     EvalConfig,
     EvalResumeError,
     default_n_action_steps,
@@ -342,3 +339,38 @@ def test_cli_eval_refuses_bad_input_in_one_sentence(tmp_path):
     assert res.exit_code == 2 and "nothing to evaluate" in res.output
     res = runner.invoke(app, ["eval", str(tmp_path / "missing"), "--task", TASK, "--episodes", "1"])
     assert res.exit_code == 2 and "does not exist" in res.output and len(res.output.strip().splitlines()) == 1
+
+
+def test_ctrl_c_keeps_finished_episodes_and_a_rerun_completes(tmp_path):
+    """A real SIGINT to `geosem eval` with two workers: the file stays complete and resumable."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "ev"
+    cmd = [sys.executable, "-m", "geosem_cli.main", "eval", "--policy", "expert", "--task", TASK,
+           "--episodes", "12", "--max-steps", "4", "--resolution", "32", "--workers", "2",
+           "--out", str(out), "--no-progress"]
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # its own group: the signal reaches it and its workers only
+    info = out / "eval_info.json"
+    deadline = time.monotonic() + 240
+    while not info.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert proc.poll() is None, "the evaluation ended before it could be interrupted"
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
+    _, err = proc.communicate(timeout=120)
+    kept = json.loads(info.read_text())["episodes"]
+    if proc.returncode == 0:
+        pytest.skip("the machine ran all 12 episodes before the signal arrived")
+    assert proc.returncode == 130 and "interrupted" in err
+    assert 1 <= len(kept) < 12
+
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    episodes = json.loads(info.read_text())["episodes"]
+    assert len(episodes) == 12 and len({e["seed"] for e in episodes}) == 12
+    assert {e["seed"]: e["wall_s"] for e in kept}.items() <= {e["seed"]: e["wall_s"] for e in episodes}.items()
