@@ -212,8 +212,6 @@ class ModelConfig:
             raise ValueError(
                 f"dense reassemble_channels {self.dense.reassemble_channels} needs one entry per tap {taps}"
             )
-        if self.loss.uses_future and self.future_frames < 1:
-            raise ValueError("variant with a world-model loss needs future_frames >= 1")
 
     # derived sizes -----------------------------------------------------------------------
     @property

@@ -341,3 +341,35 @@ def test_missing_aux_target_is_reported():
     del b["depth"]
     with pytest.raises(KeyError, match="depth"):
         GeoSemWAM(cfg)(b)
+
+
+def test_padded_text_tokens_are_ignored():
+    cfg = small_cfg("rgb")
+    model = randomize(GeoSemWAM(cfg)).eval()
+    b = make_batch(cfg)
+    lat0, st, tx, tm = inputs(b)
+    tm = tm.clone()
+    tm[:, 3:] = False  # the last two tokens are padding
+    noise = torch.randn(3, cfg.chunk_size, cfg.action_dim)
+    a = model.predict_actions(lat0, st, tx, tm, noise=noise, steps=2)
+    tx2 = tx.clone()
+    tx2[:, 3:] = 100.0
+    b2 = model.predict_actions(lat0, st, tx2, tm, noise=noise, steps=2)
+    torch.testing.assert_close(a, b2, atol=1e-5, rtol=1e-5)
+    tx3 = tx.clone()
+    tx3[:, 0] += 1.0
+    assert (model.predict_actions(lat0, st, tx3, tm, noise=noise, steps=2) - a).abs().max() > 1e-4
+
+
+def test_predict_dense_and_imagine_need_their_heads():
+    cfg = small_cfg("geosem")
+    model = randomize(GeoSemWAM(cfg)).eval()
+    b = make_batch(cfg)
+    pred = model.predict_dense(*inputs(b)[:1], b["latents"][:, 1:], *inputs(b)[1:])
+    assert pred["depth"].shape == (3, cfg.future_frames, *cfg.aux_size)
+    assert 0 <= pred["depth"].min() and pred["depth"].max() <= 1
+    assert pred["seg"].shape == (3, cfg.future_frames, cfg.num_classes, *cfg.aux_size)
+    plain = GeoSemWAM(small_cfg("plain"))
+    assert plain.predict_dense(*inputs(b)[:1], b["latents"][:, 1:], *inputs(b)[1:]) == {}
+    with pytest.raises(ValueError, match="imagine needs the video head"):
+        plain.imagine(*inputs(b))
