@@ -164,24 +164,27 @@ def test_plain_computes_no_video_or_aux_loss_and_needs_no_depth(tmp_path):
     assert not data.with_depth and not data.with_seg and data.store.depth is None
 
 
-def test_plain_video_parameters_get_gradient_only_through_the_action_loss(tmp_path):
+def test_plain_loss_does_not_depend_on_future_frames_but_trains_the_video_expert(tmp_path):
     path = write_synthetic(tmp_path / "d.hdf5", episodes=4)
     cfg = tiny_config(path, "plain", ae_steps=0)
     data = T.prepare_data(cfg, [path], None, T.Dist(), progress=False)[0]
     wam = T.build_wam(T.model_config_from(cfg))
     batch = T.to_torch(data.batch(np.arange(8)), "cpu")
-    out = wam(batch)
-    out["loss"].backward()
-    g1 = {n: p.grad.clone() for n, p in wam.named_parameters() if p.grad is not None}
-    # changing the future frames changes nothing: they never enter the network
-    wam.zero_grad()
-    batch["latents"][:, 1:] = torch.randn_like(batch["latents"][:, 1:]) * 10
-    torch.manual_seed(0)
-    wam(batch)["loss"]
-    torch.manual_seed(0)
-    out_a = wam(batch)["loss"]
-    batch["latents"][:, 1:] = 0
-    torch.manual_seed(0)
-    out_b = wam(batch)["loss"]
-    assert torch.equal(out_a, out_b)
-    assert any("blocks" in n for n in g1)  # the video expert learns, through the actions
+    # a few steps first: adaLN-Zero gates start at 0, so at initialization no gradient reaches the trunk
+    opt = torch.optim.AdamW(wam.parameters(), lr=1e-3)
+    for _ in range(3):
+        T.forward_backward(wam, opt, batch, T.Dist())
+        opt.step()
+    losses = []
+    for future in (torch.randn_like(batch["latents"][:, 1:]) * 10, torch.zeros_like(batch["latents"][:, 1:])):
+        batch["latents"][:, 1:] = future
+        torch.manual_seed(0)
+        wam.zero_grad()
+        out = wam(batch)
+        out["loss"].backward()
+        losses.append(out["loss"].detach())
+    assert torch.equal(losses[0], losses[1])  # the future frames never enter the network
+    grads = {n: p.grad for n, p in wam.named_parameters() if p.grad is not None}
+    # the video expert still learns, through the action objective alone
+    assert grads["patch_embed.weight"].abs().sum() > 0
+    assert any(n.startswith("blocks.0.video.") and g.abs().sum() > 0 for n, g in grads.items())
