@@ -103,11 +103,14 @@ def bench_autoencoder(data_path, preset: str, batch_size: int, steps: int = 5) -
     cfg = T.add_layout(T.resolve_run_config([data_path], "rgb", preset, None, {}))
     mc = T.model_config_from(cfg)
     store = D.load_frames([data_path], image_size=mc.image_size, load_depth=False, load_seg=False)
+    crop = T.train_config_from(cfg).ae_crop
     ae = T.build_autoencoder(mc)
     opt = torch.optim.AdamW(ae.parameters(), lr=1e-3)
     times = []
+    gen = np.random.default_rng(0)
     for i in range(steps + 1):
-        x = T.mosaic_to_tensor(store.rgb[np.random.default_rng(i).integers(0, store.num_frames, batch_size)], "cpu")
+        x = T.mosaic_to_tensor(store.rgb[gen.integers(0, store.num_frames, batch_size)], "cpu")
+        x = T.random_crops(x, crop, ae.downsample, gen)  # as the AE stage trains (TrainConfig.ae_crop)
         t = time.perf_counter()
         loss, _ = ae.reconstruction_loss(x)
         opt.zero_grad()
@@ -139,7 +142,7 @@ def main() -> None:
     results = {}
     for preset in args.presets.split(","):
         ae_s = bench_autoencoder(data, preset, args.batch_size)
-        print(f"\n[{preset}] autoencoder stage: {1e3 * ae_s:.0f} ms/step at batch {args.batch_size}")
+        print(f"\n[{preset}] autoencoder stage: {1e3 * ae_s:.0f} ms/step at batch {args.batch_size} (crops)")
         for variant in args.variants.split(","):
             r = bench_variant(data, preset, variant, args.steps, args.batch_size, not args.no_profile)
             results[(preset, variant)] = r
