@@ -28,7 +28,12 @@ def measure(label, factory, workers: int, args) -> dict:
     from sim.evaluate import EvalConfig, evaluate
 
     config = EvalConfig(tasks=(args.task,), variants=("base",), episodes=args.episodes, seed=args.seed,
-                        workers=workers, resolution=args.resolution, max_steps=args.max_steps)
+                        workers=workers, resolution=args.resolution, max_steps=args.max_steps,
+                        threads=args.threads)
+    if workers == 1 and args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     result = evaluate(config, {label: factory}, None, progress=False)
     wall = time.perf_counter() - t0
@@ -58,6 +63,7 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=None, help="default: the checkpoint's, else 96")
     ap.add_argument("--max-steps", type=int, default=None, help="cap episodes (a checkpoint that fails runs to the limit)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads per process (default: cores / workers)")
     args = ap.parse_args()
 
     from sim.evaluate import EXPERT

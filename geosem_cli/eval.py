@@ -116,6 +116,7 @@ def eval_command(
     resolution: int = typer.Option(None, "--resolution", help="Camera resolution (default: the checkpoint's, else 96)."),
     max_steps: int = typer.Option(None, "--max-steps", help="Override the per-task step limit."),
     device: str = typer.Option("cpu", "--device", help="Torch device for checkpoints."),
+    threads: int = typer.Option(None, "--threads", help="Torch threads per process (default: the cores shared among workers)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
     """Evaluate policies in closed loop and print a success table with 95% intervals."""
@@ -132,6 +133,14 @@ def eval_command(
         if videos and out is None:
             raise UserError("--videos needs --out, the folder the videos are written to")
 
+        if threads is not None and threads < 1:
+            raise UserError(f"--threads must be >= 1, got {threads}")
+        if threads is not None and paths:
+            import torch
+
+            # In this process (workers=1) at once; workers get it through EvalConfig.threads. On a
+            # loaded machine fewer threads than cores is much faster (oversubscribed OpenMP spins).
+            torch.set_num_threads(threads)
         factories: dict[str, object] = {}
         info: dict[str, dict] = {}
         resolutions = set()
@@ -163,6 +172,7 @@ def eval_command(
                 resolution=resolution,
                 max_steps=max_steps,
                 videos=videos,
+                threads=threads,
             )
         except ValueError as e:
             raise UserError(str(e)) from None

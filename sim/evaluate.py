@@ -92,6 +92,7 @@ class EvalConfig:
     resolution: int = 96  # camera images, pixels (square); must match what the policy was trained on
     max_steps: int | None = None  # override of the per-task step limit (None = the task's own)
     videos: int = 0  # mp4 of the first N episodes of every (policy, task, variant)
+    threads: int | None = None  # torch/OpenMP threads per worker; None = the cores shared among workers
 
     def __post_init__(self):
         from sim.tasks import TASKS, VARIANTS
@@ -122,6 +123,8 @@ class EvalConfig:
             raise ValueError(f"max_steps ({self.max_steps}) must be >= 1")
         if self.videos < 0:
             raise ValueError(f"videos ({self.videos}) must be >= 0")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads ({self.threads}) must be >= 1")
 
     def protocol(self) -> dict:
         """The settings two evaluations must share for their episodes to be pooled on resume."""
@@ -688,7 +691,7 @@ def _run_pool(jobs, policies, config, video_dir, finished) -> None:
     except (pickle.PicklingError, AttributeError, TypeError) as e:
         raise ValueError(f"a policy factory cannot be sent to worker processes ({e}); use workers=1") from None
     workers = min(config.workers, len(jobs))
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = config.threads or max(1, (os.cpu_count() or 1) // workers)
     # spawn, not fork: MuJoCo's EGL context and torch's thread pools do not survive a fork.
     ctx = mp.get_context("spawn")
     pool = ctx.Pool(workers, initializer=_worker_init, initargs=(blob, threads))
