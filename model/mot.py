@@ -169,6 +169,30 @@ class ExpertBlock(nn.Module):
         k, v = self.cross_kv(ctx).split(self.inner, dim=-1)
         return self._heads(self.cross_k_norm(k)), self._heads(v)
 
+    def step_modulations(self, mod: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
+        """Precomputed modulation of every denoising step: mod (S, B, 1, 6, D) -> S tuples as
+        `modulation_of` returns them (used by `cached_step`)."""
+        m = (mod + self.modulation).unbind(-2)  # 6 x (S, B, 1, D)
+        m = (m[0], m[1] + 1, m[2], m[3], m[4] + 1, m[5])
+        return list(zip(*(t.unbind(0) for t in m)))
+
+    def cached_step(self, x, mod, rot, kv_prefix, ctx_kv, text_mask) -> torch.Tensor:
+        """This expert alone against cached prefix K/V: the same math as MoTBlock.forward with a
+        single stream and `kv_prefix`, in fewer Python steps, since the Euler loop runs it
+        steps x depth times per chunk. x (B, N, D); mod from `step_modulations`."""
+        shift, scale1, gate, shift2, scale2, gate2 = mod
+        q, k, v = self.qkv(torch.addcmul(shift, self.norm1(x), scale1)).split(self.inner, dim=-1)
+        q = apply_rope(self.q_norm(q).unflatten(-1, (self.heads, self.head_dim)), rot).transpose(1, 2)
+        k = apply_rope(self.k_norm(k).unflatten(-1, (self.heads, self.head_dim)), rot).transpose(1, 2)
+        k = torch.cat([kv_prefix[0], k], dim=2)  # (B, nh, Np + N, hd)
+        v = torch.cat([kv_prefix[1], self._heads(v)], dim=2)
+        o = F.scaled_dot_product_attention(q, k, v)  # (B, nh, N, hd): sees the prefix and itself
+        x = torch.addcmul(x, self.o(o.transpose(1, 2).flatten(2)), gate)
+        cq = self._heads(self.cross_q_norm(self.cross_q(self.norm_cross(x))))
+        c = F.scaled_dot_product_attention(cq, ctx_kv[0], ctx_kv[1], attn_mask=text_mask)
+        x = x + self.cross_o(c.transpose(1, 2).flatten(2))
+        return torch.addcmul(x, self.ffn(torch.addcmul(shift2, self.norm2(x), scale2)), gate2)
+
     def attn_outputs(self, s: Stream, mod, o: torch.Tensor, ctx_kv, text_mask) -> torch.Tensor:
         """o (B, nh, N, hd) from the joint attention -> updated x (B, N, D)."""
         y = self.o(o.transpose(1, 2).flatten(2))  # (B, N, D)

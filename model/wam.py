@@ -374,9 +374,13 @@ class GeoSemWAM(nn.Module):
         steps = steps or cfg.flow.sample_steps
         levels = flow.sample_schedule(steps, cfg.flow.sample_shift, device=dev, dtype=dt)  # (steps + 1,)
         emb, mod = self.action_time(levels[:-1, None, None].expand(steps, B, 1))  # (steps, B, 1, Da), (steps, B, 1, 6, Da)
+        mods = [blk.action.step_modulations(mod) for blk in self.blocks]  # [layer][step] -> 6 tensors
+        rot = cache["rope"][: x.shape[1]]
         for i in range(steps):
-            v = self.action_velocity(x, None, cache, time=(emb[i], mod[i]))
-            x = x + (levels[i + 1] - levels[i]) * v
+            h = self.action_embed(x)  # (B, H, Da)
+            for j, blk in enumerate(self.blocks):
+                h = blk.action.cached_step(h, mods[j][i], rot, cache["kv"][j], cache["ctx"][j], cache["text_mask"])
+            x = x + (levels[i + 1] - levels[i]) * self.action_head(h, emb[i])
         return x
 
     @torch.inference_mode()
