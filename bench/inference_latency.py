@@ -108,7 +108,8 @@ def main():
         med, p95 = summary(res[name]["wall"])
         print(f"{label:<18}{med:>10.2f}{p95:>9.2f}{statistics.median(res[name]['cpu']):>15.2f}")
     g, r = statistics.median(res["geosem"]["wall"]), statistics.median(res["rgb"]["wall"])
-    print(f"geosem / rgb median: {g / r:.3f}")
+    gc, rc = statistics.median(res["geosem"]["cpu"]), statistics.median(res["rgb"]["cpu"])
+    print(f"geosem / rgb median: {g / r:.3f} wall, {gc / rc:.3f} cpu time (the robust one on a loaded machine)")
     print(f"imagine / cached median: {statistics.median(res['imagine']['wall']) / g:.2f}")
     print(f"load average at the end: {' '.join(f'{x:.1f}' for x in os.getloadavg())} (figures are pessimistic when > cores)")
 
