@@ -24,6 +24,7 @@ def deploy_command(
     resolution: int = typer.Option(None, "--resolution", help="Camera resolution (default: the checkpoint's, else 96)."),
     realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="Keep the task's control rate (sleep between ticks)."),
     device: str = typer.Option("cpu", "--device", help="Torch device for the policy server."),
+    threads: int = typer.Option(None, "--threads", help="Torch threads of the policy server (default: torch's)."),
 ) -> None:
     """Deploy a policy on the simulated robot and report its outcome, latency and loop jitter."""
     with user_errors():
@@ -43,6 +44,8 @@ def deploy_command(
             raise UserError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
         if n_action_steps is not None and n_action_steps < 1:
             raise UserError(f"--n-action-steps must be >= 1, got {n_action_steps}")
+        if threads is not None and threads < 1:
+            raise UserError(f"--threads must be >= 1, got {threads}")
         if max_steps is not None and max_steps < 1:
             raise UserError(f"--max-steps must be >= 1, got {max_steps}")
         if rrd is not None:
@@ -60,7 +63,8 @@ def deploy_command(
             else:
                 from geosem_cli.eval import checkpoint_policy
 
-                server = PolicyServer(functools.partial(checkpoint_policy, checkpoint, device, n_action_steps))
+                server = PolicyServer(functools.partial(checkpoint_policy, checkpoint, device, n_action_steps),
+                                      threads=threads)
                 try:
                     server.start()  # a bad checkpoint raises its CheckpointError here
                 except PolicyServerError as e:

@@ -423,8 +423,9 @@ def _worker_init(blob: bytes, threads: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # Unpickling the factories may import torch: limit its threads first so that W workers
     # share the cores instead of each spawning one thread per core.
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = str(threads)
+    from sim.policy_server import limit_threads
+
+    limit_threads(threads)
     global _RUNNER
     factories, config, video_dir = pickle.loads(blob)
     _RUNNER = EpisodeRunner(factories, config, video_dir)

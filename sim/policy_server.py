@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import sys
 import threading
 import time
 from multiprocessing import AuthenticationError
@@ -104,12 +105,24 @@ def _picklable(e: Exception):
         return None
 
 
-def serve(factory, host: str, port: int, authkey: bytes, ready) -> None:
+def limit_threads(threads: int | None) -> None:
+    """Cap OpenMP/MKL threads of this process; before torch is imported the variables suffice."""
+    if threads is None:
+        return
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    torch = sys.modules.get("torch")  # already imported: tell it directly (sim does not import it)
+    if torch is not None:
+        torch.set_num_threads(threads)
+
+
+def serve(factory, host: str, port: int, authkey: bytes, ready, threads: int | None = None) -> None:
     """Server process body: build the policy, report the address on `ready`, answer clients.
 
     One client at a time; the server exits on a "close" request or when `ready` (the parent's
     end of the pipe) closes, so it never outlives the process that started it.
     """
+    limit_threads(threads)
     try:
         policy = factory()
         listener = Listener((host, port), authkey=authkey)
@@ -154,9 +167,13 @@ class PolicyServer:
         chunk = client.act(obs)
     """
 
-    def __init__(self, factory, host: str = "127.0.0.1", port: int = 0, start_timeout_s: float = 300.0):
+    def __init__(self, factory, host: str = "127.0.0.1", port: int = 0, start_timeout_s: float = 300.0,
+                 threads: int | None = None):
         if start_timeout_s <= 0:
             raise ValueError(f"start_timeout_s ({start_timeout_s}) must be > 0")
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads ({threads}) must be >= 1")
+        self.threads = threads
         self.factory = factory
         self.host, self.port = host, port
         self.start_timeout_s = start_timeout_s
@@ -173,7 +190,7 @@ class PolicyServer:
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe()
         self.process = ctx.Process(
-            target=serve, args=(self.factory, self.host, self.port, self.authkey, child), daemon=True
+            target=serve, args=(self.factory, self.host, self.port, self.authkey, child, self.threads), daemon=True
         )
         self.process.start()
         child.close()
