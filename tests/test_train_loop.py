@@ -45,9 +45,10 @@ def data(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def geosem_run(data, tmp_path_factory):
+def geosem_run(tiny_dataset, tmp_path_factory):
+    """A few steps on a real collected dataset (tests/conftest.py: 4 easy-pick episodes)."""
     run_dir = tmp_path_factory.mktemp("runs") / "geosem"
-    summary = T.run(run_dir, tiny_config(data, steps=40, val_every=40, ckpt_every=20), progress=False)
+    summary = T.run(run_dir, tiny_config(tiny_dataset, steps=40, val_every=40, ckpt_every=20, ae_steps=40), progress=False)
     return run_dir, summary
 
 
@@ -64,7 +65,8 @@ def test_training_lowers_every_loss_term(geosem_run):
         assert math.isfinite(last[key])
     recs = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     ae = [r for r in recs if r.get("stage") == "autoencoder" and "loss" in r]
-    assert ae[-1]["loss"] < ae[0]["loss"] and math.isfinite(summary.ae_psnr)
+    first_ae, last_ae = np.mean([r["loss"] for r in ae[:5]]), np.mean([r["loss"] for r in ae[-5:]])
+    assert last_ae < first_ae and math.isfinite(summary.ae_psnr)
     train = wam_records(run_dir)
     assert [r["step"] for r in train] == list(range(1, 41))
     assert all({"rgb", "geo", "sem", "act", "lr", "samples_per_s"} <= set(r) for r in train)
@@ -137,9 +139,9 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(dat
     assert all(torch.isfinite(v).all() for v in ckpt.load(last).model.values())
 
 
-def test_geosem_export_has_exactly_the_tensors_of_an_rgb_export(data, geosem_run, tmp_path):
+def test_geosem_export_has_exactly_the_tensors_of_an_rgb_export(tiny_dataset, geosem_run, tmp_path):
     run_dir, _ = geosem_run
-    T.run(tmp_path / "rgb", tiny_config(data, "rgb", steps=2, ckpt_every=2), progress=False)
+    T.run(tmp_path / "rgb", tiny_config(tiny_dataset, "rgb", steps=2, ckpt_every=2), progress=False)
     geo = ckpt.load(run_dir / "export").model
     rgb = ckpt.load(tmp_path / "rgb" / "export").model
     assert {k: tuple(v.shape) for k, v in geo.items()} == {k: tuple(v.shape) for k, v in rgb.items()}
