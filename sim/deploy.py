@@ -171,6 +171,7 @@ class DeployReport:
     tick_error_s: list = field(default_factory=list)  # per tick, start time - scheduled start
     periods_s: list = field(default_factory=list)  # per tick, time since the previous tick
     overruns: int = 0  # ticks that started late by more than a whole period
+    warmup_s: float | None = None  # the discarded first request (lazy loading), if any
 
     def summary(self) -> dict:
         def stats_ms(xs):
@@ -190,12 +191,15 @@ class DeployReport:
             "inference_ms": stats_ms(self.inference_s),
             "period_jitter_ms": stats_ms(jitter),
             "overruns": self.overruns,
+            "warmup_s": self.warmup_s,
         }
 
     def format(self) -> str:
         s = self.summary()
         outcome = "success" if self.success else f"failure ({self.failure})"
         lines = [f"{self.task}/{self.variant} seed {self.seed}: {outcome} after {self.steps} steps"]
+        if self.warmup_s is not None:
+            lines.append(f"  warm-up request (before the loop): {1e3 * self.warmup_s:.0f} ms")
         for name, key in (("end-to-end latency", "end_to_end_ms"), ("policy inference", "inference_ms")):
             if s[key]:
                 lines.append(f"  {name}: median {s[key]['median']:.1f} ms, p95 {s[key]['p95']:.1f} ms over {s['requests']} requests")
@@ -219,13 +223,15 @@ def run_deploy(
     resolution: int = 96,
     max_steps: int | None = None,
     realtime: bool = True,
+    warmup: bool = True,
     label: str = "",
 ) -> DeployReport:
     """Run one episode at the task's control rate and return its outcome and timings.
 
     policy: a PolicyClient (or any policy; EXPERT for the scripted expert, which reads the
     simulator's privileged state and so runs in this process). realtime=False skips the sleeps
-    (the same actions, as fast as the machine allows; for tests).
+    (the same actions, as fast as the machine allows; for tests). warmup: send one discarded
+    request before the loop so that lazy loading does not count as control latency.
     """
     from sim.env import CONTROL_HZ, SimulationDiverged, make_env
 
@@ -235,8 +241,16 @@ def run_deploy(
     limit = max_steps if max_steps is not None else int(env.max_steps)
     obs = env.reset(seed)
     actor = env.expert() if is_expert(policy) else policy
-    reset_policy(actor, seed)
     report = DeployReport(task, variant, int(seed), False, 0, None, hz)
+    if warmup:
+        # One discarded request before the clock starts, as a robot would do: a policy's first call
+        # loads what it builds lazily (a checkpoint's text encoder: seconds), which is start-up,
+        # not control latency. The reset after it makes the episode the same as without.
+        reset_policy(actor, seed)
+        t0 = time.perf_counter()
+        actor.act(obs)
+        report.warmup_s = time.perf_counter() - t0
+    reset_policy(actor, seed)
     if logger is not None:
         logger.start(task, variant, seed, str(env.instruction), label, getattr(env, "intrinsics", None))
         logger.observation(0, hz, obs)

@@ -126,7 +126,8 @@ def test_deploy_recording_has_the_expected_entities(tmp_path):
                             logger=logger, resolution=32, max_steps=6, realtime=False)
     logger.close()
     assert report.steps == 6 and not report.success and report.failure == "step limit (6) reached"
-    assert len(report.roundtrip_s) == 2  # 4 + 2 actions: two requests
+    assert len(report.roundtrip_s) == 2  # 4 + 2 actions: two requests (the warm-up not counted)
+    assert report.warmup_s is not None and report.warmup_s > 0
 
     rows, columns, chunks = _entities(rrd)
     for cam in CAMERAS:
