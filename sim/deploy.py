@@ -18,38 +18,30 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEPTH_RANGE
+from geosem_common.schema import ACTION_DIM, CAMERAS
 from sim.evaluate import actions_to_execute, divergence_reason, is_expert, reset_policy
 
 # --------------------------------------------------------------------------------------------
 # rerun logging
 
 
-def _class_colors() -> list[tuple[int, int, int]]:
-    """One fixed colour per semantic class; background black, the rest from matplotlib's tab10."""
-    from matplotlib import colormaps
-
-    tab = colormaps["tab10"]
-    colors = [(0, 0, 0)]
-    for i in range(1, len(CLASS_NAMES)):
-        r, g, b, _ = tab((i - 1) % 10)
-        colors.append((int(255 * r), int(255 * g), int(255 * b)))
-    return colors
-
-
 class DeployLogger:
     """Writes one deployment episode to a rerun recording.
 
-    Entities (timeline "step" = control tick, and "time" = simulated seconds):
-        world/cameras/<cam> (Transform3D + Pinhole)                       every tick (the wrist moves)
-        world/cameras/<cam>/rgb, .../depth, .../seg                       every tick
-        world/ee/path (LineStrips3D), world/ee/position (Points3D)        every tick
-        world/action_chunk (LineStrips3D), world/action_chunk/points      each new chunk
-        plots/gripper/command, plots/gripper/opening (Scalars)            every tick
-        plots/latency_ms/end_to_end, plots/latency_ms/inference           each new chunk
-        plots/loop_period_ms                                              every tick
-        predictions/future_<k>/depth, predictions/future_<k>/seg          each new chunk, when the
-                                                                          policy has its aux heads
+    Observations go through `sim.visualize` (the same layout and class colours as `geosem
+    dataset view`); the deploy-specific entities are added here. Timelines: "step" (control
+    tick) and "time" (simulated seconds).
+
+        world/<cam> (Transform3D; Pinhole, static)                     every tick (the wrist moves)
+        world/<cam>/rgb, world/<cam>/depth, world/<cam>/seg            every tick
+        world/tcp (Points3D), world/tcp_path (LineStrips3D)            every tick
+        world/action_chunk (LineStrips3D), world/action_chunk/points   each new chunk
+        action/<component> (Scalars; action/gripper = the command)     every tick
+        state/<key>/<i> (Scalars; e.g. state/gripper_opening/0)        every tick
+        plots/latency_ms/end_to_end, plots/latency_ms/inference        each new chunk
+        plots/loop_period_ms                                           every tick
+        predictions/future_<k>/depth, predictions/future_<k>/seg       each new chunk, when the
+                                                                       policy has its aux heads
     The annotation context (class id -> name, colour) is logged once at the root, so every
     segmentation image, observed or predicted, shows class names. Images sit under their camera's
     pinhole, so the 3D view shows each camera's frustum with its image in the robot's base frame.
@@ -71,14 +63,16 @@ class DeployLogger:
             self.rec.set_sinks(*sinks)
         self.path: list[np.ndarray] = []
         self.intrinsics: dict[str, np.ndarray] = {}
+        self._cameras_logged = False
 
     def start(self, task: str, variant: str, seed: int, instruction: str, policy: str, intrinsics=None) -> None:
         if not self.enabled:
             return
+        from sim.visualize import log_class_table
+
         rr = self.rr
         self.intrinsics = {c: np.asarray(k, np.float64) for c, k in (intrinsics or {}).items()}
-        info = [rr.AnnotationInfo(id=i, label=name, color=c) for i, (name, c) in enumerate(zip(CLASS_NAMES, _class_colors()))]
-        self.rec.log("/", rr.AnnotationContext(info), static=True)
+        log_class_table(self.rec)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # robot base frame
         text = f"task: {task}  variant: {variant}  seed: {seed}\npolicy: {policy}\ninstruction: {instruction}"
         self.rec.log("episode", rr.TextDocument(text), static=True)
@@ -90,31 +84,18 @@ class DeployLogger:
     def observation(self, step: int, hz: float, obs: dict) -> None:
         if not self.enabled:
             return
+        from sim.visualize import log_cameras, log_observation
+
         rr = self.rr
+        if not self._cameras_logged and self.intrinsics:
+            first = next(c for c in CAMERAS if f"{c}_rgb" in obs)
+            log_cameras(self.rec, self.intrinsics, obs[f"{first}_rgb"].shape[:2], prefix="world")
+            self._cameras_logged = True
         self._time(step, hz)
-        for cam in CAMERAS:
-            if f"{cam}_rgb" not in obs:
-                continue
-            root = f"world/cameras/{cam}"
-            h, w = obs[f"{cam}_rgb"].shape[:2]
-            if f"{cam}_extrinsics" in obs:
-                T = np.asarray(obs[f"{cam}_extrinsics"], np.float64)  # (4, 4) camera-to-base, OpenCV axes
-                self.rec.log(root, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-            if cam in self.intrinsics:
-                self.rec.log(root, rr.Pinhole(image_from_camera=self.intrinsics[cam], resolution=[w, h],
-                                              camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
-            self.rec.log(f"{root}/rgb", rr.Image(obs[f"{cam}_rgb"]))
-            if f"{cam}_depth" in obs:
-                d = np.asarray(obs[f"{cam}_depth"], np.float32)
-                self.rec.log(f"{root}/depth", rr.DepthImage(d, meter=1.0, depth_range=DEPTH_RANGE))
-            if f"{cam}_seg" in obs:
-                self.rec.log(f"{root}/seg", rr.SegmentationImage(np.asarray(obs[f"{cam}_seg"], np.uint8)))
-        ee = np.asarray(obs["ee_pos"], np.float32)
-        self.path.append(ee)
-        self.rec.log("world/ee/position", rr.Points3D([ee], radii=0.008, colors=[(255, 140, 0)]))
+        log_observation(self.rec, obs, prefix="world")
+        self.path.append(np.asarray(obs["ee_pos"], np.float32))
         if len(self.path) >= 2:
-            self.rec.log("world/ee/path", rr.LineStrips3D([np.stack(self.path)], radii=0.002, colors=[(255, 140, 0)]))
-        self.rec.log("plots/gripper/opening", rr.Scalars(float(np.asarray(obs["gripper_opening"]).reshape(-1)[0])))
+            self.rec.log("world/tcp_path", rr.LineStrips3D([np.stack(self.path)], radii=0.002, colors=[(255, 140, 0)]))
 
     def chunk(self, step: int, hz: float, chunk: np.ndarray, n_exec: int, latency_s: float, roundtrip_s: float, aux) -> None:
         if not self.enabled:
@@ -133,19 +114,20 @@ class DeployLogger:
     def _aux(self, aux: dict) -> None:
         rr = self.rr
         depth, seg = aux.get("depth"), aux.get("seg")
-        for k in range(len(depth) if depth is not None else 0):  # depth: (K, H, W) m
+        for k in range(len(depth) if depth is not None else 0):  # depth: (K, Ho, Wo) m, cameras side by side
             self.rec.log(f"predictions/future_{k + 1}/depth", rr.DepthImage(np.asarray(depth[k], np.float32), meter=1.0))
-        for k in range(len(seg) if seg is not None else 0):  # seg: (K, H, W) class ids
+        for k in range(len(seg) if seg is not None else 0):  # seg: (K, Ho, Wo) class ids
             self.rec.log(f"predictions/future_{k + 1}/seg", rr.SegmentationImage(np.asarray(seg[k], np.uint8)))
 
     def action(self, step: int, hz: float, action: np.ndarray, period_s: float | None) -> None:
         if not self.enabled:
             return
-        rr = self.rr
+        from sim.visualize import log_action
+
         self._time(step, hz)
-        self.rec.log("plots/gripper/command", rr.Scalars(float(action[9])))
+        log_action(self.rec, action, prefix="action")
         if period_s is not None:
-            self.rec.log("plots/loop_period_ms", rr.Scalars(1e3 * period_s))
+            self.rec.log("plots/loop_period_ms", self.rr.Scalars(1e3 * period_s))
 
     def close(self) -> None:
         if self.enabled:

@@ -132,13 +132,14 @@ def test_deploy_recording_has_the_expected_entities(tmp_path):
     rows, columns, chunks = _entities(rrd)
     for cam in CAMERAS:
         for mod in ("rgb", "depth", "seg"):
-            assert rows[f"/world/cameras/{cam}/{mod}"] == 7  # the first observation + one per step
-        assert any("Pinhole" in name for name in columns[f"/world/cameras/{cam}"])
-    assert "DepthImage:meter" in columns["/world/cameras/third/depth"]
-    assert "SegmentationImage:buffer" in columns["/world/cameras/wrist/seg"]
-    assert "LineStrips3D:strips" in columns["/world/ee/path"]
+            assert rows[f"/world/{cam}/{mod}"] == 7  # the first observation + one per step
+        assert any("Pinhole" in name for name in columns[f"/world/{cam}"])
+        assert any("Transform3D" in name for name in columns[f"/world/{cam}"])
+    assert "DepthImage:meter" in columns["/world/third/depth"]
+    assert "SegmentationImage:buffer" in columns["/world/wrist/seg"]
+    assert "LineStrips3D:strips" in columns["/world/tcp_path"] and rows["/world/tcp"] == 7
     assert rows["/world/action_chunk"] == 2 and "Points3D:positions" in columns["/world/action_chunk/points"]
-    assert rows["/plots/gripper/command"] == 6
+    assert rows["/action/gripper"] == 6 and rows["/state/gripper_opening/0"] == 7
     assert rows["/plots/latency_ms/end_to_end"] == 2 and rows["/plots/latency_ms/inference"] == 2
     for k in (1, 2):
         assert rows[f"/predictions/future_{k}/depth"] == 2 and rows[f"/predictions/future_{k}/seg"] == 2
@@ -174,7 +175,7 @@ def test_cli_deploy_sim_expert_writes_a_recording(tmp_path):
     assert res.exit_code == 0, res.output
     assert "after 3 steps" in res.output and "latency" in res.output and rrd.stat().st_size > 0
     rows, _, _ = _entities(rrd)
-    assert rows["/world/cameras/third/rgb"] == 4
+    assert rows["/world/third/rgb"] == 4
 
 
 def test_cli_deploy_sim_refuses_bad_input_in_one_sentence(tmp_path):

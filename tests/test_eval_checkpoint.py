@@ -115,7 +115,7 @@ def test_served_checkpoint_matches_the_direct_call_and_drives_deploy(run_dir, po
         rows[c.entity_path] = rows.get(c.entity_path, 0) + c.num_rows
         if c.entity_path == "/world/action_chunk/points":
             points += c.to_record_batch().column("Points3D:positions").to_pylist()
-    assert rows["/world/cameras/wrist/rgb"] == 8
+    assert rows["/world/wrist/rgb"] == 8
     assert rows["/predictions/future_1/depth"] == 2 and rows["/predictions/future_2/seg"] == 2
     assert [len(p) for p in points] == [16, 16]  # the whole predicted chunk is drawn, not only the executed 5
 
