@@ -321,6 +321,31 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = No
     }
 
 
+def camera_metrics(pred: np.ndarray, gt: np.ndarray, cameras) -> dict[str, dict]:
+    """depth_metrics per camera: the mosaic's width splits evenly among `cameras`, in order.
+
+    The wrist camera sees the fingers a few centimetres away, where a small error is a large
+    relative one, so its AbsRel is usually far above the third-person camera's.
+    """
+    W, n = gt.shape[-1], len(cameras)
+    return {c: depth_metrics(pred[..., i * W // n : (i + 1) * W // n], gt[..., i * W // n : (i + 1) * W // n])
+            for i, c in enumerate(cameras)}
+
+
+def depth_prior(train_depth: np.ndarray) -> np.ndarray:
+    """The token-free baseline: per-pixel geometric mean of the training depth maps (Ho, Wo).
+
+    It already knows the fixed scene layout and where the wrist camera sees its fingers; a probe
+    only shows that tokens encode depth when it beats this prior on held-out frames.
+    """
+    valid = valid_depth(train_depth)
+    logd = np.log(np.clip(train_depth, *schema.DEPTH_RANGE))
+    count = valid.sum(0)
+    overall = float(logd[valid].mean()) if valid.any() else 0.0
+    mean = np.where(count > 0, (logd * valid).sum(0) / np.maximum(count, 1), overall)
+    return np.exp(mean).astype(np.float32)
+
+
 # --------------------------------------------------------------------------------------------
 # Depth probes
 
@@ -343,6 +368,7 @@ def _probe_modules():
             super().__init__()
             self.grid, self.out_size, self.r = grid, out_size, r
             self.proj = nn.Linear(dim, r * r)
+            self.prior = nn.Parameter(torch.zeros(out_size))  # (Ho, Wo) log-depth map, set by the fit
 
         def forward(self, tokens):  # tokens (B, N, D) -> (B, Ho, Wo) log depth
             B = tokens.shape[0]
@@ -350,7 +376,7 @@ def _probe_modules():
             r = self.r
             x = self.proj(tokens)  # (B, h*w, r*r)
             x = x.view(B, h, w, r, r).permute(0, 1, 3, 2, 4).reshape(B, 1, h * r, w * r)  # (B, 1, h*r, w*r)
-            return F.interpolate(x, size=self.out_size, mode="bilinear", align_corners=False)[:, 0]
+            return F.interpolate(x, size=self.out_size, mode="bilinear", align_corners=False)[:, 0] + self.prior
 
     class ConvDepthProbe(nn.Module):
         """A small decoder: 1x1 projection, then (2x upsample, 3x3 conv, GELU) blocks up to about
@@ -367,6 +393,7 @@ def _probe_modules():
                 for _ in range(ups)
             )
             self.out = nn.Conv2d(channels, 1, 3, padding=1)
+            self.prior = nn.Parameter(torch.zeros(out_size))  # (Ho, Wo) log-depth map, set by the fit
 
         def forward(self, tokens):  # tokens (B, N, D) -> (B, Ho, Wo) log depth
             B, N, D = tokens.shape
@@ -376,7 +403,7 @@ def _probe_modules():
             for block in self.blocks:
                 x = block(x)  # (B, C, 2h, 2w) each
             x = self.out(x)  # (B, 1, h', w')
-            return F.interpolate(x, size=self.out_size, mode="bilinear", align_corners=False)[:, 0]
+            return F.interpolate(x, size=self.out_size, mode="bilinear", align_corners=False)[:, 0] + self.prior
 
     return torch, LinearDepthProbe, ConvDepthProbe
 
@@ -406,9 +433,10 @@ def fit_depth_probe(
 ) -> FittedDepthProbe:
     """Train a probe on frozen tokens (S, N, D) to predict depth (S, Ho, Wo).
 
-    L1 on log depth over valid pixels: scale-aware like AbsRel, and a 1 cm error on the table
-    counts as much as a 10 cm one on the far wall would relative to its depth. The same seed
-    gives the same initialisation and the same batch order for every checkpoint.
+    prediction = per-pixel log-depth map (initialised at `depth_prior` of these training maps)
+    + a read-out of the tokens (initialised at zero). Loss: L1 on log depth over valid pixels,
+    relative like AbsRel. The same seed gives the same initialisation and the same batch order
+    for every checkpoint.
     """
     torch, Linear, Conv = _probe_modules()
     S, N, D = tokens.shape
@@ -429,12 +457,17 @@ def fit_depth_probe(
     else:
         module = Conv(D, grid, out_size, cfg.conv_channels)
         last = module.out
-    # Start as the constant mean training log depth (zero weights, DiT-style zero-init output):
-    # random initial weights would add a log-depth error of std ~0.6 that a short probe run
-    # never fully removes, and the first steps should learn structure, not undo noise.
+    # Start exactly as the token-free per-pixel prior of the training maps (zero-init read-out,
+    # DiT-style, plus a trainable per-pixel log-depth map initialised at the prior). The scene
+    # layout and the wrist camera's fingers are then not credited to the tokens: a shared
+    # per-token map cannot know where in the mosaic a token sits (RoPE puts position into
+    # attention, not into the token), and whatever the probe gains over the prior row of the
+    # table is information the tokens carry. Random initial weights would also add a log-depth
+    # error of std ~0.6 that a short probe run never fully removes.
     with torch.no_grad():
         last.weight.zero_()
-        last.bias.fill_(float(y_all[mask_all].mean()) if mask_all.any() else 0.0)
+        last.bias.zero_()
+        module.prior.copy_(torch.from_numpy(np.log(depth_prior(depth))))
     opt = torch.optim.AdamW(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 0xD3])
     losses = []
@@ -451,31 +484,6 @@ def fit_depth_probe(
         if progress is not None:
             progress.update(1)
     return FittedDepthProbe(module, mean, std, losses)
-
-
-def camera_metrics(pred: np.ndarray, gt: np.ndarray, cameras) -> dict[str, dict]:
-    """depth_metrics per camera: the mosaic's width splits evenly among `cameras`, in order.
-
-    The wrist camera sees the fingers a few centimetres away, where a small error is a large
-    relative one, so its AbsRel is usually far above the third-person camera's.
-    """
-    W, n = gt.shape[-1], len(cameras)
-    return {c: depth_metrics(pred[..., i * W // n : (i + 1) * W // n], gt[..., i * W // n : (i + 1) * W // n])
-            for i, c in enumerate(cameras)}
-
-
-def depth_prior(train_depth: np.ndarray) -> np.ndarray:
-    """The token-free baseline: per-pixel geometric mean of the training depth maps (Ho, Wo).
-
-    It already knows the fixed scene layout and where the wrist camera sees its fingers; a probe
-    only shows that tokens encode depth when it beats this prior on held-out frames.
-    """
-    valid = valid_depth(train_depth)
-    logd = np.log(np.clip(train_depth, *schema.DEPTH_RANGE))
-    count = valid.sum(0)
-    overall = float(logd[valid].mean()) if valid.any() else 0.0
-    mean = np.where(count > 0, (logd * valid).sum(0) / np.maximum(count, 1), overall)
-    return np.exp(mean).astype(np.float32)
 
 
 def probe_depth(
@@ -845,8 +853,19 @@ def run_probe(
         "figures": figures,
         "seconds": round(time.perf_counter() - t0, 2),
     }
-    (out / "probe.json").write_text(json.dumps(report, indent=2, default=_json_default))
+    (out / "probe.json").write_text(json.dumps(_nan_to_none(report), indent=2, default=_json_default))
     return report
+
+
+def _nan_to_none(o):
+    """Undefined metrics (a single class, no valid pixel) become JSON null, not the non-standard NaN."""
+    if isinstance(o, dict):
+        return {k: _nan_to_none(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_nan_to_none(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
 
 
 def _config_dict(cfg: ProbeConfig) -> dict:
