@@ -65,7 +65,10 @@ class WAMPolicy:
         self.cameras = tuple(self.model_cfg.cameras)
         # seeded noise makes a deployed policy reproducible; None draws from torch's global RNG
         self._gen = torch.Generator(device=self.device).manual_seed(seed) if seed is not None else None
-        self._text_encoder = None
+        from model.text import TextEncoder
+
+        # loaded here, not on the first act(), so the first chunk's latency is like the others'
+        self._text_encoder = TextEncoder(device=self.device)
         self._text: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         self._last_inputs: dict | None = None
         self._last_aux: dict | None = None
@@ -114,10 +117,6 @@ class WAMPolicy:
     def instruction_states(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, L, Dt), (1, L) token states of an instruction, encoded once and cached."""
         if instruction not in self._text:
-            if self._text_encoder is None:
-                from model.text import TextEncoder
-
-                self._text_encoder = TextEncoder(device=self.device)
             states, mask = self._text_encoder([instruction])
             self._text[instruction] = (states.to(self.device), mask.to(self.device))
         return self._text[instruction]
