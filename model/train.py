@@ -499,22 +499,11 @@ def dense_predictions(model, latent0, future, state, text, text_mask) -> dict[st
     """The aux heads on given future latents: {"depth": (B, K, Ho, Wo) m, "seg": (B, K, Ho, Wo)}.
 
     The future latents enter clean (noise level 0, the end point of denoising): validation feeds
-    the demonstration's, the policy its imagined ones. Video tokens never attend to action
-    tokens (first-frame-causal mask), so the action input is irrelevant here and is pure noise.
-    Empty when the model has no dense heads.
+    the demonstration's, the policy its imagined ones. Empty when the model has no dense heads.
     """
     from model.preprocess import denormalize_depth
 
-    if getattr(model, "dense", None) is None:
-        return {}
-    cfg = model.config
-    B, K = future.shape[:2]
-    video = torch.cat([latent0[:, None], future], dim=1)  # (B, 1+K, C, h, w)
-    zeros = video.new_zeros(B)
-    actions = torch.randn(B, cfg.chunk_size, cfg.action_dim, device=video.device)
-    taps = cfg.dense_taps
-    *_, tapped = model._joint(video, zeros, actions, torch.ones_like(zeros), state, text, text_mask, taps)
-    pred = model.dense([tapped[t] for t in taps], K)
+    pred = model.predict_dense(latent0, future, state, text, text_mask)
     out = {}
     if "depth" in pred:
         out["depth"] = denormalize_depth(pred["depth"])  # (B, K, Ho, Wo) m

@@ -127,8 +127,8 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(dat
         def predict_actions(self, *a, **k):
             return self.inner.predict_actions(*a, **k)
 
-        def _joint(self, *a, **k):
-            return self.inner._joint(*a, **k)
+        def predict_dense(self, *a, **k):
+            return self.inner.predict_dense(*a, **k)
 
     monkeypatch.setattr(T, "build_wam", Poisoned)
     run_dir = tmp_path / "nan"
