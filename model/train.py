@@ -37,7 +37,7 @@ from model.ema import EMA
 class TrainConfig:
     """Everything about optimization and bookkeeping; the network lives in ModelConfig."""
 
-    steps: int = 1200  # WAM optimizer steps
+    steps: int = 2000  # WAM optimizer steps
     ae_steps: int = 1000  # autoencoder optimizer steps (stage 1)
     batch_size: int = 32  # global batch (split across DDP ranks)
     ae_batch_size: int = 32
@@ -85,13 +85,13 @@ class TrainConfig:
 
 
 # Per-preset training defaults. `tiny` is sized for about 30 minutes on the 2-core CPU with 50
-# easy-pick demos (docs/training.md, "The tiny budget"): a geosem step is 26.8 GFLOP at batch 16
-# (FlopCounterMode) and the trunk runs at ~7% of the 300 GFLOP/s matmul peak (bench/
-# train_throughput.py), ~1.3 s/step; an AE step on 48 px crops is 6 GFLOP at batch 32. The lr is
-# above the reference's 1e-4, which fine-tunes a pretrained 5B model over tens of thousands of
-# steps; a 2M model from scratch in ~1k steps needs a larger one (nanoGPT-scale models use 6e-4..1e-3).
+# easy-pick demos (docs/training.md, "The tiny budget"), from process CPU time, which load on a
+# shared machine barely changes: a geosem step at batch 16 costs 0.85 s on one thread (rgb 0.68,
+# ratio 1.25), an AE step on 48 px crops at batch 32 0.14 s. The lr is above the reference's
+# 1e-4, which fine-tunes a pretrained 5B model over tens of thousands of steps; a 2M model from
+# scratch in ~2k steps needs a larger one (nanoGPT-scale models use 6e-4..1e-3). Not swept here.
 TRAIN_PRESETS: dict[str, dict] = {
-    "tiny": dict(steps=1200, ae_steps=1000, batch_size=16, lr=5e-4, val_every=300, ckpt_every=300),
+    "tiny": dict(steps=2000, ae_steps=1000, batch_size=16, lr=5e-4, val_every=500, ckpt_every=500),
 }
 
 # Config keys a resume may change: they extend or re-pace the run without changing what it learns.
