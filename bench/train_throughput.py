@@ -60,7 +60,9 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
     sampler = __import__("model.data", fromlist=["EpochSampler"]).EpochSampler(
         data.store.frames_of(data.train_eps), batch_size, 0)
     parts = {"batch": [], "forward": [], "backward": [], "optimizer": []}
+    cpu = []
     for i in range(steps + 2):
+        c0 = time.process_time()  # CPU time: steadier than wall time on a shared machine
         t0 = time.perf_counter()
         batch = T.to_torch(data.batch(sampler.next()), "cpu")
         t1 = time.perf_counter()
@@ -74,6 +76,7 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
         ema.update(wam)
         t4 = time.perf_counter()
         if i >= 2:  # the first steps pay for allocations
+            cpu.append(time.process_time() - c0)
             for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
                 parts[k].append(v)
     med = {k: float(np.median(v)) for k, v in parts.items()}
@@ -92,7 +95,7 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
         events = sorted(p.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
         total = sum(e.self_cpu_time_total for e in events)
         top = [(e.key, e.self_cpu_time_total / total) for e in events[:8]]
-    return {"step_s": step_s, "parts": med, "samples_per_s": batch_size / step_s, "flops": flops, "top": top,
+    return {"cpu_s": float(np.median(cpu)), "step_s": step_s, "parts": med, "samples_per_s": batch_size / step_s, "flops": flops, "top": top,
             "params": sum(p.numel() for p in wam.parameters())}
 
 
@@ -149,12 +152,13 @@ def main() -> None:
             mfu = r["flops"] / r["step_s"] / (peak * 1e9)
             parts = ", ".join(f"{k} {1e3 * v:.0f}" for k, v in r["parts"].items())
             print(f"[{preset} {variant}] {r['params'] / 1e6:.2f}M params  {r['samples_per_s']:.0f} samples/s  "
-                  f"{1e3 * r['step_s']:.0f} ms/step ({parts} ms)  {r['flops'] / 1e9:.1f} GFLOP/step  MFU {100 * mfu:.1f}%")
+                  f"{1e3 * r['step_s']:.0f} ms/step wall ({parts} ms), {1e3 * r['cpu_s']:.0f} ms CPU  {r['flops'] / 1e9:.1f} GFLOP/step  MFU {100 * mfu:.1f}%")
             for name, frac in r["top"]:
                 print(f"      {100 * frac:5.1f}%  {name}")
         if (preset, "rgb") in results and (preset, "geosem") in results:
             ratio = results[(preset, "geosem")]["step_s"] / results[(preset, "rgb")]["step_s"]
-            print(f"[{preset}] step-time ratio geosem / rgb = {ratio:.2f} (target <= 1.3)")
+            cpu_ratio = results[(preset, "geosem")]["cpu_s"] / results[(preset, "rgb")]["cpu_s"]
+            print(f"[{preset}] step-time ratio geosem / rgb = {ratio:.2f} wall, {cpu_ratio:.2f} CPU (target <= 1.3)")
 
 
 if __name__ == "__main__":
