@@ -25,6 +25,7 @@ def probe_command(
     cache: Path = typer.Option(None, "--cache", help="Feature cache folder (default: ~/.cache/geosem/probe)."),
     no_cache: bool = typer.Option(False, "--no-cache", help="Always extract tokens, store nothing."),
     device: str = typer.Option("cpu", "--device", help="Torch device for the backbones."),
+    threads: int = typer.Option(0, "--threads", help="Torch CPU threads (0: torch's choice; 1 is faster on a busy CPU)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
 ) -> None:
     """Probe what frozen checkpoints' video tokens encode: depth (AbsRel, RMSE, delta) and classes
@@ -47,6 +48,10 @@ def probe_command(
             )
         except ValueError as e:
             raise UserError(str(e)) from None
+        if threads < 0:
+            raise UserError(f"--threads must be >= 0, got {threads}")
+        if threads:
+            torch.set_num_threads(threads)
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise UserError(f"--device {device} was asked for, but this machine has no CUDA device")
         cache_dir = None if no_cache else (cache or P.default_cache_dir())
