@@ -171,8 +171,9 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
         if not episodes:
             raise SchemaError(f"{path} holds no episodes")
         expected = obs_keys(cameras)
+        required = STATE_KEYS + tuple(f"{c}_rgb" for c in cameras)
         lengths = []
-        present = set()
+        present = None  # keys present in every episode
         for name in episodes:
             g = data[name]
             miss = [a for a in EPISODE_ATTRS if a not in g.attrs]
@@ -186,6 +187,7 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
                     f"{path}: {name}/actions has shape {g['actions'].shape}, expected {(T, ACTION_DIM)}"
                 )
             obs = g["obs"]
+            here = set()
             for key, dtype in expected.items():
                 if key not in obs:
                     continue
@@ -194,11 +196,12 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
                     raise SchemaError(
                         f"{path}: {name}/obs/{key} is {ds.dtype}{ds.shape}, expected {np.dtype(dtype)} with {T} steps"
                     )
-                present.add(key)
+                here.add(key)
+            for key in required:
+                if key not in here:
+                    raise SchemaError(f"{path}: {name} lacks the observation {key!r}")
+            present = here if present is None else present & here
             lengths.append(T)
-        for key in STATE_KEYS + tuple(f"{c}_rgb" for c in cameras):
-            if key not in present:
-                raise SchemaError(f"{path}: observation {key!r} is missing")
         has_depth = all(f"{c}_depth" in present for c in cameras)
         has_seg = all(f"{c}_seg" in present for c in cameras)
         for need in require:

@@ -53,10 +53,9 @@ def test_layout_supports_fast_random_windows(tiny_dataset):
 def test_schema_check_names_what_is_damaged(tiny_dataset, tmp_path):
     broken = tmp_path / "broken.hdf5"
     broken.write_bytes(tiny_dataset.read_bytes())
-    with h5py.File(broken, "a") as f:
-        for name in f["data"]:
-            del f[f"data/{name}/obs/third_rgb"]
-    with pytest.raises(SchemaError, match="third_rgb"):
+    with h5py.File(broken, "a") as f:  # one damaged episode among complete ones
+        del f["data/demo_1/obs/third_rgb"]
+    with pytest.raises(SchemaError, match="demo_1 lacks the observation 'third_rgb'"):
         validate(broken)
     incomplete = tmp_path / "incomplete.hdf5"
     incomplete.write_bytes(tiny_dataset.read_bytes())
