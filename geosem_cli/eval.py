@@ -31,44 +31,6 @@ class Prebuilt:
         return self.policy
 
 
-class EpisodeSeededPolicy:
-    """A WAMPolicy whose flow-matching noise is drawn from the episode seed.
-
-    WAMPolicy seeds its noise generator once, at construction, so an episode's actions would
-    depend on which episodes the same worker ran before it. Seeding at every reset(seed) makes an
-    episode replay identically in any worker, in any order and after a resume.
-    """
-
-    def __init__(self, policy):
-        self.policy = policy
-        self._gen = None
-
-    def __getattr__(self, name):  # chunk_size, n_action_steps, resolution, last_latency_s, last_aux, ...
-        if name == "policy":
-            raise AttributeError(name)
-        return getattr(self.policy, name)
-
-    def reset(self, seed: int | None = None) -> None:
-        import torch
-
-        self.policy.reset()
-        self._gen = None if seed is None else torch.Generator(device=self.policy.device).manual_seed(int(seed))
-
-    def predict_chunk(self, observation: dict):
-        import torch
-
-        from geosem_common.schema import ACTION_DIM
-
-        noise = None
-        if self._gen is not None:
-            shape = (1, self.policy.chunk_size, ACTION_DIM)
-            noise = torch.randn(shape, generator=self._gen, device=self.policy.device)
-        return self.policy.predict_chunk(observation, noise=noise)
-
-    def act(self, observation: dict):
-        return self.predict_chunk(observation)[: self.policy.n_action_steps]
-
-
 def checkpoint_policy(path: str, device: str = "cpu", n_action_steps: int | None = None):
     """Load a checkpoint as a policy; a missing, damaged or mismatched one raises CheckpointError."""
     from model.policy import WAMPolicy
@@ -81,7 +43,7 @@ def checkpoint_policy(path: str, device: str = "cpu", n_action_steps: int | None
         if isinstance(e, SchemaError):
             raise
         raise UserError(str(e)) from None
-    return EpisodeSeededPolicy(policy)
+    return policy
 
 
 def policy_description(policy, path: str | None) -> dict:

@@ -21,7 +21,10 @@ import numpy as np
 @runtime_checkable
 class Policy(Protocol):
     def reset(self) -> None:
-        """Forget everything about the previous episode."""
+        """Forget everything about the previous episode.
+
+        A stochastic policy may also accept `reset(seed=...)`: the harness then passes the episode
+        seed so that an episode replays identically in any worker and order."""
 
     def act(self, observation: dict) -> np.ndarray:
         """Return an action chunk (n, ACTION_DIM) float32 for this observation, n >= 1."""

@@ -75,9 +75,13 @@ class WAMPolicy:
         self.last_latency_s: float | None = None
 
     # -- the protocol ------------------------------------------------------------------------
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the last episode; a seed re-seeds the action noise, so an episode replays
+        identically whichever worker runs it and whatever ran before it."""
         self._last_inputs = None
         self._last_aux = None
+        if seed is not None:
+            self._gen = torch.Generator(device=self.device).manual_seed(int(seed))
 
     def act(self, observation: dict) -> np.ndarray:
         return self.predict_chunk(observation)[: self.n_action_steps]
