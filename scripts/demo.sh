@@ -25,7 +25,7 @@ else
 fi
 
 "$GEOSEM" eval "$run" --task easy-pick --variant base,b1,b2,d --episodes "$EVAL_EPISODES" \
-    --workers "$WORKERS" --seed 0 --out "$OUT/eval"
+    --workers "$WORKERS" --threads 1 --seed 0 --out "$OUT/eval"
 
 "$GEOSEM" probe "$run" --data "$data" --out "$OUT/probe"
 echo "demo outputs in $OUT"
