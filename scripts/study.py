@@ -94,7 +94,7 @@ class Study:
     def evaluate(self):
         runs = [str(r) for _, _, r in self.runs()]
         self.run("eval", ["eval", *runs, "--task", ",".join(self.a.tasks), "--variant", ",".join(EVAL_VARIANTS),
-                          "--episodes", str(self.a.eval_episodes), "--workers", str(self.a.workers),
+                          "--episodes", str(self.a.eval_episodes), "--workers", str(self.a.workers), "--threads", "1",
                           "--seed", str(self.a.eval_seed), "--out", str(self.out / "eval"), "--no-progress"])
 
     def probe(self):
