@@ -28,6 +28,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sim.evaluate import wilson_interval as wilson  # noqa: E402  the same interval as the eval table
 TASKS = ("easy-pick", "multi-pick", "multi-goal", "pick-pour")
 EVAL_VARIANTS = ("base", "b1", "b2", "d")
 MODEL_VARIANTS = ("plain", "rgb", "geo", "sem", "geosem")
@@ -111,16 +114,6 @@ class Study:
 
 
 # -- statistics -------------------------------------------------------------------------------
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, mid - half), min(1.0, mid + half))
-
 
 def newcombe_diff(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
     """p2 - p1 and its 95% interval by Newcombe's hybrid score method (from the Wilson intervals)."""
