@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test demo bench
+.PHONY: setup test demo bench study
 
 $(PY): pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
@@ -19,3 +19,6 @@ demo: $(PY)
 
 bench: $(PY)
 	for f in bench/*.py; do echo "== $$f"; $(PY) $$f; done
+
+study: $(PY)
+	$(PY) scripts/study.py

@@ -1,12 +1,15 @@
 """The study: the paper's ablation and analysis at small scale, end to end and resumable.
 
-    python scripts/study.py --out study                    # every stage, then docs/results.md
-    python scripts/study.py --out study --stage train      # one stage (collect, train, eval, probe, report)
-    python scripts/study.py --out study --seeds 0 --train-steps 3000 --eval-episodes 20   # a smaller budget
+    python scripts/study.py                                  # every stage, then docs/results.md (~2 h)
+    python scripts/study.py --stage eval                     # one stage (collect, train, eval, probe, report)
+    python scripts/study.py --seeds 0,1 --eval-episodes 50   # the issue's full protocol (much longer)
+
+The defaults are the budget that fits this 2-core machine: rgb, geo, sem and geosem, one seed,
+50 demos per task at 64 px, 1000 WAM steps of 32 windows, 8 episodes per evaluation cell.
 
 Stages, each skipped when its output is complete and resumed when it is not:
 1. collect: base-variant demos of easy-pick, multi-pick, multi-goal and pick-pour;
-2. train:   plain, rgb, geo, sem, geosem on identical data, preset, steps and seeds;
+2. train:   rgb, geo, sem, geosem (and plain if asked) on identical data, preset, steps and seeds;
 3. eval:    every checkpoint on every task x {base, b1, b2, d}, identical episodes;
 4. probe:   depth probe and token clustering of every checkpoint on identical samples;
 5. report:  docs/results.md from the stages' own outputs (tables A-D, commands, wall times).
@@ -22,6 +25,7 @@ import json
 import math
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -34,6 +38,10 @@ from sim.evaluate import wilson_interval as wilson  # noqa: E402  the same inter
 TASKS = ("easy-pick", "multi-pick", "multi-goal", "pick-pour")
 EVAL_VARIANTS = ("base", "b1", "b2", "d")
 MODEL_VARIANTS = ("plain", "rgb", "geo", "sem", "geosem")
+STUDY_VARIANTS = ("rgb", "geo", "sem", "geosem")  # the paper's ablation (Table 3)
+# The default budget (about 2 hours on 2 CPU cores; see docs/results.md for the measured stages):
+# 64 px demos and model input, 1000 WAM steps of 32 windows, 8 episodes per evaluation cell.
+DEFAULT_OVERRIDES = ("image_size=64", "aux_size=[32,64]")
 
 
 def geosem_exe() -> list[str]:
@@ -78,7 +86,8 @@ class Study:
                 continue
             path.parent.mkdir(parents=True, exist_ok=True)
             self.run("collect", ["collect", task, "--episodes", str(self.a.demos), "--workers", str(self.a.workers),
-                                 "--seed", str(self.a.data_seed), "--out", str(path)])
+                                 "--seed", str(self.a.data_seed), "--resolution", str(self.a.resolution),
+                                 "--out", str(path)])
 
     def train(self):
         data = [str(self.data(t)) for t in self.a.tasks]
@@ -90,8 +99,11 @@ class Study:
             else:
                 cmd = ["train", *data, "--variant", variant, "--preset", self.a.preset, "--seed", str(seed),
                        "--out", str(run), "--no-progress", "--overwrite"]
-                if self.a.train_steps:
+                if self.a.train_steps:  # 0 keeps the preset's
                     cmd += ["--steps", str(self.a.train_steps)]
+                if self.a.batch_size:
+                    cmd += ["--batch-size", str(self.a.batch_size)]
+                cmd += self.a.overrides
             self.run("train", cmd)
 
     def evaluate(self):
@@ -132,6 +144,13 @@ def pct(x: float) -> str:
 
 # -- report -----------------------------------------------------------------------------------
 
+PAPER_DIRECTION = {  # what the paper reports for each variant against rgb (Tables 3-4, Figure 3)
+    "success": "geo and sem each above rgb, geosem highest",
+    "depth": "geometry supervision (geo, geosem) gives a better frozen-backbone depth probe",
+    "cluster": "semantic supervision (sem, geosem) gives clearer class clusters",
+}
+
+
 def _episodes_by_variant(study: Study, records: list[dict]) -> dict[str, list[dict]]:
     """Pool the episodes of every seed of a model variant (policy labels are run folder names)."""
     by = {}
@@ -151,30 +170,132 @@ def _success(recs: list[dict]) -> tuple[int, int]:
     return sum(bool(r["success"]) for r in recs), len(recs)
 
 
+def _median(xs: list[float]) -> float | None:
+    xs = sorted(xs)
+    return xs[len(xs) // 2] if xs else None
+
+
+def _data_counts(path: Path) -> tuple[int, int] | None:
+    """(episodes, control steps) of a collected dataset, None when it is missing."""
+    if not path.exists():
+        return None
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        demos = list(f["data"].keys())
+        return len(demos), sum(int(f["data"][d]["actions"].shape[0]) for d in demos)
+
+
+def _train_cost(run: Path) -> dict:
+    """Median WAM samples/s and step time, and the run's wall time, from its metrics.jsonl."""
+    rates, wall, batch = [], None, None
+    cfg = run / "config.json"
+    if cfg.exists():
+        batch = json.loads(cfg.read_text())["train"]["batch_size"]
+    mfile = run / "metrics.jsonl"
+    if mfile.exists():
+        for line in mfile.read_text().splitlines():
+            rec = json.loads(line)
+            if rec.get("stage") == "wam" and "samples_per_s" in rec:
+                rates.append(rec["samples_per_s"])
+            if rec.get("stage") == "summary":
+                wall = rec.get("wall_s")
+    rate = _median(rates)
+    step_ms = 1000.0 * batch / rate if rate and batch else None
+    return {"samples_per_s": rate, "step_ms": step_ms, "wall_s": wall}
+
+
+def _verdict(d: float, lo: float, hi: float) -> str:
+    if lo > 0:
+        return "higher than rgb (interval excludes 0)"
+    if hi < 0:
+        return "lower than rgb (interval excludes 0)"
+    return "not distinguishable from rgb (interval contains 0)"
+
+
+def _success_figure(study: Study, by_variant: dict[str, list[dict]], path: Path) -> bool:
+    """Bar chart of success per task (base scenes) and on the perturbed scenes, with Wilson intervals."""
+    variants = [v for v in study.a.variants if v in by_variant]
+    if not variants:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = [(t, lambda r, t=t: r["task"] == t and r["variant"] == "base") for t in study.a.tasks]
+    groups.append(("b1/b2/d (all tasks)", lambda r: r["variant"] != "base"))
+    fig, ax = plt.subplots(figsize=(1.6 * len(groups) + 2, 3.2))
+    width = 0.8 / len(variants)
+    for j, v in enumerate(variants):
+        ps, errs = [], [[], []]
+        for _, keep in groups:
+            k, n = _success([r for r in by_variant[v] if keep(r)])
+            p = k / n if n else 0.0
+            lo, hi = wilson(k, n) if n else (0.0, 0.0)
+            ps.append(100 * p)
+            errs[0].append(100 * (p - lo))
+            errs[1].append(100 * (hi - p))
+        xs = [i + (j - (len(variants) - 1) / 2) * width for i in range(len(groups))]
+        ax.bar(xs, ps, width, yerr=errs, capsize=2, label=v)
+    ax.set_xticks(range(len(groups)), [g for g, _ in groups], fontsize=8)
+    ax.set_ylabel("success % (95% Wilson CI)")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=8, ncol=len(variants))
+    ax.set_title("closed-loop success per task", fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _probe_rows(rep: dict) -> dict[str, dict]:
+    """Variant name -> the figure layer's metrics of its first checkpoint (the layer Figure 3 shows)."""
+    out = {}
+    for ck in rep["checkpoints"]:
+        layer = str(ck.get("figure_layer", next(iter(ck["layers"]))))
+        e = ck["layers"].get(layer) or next(iter(ck["layers"].values()))
+        out.setdefault(Path(ck["name"]).name, {"layer": layer, **e})
+    return out
+
+
 def render_report(study: Study) -> str:
     a = study.a
+    results = Path(a.results)
+    fig_dir = results.parent / "results"
+    rel = lambda p: os.path.relpath(p, results.parent)  # noqa: E731
     lines = ["# Results: GeoSem-WAM ablation and analysis at small scale", "",
              "Generated by `scripts/study.py` from its own outputs; rerun it to refresh. Every number below "
              "comes from the files under the study folder "
-             f"(`{study.out}`).", ""]
+             f"(`{study.out}`); the figures are copied into `{rel(fig_dir)}/`.", ""]
+
+    counts = {t: _data_counts(study.data(t)) for t in a.tasks}
+    count_text = ", ".join(f"{t} {c[0]} episodes / {c[1]} steps" if c else f"{t} not collected"
+                           for t, c in counts.items())
     lines += ["## Setup", "",
-              f"- Tasks (base variant for training): {', '.join(a.tasks)}; {a.demos} demos each (collection seed {a.data_seed}).",
+              f"- Training data (base scenes, scripted expert, collection seed {a.data_seed}, {a.resolution} px, "
+              f"both cameras): {count_text}.",
               f"- Model variants: {', '.join(a.variants)}; preset `{a.preset}`; training seeds {list(a.seeds)}; "
-              f"steps: {a.train_steps or 'preset default'}.",
-              f"- Evaluation: {a.eval_episodes} episodes per task x variant cell ({', '.join(EVAL_VARIANTS)}), eval seed "
-              f"{a.eval_seed}: identical episodes for every checkpoint, disjoint from the training seeds.", ""]
+              f"steps: {a.train_steps or 'preset default'}; batch size: {a.batch_size or 'preset default'}; "
+              f"overrides: {' '.join(a.overrides) or 'none'}.",
+              f"- Evaluation: {a.eval_episodes} episodes per task x scene cell ({', '.join(EVAL_VARIANTS)}); episode i "
+              f"of a cell uses `episode_seed({a.eval_seed}, i, 'eval')`, the same for every checkpoint and disjoint "
+              "from the training seeds. Policies run with the default action execution (5 of 16 per replan).",
+              "- Intervals: 95% Wilson score intervals for rates; Newcombe's hybrid score interval for differences.", ""]
 
     eval_file = study.out / "eval" / "eval_info.json"
     records = json.loads(eval_file.read_text())["episodes"] if eval_file.exists() else []
     by_variant = _episodes_by_variant(study, records)
 
     # Table A: ablation.
-    lines += ["## Table A: ablation (average success, all tasks and scene variants)", "",
-              "| variant | RGB | geometry | semantic | base tasks SR % [95% CI] | all cells SR % [95% CI] | delta vs rgb (all cells) |",
+    lines += ["## Table A: ablation (average success)", "",
+              "| variant | RGB | geometry | semantic | base scenes SR % [95% CI] | all cells SR % [95% CI] | delta vs rgb, all cells [95% CI] |",
               "|---|---|---|---|---|---|---|"]
     flags = {"plain": ("x", "x", "x"), "rgb": ("v", "x", "x"), "geo": ("v", "v", "x"), "sem": ("v", "x", "v"),
              "geosem": ("v", "v", "v")}
     ref = by_variant.get("rgb", [])
+    diffs = {}
     for v in a.variants:
         recs = by_variant.get(v, [])
         if not recs:
@@ -187,22 +308,28 @@ def render_report(study: Study) -> str:
         delta = ""
         if ref and v != "rgb":
             d, dlo, dhi = newcombe_diff(*_success(ref), k, n)
+            diffs[v] = (d, dlo, dhi)
             delta = f"{100 * d:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}]"
         lines.append(f"| {v} | {' | '.join(flags.get(v, ('?',) * 3))} | {pct(kb / max(nb, 1))} [{pct(lo)}, {pct(hi)}] "
                      f"| {pct(k / max(n, 1))} [{pct(lo2)}, {pct(hi2)}] | {delta} |")
     lines.append("")
+    if "geosem" in by_variant:
+        kb, nb = _success([r for r in by_variant["geosem"] if r["variant"] == "base"])
+        met = "met" if nb and kb / nb >= 0.70 else "not met"
+        lines += [f"Bar: `{a.preset}` geosem averages {pct(kb / max(nb, 1))}% over the base tasks "
+                  f"({kb}/{nb} episodes); the target is >= 70%: **{met}**.", ""]
+    if _success_figure(study, by_variant, fig_dir / "success.png"):
+        lines += [f"![success per task]({rel(fig_dir / 'success.png')})", ""]
 
-    # Table B: per task x variant, rgb vs geosem (and plain).
+    # Table B: per task x scene, rgb vs geosem (and plain when it was trained).
     cols = [(t, s) for t in a.tasks for s in EVAL_VARIANTS]
-    shown = [v for v in ("plain", "rgb", "geosem") if v in by_variant]
+    shown = [v for v in ("plain", "rgb", "geo", "sem", "geosem") if v in by_variant]
     lines += ["## Table B: per task and scene variant (success %, 95% CI)", "",
               "| cell | " + " | ".join(shown) + " | geosem - rgb [95% CI] |", "|---" * (len(shown) + 2) + "|"]
     for t, s in cols:
-        cells = []
-        ks = {}
+        cells, ks = [], {}
         for v in shown:
-            recs = [r for r in by_variant[v] if r["task"] == t and r["variant"] == s]
-            k, n = _success(recs)
+            k, n = _success([r for r in by_variant[v] if r["task"] == t and r["variant"] == s])
             ks[v] = (k, n)
             lo, hi = wilson(k, n)
             cells.append(f"{pct(k / n)} [{pct(lo)}, {pct(hi)}]" if n else "-")
@@ -216,79 +343,168 @@ def render_report(study: Study) -> str:
 
     # Table C: representations.
     probe_file = study.out / "probe" / "probe.json"
+    probe = {}
     lines += ["## Table C: representations (frozen-backbone probes, held-out episodes)", ""]
     if probe_file.exists():
         rep = json.loads(probe_file.read_text())
-        lines += ["| checkpoint | layer | AbsRel | RMSE | d<1.25 | silhouette | kNN bal. acc | linear bal. acc | kept |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        probe = _probe_rows(rep)
+        smp = rep.get("samples", {})
+        lines += [f"Depth probe and token clustering of every checkpoint on the same frames of "
+                  f"`{Path(rep.get('dataset', '?')).name}`: probes fit on {smp.get('num_train', '?')} frames and are "
+                  f"scored on {smp.get('num_heldout', '?')} frames of held-out episodes. AbsRel, RMSE (m) and d<1.25 over "
+                  "both cameras; AbsRel (third) over the third-person camera only (the wrist camera's near-lens "
+                  "pixels inflate relative errors). Lower AbsRel/RMSE and higher d<1.25, silhouette and balanced "
+                  "accuracies are better.", "",
+                  "| checkpoint | layer | AbsRel | AbsRel (third) | RMSE | d<1.25 | silhouette | kNN bal. acc | linear bal. acc | tokens kept |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        f = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
         for ck in rep["checkpoints"]:
             for layer, e in ck["layers"].items():
                 d, c = e.get("depth", {}), e.get("cluster", {})
-                f = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
-                lines.append(f"| {Path(ck['name']).name} | {layer} | {f(d.get('abs_rel'))} | {f(d.get('rmse'))} | "
+                third = d.get("per_camera", {}).get("third", {}).get("abs_rel")
+                lines.append(f"| {Path(ck['name']).name} | {layer} | {f(d.get('abs_rel'))} | {f(third)} | {f(d.get('rmse'))} | "
                              f"{f(d.get('delta1'))} | {f(c.get('silhouette'))} | {f(c.get('knn_bal_acc'))} | "
                              f"{f(c.get('linear_bal_acc'))} | {f(c.get('kept_fraction'))} |")
         prior = rep.get("depth_prior")
         if prior:
-            lines.append(f"| (per-pixel mean depth) | - | {prior['abs_rel']:.3f} | {prior['rmse']:.3f} | {prior['delta1']:.3f} | | | | |")
-        for fig in rep.get("figures", {}).values():
-            lines.append(f"\n![{fig}]({os.path.relpath(study.out / 'probe' / fig, Path(a.results).parent)})")
+            third = prior.get("per_camera", {}).get("third", {}).get("abs_rel")
+            lines.append(f"| (per-pixel mean depth) | - | {prior['abs_rel']:.3f} | {f(third)} | {prior['rmse']:.3f} | "
+                         f"{prior['delta1']:.3f} | | | | |")
+        lines.append("")
+        for key, fig in rep.get("figures", {}).items():
+            src = study.out / "probe" / fig
+            if src.exists():
+                dst = fig_dir / fig
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(src, dst)
+                lines += [f"![{key}]({rel(dst)})", ""]
     else:
-        lines.append("Not run yet.")
-    lines.append("")
+        lines += ["Not run yet.", ""]
 
     # Table D: cost.
-    lines += ["## Table D: cost", "", "| run | WAM samples/s (train) | train wall (min) | inference latency per chunk, median (ms) |",
-              "|---|---|---|---|"]
+    lines += ["## Table D: cost", "",
+              "Training: median over the run's logged WAM steps (`metrics.jsonl`), measured while nothing else ran. "
+              "Inference: median over episodes of the per-episode median latency of one action chunk "
+              "(observation in, chunk out; one torch thread per evaluation worker, two workers).", "",
+              "| run | WAM step (ms) | vs rgb | samples/s | train wall (min) | inference per chunk (ms) | vs rgb |",
+              "|---|---|---|---|---|---|---|"]
     lat_by_label = {}
     for r in records:
         if r.get("latency_ms_median") is not None:
             lat_by_label.setdefault(Path(r["policy"]).name, []).append(r["latency_ms_median"])
-    for variant, seed, run in study.runs():
-        rates, wall = [], None
-        mfile = run / "metrics.jsonl"
-        if mfile.exists():
-            for line in mfile.read_text().splitlines():
-                rec = json.loads(line)
-                if rec.get("stage") == "wam" and "samples_per_s" in rec:
-                    rates.append(rec["samples_per_s"])
-                if rec.get("stage") == "summary":
-                    wall = rec.get("wall_s")
-        lat = sorted(lat_by_label.get(run.name, []))
-        rate = f"{sorted(rates)[len(rates) // 2]:.1f}" if rates else "-"
-        lines.append(f"| {run.name} | {rate} | {'-' if wall is None else f'{wall / 60:.1f}'} | "
-                     f"{'-' if not lat else f'{lat[len(lat) // 2]:.1f}'} |")
+    costs = {run.name: (_train_cost(run), _median(lat_by_label.get(run.name, []))) for _, _, run in study.runs()}
+    ref_cost = next(((c, l) for (v, _, run) in study.runs() if v == "rgb" for c, l in [costs[run.name]]), (None, None))
+    fmt = lambda x, spec: "-" if x is None else format(x, spec)  # noqa: E731
+    ratio = lambda x, y: "-" if x is None or not y else f"{x / y:.2f}x"  # noqa: E731
+    for _, _, run in study.runs():
+        c, lat = costs[run.name]
+        lines.append(f"| {run.name} | {fmt(c['step_ms'], '.0f')} | {ratio(c['step_ms'], ref_cost[0] and ref_cost[0]['step_ms'])} "
+                     f"| {fmt(c['samples_per_s'], '.1f')} | {fmt(c['wall_s'] and c['wall_s'] / 60, '.1f')} "
+                     f"| {fmt(lat, '.1f')} | {ratio(lat, ref_cost[1])} |")
     lines.append("")
 
     lines += ["## Commands and wall time on this machine", ""]
+    total = 0.0
     for stage, entry in study.stages.items():
+        total += entry["wall_s"]
         lines.append(f"- **{stage}**: {entry['wall_s'] / 60:.1f} min")
         lines += [f"    - `{c}`" for c in entry["commands"]]
-    lines.append("")
-    lines += ["## Reading", "", READING_NOTE, ""]
+    lines += ["", f"Total: {total / 60:.1f} min on this machine (2 CPU cores). The study command:", "",
+              f"    {study_command(a)}", ""]
+
+    lines += ["## Reading", ""]
+    lines += reading(study, by_variant, diffs, probe, costs)
+    lines += ["", READING_NOTE, ""]
     return "\n".join(lines)
+
+
+def study_command(a) -> str:
+    """The command line that reproduces this study's configuration."""
+    parts = ["python scripts/study.py", f"--out {a.out}", f"--tasks {','.join(a.tasks)}",
+             f"--variants {','.join(a.variants)}", f"--seeds {','.join(map(str, a.seeds))}", f"--demos {a.demos}",
+             f"--resolution {a.resolution}", f"--preset {a.preset}"]
+    if a.train_steps:
+        parts.append(f"--train-steps {a.train_steps}")
+    if a.batch_size:
+        parts.append(f"--batch-size {a.batch_size}")
+    parts += [f"--set {shlex.quote(o)}" for o in a.overrides]
+    parts += [f"--eval-episodes {a.eval_episodes}", f"--data-seed {a.data_seed}", f"--eval-seed {a.eval_seed}"]
+    return " ".join(parts)
+
+
+def reading(study: Study, by_variant: dict, diffs: dict, probe: dict, costs: dict) -> list[str]:
+    """Sentences computed from the tables: each comparison against rgb, next to the paper's direction."""
+    out = []
+    if by_variant:
+        out.append(f"- Success (paper: {PAPER_DIRECTION['success']}):")
+        for v, (d, lo, hi) in diffs.items():
+            out.append(f"    - {v} vs rgb over all cells: {100 * d:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}], "
+                       f"{_verdict(d, lo, hi)}.")
+        if "rgb" in by_variant and "geosem" in by_variant:
+            pert = lambda v: _success([r for r in by_variant[v] if r["variant"] != "base"])  # noqa: E731
+            d, lo, hi = newcombe_diff(*pert("rgb"), *pert("geosem"))
+            out.append(f"    - Generalization (b1, b2, d only), geosem vs rgb: {100 * d:+.1f} points "
+                       f"[{100 * lo:+.1f}, {100 * hi:+.1f}], {_verdict(d, lo, hi)}.")
+        k_all = sum(_success(r)[0] for r in by_variant.values())
+        if k_all == 0:
+            out.append("    - No checkpoint succeeded in any episode, so this study cannot rank the variants on "
+                       "success at all; only Tables C and D carry information.")
+    rows = {name: probe[name] for name in probe}
+    name_of = {v: run.name for v, s, run in study.runs() if s == study.a.seeds[0]}
+    if rows and name_of.get("rgb") in rows:
+        base = rows[name_of["rgb"]]
+        out.append(f"- Depth probe, layer {base['layer']} (paper: {PAPER_DIRECTION['depth']}), one seed, no interval:")
+        for v in ("geo", "sem", "geosem"):
+            r = rows.get(name_of.get(v))
+            if r and "depth" in r and "depth" in base:
+                a_, b_ = r["depth"]["abs_rel"], base["depth"]["abs_rel"]
+                out.append(f"    - {v}: AbsRel {a_:.3f} vs rgb {b_:.3f} ({'better' if a_ < b_ else 'not better'}), "
+                           f"d<1.25 {r['depth']['delta1']:.3f} vs {base['depth']['delta1']:.3f}.")
+        out.append(f"- Token clustering (paper: {PAPER_DIRECTION['cluster']}), one seed, no interval:")
+        for v in ("geo", "sem", "geosem"):
+            r = rows.get(name_of.get(v))
+            if r and "cluster" in r and "cluster" in base:
+                c, cb = r["cluster"], base["cluster"]
+                out.append(f"    - {v}: kNN balanced accuracy {c['knn_bal_acc']:.3f} vs rgb {cb['knn_bal_acc']:.3f}, "
+                           f"silhouette {c['silhouette']:.3f} vs {cb['silhouette']:.3f}.")
+    lat = {v: costs[run.name][1] for v, s, run in study.runs() if s == study.a.seeds[0]}
+    step = {v: costs[run.name][0]["step_ms"] for v, s, run in study.runs() if s == study.a.seeds[0]}
+    if lat.get("rgb") and lat.get("geosem"):
+        out.append(f"- Inference cost (paper: none added): geosem {lat['geosem']:.1f} ms vs rgb {lat['rgb']:.1f} ms per "
+                   "chunk. The dense heads are not on the inference path; the two networks that act are the same "
+                   "size, so any gap is timing noise.")
+    if step.get("rgb") and step.get("geosem"):
+        out.append(f"- Training cost: a geosem step takes {step['geosem'] / step['rgb']:.2f}x an rgb step "
+                   "(the DPT heads' forward and backward, plus the depth and segmentation targets).")
+    return out
 
 
 READING_NOTE = (
     "Differences whose interval contains 0 are not evidence either way. With one or two training "
-    "seeds and 50 episodes per cell, the intervals above are wide compared with the paper's gaps "
+    "seeds and a few episodes per cell, the intervals above are wide compared with the paper's gaps "
     "(+0.5 to +1 point on LIBERO, +4 to +12 on the real Franka); telling such gaps apart needs more "
-    "seeds, more evaluation episodes and, likely, a larger preset than `tiny`."
+    "seeds, more evaluation episodes and, likely, a larger preset or far more training than here."
 )
 
 
-def main(argv=None):
+def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="study", help="study folder (data, runs, eval, probe, stages.json)")
+    p.add_argument("--out", default="outputs/study", help="study folder (data, runs, eval, probe, stages.json)")
     p.add_argument("--results", default=str(ROOT / "docs" / "results.md"), help="where the report goes")
     p.add_argument("--stage", default="all", choices=["all", "collect", "train", "eval", "probe", "report"])
     p.add_argument("--tasks", default=",".join(TASKS))
-    p.add_argument("--variants", default=",".join(MODEL_VARIANTS))
-    p.add_argument("--seeds", default="0,1", help="training seeds, comma-separated")
+    p.add_argument("--variants", default=",".join(STUDY_VARIANTS),
+                   help=f"model variants, comma-separated (any of {', '.join(MODEL_VARIANTS)})")
+    p.add_argument("--seeds", default="0", help="training seeds, comma-separated")
     p.add_argument("--demos", type=int, default=50)
     p.add_argument("--preset", default="tiny")
-    p.add_argument("--train-steps", type=int, default=None, help="WAM steps (default: the preset's)")
-    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--train-steps", type=int, default=1000, help="WAM steps (0: the preset's)")
+    p.add_argument("--batch-size", type=int, default=32, help="WAM batch size (0: the preset's)")
+    p.add_argument("--resolution", type=int, default=64, help="camera resolution of the collected demos (px)")
+    p.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
+                   help="model config override passed to `geosem train` (repeatable; replaces the default "
+                        f"{' '.join(DEFAULT_OVERRIDES)})")
+    p.add_argument("--eval-episodes", type=int, default=8)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--data-seed", type=int, default=0)
     p.add_argument("--eval-seed", type=int, default=0)
@@ -296,6 +512,13 @@ def main(argv=None):
     a.tasks = tuple(t for t in a.tasks.split(",") if t)
     a.variants = tuple(v for v in a.variants.split(",") if v)
     a.seeds = tuple(int(s) for s in a.seeds.split(",") if s)
+    if a.overrides is None:
+        a.overrides = list(DEFAULT_OVERRIDES)
+    return a
+
+
+def main(argv=None):
+    a = parse_args(argv)
     study = Study(a)
     stages = ["collect", "train", "eval", "probe", "report"] if a.stage == "all" else [a.stage]
     for stage in stages:

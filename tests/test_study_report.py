@@ -1,0 +1,118 @@
+"""The study's report is computed from the stages' outputs: tables, intervals, figures, reading."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def study_mod():
+    spec = importlib.util.spec_from_file_location("study", ROOT / "scripts" / "study.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _episodes(label: str, successes: dict[tuple[str, str], int], n: int, latency: float) -> list[dict]:
+    out = []
+    for task in ("easy-pick", "multi-pick"):
+        for scene in ("base", "b1", "b2", "d"):
+            k = successes.get((task, scene), 0)
+            out += [{"policy": label, "task": task, "variant": scene, "index": i, "success": i < k,
+                     "latency_ms_median": latency} for i in range(n)]
+    return out
+
+
+def _run_folder(path: Path, batch: int, samples_per_s: float) -> None:
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps({"train": {"batch_size": batch}}))
+    lines = [{"stage": "wam", "step": s, "samples_per_s": samples_per_s} for s in range(0, 100, 25)]
+    lines.append({"stage": "summary", "wall_s": 600.0})
+    (path / "metrics.jsonl").write_text("\n".join(json.dumps(x) for x in lines))
+
+
+def _probe_layer(abs_rel: float, knn: float) -> dict:
+    return {"depth": {"abs_rel": abs_rel, "rmse": 0.2, "delta1": 0.5,
+                      "per_camera": {"third": {"abs_rel": abs_rel / 2}}},
+            "cluster": {"silhouette": 0.1, "knn_bal_acc": knn, "linear_bal_acc": 0.9, "kept_fraction": 0.6}}
+
+
+@pytest.fixture()
+def study(tmp_path, study_mod):
+    out = tmp_path / "study"
+    a = _parse(study_mod, ["--out", str(out), "--results", str(tmp_path / "docs" / "results.md"),
+                           "--tasks", "easy-pick,multi-pick", "--variants", "rgb,geosem", "--seeds", "0",
+                           "--eval-episodes", "10", "--batch-size", "32", "--set", "image_size=64"])
+    s = study_mod.Study(a)
+    _run_folder(out / "runs" / "rgb-s0", 32, 64.0)     # 500 ms per step
+    _run_folder(out / "runs" / "geosem-s0", 32, 32.0)  # 1000 ms per step
+    records = _episodes(str(out / "runs" / "rgb-s0"), {("easy-pick", "base"): 2}, 10, 40.0)
+    records += _episodes(str(out / "runs" / "geosem-s0"), {("easy-pick", "base"): 9, ("multi-pick", "base"): 8,
+                                                           ("easy-pick", "b1"): 5}, 10, 41.0)
+    (out / "eval").mkdir(parents=True)
+    (out / "eval" / "eval_info.json").write_text(json.dumps({"episodes": records}))
+    (out / "probe").mkdir(parents=True)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plt.imsave(out / "probe" / "probe_depth.png", np.zeros((4, 4)))
+    probe = {"dataset": "easy-pick.hdf5", "samples": {"num_train": 12, "num_heldout": 4},
+             "depth_prior": {"abs_rel": 0.9, "rmse": 0.5, "delta1": 0.1},
+             "figures": {"depth": "probe_depth.png"},
+             "checkpoints": [{"name": str(out / "runs" / "rgb-s0"), "figure_layer": 2, "layers": {"2": _probe_layer(0.4, 0.7)}},
+                             {"name": str(out / "runs" / "geosem-s0"), "figure_layer": 2, "layers": {"2": _probe_layer(0.3, 0.8)}}]}
+    (out / "probe" / "probe.json").write_text(json.dumps(probe))
+    s.stages = {"train": {"wall_s": 120.0, "commands": ["geosem train x"]}}
+    return s
+
+
+def _parse(study_mod, argv):
+    return study_mod.parse_args([*argv, "--stage", "report"])
+
+
+def test_newcombe_interval_brackets_the_difference(study_mod):
+    d, lo, hi = study_mod.newcombe_diff(2, 10, 9, 10)
+    assert math.isclose(d, 0.7)
+    assert lo < d < hi and lo > 0  # 2/10 vs 9/10 is a clear difference
+    d, lo, hi = study_mod.newcombe_diff(5, 10, 5, 10)
+    assert d == 0 and lo < 0 < hi
+
+
+def test_report_tables_come_from_the_outputs(study, study_mod, tmp_path):
+    text = study_mod.render_report(study)
+    # Table A: geosem base scenes 17/20 = 85%; rgb 2/20 = 10%.
+    assert "| geosem | v | v | v | 85.0 [" in text
+    assert "| rgb | v | x | x | 10.0 [" in text
+    assert "**met**" in text  # 85% >= 70%
+    # Table B: the per-cell difference for easy-pick (2/10 -> 9/10).
+    row = next(line for line in text.splitlines() if line.startswith("| easy-pick |"))
+    assert row.rstrip().endswith("|") and "+70.0 [" in row
+    # Table C: third-camera AbsRel column and the copied figure.
+    assert "| geosem-s0 | 2 | 0.300 | 0.150 |" in text
+    assert (tmp_path / "docs" / "results" / "probe_depth.png").exists()
+    assert (tmp_path / "docs" / "results" / "success.png").exists()
+    assert "](results/probe_depth.png)" in text
+    # Table D: step time from batch / samples-per-second, ratio against rgb.
+    assert "| geosem-s0 | 1000 | 2.00x | 32.0 | 10.0 | 41.0 | 1.02x |" in text
+    # Reading: the comparison is computed, with its verdict.
+    assert "geosem vs rgb over all cells" in text and "interval excludes 0" in text
+    assert "AbsRel 0.300 vs rgb 0.400 (better)" in text
+    # The reproduction command carries the overrides.
+    assert "--set image_size=64" in text and "--batch-size 32" in text
+
+
+def test_report_without_outputs_says_so(tmp_path, study_mod):
+    a = _parse(study_mod, ["--out", str(tmp_path / "empty"), "--results", str(tmp_path / "r.md")])
+    text = study_mod.render_report(study_mod.Study(a))
+    assert "not evaluated" in text and "Not run yet." in text
+    assert "**met**" not in text
