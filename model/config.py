@@ -102,7 +102,7 @@ def variant_weights(variant: str) -> LossWeights:
 
 @dataclass
 class FlowConfig:
-    """Rectified flow: x_s = (1 - s) x + s eps, target v = eps - x (world-action-model-facts.md)."""
+    """Rectified flow: x_s = (1 - s) x + s eps, target v = eps - x (the reference design)."""
 
     video_shift: float = 5.0  # shifted-uniform noise levels, shift 5 in the reference code
     action_shift: float = 5.0
@@ -151,7 +151,7 @@ class ModelConfig:
     depth: int = 4
     video_dim: int = 128
     video_ffn: int = 512
-    # action expert: same depth and head layout, narrower (facts sheet)
+    # action expert: same depth and head layout, narrower (the reference design)
     action_dim_model: int = 64
     action_ffn: int = 256
     heads: int = 4
@@ -306,7 +306,7 @@ PRESETS: dict[str, dict] = {
         dense=dict(features=64, reassemble_channels=(32, 64, 96, 128)),
     ),
     # The paper's backbone: Wan2.2-TI2V-5B (30 layers, 3072 hidden, 24 heads x 128, FFN 14336),
-    # 16x VAE with 48 channels + patch 2; chunk 32 with 2 future latent frames (facts sheet).
+    # 16x VAE with 48 channels + patch 2; chunk 32 with 2 future latent frames (the reference design).
     "wan2.2-5b": dict(
         image_size=(256, 256),
         autoencoder=dict(latent_channels=48, downsample=16, widths=(64, 128, 256, 512)),

@@ -6,7 +6,7 @@ never touches HDF5 inside the training loop. The per-step cost of data is then n
 the network (measured in bench/train_throughput.py).
 
 A training window starting at frame t of an episode of length T holds (the layout of the reference
-design, world-action-model-facts.md: 32 actions and video frames 0, 4, ..., 32)::
+design (Fast-WAM / Wan2.2-TI2V-5B): 32 actions and video frames 0, 4, ..., 32)::
 
     current frame      t
     K future frames    t + s, t + 2s, ..., t + K s       s = frame_stride (H / K in the presets: the action rate)

@@ -1,7 +1,7 @@
 """Exponential moving average of the weights, used for validation and export.
 
-Diffusion and flow policies evaluate EMA weights (diffusion_policy, DiT; the baseline in
-simulation-facts.md used 0.999). A warmup of the decay (min(decay, (1 + n) / (10 + n)), the
+Diffusion and flow policies evaluate EMA weights (diffusion_policy, DiT; the baseline
+measured on this setup used 0.999). A warmup of the decay (min(decay, (1 + n) / (10 + n)), the
 schedule of timm / diffusers' EMAModel) keeps early averages from being dominated by the
 random initialization when runs are short.
 """

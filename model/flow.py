@@ -1,6 +1,6 @@
 """Rectified flow: noise levels, interpolation, targets, loss weights and the Euler sampler.
 
-Convention (paper Eq. 1-2, facts sheet): s in [0, 1] is the noise level, s = 0 clean data,
+Convention (paper Eq. 1-2, the reference design): s in [0, 1] is the noise level, s = 0 clean data,
 s = 1 pure noise;  x_s = (1 - s) x + s eps,  target v = eps - x,  so dx_s/ds = v and an Euler
 step from s to s' < s is x <- x + (s' - s) v.
 """

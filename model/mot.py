@@ -1,6 +1,6 @@
 """Mixture-of-Transformers trunk: a video expert and a narrower action expert sharing attention.
 
-Following the Fast-WAM reference (world-action-model-facts.md): both experts have the same depth
+Following the reference design (Fast-WAM / Wan2.2-TI2V-5B): both experts have the same depth
 and head layout (nh heads x hd), each has its own weights for adaLN modulation, Q/K/V, RMSNorm on
 Q and K, output projection, text cross-attention and FFN; per layer the Q/K/V of both experts are
 concatenated and go through ONE scaled-dot-product attention under a boolean mask, then split.
@@ -51,7 +51,7 @@ class TimeEmbedding(nn.Module):
     """Noise level -> (embedding (..., D) for the head, adaLN base (..., 6, D) for the blocks).
 
     Wan shares one time MLP + projection per model and adds a per-block learned modulation; each
-    expert has its own (facts sheet: separate adaLN weights).
+    expert has its own (the reference design: separate adaLN weights).
     """
 
     def __init__(self, freq_dim: int, dim: int):

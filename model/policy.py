@@ -29,8 +29,8 @@ from geosem_common import schema
 from model import checkpoint as ckpt
 from model.data import NormStats
 
-# The reference executes 10 of 32 predicted actions before replanning (LIBERO protocol,
-# world-action-model-facts.md): the same fraction of our chunk.
+# The reference executes 10 of 32 predicted actions before replanning (its LIBERO
+# protocol): the same fraction of our chunk.
 EXECUTE_FRACTION = 10 / 32
 
 

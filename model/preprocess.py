@@ -1,6 +1,6 @@
 """Camera mosaics and target normalizations: the one place images become network inputs.
 
-The reference design mosaics all cameras into one image before the VAE (facts sheet); here the
+The reference design mosaics all cameras into one image before the VAE; here the
 cameras sit side by side in width, in `geosem_common.schema.CAMERAS` order, so the token grid's
 columns split evenly among cameras (camera i owns columns [i*gw/n, (i+1)*gw/n)).
 

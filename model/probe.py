@@ -611,7 +611,7 @@ class TokenExtractor:
     Each observation goes through the deployed policy's own preprocessing
     (`WAMPolicy.encode_observation`: mosaic, autoencoder, latent and state normalization, cached
     instruction states); `GeoSemWAM.video_tokens` then runs the video expert on the clean current
-    frame only, so no future frame and no noise enter (world-action-model-facts.md: current-frame
+    frame only, so no future frame and no noise enter (the reference design: current-frame
     tokens attend only to current-frame tokens).
     """
 

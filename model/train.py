@@ -5,7 +5,7 @@
              loss weights; AdamW + warmup/cosine + grad clip + EMA; periodic validation;
              checkpoints with a `last` pointer; resume; DDP under torchrun
 
-Defaults of the optimizer and schedule are the reference design's (world-action-model-facts.md:
+Defaults of the optimizer and schedule are the reference design's (Fast-WAM:
 AdamW lr 1e-4, betas (0.9, 0.95), weight decay 0.01, cosine with 5 % warmup, clip 1.0); the
 `tiny` preset's step counts, batch size and learning rate are measured (docs/training.md).
 """

@@ -260,7 +260,7 @@ class GeoSemWAM(nn.Module):
         dev = lat.device
         zero = lat.new_zeros(())
         out = {"rgb": zero, "geo": zero, "sem": zero}
-        # Actions: one shifted-uniform level per sample, independent of the video level (facts sheet).
+        # Actions: one shifted-uniform level per sample, independent of the video level (the reference design).
         s_a = flow.sample_levels(B, cfg.flow.action_shift, device=dev)
         eps_a = torch.randn_like(actions)
         a_noisy = flow.interpolate(actions, eps_a, s_a)

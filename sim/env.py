@@ -22,8 +22,8 @@ from sim.tasks import TASKS, VARIANTS, Episode, inside_container, sample_episode
 CONTROL_HZ = 10.0
 PHYSICS_DT = 0.002
 SUBSTEPS = int(round(1.0 / (CONTROL_HZ * PHYSICS_DT)))  # 50
-# Panda joint speed limits (URDF, rad/s). MuJoCo does not enforce them, so the targets are
-# clipped to what the real arm could reach in one control step (simulation-facts.md).
+# Panda joint speed limits (URDF, rad/s). MuJoCo does not enforce them (measured on this setup), so
+# the targets are clipped to what the real arm could reach in one control step.
 JOINT_SPEED = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
 SETTLE_STEPS = 100  # 0.2 s of physics at reset so objects rest on the mat before step 0
 

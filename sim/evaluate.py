@@ -41,7 +41,7 @@ from geosem_common.schema import ACTION_DIM, CAMERAS, STATE_KEYS
 EXPERT = "expert"
 
 # Fast-WAM's evaluation code predicts 32 actions and executes 10 before replanning
-# (world-action-model-facts.md, "LIBERO protocol").
+# (the LIBERO protocol of the reference).
 REFERENCE_EXECUTED, REFERENCE_CHUNK = 10, 32
 
 # Two-sided 95% normal quantile for the Wilson interval.

@@ -24,11 +24,11 @@ TCP_FRAME = "panda_hand_tcp"
 HOME_QPOS = np.array([0.0, -0.785398, 0.0, -2.35619, 0.0, 1.5707, 0.785398])
 FINGER_MAX = 0.04  # m per finger (URDF limit), so the pads open to 0.08 m
 
-# Position gains, proximal to distal; kv = kp / 10 (simulation-facts.md, measured on this setup).
+# Position gains, proximal to distal; kv = kp / 10 (measured on this setup).
 ARM_KP = (4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0)
 # Finger tendon: with the fingers closed on a 5 cm cube the tendon pulls ~20 N.
 GRIPPER_KP, GRIPPER_KV = 800.0, 40.0
-PAD_FRICTION = 1.5  # simulation-facts.md: condim 4 pads with friction ~1.5 hold the objects
+PAD_FRICTION = 1.5  # measured: condim 4 pads with friction ~1.5 hold the objects
 
 
 @functools.cache
@@ -170,7 +170,7 @@ def robot_mjcf(wrist_camera: dict | None = None) -> tuple[str, str, str]:
             attrs.update(_pose_attrs(j.find("origin")))
             body = ET.SubElement(parent_el, "body", attrs)
             if child != "panda_link0":
-                body.set("gravcomp", "1")  # simulation-facts.md: 12 mm static error without it
+                body.set("gravcomp", "1")  # measured: 12 mm static error without it
             jtype = j.get("type")
             if jtype in ("revolute", "prismatic"):
                 lim = j.find("limit")
@@ -204,7 +204,7 @@ def robot_mjcf(wrist_camera: dict | None = None) -> tuple[str, str, str]:
     for name, kp in zip(ARM_JOINTS, ARM_KP):
         lim = limits[name]
         # `general` with affine bias: force = kp * ctrl - kp * q - kv * qdot (a PD position servo);
-        # without biastype="affine" biasprm is ignored and the arm collapses (simulation-facts.md).
+        # without biastype="affine" biasprm is ignored and the arm collapses (measured on this setup).
         ET.SubElement(act, "general", name=f"act_{name}", joint=name, gaintype="fixed",
                       biastype="affine", gainprm=_fmt([kp]), biasprm=_fmt([0, -kp, -kp / 10]),
                       ctrlrange=f"{lim.get('lower')} {lim.get('upper')}", ctrllimited="true",

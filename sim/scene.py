@@ -169,7 +169,7 @@ def look_at_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> str:
 # Cameras. The third-person camera faces the robot from the far side of the table, above and to
 # the right; the wrist camera sits on the gripper axis between the fingers looking along the
 # approach direction, so the object stays centred through the descent (an off-centre wrist
-# camera lost the cube at the end of the descent, simulation-facts.md).
+# camera lost the cube at the end of the descent, measured on this setup).
 THIRD_CAMERA = {"pos": (1.08, 0.42, 0.68), "target": (0.42, 0.0, 0.06), "fovy": 52.0}
 WRIST_CAMERA = {"name": "wrist", "pos": "0 0 0.066", "xyaxes": "0 1 0 1 0 0", "fovy": "80"}
 MAX_RESOLUTION = 512  # offscreen framebuffer size
@@ -195,7 +195,7 @@ def scene_mjcf(layout: EpisodeLayout) -> str:
     return f"""
 <mujoco model="geosem">
   <compiler angle="radian" autolimits="true"/>
-  <!-- simulation-facts.md: 2 ms steps with implicitfast, elliptic cones and impratio 10; at
+  <!-- measured on this setup: 2 ms steps with implicitfast, elliptic cones and impratio 10; at
        4-5 ms the light fingers oscillate and grasps fail. -->
   <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <statistic extent="1" center="0.4 0 0.2"/>
