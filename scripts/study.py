@@ -483,7 +483,9 @@ READING_NOTE = (
     "Differences whose interval contains 0 are not evidence either way. With one or two training "
     "seeds and a few episodes per cell, the intervals above are wide compared with the paper's gaps "
     "(+0.5 to +1 point on LIBERO, +4 to +12 on the real Franka); telling such gaps apart needs more "
-    "seeds, more evaluation episodes and, likely, a larger preset or far more training than here."
+    "seeds, more evaluation episodes and, likely, a larger preset or far more training than here. "
+    "Why the tiny policies fall short of the success bar (train against held-out loss: too few demos "
+    "and steps) is measured in [first-runs.md](first-runs.md)."
 )
 
 
