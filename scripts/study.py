@@ -234,8 +234,8 @@ def _success_figure(study: Study, by_variant: dict[str, list[dict]], path: Path)
             p = k / n if n else 0.0
             lo, hi = wilson(k, n) if n else (0.0, 0.0)
             ps.append(100 * p)
-            errs[0].append(100 * (p - lo))
-            errs[1].append(100 * (hi - p))
+            errs[0].append(100 * max(0.0, p - lo))  # the Wilson bounds can miss p by rounding at k = 0 or n
+            errs[1].append(100 * max(0.0, hi - p))
         xs = [i + (j - (len(variants) - 1) / 2) * width for i in range(len(groups))]
         ax.bar(xs, ps, width, yerr=errs, capsize=2, label=v)
     ax.set_xticks(range(len(groups)), [g for g, _ in groups], fontsize=8)
@@ -348,6 +348,8 @@ def render_report(study: Study) -> str:
     if probe_file.exists():
         rep = json.loads(probe_file.read_text())
         probe = _probe_rows(rep)
+        if rep.get("depth_prior"):
+            probe["__prior__"] = rep["depth_prior"]
         smp = rep.get("samples", {})
         lines += [f"Depth probe and token clustering of every checkpoint on the same frames of "
                   f"`{Path(rep.get('dataset', '?')).name}`: probes fit on {smp.get('num_train', '?')} frames and are "
@@ -449,7 +451,7 @@ def reading(study: Study, by_variant: dict, diffs: dict, probe: dict, costs: dic
         if k_all == 0:
             out.append("    - No checkpoint succeeded in any episode, so this study cannot rank the variants on "
                        "success at all; only Tables C and D carry information.")
-    rows = {name: probe[name] for name in probe}
+    rows = {name: probe[name] for name in probe if name != "__prior__"}
     name_of = {v: run.name for v, s, run in study.runs() if s == study.a.seeds[0]}
     if rows and name_of.get("rgb") in rows:
         base = rows[name_of["rgb"]]
@@ -460,6 +462,16 @@ def reading(study: Study, by_variant: dict, diffs: dict, probe: dict, costs: dic
                 a_, b_ = r["depth"]["abs_rel"], base["depth"]["abs_rel"]
                 out.append(f"    - {v}: AbsRel {a_:.3f} vs rgb {b_:.3f} ({'better' if a_ < b_ else 'not better'}), "
                            f"d<1.25 {r['depth']['delta1']:.3f} vs {base['depth']['delta1']:.3f}.")
+        prior = probe.get("__prior__")
+        if prior:
+            third = prior.get("per_camera", {}).get("third", {}).get("abs_rel")
+            best = min((r["depth"]["per_camera"].get("third", {}).get("abs_rel", float("inf"))
+                        for r in rows.values() if "depth" in r and "per_camera" in r["depth"]), default=None)
+            if third is not None and best is not None and third < best:
+                out.append(f"    - On the third-person camera alone the per-pixel mean depth (AbsRel {third:.3f}) beats "
+                           f"every probe (best {best:.3f}): that view is nearly static, so the probes' advantage over "
+                           "the prior comes from the moving wrist camera; upsampled from the token grid, the probes' "
+                           "third-person maps are blocky (see the depth figure).")
         out.append(f"- Token clustering (paper: {PAPER_DIRECTION['cluster']}), one seed, no interval:")
         for v in ("geo", "sem", "geosem"):
             r = rows.get(name_of.get(v))
