@@ -1,0 +1,69 @@
+"""Does the latent autoencoder keep the small objects the policy must reach?
+
+    python bench/ae_object_error.py RUN_DIR DATA.hdf5 [--frames 64]
+
+Encodes and decodes first frames of the dataset's episodes with the checkpoint's frozen
+autoencoder and prints the mean absolute reconstruction error (RGB in [0, 1]) over the whole
+mosaic and over the pixels of the graspable objects (cube, cylinder, ball, cup; from the
+recorded segmentation), per camera. A ratio far above 1 means the latent erases the objects, so no
+policy built on it can localise them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+OBJECT_CLASSES = ("cube", "cylinder", "ball", "cup")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", help="run folder or export of a trained checkpoint")
+    p.add_argument("data", help="dataset (.hdf5) at the checkpoint's resolution")
+    p.add_argument("--frames", type=int, default=64, help="episodes to read (first frame of each)")
+    a = p.parse_args(argv)
+
+    import h5py
+    import numpy as np
+    import torch
+
+    from geosem_common.schema import CLASS_NAMES
+    from model.policy import WAMPolicy
+    from model.preprocess import observation_mosaic
+
+    policy = WAMPolicy(a.run)
+    ae, size, cams = policy.autoencoder, policy.model_cfg.image_size, policy.cameras
+    obj_ids = [CLASS_NAMES.index(c) for c in OBJECT_CLASSES]
+    err_all, err_obj = {c: [] for c in cams}, {c: [] for c in cams}
+    with h5py.File(a.data, "r") as f:
+        demos = sorted(f["data"], key=lambda k: int(k.split("_")[-1]))[: a.frames]
+        for name in demos:
+            obs = {k: v[0] for k, v in f["data"][name]["obs"].items()}
+            x = observation_mosaic(obs, size=size, cameras=cams)  # (1, 3, H, nW) in [0, 1]
+            with torch.no_grad():
+                y = ae.decode(ae.encode(x)).clamp(0, 1)
+            err = (y - x).abs().mean(1)[0].numpy()  # (H, nW)
+            width = err.shape[1] // len(cams)
+            for i, cam in enumerate(cams):
+                e = err[:, i * width:(i + 1) * width]
+                seg = obs[f"{cam}_seg"]
+                if seg.shape != e.shape:  # the dataset is at another resolution than the model input
+                    raise SystemExit(f"{a.data} is {seg.shape[0]} px but the checkpoint takes {e.shape[0]} px")
+                mask = np.isin(seg, obj_ids)
+                err_all[cam].append(e.mean())
+                if mask.any():
+                    err_obj[cam].append(e[mask].mean())
+    print(f"{a.run}: {len(demos)} first frames of {a.data}")
+    print(f"{'camera':8} {'all pixels':>11} {'object pixels':>14} {'ratio':>6} {'object px/frame':>16}")
+    for cam in cams:
+        ea, eo = float(np.mean(err_all[cam])), float(np.mean(err_obj[cam])) if err_obj[cam] else float("nan")
+        with h5py.File(a.data, "r") as f:
+            px = np.mean([np.isin(f["data"][n]["obs"][f"{cam}_seg"][0], obj_ids).sum() for n in demos])
+        print(f"{cam:8} {ea:11.3f} {eo:14.3f} {eo / ea:6.1f} {px:16.1f}")
+
+
+if __name__ == "__main__":
+    main()
