@@ -496,8 +496,9 @@ READING_NOTE = (
     "seeds and a few episodes per cell, the intervals above are wide compared with the paper's gaps "
     "(+0.5 to +1 point on LIBERO, +4 to +12 on the real Franka); telling such gaps apart needs more "
     "seeds, more evaluation episodes and, likely, a larger preset or far more training than here. "
-    "Why the tiny policies fall short of the success bar (train against held-out loss: too few demos "
-    "and steps) is measured in [first-runs.md](first-runs.md)."
+    "Why the tiny policies fall short of the success bar is measured in [first-runs.md](first-runs.md): "
+    "the latent autoencoder reconstructs the small target objects with about 12x the error of the rest "
+    "of the image, and 4x the demos halved the open-loop error without a single closed-loop success."
 )
 
 
