@@ -18,7 +18,7 @@ demo: $(PY)
 	bash scripts/demo.sh
 
 bench: $(PY)
-	for f in bench/*.py; do echo "== $$f"; $(PY) $$f; done
+	for f in $(filter-out bench/ae_object_error.py,$(wildcard bench/*.py)); do echo "== $$f"; $(PY) $$f; done  # ae_object_error needs a trained run
 
 study: $(PY)
 	$(PY) scripts/study.py

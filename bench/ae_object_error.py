@@ -5,7 +5,7 @@
 Encodes and decodes first frames of the dataset's episodes with the checkpoint's frozen
 autoencoder and prints the mean absolute reconstruction error (RGB in [0, 1]) over the whole
 mosaic and over the pixels of the graspable objects (cube, cylinder, ball, cup; from the
-recorded segmentation), per camera. A ratio far above 1 means the latent erases the objects, so no
+recorded segmentation), per camera. It needs a trained run, so `make bench` leaves it out. A ratio far above 1 means the latent erases the objects, so no
 policy built on it can localise them.
 """
 
