@@ -5,8 +5,8 @@
 Encodes and decodes first frames of the dataset's episodes with the checkpoint's frozen
 autoencoder and prints the mean absolute reconstruction error (RGB in [0, 1]) over the whole
 mosaic and over the pixels of the graspable objects (cube, cylinder, ball, cup; from the
-recorded segmentation), per camera. It needs a trained run, so `make bench` leaves it out. A ratio far above 1 means the latent erases the objects, so no
-policy built on it can localise them.
+recorded segmentation), per camera. A ratio far above 1 means the latent erases the objects, so
+no policy built on it can localise them. It needs a trained run, so `make bench` leaves it out.
 """
 
 from __future__ import annotations
@@ -30,16 +30,16 @@ def main(argv=None):
     import numpy as np
     import torch
 
-    from geosem_common.schema import CLASS_NAMES
+    from geosem_common.schema import CLASS_NAMES, validate
     from model.policy import WAMPolicy
     from model.preprocess import observation_mosaic
 
     policy = WAMPolicy(a.run)
     ae, size, cams = policy.autoencoder, policy.model_cfg.image_size, policy.cameras
     obj_ids = [CLASS_NAMES.index(c) for c in OBJECT_CLASSES]
-    err_all, err_obj = {c: [] for c in cams}, {c: [] for c in cams}
+    err_all, err_obj, obj_px = ({c: [] for c in cams} for _ in range(3))
+    demos = validate(a.data).episodes[: a.frames]  # sorted by demo index
     with h5py.File(a.data, "r") as f:
-        demos = sorted(f["data"], key=lambda k: int(k.split("_")[-1]))[: a.frames]
         for name in demos:
             obs = {k: v[0] for k, v in f["data"][name]["obs"].items()}
             x = observation_mosaic(obs, size=size, cameras=cams)  # (1, 3, H, nW) in [0, 1]
@@ -54,15 +54,14 @@ def main(argv=None):
                     raise SystemExit(f"{a.data} is {seg.shape[0]} px but the checkpoint takes {e.shape[0]} px")
                 mask = np.isin(seg, obj_ids)
                 err_all[cam].append(e.mean())
+                obj_px[cam].append(mask.sum())
                 if mask.any():
                     err_obj[cam].append(e[mask].mean())
     print(f"{a.run}: {len(demos)} first frames of {a.data}")
     print(f"{'camera':8} {'all pixels':>11} {'object pixels':>14} {'ratio':>6} {'object px/frame':>16}")
     for cam in cams:
         ea, eo = float(np.mean(err_all[cam])), float(np.mean(err_obj[cam])) if err_obj[cam] else float("nan")
-        with h5py.File(a.data, "r") as f:
-            px = np.mean([np.isin(f["data"][n]["obs"][f"{cam}_seg"][0], obj_ids).sum() for n in demos])
-        print(f"{cam:8} {ea:11.3f} {eo:14.3f} {eo / ea:6.1f} {px:16.1f}")
+        print(f"{cam:8} {ea:11.3f} {eo:14.3f} {eo / ea:6.1f} {np.mean(obj_px[cam]):16.1f}")
 
 
 if __name__ == "__main__":

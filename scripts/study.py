@@ -26,6 +26,7 @@ import math
 import os
 import shlex
 import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -171,19 +172,17 @@ def _success(recs: list[dict]) -> tuple[int, int]:
 
 
 def _median(xs: list[float]) -> float | None:
-    xs = sorted(xs)
-    return xs[len(xs) // 2] if xs else None
+    return statistics.median_high(xs) if xs else None
 
 
 def _data_counts(path: Path) -> tuple[int, int] | None:
     """(episodes, control steps) of a collected dataset, None when it is missing."""
     if not path.exists():
         return None
-    import h5py
+    from geosem_common.schema import validate
 
-    with h5py.File(path, "r") as f:
-        demos = list(f["data"].keys())
-        return len(demos), sum(int(f["data"][d]["actions"].shape[0]) for d in demos)
+    info = validate(path)
+    return len(info.episodes), sum(info.lengths)
 
 
 def _train_cost(run: Path) -> dict:
@@ -343,13 +342,11 @@ def render_report(study: Study) -> str:
 
     # Table C: representations.
     probe_file = study.out / "probe" / "probe.json"
-    probe = {}
+    probe, prior = {}, None
     lines += ["## Table C: representations (frozen-backbone probes, held-out episodes)", ""]
     if probe_file.exists():
         rep = json.loads(probe_file.read_text())
         probe = _probe_rows(rep)
-        if rep.get("depth_prior"):
-            probe["__prior__"] = rep["depth_prior"]
         smp = rep.get("samples", {})
         lines += [f"Depth probe and token clustering of every checkpoint on the same frames of "
                   f"`{Path(rep.get('dataset', '?')).name}`: probes fit on {smp.get('num_train', '?')} frames and are "
@@ -395,7 +392,7 @@ def render_report(study: Study) -> str:
         if r.get("latency_ms_median") is not None:
             lat_by_label.setdefault(Path(r["policy"]).name, []).append(r["latency_ms_median"])
     costs = {run.name: (_train_cost(run), _median(lat_by_label.get(run.name, []))) for _, _, run in study.runs()}
-    ref_cost = next(((c, l) for (v, _, run) in study.runs() if v == "rgb" for c, l in [costs[run.name]]), (None, None))
+    ref_cost = next((costs[run.name] for v, _, run in study.runs() if v == "rgb"), (None, None))
     fmt = lambda x, spec: "-" if x is None else format(x, spec)  # noqa: E731
     ratio = lambda x, y: "-" if x is None or not y else f"{x / y:.2f}x"  # noqa: E731
     for _, _, run in study.runs():
@@ -415,7 +412,7 @@ def render_report(study: Study) -> str:
               f"    {study_command(a)}", ""]
 
     lines += ["## Reading", ""]
-    lines += reading(study, by_variant, diffs, probe, costs)
+    lines += reading(study, by_variant, diffs, probe, prior, costs)
     lines += ["", READING_NOTE, ""]
     return "\n".join(lines)
 
@@ -434,7 +431,7 @@ def study_command(a) -> str:
     return " ".join(parts)
 
 
-def reading(study: Study, by_variant: dict, diffs: dict, probe: dict, costs: dict) -> list[str]:
+def reading(study: Study, by_variant: dict, diffs: dict, rows: dict, prior: dict | None, costs: dict) -> list[str]:
     """Sentences computed from the tables: each comparison against rgb, next to the paper's direction."""
     out = []
     if by_variant:
@@ -451,7 +448,6 @@ def reading(study: Study, by_variant: dict, diffs: dict, probe: dict, costs: dic
         if k_all == 0:
             out.append("    - No checkpoint succeeded in any episode, so this study cannot rank the variants on "
                        "success at all; only Tables C and D carry information.")
-    rows = {name: probe[name] for name in probe if name != "__prior__"}
     name_of = {v: run.name for v, s, run in study.runs() if s == study.a.seeds[0]}
     if rows and name_of.get("rgb") in rows:
         base = rows[name_of["rgb"]]
@@ -462,7 +458,6 @@ def reading(study: Study, by_variant: dict, diffs: dict, probe: dict, costs: dic
                 a_, b_ = r["depth"]["abs_rel"], base["depth"]["abs_rel"]
                 out.append(f"    - {v}: AbsRel {a_:.3f} vs rgb {b_:.3f} ({'better' if a_ < b_ else 'not better'}), "
                            f"d<1.25 {r['depth']['delta1']:.3f} vs {base['depth']['delta1']:.3f}.")
-        prior = probe.get("__prior__")
         if prior:
             third = prior.get("per_camera", {}).get("third", {}).get("abs_rel")
             best = min((r["depth"]["per_camera"].get("third", {}).get("abs_rel", float("inf"))
