@@ -41,6 +41,11 @@ SCHEMA_VERSION = 1
 
 CAMERAS = ("third", "wrist")
 
+# Square camera images (px): the default when neither the user nor a checkpoint says otherwise,
+# and the range the offscreen renderer supports (its framebuffer is MAX_RESOLUTION wide).
+DEFAULT_RESOLUTION = 96
+MIN_RESOLUTION, MAX_RESOLUTION = 16, 512
+
 # Semantic classes. Fixed order so that ids mean the same in every dataset; the table is also
 # written into each file and checked on read.
 CLASS_NAMES: tuple[str, ...] = (
