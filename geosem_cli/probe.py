@@ -1,4 +1,6 @@
-"""`geosem probe`: depth probe and token clustering of frozen checkpoints, side by side."""
+"""`geosem probe`: depth probe and token clustering of frozen checkpoints, side by side.
+
+Parses the options into a ProbeConfig, calls model.probe.probe_checkpoints, prints the table."""
 
 from __future__ import annotations
 
@@ -31,8 +33,6 @@ def probe_command(
     """Probe what frozen checkpoints' video tokens encode: depth (AbsRel, RMSE, delta) and classes
     (silhouette, kNN, linear accuracy), on identical samples with identical probe training."""
     with user_errors():
-        import torch
-
         from model import probe as P
         from model.clustering import ClusterConfig
 
@@ -48,18 +48,8 @@ def probe_command(
             )
         except ValueError as e:
             raise UserError(str(e)) from None
-        if threads < 0:
-            raise UserError(f"--threads must be >= 0, got {threads}")
-        if threads:
-            torch.set_num_threads(threads)
-        if device.startswith("cuda") and not torch.cuda.is_available():
-            raise UserError(f"--device {device} was asked for, but this machine has no CUDA device")
-        cache_dir = None if no_cache else (cache or P.default_cache_dir())
-        try:
-            report = P.run_probe(checkpoints, data, out, cfg, cache_dir=cache_dir, progress=progress,
-                                 log=lambda m: typer.echo(m, err=True))
-        except P.ProbeInputError as e:
-            raise UserError(str(e)) from None
+        report = P.probe_checkpoints(checkpoints, data, out, cfg, cache=cache, use_cache=not no_cache,
+                                     threads=threads, progress=progress, log=lambda m: typer.echo(m, err=True))
         typer.echo(P.format_table(report))
         typer.echo(
             f"{report['samples']['num_train']} training / {report['samples']['num_heldout']} held-out frames; "

@@ -1,4 +1,4 @@
-"""`geosem train`: resolve the run config, check the run folder, call model.train.run, summarize.
+"""`geosem train`: parse the options, call model.train.train, print the summary.
 
     geosem train data.hdf5 --variant geosem --preset tiny --out runs/geosem
     geosem train data.hdf5 --out runs/geosem lr=3e-4 depth=6 autoencoder.latent_channels=16
@@ -9,35 +9,27 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
+from typing import Literal
 
 import typer
 
 from geosem_cli.errors import UserError, user_errors
+# plain dataclasses and dicts (no torch), so that `--help` stays fast
+from model.config import DEFAULT_PRESET, DEFAULT_VARIANT, PRESETS, VARIANTS
 
-
-def _parse_overrides(items: list[str]) -> dict:
-    from model.train import parse_value
-
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise UserError(f"{item!r} is neither a dataset file nor a key=value override")
-        key, value = item.split("=", 1)
-        out[key.strip()] = parse_value(value.strip())
-    return out
-
-
-def _looks_like_run(path: Path) -> bool:
-    return (path / "config.json").is_file() or (path / "checkpoints").is_dir() or (path / "metrics.jsonl").is_file()
+# The choices of --variant and --preset are the registries' keys.
+VariantName = Literal[tuple(VARIANTS)]
+PresetName = Literal[tuple(PRESETS)]
 
 
 def train_command(
     args: list[str] = typer.Argument(None, help="Dataset files (.hdf5), then optional key=value overrides."),
     out: Path = typer.Option(..., "--out", "-o", help="Run folder (config, metrics, checkpoints, export)."),
-    variant: str = typer.Option(None, "--variant", help="rgb, geo, sem, geosem or plain (default geosem)."),
-    preset: str = typer.Option(None, "--preset", help="Model size preset (default tiny)."),
+    variant: VariantName = typer.Option(None, "--variant",
+                                        help=f"Which losses the model gets (default {DEFAULT_VARIANT})."),
+    preset: PresetName = typer.Option(None, "--preset",
+                                      help=f"Model size preset and its training defaults (default {DEFAULT_PRESET})."),
     steps: int = typer.Option(None, "--steps", help="WAM optimizer steps."),
     ae_steps: int = typer.Option(None, "--ae-steps", help="Autoencoder optimizer steps (stage 1)."),
     batch_size: int = typer.Option(None, "--batch-size", help="Global batch size (split across processes)."),
@@ -50,78 +42,40 @@ def train_command(
 ) -> None:
     """Train a World Action Model: the autoencoder stage, then the WAM, with checkpoints and an export."""
     with user_errors():
-        import torch  # noqa: F401  (heavy import only when the command runs)
-
-        from model import train as T
+        from model.overrides import ConfigError, parse_overrides
+        from model.runlog import NonFiniteLoss
+        from model.train import train
 
         args = list(args or [])
         data = [a for a in args if "=" not in a]
-        overrides = _parse_overrides([a for a in args if "=" in a])
-        for name, value in (("steps", steps), ("ae_steps", ae_steps), ("batch_size", batch_size),
-                            ("seed", seed), ("device", device)):
-            if value is not None:
-                overrides[f"train.{name}"] = value
         if resume and overwrite:
             raise UserError("--resume and --overwrite contradict each other; pick one")
-        file_config = {}
-        if config is not None:
-            try:
-                file_config = json.loads(Path(config).read_text())
-            except (OSError, json.JSONDecodeError) as e:
-                raise UserError(f"cannot read the config file {config} ({e})") from None
-
-        dist = T.init_distributed(overrides.get("train.device", "cpu"))
         try:
-            if resume:
-                run_config = _resume_config(out, data, variant, preset, file_config, overrides)
-            else:
-                if out.exists() and any(out.iterdir()):
-                    if not overwrite:
-                        raise UserError(f"run folder {out} already exists; use --resume to continue it or --overwrite to replace it")
-                    if not _looks_like_run(out):
-                        raise UserError(f"{out} is not a geosem run folder, so --overwrite will not delete it")
-                if not data:
-                    raise UserError("no dataset given: pass at least one .hdf5 file written by `geosem collect`")
-                run_config = T.resolve_run_config(data, variant or "geosem", preset or "tiny", file_config, overrides)
-                run_config = T.add_layout(run_config)
-                T._barrier(dist)  # every rank has checked the folder before rank 0 replaces it
-                if overwrite and dist.main and out.exists():
-                    shutil.rmtree(out)
-            T._barrier(dist)
-            summary = T.run(out, run_config, resume=resume, progress=progress)
-        except T.ConfigError as e:
+            overrides = parse_overrides([a for a in args if "=" in a])
+            for name, value in (("steps", steps), ("ae_steps", ae_steps), ("batch_size", batch_size),
+                                ("seed", seed), ("device", device)):
+                if value is not None:
+                    overrides[f"train.{name}"] = value
+            summary = train(out, data, variant, preset, _read_config(config), overrides, resume=resume,
+                            overwrite=overwrite, progress=progress)
+        except (ConfigError, NonFiniteLoss) as e:
             raise UserError(str(e)) from None
-        except T.NonFiniteLoss as e:
-            raise UserError(str(e)) from None
-        if dist.main:
-            typer.echo(_summary_text(summary, run_config))
+        if summary.is_main:
+            typer.echo(_summary_text(summary))
 
 
-def _resume_config(out: Path, data, variant, preset, file_config, overrides) -> dict:
-    """The run's own config with the new options applied; refuse changes that alter what it learns."""
-    from model import train as T
-
-    saved_path = out / "config.json"
-    if not saved_path.is_file():
-        raise UserError(f"nothing to resume: {out} has no config.json")
-    saved = json.loads(saved_path.read_text())
-    if data and [str(Path(p).resolve()) for p in data] != saved["data"]:
-        raise UserError(f"--resume with other datasets ({data}) than the run was trained on ({saved['data']})")
-    for name, value in (("variant", variant), ("preset", preset)):
-        if value is not None and value != saved[name]:
-            raise UserError(f"--resume with {name} {value!r}, but the run was trained with {saved[name]!r}")
-    new = T.deep_merge(json.loads(json.dumps(saved)), {k: v for k, v in file_config.items() if k in ("model", "train")})
-    for key, value in overrides.items():
-        T._set_path(new, T.qualify_key(key), value)
-    new = {**T.validate_run_config(new), "layout": saved.get("layout", {})}
-    diff = T.config_differences(saved, new)
-    if diff:
-        raise UserError(f"cannot resume with a different config: {', '.join(diff)} differ from {saved_path}")
-    return new
+def _read_config(path: Path | None) -> dict:
+    if path is None:
+        return {}
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"cannot read the config file {path} ({e})") from None
 
 
-def _summary_text(s, cfg: dict) -> str:
-    lines = [f"trained {cfg['variant']} ({cfg['preset']}) for {s.steps} steps in {s.wall_s / 60:.1f} min "
+def _summary_text(s) -> str:
+    cfg = s.config
+    lines = [f"trained {cfg.variant} ({cfg.preset}) for {s.steps} steps in {s.wall_s / 60:.1f} min "
              f"({s.samples_per_s:.0f} samples/s)"]
     if s.ae_psnr is not None:
         lines.append(f"  autoencoder held-out PSNR {s.ae_psnr:.2f} dB")

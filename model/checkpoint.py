@@ -17,7 +17,11 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+from safetensors.torch import load_file, save_file
+
 from geosem_common.schema import SchemaError
+from model.config import ModelConfig
 
 CONFIG = "config.json"
 MODEL = "model.safetensors"
@@ -47,8 +51,6 @@ def _write_text_atomic(path: Path, text: str) -> None:
 
 def _save_folder(folder: Path, config: dict, model_sd: dict, ae_sd: dict, stats: dict, extra=None) -> None:
     """Write a complete checkpoint folder atomically (temp folder + rename)."""
-    from safetensors.torch import save_file
-
     folder = Path(folder)
     tmp = folder.with_name(folder.name + ".partial")
     if tmp.exists():
@@ -59,8 +61,6 @@ def _save_folder(folder: Path, config: dict, model_sd: dict, ae_sd: dict, stats:
     save_file({k: v.detach().contiguous().cpu() for k, v in model_sd.items()}, str(tmp / MODEL))
     save_file({k: v.detach().contiguous().cpu() for k, v in ae_sd.items()}, str(tmp / AUTOENCODER))
     if extra is not None:
-        import torch
-
         torch.save(extra, tmp / TRAINING_STATE)
     if folder.exists():
         shutil.rmtree(folder)
@@ -140,8 +140,6 @@ class Checkpoint:
 
 def load(path: Path, map_location: str = "cpu") -> Checkpoint:
     """Load any checkpoint form; a missing or unreadable file is a one-sentence CheckpointError."""
-    from safetensors.torch import load_file
-
     folder = resolve(path)
     missing = [name for name in REQUIRED if not (folder / name).is_file()]
     if missing:
@@ -160,8 +158,6 @@ def load(path: Path, map_location: str = "cpu") -> Checkpoint:
 
 
 def load_training_state(folder: Path) -> dict:
-    import torch
-
     path = Path(folder) / TRAINING_STATE
     if not path.is_file():
         raise CheckpointError(f"{folder} has no {TRAINING_STATE}: an export cannot be resumed")
@@ -169,6 +165,25 @@ def load_training_state(folder: Path) -> dict:
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:
         raise CheckpointError(f"{path} is damaged ({type(e).__name__})") from None
+
+
+def read_config(folder: Path) -> dict:
+    """A checkpoint folder's config.json (the run config it was trained with), without its weights."""
+    try:
+        return json.loads((Path(folder) / CONFIG).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"checkpoint {folder} has no readable {CONFIG} ({e})") from None
+
+
+def model_config(config: dict, folder: Path) -> ModelConfig:
+    """The ModelConfig a run config (config.json of a run or checkpoint folder) describes: the one
+    reader of the "model" section for everything that loads a trained network."""
+    if "model" not in config:
+        raise CheckpointError(f"{Path(folder) / CONFIG} has no model section: not a geosem checkpoint")
+    try:
+        return ModelConfig.from_dict(config["model"])
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{Path(folder) / CONFIG} holds a model config this version cannot read ({e})") from None
 
 
 def check_layout(config: dict, cameras, action_dim: int, state_dim: int) -> None:

@@ -24,9 +24,12 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import h5py
 import numpy as np
+import torch
 
 from geosem_common import schema
+from model.preprocess import aux_map_size, mosaic_images, mosaic_maps
 
 # A dimension whose range over the training data is below this is treated as constant: it
 # normalizes to 0 and unnormalizes back to its value (a fixed rot6d entry of top-down grasps).
@@ -88,6 +91,11 @@ def required_modalities(variant_needs_depth: bool, variant_needs_seg: bool) -> t
     return need
 
 
+def variant_needs(model_cfg) -> tuple[bool, bool]:
+    """(needs depth, needs segmentation) of a model config: a head is trained iff its weight > 0."""
+    return model_cfg.loss.geo > 0, model_cfg.loss.sem > 0
+
+
 def validate_datasets(paths, require: tuple[str, ...] = ()) -> list[schema.DatasetInfo]:
     """schema.validate every file and check they can feed one run; raises SchemaError."""
     if not paths:
@@ -112,11 +120,6 @@ def load_frames(
     segmentation are only read when the caller asks (a variant without heads never pays for them).
     Mosaics come from model.preprocess, the same code the policy runs on live observations.
     """
-    import h5py
-    import torch
-
-    from model.preprocess import aux_map_size, mosaic_images, mosaic_maps
-
     infos = validate_datasets([Path(p) for p in paths], require=require)
     cameras = infos[0].cameras
     with_depth = load_depth and all(i.has_depth for i in infos)

@@ -24,6 +24,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .preprocess import denormalize_depth
+
 
 def _resize(x: torch.Tensor, size) -> torch.Tensor:
     """(B, C, K, h, w) -> (B, C, K, *size), bilinear in space, time untouched."""
@@ -150,3 +152,20 @@ class DenseHeads(nn.Module):
         if self.semantic is not None:
             out["seg"] = self.semantic(path).transpose(1, 2)  # (B, K, classes, Ho, Wo)
         return out
+
+
+@torch.no_grad()
+def dense_predictions(model, latent0, future, state, text, text_mask) -> dict[str, torch.Tensor]:
+    """A GeoSemWAM's heads on given future latents, in the dataset's units:
+    {"depth": (B, K, Ho, Wo) m, "seg": (B, K, Ho, Wo) class ids}.
+
+    The future latents enter clean (noise level 0, the end point of denoising): validation feeds
+    the demonstration's, the policy its imagined ones. Empty when the model has no dense heads.
+    """
+    pred = model.predict_dense(latent0, future, state, text, text_mask)
+    out = {}
+    if "depth" in pred:
+        out["depth"] = denormalize_depth(pred["depth"])  # (B, K, Ho, Wo) m
+    if "seg" in pred:
+        out["seg"] = pred["seg"].argmax(2)  # (B, K, Ho, Wo) class ids
+    return out

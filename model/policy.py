@@ -27,7 +27,12 @@ import torch
 
 from geosem_common import schema
 from model import checkpoint as ckpt
+from model.autoencoder import ImageAutoencoder
 from model.data import NormStats
+from model.dpt import dense_predictions
+from model.preprocess import observation_mosaic
+from model.text import TextEncoder
+from model.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
 
 # The reference executes 10 of 32 predicted actions before replanning (its LIBERO
 # protocol): the same fraction of our chunk.
@@ -46,7 +51,7 @@ class WAMPolicy:
         loaded = ckpt.load(Path(path), map_location="cpu")
         self.folder = loaded.folder
         self.config = loaded.config
-        self.model_cfg = _model_config(loaded.config, loaded.folder)
+        self.model_cfg = ckpt.model_config(loaded.config, loaded.folder)
         ckpt.check_layout(loaded.config, self.model_cfg.cameras, schema.ACTION_DIM, schema.STATE_DIM)
         self.model, self.has_aux = _build_model(self.model_cfg, loaded.model, loaded.folder)
         self.model.to(self.device).eval()
@@ -65,8 +70,6 @@ class WAMPolicy:
         self.cameras = tuple(self.model_cfg.cameras)
         # seeded noise makes a deployed policy reproducible; None draws from torch's global RNG
         self._gen = torch.Generator(device=self.device).manual_seed(seed) if seed is not None else None
-        from model.text import TextEncoder
-
         # loaded here, not on the first act(), so the first chunk's latency is like the others'
         self._text_encoder = TextEncoder(device=self.device)
         self._text: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
@@ -107,8 +110,6 @@ class WAMPolicy:
     # -- pieces --------------------------------------------------------------------------------
     def encode_observation(self, observation: dict) -> dict[str, torch.Tensor]:
         """Observation -> the network's inputs: latent0 (1, C, h, w), state (1, S), text, text_mask."""
-        from model.preprocess import observation_mosaic
-
         missing = [k for k in schema.STATE_KEYS if k not in observation]
         if missing or "instruction" not in observation:
             raise KeyError(f"observation lacks {missing + ([] if 'instruction' in observation else ['instruction'])}")
@@ -138,8 +139,6 @@ class WAMPolicy:
     def imagine_dense(self, inputs: dict) -> dict | None:
         """Imagine the K future latents (joint video + action denoising, the reference's slower
         mode), then decode the heads on them: {"depth": (K, Ho, Wo) m, "seg": (K, Ho, Wo)}."""
-        from model.train import dense_predictions
-
         if self.model.video_head is None:
             return None
         args = (inputs["latent0"], inputs["state"], inputs["text"], inputs["text_mask"])
@@ -151,24 +150,12 @@ class WAMPolicy:
 # --------------------------------------------------------------------------------------------
 
 
-def _model_config(config: dict, folder: Path):
-    from model.config import ModelConfig
-
-    try:
-        return ModelConfig.from_dict(config["model"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise ckpt.CheckpointError(f"{folder}/config.json holds no valid model config ({e})") from None
-
-
 def _build_model(cfg, state_dict: dict, folder: Path):
     """The network with exactly the checkpoint's tensors; an export (no heads) loads fine."""
-    from model.train import build_wam, training_only_prefixes
-
-    model = build_wam(cfg)
-    prefixes = training_only_prefixes(model)
-    has_aux = any(k.startswith(prefixes) for k in state_dict) if prefixes else False
+    model = GeoSemWAM(cfg)
+    has_aux = any(k.startswith(TRAINING_ONLY_PREFIXES) for k in state_dict)
     result = model.load_state_dict(state_dict, strict=False)
-    missing = [k for k in result.missing_keys if not (prefixes and k.startswith(prefixes))]
+    missing = [k for k in result.missing_keys if not k.startswith(TRAINING_ONLY_PREFIXES)]
     if missing or result.unexpected_keys:
         raise ckpt.CheckpointError(
             f"{folder}/model.safetensors does not fit its config ({len(missing)} missing, "
@@ -178,9 +165,7 @@ def _build_model(cfg, state_dict: dict, folder: Path):
 
 
 def _build_autoencoder(cfg, state_dict: dict, folder: Path):
-    from model.train import build_autoencoder
-
-    ae = build_autoencoder(cfg)
+    ae = ImageAutoencoder(cfg.autoencoder)
     try:
         ae.load_state_dict(state_dict)
     except RuntimeError as e:

@@ -24,11 +24,12 @@ def run_dir(tiny_dataset, tmp_path_factory):
     import torch
 
     from model import train as T
+    from model.runconfig import add_layout, resolve_run_config
 
     torch.set_num_threads(1)
-    config = T.resolve_run_config([tiny_dataset], "geosem", "tiny", None,
-                                  {"steps": 1, "ae_steps": 1, "batch_size": 2, "val_windows": 2})
-    config = T.add_layout(config)
+    config = resolve_run_config([tiny_dataset], "geosem", "tiny", None,
+                                {"steps": 1, "ae_steps": 1, "batch_size": 2, "val_windows": 2})
+    config = add_layout(config)
     out = tmp_path_factory.mktemp("eval_run") / "run"
     T.run(out, config, progress=False)
     return out

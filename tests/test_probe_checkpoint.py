@@ -9,7 +9,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from geosem_common import schema
 from model import probe as P
+from model.clustering import ClusterConfig
 
 torch.set_num_threads(1)
 
@@ -19,21 +21,22 @@ def tiny_run(tiny_dataset, tmp_path_factory):
     """A tiny-preset run trained for a handful of steps at the dataset's 48 px (a real checkpoint
     with the real loader, autoencoder and video expert; the numbers it gives are not meaningful)."""
     from model import train as T
+    from model.runconfig import add_layout, resolve_run_config
 
     run_dir = tmp_path_factory.mktemp("probe_run") / "run"
-    cfg = T.resolve_run_config(
+    cfg = resolve_run_config(
         [tiny_dataset], "geosem", "tiny",
         overrides={"train.steps": 3, "train.ae_steps": 3, "train.batch_size": 4, "train.ae_batch_size": 4,
                    "train.val_every": 1000, "train.ckpt_every": 1000, "train.num_threads": 1,
                    "image_size": [48, 48], "aux_size": [24, 48]},
     )
-    T.run(run_dir, T.add_layout(cfg), progress=False)
+    T.run(run_dir, add_layout(cfg), progress=False)
     return run_dir
 
 
 def cfg(**kw):
     base = dict(samples=32, heldout_fraction=0.25, depth=P.DepthProbeConfig(steps=60, batch_size=8, height=24),
-                cluster=P.ClusterConfig(knn_k=3, embed_tokens_per_class=30))
+                cluster=ClusterConfig(knn_k=3, embed_tokens_per_class=30))
     return P.ProbeConfig(**(base | kw))
 
 
@@ -56,7 +59,7 @@ def test_real_checkpoint_tokens_cached_and_better_than_noise(tiny_run, tiny_data
 
     # The control: the same probe on noise tokens of the same shape does worse than the
     # checkpoint's tokens, which are a function of the image.
-    info = P.schema.validate(tiny_dataset)
+    info = schema.validate(tiny_dataset)
     samples = P.select_samples(info, 32, 0.25, 0)
     hit = P.FeatureCache(cache).load(ck["fingerprint"], samples.key(P.dataset_fingerprint(info.path)), 2)
     assert hit is not None
@@ -87,7 +90,7 @@ def test_cli_on_real_checkpoint(tiny_run, tiny_dataset, tmp_path):
 def test_batched_extraction_equals_one_observation_at_a_time(tiny_run, tiny_dataset):
     """Batching (and padding instructions of different lengths) must not change a token: each
     must be what the deployed policy computes for that observation alone."""
-    info = P.schema.validate(tiny_dataset)
+    info = schema.validate(tiny_dataset)
     samples = P.select_samples(info, 6, 0.5, 0)
     obs = P.read_observations(info.path, samples, info.cameras)
     obs[0] = dict(obs[0], instruction="pick up the cube and lift it well above the table, slowly")

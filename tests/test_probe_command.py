@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 
 from geosem_common import schema
 from model import probe as P
+from model.clustering import ClusterConfig
 
 torch.set_num_threads(1)
 
@@ -118,7 +119,7 @@ def factory(path, device):
 def small_cfg(**kw):
     base = dict(samples=40, heldout_fraction=0.34, seed=0,
                 depth=P.DepthProbeConfig(steps=150, batch_size=8, lr=3e-3, height=16),
-                cluster=P.ClusterConfig(knn_k=5, embed_tokens_per_class=50))
+                cluster=ClusterConfig(knn_k=5, embed_tokens_per_class=50))
     base.update(kw)
     return P.ProbeConfig(**base)
 

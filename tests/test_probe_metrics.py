@@ -9,6 +9,8 @@ import torch
 from geosem_common import schema
 from model import clustering as C
 from model import probe as P
+from model.probe import clusters as PC
+from model.probe import depth as PD
 
 torch.set_num_threads(1)
 
@@ -230,15 +232,15 @@ def test_heldout_samples_never_fitted(monkeypatch):
         seen["depth"] = set(np.unique(tokens[..., 0]).astype(int))
         return real_fit(tokens, depth, grid, cfg, progress)
 
-    real_metrics = P.cluster_metrics
+    real_metrics = C.cluster_metrics
 
     def spy_metrics(fit_x, fit_y, query_x, query_y, cfg):
         seen["cluster_fit"] = set(np.unique(fit_x[:, 0]).astype(int))
         seen["cluster_query"] = set(np.unique(query_x[:, 0]).astype(int))
         return real_metrics(fit_x, fit_y, query_x, query_y, cfg)
 
-    monkeypatch.setattr(P, "fit_depth_probe", spy_fit)
-    monkeypatch.setattr(P, "cluster_metrics", spy_metrics)
+    monkeypatch.setattr(PD, "fit_depth_probe", spy_fit)
+    monkeypatch.setattr(PC, "cluster_metrics", spy_metrics)
     P.probe_depth(tok, grid, depth, samples, P.DepthProbeConfig(steps=2, height=8))
     seg = np.random.default_rng(1).integers(0, 3, size=(S, 8, 16)).astype(np.uint8)
     seg[:, :, :] = np.repeat(np.repeat(np.random.default_rng(2).integers(0, 3, (S, 2, 4)), 4, 1), 4, 2)

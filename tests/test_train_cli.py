@@ -69,7 +69,8 @@ def test_bad_inputs_are_one_sentence_errors(setup, tmp_path):
     code, text = _train(data, "--out", tmp_path / "b", "--config", config, "learning_rate=1")
     assert code == 2 and "unknown config key 'learning_rate'" in text
     code, text = _train(data, "--out", tmp_path / "c", "--config", config, "--variant", "nope")
-    assert code == 2 and "unknown variant 'nope'" in text
+    flat = " ".join(text.replace("│", " ").split())  # the usage error is drawn in a wrapped box
+    assert code == 2 and "'nope' is not one of 'rgb', 'geo', 'sem', 'geosem', 'plain'" in flat
     code, text = _train(data, "--out", tmp_path / "d", "--config", config, "batch_size=0")
     assert code == 2 and "batch_size (0) must be >= 1" in text
     other = write_synthetic(tmp_path / "hz.hdf5", episodes=3, hz=20.0)

@@ -11,6 +11,11 @@ import torch.multiprocessing as mp
 
 from model import data as D
 from model import train as T
+from model.distributed import Dist, init_distributed, wrap_ddp
+from model.rng import seed_everything
+from model.schedule import make_optimizer
+from model.wam import GeoSemWAM
+from model.wam_data import prepare_data, to_torch
 from test_data_pipeline import write_synthetic
 from test_train_loop import tiny_config
 
@@ -25,10 +30,10 @@ def _free_port() -> int:
 
 def _setup(cfg, path, dist):
     """What T.run does before its loop: data, seeded network, optimizer, sampler, per-rank noise seed."""
-    data = T.prepare_data(cfg, [path], None, dist, progress=False)[0]
-    T.seed_everything(SEED)
-    wam = T.build_wam(T.model_config_from(cfg))
-    opt = T.make_optimizer(wam, T.train_config_from(cfg))
+    data = prepare_data(cfg, [path], None, dist, progress=False)[0]
+    seed_everything(SEED)
+    wam = GeoSemWAM(cfg.model)
+    opt = make_optimizer(wam, cfg.train)
     sampler = D.EpochSampler(data.store.frames_of(data.train_eps), 8, SEED, dist.rank, dist.world)
     return data, wam, opt, sampler
 
@@ -37,11 +42,11 @@ def _worker(rank, world, port, cfg, path, out):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
                       LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
-    dist = T.init_distributed("cpu")
+    dist = init_distributed("cpu")
     data, wam, opt, sampler = _setup(cfg, path, dist)
-    model = T._wrap_ddp(wam, dist, "cpu")
+    model = wrap_ddp(wam, dist, "cpu")
     torch.manual_seed(SEED * 1000 + 1 + rank)  # as T.run seeds each rank's noise
-    T.forward_backward(model, opt, T.to_torch(data.batch(sampler.next()), "cpu"), dist)
+    T.forward_backward(model, opt, to_torch(data.batch(sampler.next()), "cpu"), dist)
     if rank == 0:
         torch.save({n: p.grad for n, p in wam.named_parameters() if p.grad is not None}, out)
     torch.distributed.destroy_process_group()
@@ -56,13 +61,13 @@ def test_two_gloo_processes_match_the_single_process_gradient(tmp_path):
     ddp = torch.load(out)
 
     # One process, the same global batch, each half with the noise stream of the rank that owns it
-    data, wam, opt, sampler = _setup(cfg, path, T.Dist())
+    data, wam, opt, sampler = _setup(cfg, path, Dist())
     starts = sampler.next_global()
     halves = {}
     for r in range(2):
         torch.manual_seed(SEED * 1000 + 1 + r)
         wam.zero_grad()
-        wam(T.to_torch(data.batch(starts[r::2]), "cpu"))["loss"].backward()
+        wam(to_torch(data.batch(starts[r::2]), "cpu"))["loss"].backward()
         halves[r] = {n: p.grad.clone() for n, p in wam.named_parameters() if p.grad is not None}
     single = {n: (halves[0][n] + halves[1][n]) / 2 for n in halves[0]}
 

@@ -12,6 +12,10 @@ import torch
 from geosem_common import schema
 from model import checkpoint as ckpt
 from model import train as T
+from model.distributed import Dist
+from model.runconfig import RunConfig, add_layout, resolve_run_config
+from model.wam import GeoSemWAM
+from model.wam_data import prepare_data, to_torch
 from test_data_pipeline import write_synthetic
 
 torch.set_num_threads(1)
@@ -31,7 +35,7 @@ TINY_TRAIN = {"steps": 12, "ae_steps": 10, "batch_size": 8, "ae_batch_size": 8, 
 def tiny_config(data, variant="geosem", **train):
     overrides = {f"model.{k}": v for k, v in TINY_MODEL.items()}
     overrides.update({f"train.{k}": v for k, v in {**TINY_TRAIN, **train}.items()})
-    return T.add_layout(T.resolve_run_config([data], variant, "tiny", None, overrides))
+    return add_layout(resolve_run_config([data], variant, "tiny", None, overrides))
 
 
 def wam_records(run_dir, split=None):
@@ -103,7 +107,7 @@ def test_resumed_run_reproduces_the_uninterrupted_loss_curve(data, tmp_path):
 
 
 def test_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(data, tmp_path, monkeypatch):
-    real = T.build_wam
+    real = T.GeoSemWAM
 
     class Poisoned(torch.nn.Module):
         """The real network, whose loss turns NaN from the 5th call on."""
@@ -130,7 +134,7 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(dat
         def predict_dense(self, *a, **k):
             return self.inner.predict_dense(*a, **k)
 
-    monkeypatch.setattr(T, "build_wam", Poisoned)
+    monkeypatch.setattr(T, "GeoSemWAM", Poisoned)
     run_dir = tmp_path / "nan"
     with pytest.raises(T.NonFiniteLoss, match=r"non-finite at step 4; the last good checkpoint is .*step_0000004"):
         T.run(run_dir, tiny_config(data, ckpt_every=2), progress=False)
@@ -162,20 +166,21 @@ def test_plain_computes_no_video_or_aux_loss_and_needs_no_depth(tmp_path):
     sd = ckpt.load(run_dir).model
     assert not any(k.startswith(("dense.", "video_head.")) for k in sd)
     # the trainer never hands the network future-frame targets it could learn from
-    data = T.prepare_data(json.loads((run_dir / "config.json").read_text()), [path], None, T.Dist(), progress=False)[0]
+    saved = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+    data = prepare_data(saved, [path], None, Dist(), progress=False)[0]
     assert not data.with_depth and not data.with_seg and data.store.depth is None
 
 
 def test_plain_loss_does_not_depend_on_future_frames_but_trains_the_video_expert(tmp_path):
     path = write_synthetic(tmp_path / "d.hdf5", episodes=4)
     cfg = tiny_config(path, "plain", ae_steps=0)
-    data = T.prepare_data(cfg, [path], None, T.Dist(), progress=False)[0]
-    wam = T.build_wam(T.model_config_from(cfg))
-    batch = T.to_torch(data.batch(np.arange(8)), "cpu")
+    data = prepare_data(cfg, [path], None, Dist(), progress=False)[0]
+    wam = GeoSemWAM(cfg.model)
+    batch = to_torch(data.batch(np.arange(8)), "cpu")
     # a few steps first: adaLN-Zero gates start at 0, so at initialization no gradient reaches the trunk
     opt = torch.optim.AdamW(wam.parameters(), lr=1e-3)
     for _ in range(3):
-        T.forward_backward(wam, opt, batch, T.Dist())
+        T.forward_backward(wam, opt, batch, Dist())
         opt.step()
     losses = []
     for future in (torch.randn_like(batch["latents"][:, 1:]) * 10, torch.zeros_like(batch["latents"][:, 1:])):

@@ -12,7 +12,10 @@ from geosem_common import schema
 from geosem_common.policy import Policy
 from model import checkpoint as ckpt
 from model import train as T
+from model.distributed import Dist
 from model.policy import WAMPolicy, default_n_action_steps
+from model.runconfig import RunConfig
+from model.wam_data import prepare_data
 from test_train_loop import tiny_config
 
 torch.set_num_threads(1)
@@ -52,8 +55,8 @@ def test_policy_loads_every_checkpoint_form_and_follows_the_protocol(trained):
 def test_inference_inputs_equal_the_training_inputs(trained):
     """The policy's latent of a raw observation is the cached training latent of that frame."""
     run_dir, data = trained
-    cfg = T.validate_run_config(__import__("json").loads((run_dir / "config.json").read_text()))
-    wam_data, _, _ = T.prepare_data(cfg, [data], run_dir, T.Dist(),
+    cfg = RunConfig.from_dict(__import__("json").loads((run_dir / "config.json").read_text()))
+    wam_data, _, _ = prepare_data(cfg, [data], run_dir, Dist(),
                                     stats=ckpt.load(run_dir).stats, ae=WAMPolicy(run_dir).autoencoder, progress=False)
     policy = WAMPolicy(run_dir)
     obs, _ = observation(data, "demo_1", 5)

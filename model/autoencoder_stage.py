@@ -1,0 +1,106 @@
+"""Stage 1 of a run: fit the image autoencoder on the dataset's mosaics, then freeze it.
+
+    ae = ImageAutoencoder(model_cfg.autoencoder)
+    psnr = train_autoencoder(ae, store, train_eps, val_eps, train_cfg, dist, log)   # held-out dB
+    save_autoencoder(run_dir, ae); load_autoencoder(run_dir, model_cfg, device)     # resume skips it
+
+One autoencoder per dataset and seed, shared by every variant (docs/training.md).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from model import data as D
+from model.autoencoder import ImageAutoencoder, psnr
+from model.distributed import Dist, all_finite, average_gradients
+from model.runlog import MetricsLog, NonFiniteLoss
+from model.schedule import lr_at
+
+AUTOENCODER_FILE = "autoencoder.safetensors"
+
+
+def mosaic_to_tensor(rgb: np.ndarray, device) -> torch.Tensor:
+    """(N, H, W, 3) uint8 -> (N, 3, H, W) float in [0, 1], the autoencoder's input range."""
+    x = torch.from_numpy(np.ascontiguousarray(rgb)).to(device)
+    return x.permute(0, 3, 1, 2).float().div_(255.0)  # (N, 3, H, W)
+
+
+def random_crops(x: torch.Tensor, size: int, align: int, gen: np.random.Generator) -> torch.Tensor:
+    """(B, 3, H, W) -> (B, 3, size, size) random crops at offsets on the latent grid (multiples of
+    `align`), so the encoder sees patches exactly as it sees them inside a whole mosaic."""
+    H, W = x.shape[-2:]
+    size = (min(size, H, W) // align) * align
+    if size <= 0 or (size == H and size == W):
+        return x
+    ys = gen.integers(0, (H - size) // align + 1, len(x)) * align
+    xs = gen.integers(0, (W - size) // align + 1, len(x)) * align
+    return torch.stack([img[:, y : y + size, c : c + size] for img, y, c in zip(x, ys, xs)])
+
+
+def train_autoencoder(ae, store: D.FrameStore, train_eps, val_eps, cfg, dist: Dist, log: MetricsLog,
+                      progress: bool = True) -> float | None:
+    """Fit the autoencoder on training mosaics; returns the held-out PSNR (dB), or None without validation.
+
+    cfg: the run's TrainConfig (ae_steps, ae_batch_size, ae_crop, ae_lr and the shared optimizer settings).
+    """
+    device = torch.device(cfg.device)
+    frames = store.frames_of(train_eps)
+    gen = np.random.default_rng([cfg.seed, 0xAE])
+    opt = torch.optim.AdamW(ae.parameters(), lr=cfg.ae_lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_at(s, cfg.ae_steps, cfg.warmup_frac))
+    bar = tqdm(range(cfg.ae_steps), desc="autoencoder", disable=not (progress and dist.main), dynamic_ncols=True)
+    per_rank = max(1, cfg.ae_batch_size // dist.world)
+    for step in bar:
+        idx = gen.choice(frames, size=cfg.ae_batch_size, replace=len(frames) < cfg.ae_batch_size)
+        idx = idx[dist.rank :: dist.world][:per_rank]
+        x = random_crops(mosaic_to_tensor(store.rgb[idx], device), cfg.ae_crop, ae.downsample, gen)  # (B, 3, c, c)
+        loss, _ = ae.reconstruction_loss(x)
+        if not all_finite(loss, dist):
+            raise NonFiniteLoss(f"the autoencoder loss became non-finite at step {step}; lower ae_lr")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        average_gradients(ae, dist)
+        torch.nn.utils.clip_grad_norm_(ae.parameters(), cfg.grad_clip)
+        opt.step()
+        sched.step()
+        if step % cfg.log_every == 0 or step == cfg.ae_steps - 1:
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+            if dist.main:
+                log.write({"stage": "autoencoder", "step": step, "loss": loss.item(), "lr": sched.get_last_lr()[0]})
+    ae.eval().requires_grad_(False)
+    if len(val_eps) == 0:
+        return None
+    value = autoencoder_psnr(ae, store, store.frames_of(val_eps), device)
+    if dist.main:
+        log.write({"stage": "autoencoder", "split": "val", "psnr": value})
+    return value
+
+
+@torch.no_grad()
+def autoencoder_psnr(ae, store: D.FrameStore, frames: np.ndarray, device, max_frames: int = 256) -> float:
+    pick = frames[np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).astype(np.int64)]
+    x = mosaic_to_tensor(store.rgb[pick], device)
+    return psnr(ae(x), x)
+
+
+def save_autoencoder(run_dir: Path, ae) -> None:
+    """RUN_DIR/autoencoder.safetensors, written once stage 1 is complete (resume skips stage 1)."""
+    tmp = run_dir / (AUTOENCODER_FILE + ".tmp")
+    save_file({k: v.contiguous().cpu() for k, v in ae.state_dict().items()}, str(tmp))
+    tmp.replace(run_dir / AUTOENCODER_FILE)
+
+
+def load_autoencoder(run_dir: Path, model_cfg, device) -> ImageAutoencoder | None:
+    """The run's frozen stage-1 autoencoder, or None before stage 1 has finished."""
+    path = run_dir / AUTOENCODER_FILE
+    if not path.is_file():
+        return None
+    ae = ImageAutoencoder(model_cfg.autoencoder).to(device)
+    ae.load_state_dict(load_file(str(path), device=str(device)))
+    return ae

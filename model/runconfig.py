@@ -1,0 +1,229 @@
+"""The configuration of a training run: the network (ModelConfig), its optimization
+(TrainConfig) and its data (paths and their Layout), as nested dataclasses.
+
+    cfg = resolve_run_config(["demos.hdf5"], "geosem", "tiny", file_config, {"lr": 3e-4, "depth": 6})
+    cfg = add_layout(cfg)                                # check the datasets, record their layout
+    cfg.to_dict()                                        # RUN_DIR/config.json
+    cfg = resolve_for_resume(run_dir, [], None, None, {}, {"steps": 8000})   # the run's own config
+
+Resolution order: the preset (model.config.PRESETS: network sizes and training defaults), the
+variant's loss weights, the `model` and `train` sections of a config file, then `key=value`
+overrides (`lr` and `depth` find their section; `autoencoder.latent_channels` goes deeper).
+Values are type-checked against the dataclass annotations (model/overrides.py), then the
+dataclasses' own __post_init__ checks run once on the whole config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+from geosem_common import schema
+from model import data as D
+from model.config import PRESETS, ModelConfig, make_config
+from model.overrides import ConfigError, check_section, leaves, set_path
+
+
+@dataclass
+class TrainConfig:
+    """Everything about optimization and bookkeeping; the network lives in ModelConfig."""
+
+    steps: int = 2000  # WAM optimizer steps
+    ae_steps: int = 1000  # autoencoder optimizer steps (stage 1)
+    batch_size: int = 32  # global batch (split across DDP ranks)
+    ae_batch_size: int = 32
+    # The autoencoder is fully convolutional: it trains on random square crops of the mosaics
+    # (0 = whole mosaics). A 48 px crop costs 1/8 of a 96 x 192 mosaic per sample.
+    ae_crop: int = 48
+    lr: float = 1e-4  # reference default; presets may override (model.config.PRESETS)
+    ae_lr: float = 1e-3
+    betas: tuple[float, float] = (0.9, 0.95)
+    weight_decay: float = 0.01
+    warmup_frac: float = 0.05
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    seed: int = 0
+    val_fraction: float = 0.1
+    val_windows: int = 64  # held-out windows per validation
+    log_every: int = 25
+    val_every: int = 500
+    ckpt_every: int = 500
+    keep_checkpoints: int = 3
+    num_threads: int = 0  # torch intra-op threads per process; 0 keeps torch's choice
+    device: str = "cpu"
+
+    def __post_init__(self):
+        self.betas = tuple(float(b) for b in self.betas)
+        for name in ("steps", "batch_size", "ae_batch_size", "log_every", "val_every", "ckpt_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} ({getattr(self, name)}) must be >= 1")
+        if self.ae_crop < 0:
+            raise ValueError(f"ae_crop ({self.ae_crop}) must be >= 0 (0 trains on whole mosaics)")
+        if self.ae_steps < 0:
+            raise ValueError(f"ae_steps ({self.ae_steps}) must be >= 0")
+        if not (self.lr > 0 and self.ae_lr > 0):
+            raise ValueError(f"lr ({self.lr}) and ae_lr ({self.ae_lr}) must be > 0")
+        if not 0.0 <= self.warmup_frac < 1.0:
+            raise ValueError(f"warmup_frac ({self.warmup_frac}) must be in [0, 1)")
+        if not all(0.0 <= b < 1.0 for b in self.betas) or len(self.betas) != 2:
+            raise ValueError(f"betas ({self.betas}) must be two numbers in [0, 1)")
+        if self.grad_clip <= 0:
+            raise ValueError(f"grad_clip ({self.grad_clip}) must be > 0")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay ({self.ema_decay}) must be in [0, 1)")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction ({self.val_fraction}) must be in [0, 1)")
+
+
+@dataclass
+class Layout:
+    """What the run's datasets hold; a checkpoint is refused by a harness with another layout."""
+
+    cameras: tuple[str, ...]
+    resolution: tuple[int, int]
+    action_dim: int
+    state_dim: int
+    control_hz: float
+    schema_version: int
+    episodes: int
+
+
+@dataclass
+class RunConfig:
+    """RUN_DIR/config.json as dataclasses. `layout` is None until add_layout has seen the data."""
+
+    variant: str
+    preset: str
+    data: list[str]  # absolute dataset paths
+    model: ModelConfig
+    train: TrainConfig
+    layout: Layout | None = None
+
+    @classmethod
+    def defaults(cls, data_paths, variant: str, preset: str) -> RunConfig:
+        """The preset's network with the variant's loss weights and the preset's training defaults."""
+        try:
+            model = make_config(preset, variant)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        return cls(variant, preset, [str(Path(p).resolve()) for p in data_paths], model,
+                   TrainConfig(**PRESETS[preset].train))
+
+    def to_dict(self) -> dict:
+        """The JSON layout of RUN_DIR/config.json (the key order too)."""
+        out = {"variant": self.variant, "preset": self.preset, "data": list(self.data),
+               "model": self.model.to_dict(), "train": asdict(self.train)}
+        if self.layout is not None:
+            out["layout"] = asdict(self.layout)
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> RunConfig:
+        """Type-check and validate a config dict; keys other than the fields' are not kept."""
+        try:
+            check_section(d["model"], ModelConfig, "model")
+            check_section(d["train"], TrainConfig, "train")
+            model = ModelConfig.from_dict(d["model"])
+            unknown = sorted(set(d["train"]) - {f.name for f in fields(TrainConfig)})
+            if unknown:
+                raise ValueError(f"train config has unknown fields {unknown}")
+            train = TrainConfig(**d["train"])
+            layout = Layout(**d["layout"]) if d.get("layout") else None
+        except (TypeError, ValueError) as e:
+            raise ConfigError(str(e)) from None
+        return cls(d["variant"], d["preset"], list(d["data"]), model, train, layout)
+
+
+def qualify_key(key: str) -> list[str]:
+    """`lr` -> [train, lr]; `depth` -> [model, depth]; `autoencoder.latent_channels` -> [model, ...]."""
+    parts = key.split(".")
+    if parts[0] in ("train", "model"):
+        section, rest = parts[0], parts[1:]
+    elif parts[0] in {f.name for f in fields(TrainConfig)}:
+        section, rest = "train", parts
+    elif parts[0] in {f.name for f in fields(ModelConfig)}:
+        section, rest = "model", parts
+    else:
+        raise ConfigError(f"unknown config key {key!r}: expected a TrainConfig or ModelConfig field "
+                          "(e.g. lr=3e-4, depth=6, autoencoder.latent_channels=16)")
+    known = {f.name for f in fields(TrainConfig if section == "train" else ModelConfig)}
+    if not rest or rest[0] not in known:
+        raise ConfigError(f"unknown config key {key!r}: {section} has no field {rest[0] if rest else ''!r}")
+    return [section] + rest
+
+
+def _apply(tree: dict, file_config: dict | None, overrides: dict | None) -> dict:
+    """The `model` and `train` sections of a config file merged field by field into the config
+    dict, then the overrides (dotted keys) set; other sections of the file are not read."""
+    tree = json.loads(json.dumps(tree))  # a copy: overrides never edit the caller's dicts
+    for section in ("model", "train"):
+        part = (file_config or {}).get(section, {})
+        if not isinstance(part, dict):
+            raise ConfigError(f"the config file's {section} section must be a JSON object, got {part!r}")
+        for key, value in leaves(json.loads(json.dumps(part)), f"{section}."):
+            set_path(tree, RunConfig, key.split("."), value, key)
+    for key, value in (overrides or {}).items():
+        set_path(tree, RunConfig, qualify_key(key), value, key)
+    return tree
+
+
+def resolve_run_config(data_paths, variant: str, preset: str, file_config: dict | None = None,
+                       overrides: dict | None = None) -> RunConfig:
+    """The validated config of a new run (without its data layout): preset and variant, then the
+    file's sections, then the overrides."""
+    return RunConfig.from_dict(_apply(RunConfig.defaults(data_paths, variant, preset).to_dict(), file_config,
+                                      overrides))
+
+
+# Config keys a resume may change: they extend or re-pace the run without changing what it learns.
+RESUMABLE_KEYS = {"train.steps", "train.log_every", "train.val_every", "train.ckpt_every",
+                  "train.keep_checkpoints", "train.num_threads", "train.device"}
+
+
+def config_differences(old: dict, new: dict, ignore=RESUMABLE_KEYS) -> list[str]:
+    """Dotted keys whose values differ between two run configs (lists and tuples compare equal)."""
+    a = dict(leaves(json.loads(json.dumps(old))))
+    b = dict(leaves(json.loads(json.dumps(new))))
+    return sorted(k for k in set(a) | set(b) if k not in ignore and a.get(k) != b.get(k))
+
+
+def resolve_for_resume(run_dir: Path, data_paths=(), variant: str | None = None, preset: str | None = None,
+                       file_config: dict | None = None, overrides: dict | None = None) -> RunConfig:
+    """The run's own config with the new options applied; refuse changes that alter what it learns."""
+    saved_path = Path(run_dir) / "config.json"
+    if not saved_path.is_file():
+        raise ConfigError(f"nothing to resume: {run_dir} has no config.json")
+    saved = json.loads(saved_path.read_text())
+    if data_paths and [str(Path(p).resolve()) for p in data_paths] != saved["data"]:
+        raise ConfigError(f"--resume with other datasets ({list(data_paths)}) than the run was trained on "
+                          f"({saved['data']})")
+    for name, value in (("variant", variant), ("preset", preset)):
+        if value is not None and value != saved[name]:
+            raise ConfigError(f"--resume with {name} {value!r}, but the run was trained with {saved[name]!r}")
+    new = RunConfig.from_dict({**_apply(saved, file_config, overrides), "layout": saved.get("layout", {})})
+    diff = config_differences(saved, new.to_dict())
+    if diff:
+        raise ConfigError(f"cannot resume with a different config: {', '.join(diff)} differ from {saved_path}")
+    return new
+
+
+def add_layout(cfg: RunConfig) -> RunConfig:
+    """Validate the datasets against the variant and record the data layout in the config."""
+    infos = D.validate_datasets(cfg.data, require=D.required_modalities(*D.variant_needs(cfg.model)))
+    if tuple(infos[0].cameras) != tuple(cfg.model.cameras):
+        raise schema.SchemaError(
+            f"{infos[0].path} has cameras {list(infos[0].cameras)}, but the model expects {list(cfg.model.cameras)}"
+        )
+    first = infos[0]
+    layout = Layout(
+        cameras=tuple(first.cameras),
+        resolution=tuple(first.resolution),
+        action_dim=schema.ACTION_DIM,
+        state_dim=schema.STATE_DIM,
+        control_hz=first.control_hz,
+        schema_version=schema.SCHEMA_VERSION,
+        episodes=int(sum(len(i.episodes) for i in infos)),
+    )
+    return dataclasses.replace(cfg, layout=layout)

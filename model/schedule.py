@@ -1,0 +1,27 @@
+"""Optimizer and learning-rate schedule of both training stages (Fast-WAM's recipe: AdamW,
+betas (0.9, 0.95), weight decay 0.01, linear warmup then cosine)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def lr_at(step: int, total: int, warmup_frac: float) -> float:
+    """Multiplier of the base lr at an optimizer step: linear warmup, then cosine to 0."""
+    warmup = max(1, int(round(warmup_frac * total)))
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def make_optimizer(model, cfg) -> torch.optim.Optimizer:
+    """AdamW with weight decay on matrices only (nanoGPT / timm): norms, biases, embeddings of
+    size-1 dims are not decayed. cfg: a TrainConfig (lr, betas, weight_decay)."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim >= 2]
+    rest = [p for p in params if p.ndim < 2]
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": rest, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas)

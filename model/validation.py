@@ -1,0 +1,87 @@
+"""Validation of the WAM stage on held-out windows: per-branch losses, the sampled chunk's error
+against the demonstration, and the heads' depth AbsRel and segmentation accuracy / mIoU.
+
+    metrics = validate(ema_model, data, train_cfg, device)   # {"val_loss": ..., "val_depth_absrel": ...}
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from geosem_common import schema
+from model.dpt import dense_predictions
+from model.wam_data import WAMData, to_torch
+
+LOSS_KEYS = ("rgb", "geo", "sem", "act")
+
+
+def loss_terms(out: dict) -> dict[str, float]:
+    return {k: float(v.detach()) for k, v in out.items() if torch.is_tensor(v) and v.ndim == 0}
+
+
+@torch.no_grad()
+def validate(model, data: WAMData, cfg, device) -> dict:
+    """Per-branch losses and the sampled chunk's error against the demonstration on held-out windows.
+
+    Noise is drawn from a fixed generator inside a forked RNG so validation is comparable across
+    steps and leaves the training RNG untouched (resume equality depends on it). cfg: the run's
+    TrainConfig (val_windows, batch_size, seed).
+    """
+    starts = data.val_starts(cfg.val_windows)
+    if len(starts) == 0:
+        return {}
+    model.eval()
+    sums: dict[str, float] = {}
+    pos_err, rot_err, grip_err, grip_acc, n_act = 0.0, 0.0, 0.0, 0.0, 0
+    seg_hits = seg_total = 0
+    absrel_sum = absrel_n = 0.0
+    n_cls = len(schema.CLASS_NAMES)
+    inter, union = np.zeros(n_cls), np.zeros(n_cls)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed + 0x7A1)
+        for i in range(0, len(starts), cfg.batch_size):
+            s = starts[i : i + cfg.batch_size]
+            b = to_torch(data.batch(s), device)
+            out = model(b)
+            for k, v in loss_terms(out).items():
+                sums[k] = sums.get(k, 0.0) + v * len(s)
+            pred = model.predict_actions(b["latents"][:, 0], b["state"], b["text"], b["text_mask"])  # (B, H, A)
+            pred = data.stats.unnormalize_actions(pred.float().cpu().numpy())
+            true = data.stats.unnormalize_actions(b["actions"].cpu().numpy())
+            m = b["action_mask"].cpu().numpy()  # (B, H)
+            pos_err += np.linalg.norm(pred[..., 0:3] - true[..., 0:3], axis=-1)[m].sum()
+            rot_err += np.abs(pred[..., 3:9] - true[..., 3:9]).mean(-1)[m].sum()
+            grip_err += np.abs(pred[..., 9] - true[..., 9])[m].sum()
+            grip_acc += ((pred[..., 9] > 0.5) == (true[..., 9] > 0.5))[m].sum()
+            n_act += int(m.sum())
+            heads = dense_predictions(model, b["latents"][:, 0], b["latents"][:, 1:], b["state"], b["text"],
+                                      b["text_mask"])
+            fm = b["frame_mask"].cpu().numpy()  # (B, K)
+            if "depth" in heads and "depth" in b:
+                dp, dt = heads["depth"].float().cpu().numpy()[fm], b["depth"].cpu().numpy()[fm]  # (n, Ho, Wo)
+                absrel_sum += float((np.abs(dp - dt) / np.maximum(dt, schema.DEPTH_RANGE[0])).sum())
+                absrel_n += dt.size
+            if "seg" in heads and "seg" in b:
+                sp, st = heads["seg"].cpu().numpy()[fm], b["seg"].cpu().numpy()[fm]
+                seg_hits += int((sp == st).sum())
+                seg_total += st.size
+                for c in range(n_cls):
+                    inter[c] += np.logical_and(sp == c, st == c).sum()
+                    union[c] += np.logical_or(sp == c, st == c).sum()
+    model.train()
+    n = len(starts)
+    metrics = {f"val_{k}": float(v / n) for k, v in sums.items()}
+    metrics.update({
+        "val_action_pos_err_m": float(pos_err / max(n_act, 1)),
+        "val_action_rot6d_err": float(rot_err / max(n_act, 1)),
+        "val_action_gripper_err": float(grip_err / max(n_act, 1)),
+        "val_action_gripper_acc": float(grip_acc / max(n_act, 1)),
+    })
+    if absrel_n:
+        metrics["val_depth_absrel"] = float(absrel_sum / absrel_n)
+    if seg_total:
+        present = union > 0
+        metrics["val_seg_pixel_acc"] = float(seg_hits / seg_total)
+        metrics["val_seg_miou"] = float((inter[present] / union[present]).mean())
+    return metrics

@@ -1,0 +1,143 @@
+"""What the WAM stage trains on, prepared once per run: frames, split, normalization, the frozen
+autoencoder's latents of every frame (cached in RUN_DIR/cache) and the instruction states.
+
+    data, ae, ae_psnr = prepare_data(run_config, run_config.data, run_dir, dist)   # stage 1 inside
+    batch = to_torch(data.batch(starts), device)           # the GeoSemWAM.forward batch
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geosem_common import schema
+from model import data as D
+from model.autoencoder import ImageAutoencoder
+from model.autoencoder_stage import mosaic_to_tensor, train_autoencoder
+from model.distributed import Dist
+from model.rng import seed_everything
+from model.runconfig import RunConfig
+from model.runlog import MetricsLog
+from model.text import TextEncoder
+
+
+@dataclass
+class WAMData:
+    """What the WAM stage reads: frames, split, stats, latents, text, windows."""
+
+    store: D.FrameStore
+    spec: D.WindowSpec
+    stats: D.NormStats
+    latents: D.LatentCache
+    text: D.TextTable
+    train_eps: np.ndarray
+    val_eps: np.ndarray
+    with_depth: bool
+    with_seg: bool
+    latent_mean: np.ndarray  # (C,)
+    latent_std: np.ndarray  # (C,)
+
+    def stats_dict(self) -> dict:
+        """stats.json: normalization of actions, state and latents, and the split."""
+        names = self.store.episode_names
+        return {
+            **self.stats.to_dict(),
+            "latent_mean": self.latent_mean.astype(np.float64).tolist(),
+            "latent_std": self.latent_std.astype(np.float64).tolist(),
+            "action_convention": schema.ACTION_CONVENTION,
+            "state_keys": list(schema.STATE_KEYS),
+            "split": {"train": [names[i] for i in self.train_eps], "val": [names[i] for i in self.val_eps]},
+        }
+
+    def batch(self, starts) -> dict[str, np.ndarray]:
+        return D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
+                                self.with_depth, self.with_seg)
+
+    def val_starts(self, n: int) -> np.ndarray:
+        """A fixed, evenly spaced set of held-out window starts (the same at every validation)."""
+        frames = self.store.frames_of(self.val_eps)
+        if len(frames) == 0:
+            return frames
+        return frames[np.linspace(0, len(frames) - 1, min(n, len(frames))).astype(np.int64)]
+
+
+def to_torch(batch: dict[str, np.ndarray], device) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in batch.items()}
+
+
+def encode_text(instructions: list[str]) -> D.TextTable:
+    """Token states of each distinct instruction, computed once (the encoder is frozen)."""
+    with torch.no_grad():
+        tokens, mask = TextEncoder()(list(instructions))  # (I, L, Dt), (I, L)
+    return D.TextTable(tokens.float().cpu().numpy(), mask.bool().cpu().numpy())
+
+
+@torch.no_grad()
+def encode_all(ae, store: D.FrameStore, train_eps, device, batch: int = 256, mean=None, std=None):
+    """Latents of every frame, normalized by per-channel mean/std over the training frames.
+
+    Returns (LatentCache, mean (C,), std (C,)); given mean/std (from a checkpoint) are reused.
+    """
+    zs = []
+    for i in range(0, store.num_frames, batch):
+        zs.append(ae.encode(mosaic_to_tensor(store.rgb[i : i + batch], device)).float().cpu())
+    z = torch.cat(zs)  # (N, C, h, w)
+    if mean is None:
+        ae.set_latent_stats(z[torch.from_numpy(store.frames_of(train_eps))].to(ae.latent_mean.device))
+    else:
+        ae.latent_mean.copy_(torch.as_tensor(mean))
+        ae.latent_std.copy_(torch.as_tensor(std))
+    zn = ae.normalize(z.to(ae.latent_mean.device)).cpu()  # (N, C, h, w)
+    return D.LatentCache(zn.numpy().astype(np.float32)), ae.latent_mean.cpu().numpy(), ae.latent_std.cpu().numpy()
+
+
+def _latents(ae, store, train_eps, device, run_dir: Path | None, stats: dict | None, dist: Dist):
+    """The normalized latents of every frame: from RUN_DIR/cache on resume, else encoded (and cached)."""
+    cache_path = run_dir / "cache" / "latents.npy" if run_dir is not None else None
+    lat_mean = np.asarray(stats["latent_mean"], np.float32) if stats else None
+    lat_std = np.asarray(stats["latent_std"], np.float32) if stats else None
+    latents = D.LatentCache.load(cache_path, store.num_frames) if cache_path is not None and stats else None
+    if latents is None:
+        latents, lat_mean, lat_std = encode_all(ae, store, train_eps, device, mean=lat_mean, std=lat_std)
+        if cache_path is not None and dist.main:
+            cache_path.parent.mkdir(parents=True, exist_ok=True)
+            latents.save(cache_path)
+    return latents, lat_mean, lat_std
+
+
+def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: Dist, stats: dict | None = None,
+                 ae=None, progress: bool = True, log: MetricsLog | None = None):
+    """Load frames, split, normalization, autoencoder (trained or reused), latents and text.
+
+    Returns (WAMData, autoencoder, ae_psnr). `stats` from a checkpoint skips recomputing the
+    normalization; `ae` given skips stage 1.
+    """
+    model_cfg, cfg = run_config.model, run_config.train
+    log = log or MetricsLog(None)
+    need_depth, need_seg = D.variant_needs(model_cfg)
+    store = D.load_frames(
+        data_paths,
+        require=D.required_modalities(need_depth, need_seg),
+        image_size=model_cfg.image_size,
+        aux_size=model_cfg.aux_size,
+        load_depth=need_depth,
+        load_seg=need_seg,
+    )
+    train_eps, val_eps = D.split_episodes(store.num_episodes, cfg.val_fraction, cfg.seed)
+    norm = D.NormStats.from_dict(stats) if stats else D.compute_stats(store, train_eps)
+    device = torch.device(cfg.device)
+    ae_psnr = None
+    if ae is None:
+        seed_everything(cfg.seed)
+        ae = ImageAutoencoder(model_cfg.autoencoder).to(device)
+        ae_psnr = train_autoencoder(ae, store, train_eps, val_eps, cfg, dist, log, progress)
+    ae.eval().requires_grad_(False)
+    latents, lat_mean, lat_std = _latents(ae, store, train_eps, device, run_dir, stats, dist)
+    text = encode_text(store.instructions)
+    spec = D.WindowSpec(model_cfg.chunk_size, model_cfg.future_frames, model_cfg.frame_stride)
+    data = WAMData(store, spec, norm, latents, text, train_eps, val_eps, need_depth, need_seg,
+                   lat_mean, lat_std)
+    return data, ae, ae_psnr
