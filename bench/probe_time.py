@@ -30,12 +30,13 @@ def make_dataset(folder: Path, episodes: int, resolution: int) -> Path:
 
 def make_checkpoint(folder: Path, data: Path, steps: int) -> Path:
     from model import train as T
+    from model.runconfig import add_layout, resolve_run_config
 
-    cfg = T.resolve_run_config([data], "geosem", "tiny", overrides={
+    cfg = resolve_run_config([data], "geosem", "tiny", overrides={
         "train.steps": steps, "train.ae_steps": steps, "train.batch_size": 8, "train.ae_batch_size": 8,
         "train.val_every": 10**6, "train.ckpt_every": 10**6, "train.val_windows": 8})
     run = folder / "run"
-    T.run(run, T.add_layout(cfg), progress=False)
+    T.run(run, add_layout(cfg), progress=False)
     return run
 
 

@@ -46,25 +46,29 @@ def step_flops(wam, batch) -> float:
 
 
 def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: int, profile: bool) -> dict:
-    from model import train as T
+    from model.data import EpochSampler
+    from model.distributed import Dist
     from model.ema import EMA
+    from model.runconfig import add_layout, resolve_run_config
+    from model.schedule import make_optimizer
+    from model.wam import GeoSemWAM
+    from model.wam_data import prepare_data, to_torch
 
-    cfg = T.resolve_run_config([data_path], variant, preset, None, {"train.ae_steps": 0, "train.batch_size": batch_size})
-    cfg = T.add_layout(cfg)
-    data, _, _ = T.prepare_data(cfg, [data_path], None, T.Dist(), progress=False)
-    tc = T.train_config_from(cfg)
+    cfg = resolve_run_config([data_path], variant, preset, None, {"train.ae_steps": 0, "train.batch_size": batch_size})
+    cfg = add_layout(cfg)
+    data, _, _ = prepare_data(cfg, [data_path], None, Dist(), progress=False)
+    tc = cfg.train
     torch.manual_seed(0)
-    wam = T.build_wam(T.model_config_from(cfg))
-    opt = T.make_optimizer(wam, tc)
+    wam = GeoSemWAM(cfg.model)
+    opt = make_optimizer(wam, tc)
     ema = EMA(wam, tc.ema_decay)
-    sampler = __import__("model.data", fromlist=["EpochSampler"]).EpochSampler(
-        data.store.frames_of(data.train_eps), batch_size, 0)
+    sampler = EpochSampler(data.store.frames_of(data.train_eps), batch_size, 0)
     parts = {"batch": [], "forward": [], "backward": [], "optimizer": []}
     cpu = []
     for i in range(steps + 2):
         c0 = time.process_time()  # CPU time: steadier than wall time on a shared machine
         t0 = time.perf_counter()
-        batch = T.to_torch(data.batch(sampler.next()), "cpu")
+        batch = to_torch(data.batch(sampler.next()), "cpu")
         t1 = time.perf_counter()
         loss = wam(batch)["loss"]
         t2 = time.perf_counter()
@@ -81,14 +85,14 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
                 parts[k].append(v)
     med = {k: float(np.median(v)) for k, v in parts.items()}
     step_s = sum(med.values())
-    flops = step_flops(wam, T.to_torch(data.batch(sampler.next()), "cpu"))
+    flops = step_flops(wam, to_torch(data.batch(sampler.next()), "cpu"))
     top = []
     if profile:
         from torch.profiler import ProfilerActivity, profile as prof
 
         with prof(activities=[ProfilerActivity.CPU]) as p:
             for _ in range(3):
-                b = T.to_torch(data.batch(sampler.next()), "cpu")
+                b = to_torch(data.batch(sampler.next()), "cpu")
                 wam(b)["loss"].backward()
                 opt.step()
                 opt.zero_grad(set_to_none=True)
@@ -101,19 +105,21 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
 
 def bench_autoencoder(data_path, preset: str, batch_size: int, steps: int = 5) -> float:
     from model import data as D
-    from model import train as T
+    from model.autoencoder import ImageAutoencoder
+    from model.autoencoder_stage import mosaic_to_tensor, random_crops
+    from model.runconfig import add_layout, resolve_run_config
 
-    cfg = T.add_layout(T.resolve_run_config([data_path], "rgb", preset, None, {}))
-    mc = T.model_config_from(cfg)
+    cfg = add_layout(resolve_run_config([data_path], "rgb", preset, None, {}))
+    mc = cfg.model
     store = D.load_frames([data_path], image_size=mc.image_size, load_depth=False, load_seg=False)
-    crop = T.train_config_from(cfg).ae_crop
-    ae = T.build_autoencoder(mc)
+    crop = cfg.train.ae_crop
+    ae = ImageAutoencoder(mc.autoencoder)
     opt = torch.optim.AdamW(ae.parameters(), lr=1e-3)
     times = []
     gen = np.random.default_rng(0)
     for i in range(steps + 1):
-        x = T.mosaic_to_tensor(store.rgb[gen.integers(0, store.num_frames, batch_size)], "cpu")
-        x = T.random_crops(x, crop, ae.downsample, gen)  # as the AE stage trains (TrainConfig.ae_crop)
+        x = mosaic_to_tensor(store.rgb[gen.integers(0, store.num_frames, batch_size)], "cpu")
+        x = random_crops(x, crop, ae.downsample, gen)  # as the AE stage trains (TrainConfig.ae_crop)
         t = time.perf_counter()
         loss, _ = ae.reconstruction_loss(x)
         opt.zero_grad()

@@ -16,13 +16,15 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from model import checkpoint as ckpt
 from model import data as D
 from model.autoencoder import ImageAutoencoder, psnr
 from model.distributed import Dist, all_finite, average_gradients
 from model.runlog import MetricsLog, NonFiniteLoss
 from model.schedule import lr_at
 
-AUTOENCODER_FILE = "autoencoder.safetensors"
+# RUN_DIR/autoencoder.safetensors: the same file name as in a checkpoint folder
+AUTOENCODER_FILE = ckpt.AUTOENCODER
 
 
 def mosaic_to_tensor(rgb: np.ndarray, device) -> torch.Tensor:

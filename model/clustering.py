@@ -22,9 +22,13 @@ arbitrary scale of one checkpoint's activations does not favour it.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
+
+# sklearn and matplotlib are imported inside the functions that use them: together they take
+# seconds to import, and only a probe run (not training or the policy) reaches this module.
 
 EMBEDDINGS = ("pca", "tsne")
 
@@ -107,8 +111,6 @@ def cluster_metrics(
     fit_x (Nf, D), fit_y (Nf,): tokens of training episodes (kNN reference set, probe fit set).
     query_x (Nq, D), query_y (Nq,): tokens of held-out episodes, only ever predicted.
     """
-    import warnings
-
     from sklearn.linear_model import LogisticRegression
     from sklearn.metrics import balanced_accuracy_score, silhouette_score
     from sklearn.neighbors import KNeighborsClassifier

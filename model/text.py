@@ -34,6 +34,7 @@ class TextEncoder:
     """Frozen, cached; not an nn.Module on purpose, so its weights never enter a checkpoint."""
 
     def __init__(self, model_path: str | Path | None = None, max_length: int = 32, device: str | torch.device = "cpu"):
+        # imported here: transformers takes seconds to import and only a built encoder needs it
         from transformers import AutoModel, AutoTokenizer
 
         path = Path(model_path) if model_path is not None else default_model_path()
