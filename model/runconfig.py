@@ -131,9 +131,11 @@ class RunConfig:
                 raise ValueError(f"train config has unknown fields {unknown}")
             train = TrainConfig(**d["train"])
             layout = Layout(**d["layout"]) if d.get("layout") else None
+            return cls(d["variant"], d["preset"], list(d["data"]), model, train, layout)
+        except KeyError as e:
+            raise ConfigError(f"the run config has no {e.args[0]!r} entry") from None
         except (TypeError, ValueError) as e:
             raise ConfigError(str(e)) from None
-        return cls(d["variant"], d["preset"], list(d["data"]), model, train, layout)
 
 
 def qualify_key(key: str) -> list[str]:

@@ -59,64 +59,72 @@ def _skipped(info: schema.DatasetInfo, log) -> dict:
 
 
 @dataclass
-class _Figures:
-    """What the figures draw: held-out depth predictions and cluster panels at each figure layer."""
+class _Shared:
+    """What every checkpoint of one probe run is probed on and with, and what the figures collect
+    (held-out depth predictions and cluster panels at each checkpoint's figure layer)."""
 
+    cfg: ProbeConfig
+    samples: SampleSet
+    samples_key: str
+    targets: Targets
+    cameras: tuple[str, ...]
+    observations: object  # () -> the samples' observations, read once when first needed
+    cache: FeatureCache | None
+    bar: object  # tqdm factory or None
     depth_preds: list = field(default_factory=list)
     panels: list = field(default_factory=list)
 
 
-def _probe_layer(res: CheckpointResult, layer: int, tok, grid, targets: Targets, samples: SampleSet,
-                 cfg: ProbeConfig, cameras, bar, figures: _Figures) -> dict:
+def _probe_layer(res: CheckpointResult, layer: int, tok: np.ndarray, grid, run: _Shared) -> dict:
     """Depth probe and clustering of one layer's tokens; their wall times go to res.seconds."""
     entry = {}
     t_d = time.perf_counter()
-    if targets.depth is not None:
-        pb = bar(total=cfg.depth.steps, desc=f"depth probe {res.name} L{layer}") if bar else None
-        entry["depth"], pred = probe_depth(tok, grid, targets.depth, samples, cfg.depth, pb, cameras=cameras)
+    if run.targets.depth is not None:
+        pb = run.bar(total=run.cfg.depth.steps, desc=f"depth probe {res.name} L{layer}") if run.bar else None
+        entry["depth"], pred = probe_depth(tok, grid, run.targets.depth, run.samples, run.cfg.depth, pb,
+                                           cameras=run.cameras)
         if pb is not None:
             pb.close()
         if layer == res.figure_layer:
-            figures.depth_preds.append(pred)
+            run.depth_preds.append(pred)
     t_c = time.perf_counter()
     res.seconds["depth"] += t_c - t_d
-    if targets.seg is not None:
-        entry["cluster"], panel = probe_clusters(tok, grid, targets.seg, samples, cfg.cluster)
+    if run.targets.seg is not None:
+        entry["cluster"], panel = probe_clusters(tok, grid, run.targets.seg, run.samples, run.cfg.cluster)
         if layer == res.figure_layer:
-            figures.panels.append((f"{res.name} (layer {layer})", *panel))
+            run.panels.append((f"{res.name} (layer {layer})", *panel))
     res.seconds["cluster"] += time.perf_counter() - t_c
     return entry
 
 
-def _probe_checkpoint(ex, layers: list[int], samples: SampleSet, samples_key: str, get_obs, cache,
-                      targets: Targets, cfg: ProbeConfig, cameras, bar, figures: _Figures) -> CheckpointResult:
+def _probe_checkpoint(ex, layers: list[int], run: _Shared) -> CheckpointResult:
     """Tokens of one checkpoint (cached or extracted), then every requested layer probed."""
     t_ex = time.perf_counter()
-    feats, extracted = features_for(ex, layers, samples, samples_key, get_obs, cache, cfg.extract_batch, bar)
+    feats, extracted = features_for(ex, layers, run.samples, run.samples_key, run.observations, run.cache,
+                                    run.cfg.extract_batch, run.bar)
     res = CheckpointResult(_label(ex.name), ex.fingerprint, feats.num_layers, feats.grid,
                            int(next(iter(feats.tokens.values())).shape[-1]), extracted=extracted)
     res.seconds = {"extract": time.perf_counter() - t_ex, "depth": 0.0, "cluster": 0.0}
-    res.figure_layer = layers[len(layers) // 2] if cfg.layer == "all" else layers[0]
+    res.figure_layer = layers[len(layers) // 2] if run.cfg.layer == "all" else layers[0]
     for layer in layers:
-        res.layers[layer] = _probe_layer(res, layer, feats.tokens[layer], feats.grid, targets, samples, cfg,
-                                         cameras, bar, figures)
+        res.layers[layer] = _probe_layer(res, layer, feats.tokens[layer], feats.grid, run)
     return res
 
 
-def _draw_figures(out: Path, targets: Targets, samples: SampleSet, results: list[CheckpointResult],
-                  figures: _Figures, cfg: ProbeConfig) -> dict:
+def _draw_figures(out: Path, results: list[CheckpointResult], run: _Shared) -> dict:
     """probe_depth.png (held-out rows), probe_clusters.png, probe_layers.png (several layers)."""
+    targets, cfg = run.targets, run.cfg
     names = {}
-    held = samples.heldout_idx
+    held = run.samples.heldout_idx
     if targets.depth is not None:
         rows = held[np.linspace(0, len(held) - 1, min(cfg.figure_rows, len(held))).round().astype(int)]
         pos = np.searchsorted(held, rows)
         names["depth"] = "probe_depth.png"
-        plot_depth(targets.rgb[rows], [p[pos] for p in figures.depth_preds], targets.depth[rows],
+        plot_depth(targets.rgb[rows], [p[pos] for p in run.depth_preds], targets.depth[rows],
                    [f"{r.name} L{r.figure_layer}" for r in results], out / names["depth"])
     if targets.seg is not None:
         names["clusters"] = "probe_clusters.png"
-        plot_embeddings(figures.panels, schema.CLASS_NAMES, out / names["clusters"], cfg.cluster.embed)
+        plot_embeddings(run.panels, schema.CLASS_NAMES, out / names["clusters"], cfg.cluster.embed)
     if any(len(r.layers) > 1 for r in results):
         names["layers"] = "probe_layers.png"
         plot_layer_curves(results, out / names["layers"])
@@ -156,9 +164,7 @@ def run_probe(
     skipped = _skipped(info, log)
 
     samples = select_samples(info, cfg.samples, cfg.heldout_fraction, cfg.seed)
-    skey = samples.key(dataset_fingerprint(info.path))
     targets = load_targets(info, samples, cfg.depth.height)
-    cache = FeatureCache(cache_dir) if cache_dir is not None else None
     observations = None
 
     def get_obs():  # read from the file only when some checkpoint misses the cache
@@ -171,11 +177,11 @@ def run_probe(
     extractors = [extractor_factory(Path(c), cfg.device) for c in checkpoints]
     # Check every layer request before any extraction, so a typo fails in seconds.
     plan = [resolve_layers(cfg.layer, ex.num_layers, _label(ex.name)) for ex in extractors]
-    figures = _Figures()
-    results = [_probe_checkpoint(ex, layers, samples, skey, get_obs, cache, targets, cfg, info.cameras, bar, figures)
-               for ex, layers in zip(extractors, plan)]
+    run = _Shared(cfg, samples, samples.key(dataset_fingerprint(info.path)), targets, info.cameras, get_obs,
+                  FeatureCache(cache_dir) if cache_dir is not None else None, bar)
+    results = [_probe_checkpoint(ex, layers, run) for ex, layers in zip(extractors, plan)]
 
-    drawn = _draw_figures(out, targets, samples, results, figures, cfg)
+    drawn = _draw_figures(out, results, run)
     report = {
         "dataset": str(info.path),
         "config": asdict(cfg),
