@@ -1,6 +1,6 @@
 """Collection throughput: episodes/s and frames/s per task with 1 and 2 workers.
 
-    python bench/collect_throughput.py                       # every task, 96x96, 1 and 2 workers
+    python bench/collect_throughput.py                       # every task, default resolution, 1 and 2 workers
     python bench/collect_throughput.py --tasks easy-pick --episodes 8 --resolution 64
 
 Both cameras, all image modalities (RGB, depth, segmentation, instance), written to a temporary
@@ -20,13 +20,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def main() -> None:
+    from geosem_common.schema import DEFAULT_RESOLUTION
     from sim.collect import CollectConfig, collect
     from sim.tasks import TASKS
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=list(TASKS))
     p.add_argument("--episodes", type=int, default=6)
-    p.add_argument("--resolution", type=int, default=96)
+    p.add_argument("--resolution", type=int, default=DEFAULT_RESOLUTION)
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     args = p.parse_args()
     print(f"{'task':<12}{'workers':>8}{'episodes':>10}{'ep/s':>8}{'frames/s':>10}{'MB/ep':>8}")

@@ -25,9 +25,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def measure(label, factory, workers: int, args) -> dict:
-    from sim.evaluate import EvalConfig, evaluate
+    from sim.evaluation.config import EvalConfig
+    from sim.evaluation.evaluate import evaluate
 
-    config = EvalConfig(tasks=(args.task,), variants=("base",), episodes=args.episodes, seed=args.seed,
+    config = EvalConfig(tasks=(args.task,), scenes=("base",), episodes=args.episodes, seed=args.seed,
                         workers=workers, resolution=args.resolution, max_steps=args.max_steps,
                         threads=args.threads)
     if workers == 1 and args.threads:
@@ -60,23 +61,24 @@ def main() -> None:
     ap.add_argument("--task", default="easy-pick")
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--workers", default="1,2")
-    ap.add_argument("--resolution", type=int, default=None, help="default: the checkpoint's, else 96")
+    ap.add_argument("--resolution", type=int, default=None, help="default: the checkpoint's, else the schema's default")
     ap.add_argument("--max-steps", type=int, default=None, help="cap episodes (a checkpoint that fails runs to the limit)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None, help="torch threads per process (default: cores / workers)")
     args = ap.parse_args()
 
-    from sim.evaluate import EXPERT
+    from geosem_common.policy import EXPERT
+    from geosem_common.schema import DEFAULT_RESOLUTION
 
     policies = [(EXPERT, EXPERT)]
     if args.checkpoint:
-        from geosem_cli.eval import checkpoint_policy
+        from model.policy import WAMPolicy
 
-        probe = checkpoint_policy(args.checkpoint)
+        probe = WAMPolicy(args.checkpoint)
         args.resolution = args.resolution or probe.resolution
         del probe
-        policies.append((args.checkpoint, functools.partial(checkpoint_policy, args.checkpoint, "cpu")))
-    args.resolution = args.resolution or 96
+        policies.append((args.checkpoint, functools.partial(WAMPolicy, args.checkpoint, device="cpu")))
+    args.resolution = args.resolution or DEFAULT_RESOLUTION
 
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} "

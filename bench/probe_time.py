@@ -24,7 +24,7 @@ def make_dataset(folder: Path, episodes: int, resolution: int) -> Path:
     from sim.collect import CollectConfig, collect
 
     out = folder / f"bench-probe-{episodes}x{resolution}.hdf5"
-    collect(CollectConfig("easy-pick", episodes, out, variant="base", workers=1, seed=0, resolution=resolution))
+    collect(CollectConfig("easy-pick", episodes, out, scene="base", workers=1, seed=0, resolution=resolution))
     return out
 
 

@@ -7,8 +7,12 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from tqdm import tqdm
 
-from geosem_cli.errors import UserError, user_errors
+from geosem_cli.errors import UserError, as_user_error, user_errors
+from geosem_common.schema import DEFAULT_RESOLUTION, SchemaError, validate
+from sim.collect import CollectConfig, collect
+from sim.tasks import SCENES, TASKS
 
 
 def _check_output(out: Path, overwrite: bool, append: bool) -> str:
@@ -34,68 +38,49 @@ def _check_output(out: Path, overwrite: bool, append: bool) -> str:
 
 
 def list_tasks() -> str:
-    from sim.tasks import TASKS, VARIANTS
-
     lines = ["tasks:"]
     for name, spec in TASKS.items():
         lines.append(f"  {name:<11} {spec.description} (at most {spec.max_steps} steps)")
-    lines.append("variants: " + ", ".join(VARIANTS) + "  (base: training mat; b1 yellow mat; "
+    lines.append("scenes: " + ", ".join(SCENES) + "  (base: training mat; b1 yellow mat; "
                  "b2 blue-yellow checker mat; d table raised 4 cm)")
     return "\n".join(lines)
 
 
 def register(app: typer.Typer) -> None:
-    @app.command()
-    def collect(
+    @app.command("collect")
+    def collect_command(
         task: Optional[str] = typer.Argument(None, help="Task name (see --list)."),
         episodes: int = typer.Option(50, "--episodes", "-n", help="Successful episodes to keep."),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output dataset file (.hdf5)."),
-        variant: str = typer.Option("base", help="Scene variant: base, b1, b2, d."),
+        scene: str = typer.Option("base", "--scene", "-s", help=f"Scene: {', '.join(SCENES)}."),
         workers: int = typer.Option(1, help="Worker processes."),
         seed: int = typer.Option(0, help="Base seed; episode i uses episode_seed(seed, i, 'train')."),
-        resolution: int = typer.Option(96, help="Square image size in pixels for both cameras."),
+        resolution: int = typer.Option(DEFAULT_RESOLUTION, help="Square image size in pixels for both cameras."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
         append: bool = typer.Option(False, "--append", help="Add episodes to an existing output file."),
-        list_: bool = typer.Option(False, "--list", help="List tasks and variants and exit."),
+        list_: bool = typer.Option(False, "--list", help="List tasks and scenes and exit."),
     ) -> None:
         """Collect scripted-expert demonstrations (RGB, depth, semantics, state, actions) into HDF5."""
         with user_errors():
             if list_:
                 typer.echo(list_tasks())
                 return
-            from sim import scene
-            from sim.tasks import TASKS, VARIANTS
-
             if task is None:
                 raise UserError(f"name a task to collect; expected one of {', '.join(TASKS)} (or pass --list)")
-            if task not in TASKS:
-                raise UserError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
-            if variant not in VARIANTS:
-                raise UserError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
-            if episodes <= 0:
-                raise UserError(f"--episodes must be a positive number, got {episodes}")
-            if workers <= 0:
-                raise UserError(f"--workers must be a positive number, got {workers}")
-            if not scene.MIN_RESOLUTION <= resolution <= scene.MAX_RESOLUTION:
-                raise UserError(f"--resolution must be between {scene.MIN_RESOLUTION} and "
-                                f"{scene.MAX_RESOLUTION} pixels (the cameras' framebuffer), got {resolution}")
             if out is None:
                 raise UserError("--out is required: the dataset file to write, e.g. --out data/easy-pick.hdf5")
             mode = _check_output(out, overwrite, append)
-            summary = _run(task, episodes, out, variant, workers, seed, resolution, mode)
+            with as_user_error():
+                config = CollectConfig(task, episodes, out, scene, workers, seed, resolution, mode)
+            summary = _run(config)
             typer.echo(
                 f"kept {summary.kept} episodes ({summary.steps} steps), discarded {summary.failed} expert "
                 f"failures, {summary.episodes_per_s:.2f} episodes/s, {summary.frames_per_s:.1f} frames/s "
                 f"-> {summary.path}")
 
 
-def _run(task, episodes, out, variant, workers, seed, resolution, mode):
-    from tqdm import tqdm
-
-    from geosem_common.schema import SchemaError, validate
-    from sim.collect import CollectConfig, collect
-
-    bar = tqdm(total=episodes, unit="ep", desc=f"{task}/{variant}", dynamic_ncols=True)
+def _run(config: CollectConfig):
+    bar = tqdm(total=config.episodes, unit="ep", desc=f"{config.task}/{config.scene}", dynamic_ncols=True)
     state = {"kept": 0}
 
     def progress(kept: int, failed: int) -> None:
@@ -104,8 +89,7 @@ def _run(task, episodes, out, variant, workers, seed, resolution, mode):
         bar.set_postfix(failed=failed)
 
     try:
-        cfg = CollectConfig(task, episodes, out, variant, workers, seed, resolution, mode)
-        summary = collect(cfg, progress)
+        summary = collect(config, progress)
     except SchemaError as e:
         raise UserError(f"cannot append: {e}") from None
     except RuntimeError as e:

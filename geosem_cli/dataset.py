@@ -7,57 +7,9 @@ from pathlib import Path
 import typer
 
 from geosem_cli.errors import UserError, user_errors
-
-
-def summarize(path: Path, max_frames: int = 2000) -> dict:
-    """Episodes, steps, instructions and the class histogram (pixel share per class).
-
-    The histogram reads every k-th frame so that it stays fast on a large file (at most
-    max_frames frames per camera).
-    """
-    import json
-
-    import h5py
-    import numpy as np
-
-    from geosem_common.schema import CLASS_NAMES, validate
-
-    info = validate(path)
-    counts = np.zeros(len(CLASS_NAMES), np.int64)
-    instructions: dict[str, int] = {}
-    tasks: dict[str, int] = {}
-    successes = 0
-    total = sum(info.lengths)
-    stride = max(1, total // max_frames)
-    with h5py.File(path, "r") as f:
-        for name in info.episodes:
-            g = f["data"][name]
-            text = str(g.attrs["instruction"])
-            instructions[text] = instructions.get(text, 0) + 1
-            key = f"{g.attrs['task']}/{g.attrs['variant']}"
-            tasks[key] = tasks.get(key, 0) + 1
-            successes += bool(g.attrs["success"])
-            if info.has_seg:
-                for cam in info.cameras:
-                    seg = g["obs"][f"{cam}_seg"][::stride]
-                    counts += np.bincount(seg.reshape(-1), minlength=len(CLASS_NAMES))[: len(CLASS_NAMES)]
-        attrs = dict(f["data"].attrs)
-    share = counts / max(counts.sum(), 1)
-    return {
-        "path": str(path),
-        "episodes": len(info.episodes),
-        "steps": int(total),
-        "mean_length": float(np.mean(info.lengths)),
-        "successes": successes,
-        "cameras": list(info.cameras),
-        "resolution": list(info.resolution),
-        "control_hz": info.control_hz,
-        "tasks": tasks,
-        "instructions": instructions,
-        "class_share": {n: float(s) for n, s in zip(CLASS_NAMES, share)} if info.has_seg else None,
-        "action_convention": str(attrs.get("action_convention", "")),
-        "intrinsics": json.loads(attrs["intrinsics"]),
-    }
+from geosem_common.dataset_info import summarize
+from geosem_common.schema import validate
+from sim.visualize import write_dataset_episode
 
 
 def register(app: typer.Typer) -> None:
@@ -93,23 +45,11 @@ def register(app: typer.Typer) -> None:
              rrd: Path = typer.Option(..., "--rrd", help="Output rerun recording (.rrd).")) -> None:
         """Write one episode to a rerun recording: RGB, depth, segmentation, state and action curves."""
         with user_errors():
-            import h5py
-
-            from geosem_common.schema import validate
-            from sim.visualize import log_episode
-
             info = validate(path)
             if not 0 <= episode < len(info.episodes):
                 raise UserError(f"--episode must be between 0 and {len(info.episodes) - 1} for {path}, got {episode}")
             parent = rrd.parent if str(rrd.parent) else Path(".")
             if not parent.is_dir():
                 raise UserError(f"cannot write {rrd}: the directory {parent} does not exist")
-            import rerun as rr
-
-            rec = rr.RecordingStream("geosem-dataset")
-            rec.save(str(rrd))
-            with h5py.File(path, "r") as f:
-                steps = log_episode(rec, f["data"][info.episodes[episode]], info.intrinsics, info.resolution,
-                                    info.cameras)
-            rec.flush()
+            steps = write_dataset_episode(info, episode, rrd)
             typer.echo(f"wrote {info.episodes[episode]} ({steps} steps) to {rrd}; open it with `rerun {rrd}`")

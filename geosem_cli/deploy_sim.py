@@ -8,40 +8,39 @@ from pathlib import Path
 
 import typer
 
-from geosem_cli.errors import UserError, user_errors
+from geosem_cli.errors import UserError, as_user_error, user_errors
+from geosem_common.policy import EXPERT, check_n_action_steps
+from geosem_common.schema import DEFAULT_RESOLUTION
+from sim.deploy import DeployLogger, run_deploy
+from sim.policy_server import PolicyServer, PolicyServerError
+from sim.seeds import episode_seed
+from sim.tasks import SCENES, check_scene, check_task
 
 
 def deploy_command(
     checkpoint: str = typer.Argument(None, help="Checkpoint: run folder, step folder or export."),
     task: str = typer.Option(..., "--task", "-t", help="Task to run."),
-    variant: str = typer.Option("base", "--variant", "-v", help="Variant: base, b1, b2 or d."),
+    scene: str = typer.Option("base", "--scene", "-s", help=f"Scene: {', '.join(SCENES)}."),
     seed: int = typer.Option(0, "--seed", help="Base seed; the episode uses episode_seed(seed, 0, 'eval')."),
     rrd: Path = typer.Option(None, "--rrd", help="Save the rerun recording to this .rrd file."),
     spawn: bool = typer.Option(False, "--spawn", help="Open the rerun viewer (needs a display)."),
     policy: str = typer.Option(None, "--policy", help="'expert': drive the scripted expert instead of a checkpoint."),
     n_action_steps: int = typer.Option(None, "--n-action-steps", help="Actions executed per chunk (default: a third of it)."),
     max_steps: int = typer.Option(None, "--max-steps", help="Override the task's step limit."),
-    resolution: int = typer.Option(None, "--resolution", help="Camera resolution (default: the checkpoint's, else 96)."),
+    resolution: int = typer.Option(None, "--resolution", help=f"Camera resolution (default: the checkpoint's, else {DEFAULT_RESOLUTION})."),
     realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="Keep the task's control rate (sleep between ticks)."),
     device: str = typer.Option("cpu", "--device", help="Torch device for the policy server."),
     threads: int = typer.Option(None, "--threads", help="Torch threads of the policy server (default: torch's)."),
 ) -> None:
     """Deploy a policy on the simulated robot and report its outcome, latency and loop jitter."""
     with user_errors():
-        from sim.deploy import DeployLogger, run_deploy
-        from sim.evaluate import EXPERT
-        from sim.policy_server import PolicyServer, PolicyServerError
-        from sim.seeds import episode_seed
-        from sim.tasks import TASKS, VARIANTS
-
         if policy is not None and policy != EXPERT:
             raise UserError(f"--policy must be 'expert', got {policy!r}")
         if (checkpoint is None) == (policy is None):
             raise UserError("give exactly one of CHECKPOINT or --policy expert")
-        if task not in TASKS:
-            raise UserError(f"unknown task {task!r}; expected one of {', '.join(sorted(TASKS))}")
-        if variant not in VARIANTS:
-            raise UserError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+        with as_user_error():
+            check_task(task)
+            check_scene(scene)
         if n_action_steps is not None and n_action_steps < 1:
             raise UserError(f"--n-action-steps must be >= 1, got {n_action_steps}")
         if threads is not None and threads < 1:
@@ -59,25 +58,27 @@ def deploy_command(
         server = None
         try:
             if policy == EXPERT:
-                actor, label, res = EXPERT, EXPERT, resolution or 96
+                actor, label, res = EXPERT, EXPERT, resolution or DEFAULT_RESOLUTION
             else:
-                from geosem_cli.eval import checkpoint_policy
+                from model.policy import WAMPolicy  # torch: only when a checkpoint is deployed
 
-                server = PolicyServer(functools.partial(checkpoint_policy, checkpoint, device, n_action_steps),
-                                      threads=threads)
+                server = PolicyServer(functools.partial(WAMPolicy, checkpoint, device=device), threads=threads)
                 try:
-                    server.start()  # a bad checkpoint raises its CheckpointError here
+                    with as_user_error():  # a bad checkpoint raises its own CheckpointError here
+                        server.start()
                 except PolicyServerError as e:
                     raise UserError(str(e)) from None
                 actor = server.client()
                 label = checkpoint
+                with as_user_error():
+                    check_n_action_steps(n_action_steps, int(actor.info["chunk_size"]))
                 served = actor.info.get("resolution")
                 if resolution is not None and served is not None and int(served) != resolution:
                     raise UserError(f"--resolution {resolution} differs from the checkpoint's {served}")
-                res = resolution or (int(served) if served is not None else 96)
+                res = resolution or (int(served) if served is not None else DEFAULT_RESOLUTION)
                 typer.echo(f"policy server at {server.address[0]}:{server.address[1]} ({actor.info.get('class')})")
             report = run_deploy(
-                task, variant, episode, actor, n_action_steps,
+                task, scene, episode, actor, n_action_steps,
                 logger=logger, resolution=res, max_steps=max_steps, realtime=realtime, label=label,
             )
         finally:

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import contextlib
-import sys
 
 import typer
+
+from geosem_common.schema import SchemaError
 
 
 class UserError(Exception):
@@ -15,8 +16,6 @@ class UserError(Exception):
 @contextlib.contextmanager
 def user_errors():
     """Turn UserError and the libraries' own input errors into `error: <sentence>` and exit 2."""
-    from geosem_common.schema import SchemaError
-
     try:
         yield
     except (UserError, SchemaError) as e:
@@ -27,6 +26,11 @@ def user_errors():
         raise typer.Exit(130) from None
 
 
-def fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    sys.exit(2)
+@contextlib.contextmanager
+def as_user_error():
+    """Report a library's ValueError (an unknown task, a bad count, an unusable checkpoint: values
+    the user gave) as a UserError; the libraries' messages are already one sentence."""
+    try:
+        yield
+    except ValueError as e:
+        raise UserError(str(e)) from None

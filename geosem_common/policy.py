@@ -1,4 +1,4 @@
-"""The policy protocol the simulator drives.
+"""The policy protocol the simulator drives, and the rules every driver of it shares.
 
 An observation is one step of the dataset schema without the time axis, plus the instruction::
 
@@ -6,16 +6,28 @@ An observation is one step of the dataset schema without the time axis, plus the
      "wrist_rgb": ..., "joint_pos": (7,), "gripper_opening": (1,), "ee_pos": (3,),
      "ee_rot6d": (6,), "instruction": str, ...}
 
-A policy returns an action chunk (n, ACTION_DIM) float32 in the schema's action convention; the
-environment executes some prefix of it and asks again. The scripted expert, a trained checkpoint
-and any baseline all implement this.
+A policy returns its whole action chunk (n, ACTION_DIM) float32 in the schema's action
+convention. How many actions of it run before the next observation is not the policy's choice:
+the episode loop executes ``actions_to_execute(len(chunk), n_action_steps)`` of them, where
+``n_action_steps`` is the user's or, by default, a third of the chunk (the reference's 10 of 32).
+The scripted expert, a trained checkpoint and any baseline all implement this.
 """
 
 from __future__ import annotations
 
+import inspect
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+# The scripted expert of an environment: it reads the simulator's privileged state, so the
+# episode loop builds it from the environment instead of receiving an object.
+EXPERT = "expert"
+
+# Fast-WAM's evaluation code predicts 32 actions and executes 10 before replanning (the LIBERO
+# protocol of the reference); by default the same fraction of any chunk is executed.
+REFERENCE_EXECUTED, REFERENCE_CHUNK = 10, 32
 
 
 @runtime_checkable
@@ -27,4 +39,54 @@ class Policy(Protocol):
         seed so that an episode replays identically in any worker and order."""
 
     def act(self, observation: dict) -> np.ndarray:
-        """Return an action chunk (n, ACTION_DIM) float32 for this observation, n >= 1."""
+        """Return the whole action chunk (n, ACTION_DIM) float32 for this observation, n >= 1."""
+
+
+# A zero-argument callable that builds a policy (in a worker or server process), or EXPERT.
+PolicyFactory = Callable[[], Policy]
+
+
+class Prebuilt:
+    """A factory returning a policy already built in this process (no reload when workers=1)."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def __call__(self):
+        return self.policy
+
+
+def is_expert(policy) -> bool:
+    return isinstance(policy, str) and policy == EXPERT
+
+
+def reset_policy(policy, seed: int) -> None:
+    """reset() before an episode; a policy whose reset takes a seed gets the episode's, so that a
+    stochastic policy (flow-matching noise) replays an episode identically in any worker and order."""
+    try:
+        params = inspect.signature(policy.reset).parameters
+    except (TypeError, ValueError):
+        params = {}
+    if "seed" in params:
+        policy.reset(seed=int(seed))
+    else:
+        policy.reset()
+
+
+def default_n_action_steps(chunk_len: int) -> int:
+    """Actions executed per replan when the user gives none: about a third of the chunk (10/32)."""
+    return max(1, round(chunk_len * REFERENCE_EXECUTED / REFERENCE_CHUNK))
+
+
+def actions_to_execute(chunk_len: int, n_action_steps: int | None) -> int:
+    """How many actions of a returned chunk run before replanning: the user's n_action_steps
+    (never more than the chunk holds), else a third of the chunk."""
+    if n_action_steps is not None:
+        return min(n_action_steps, chunk_len)
+    return default_n_action_steps(chunk_len)
+
+
+def check_n_action_steps(n_action_steps: int | None, chunk_size: int) -> None:
+    """Refuse an n_action_steps a policy of this chunk size cannot honour (ValueError, one sentence)."""
+    if n_action_steps is not None and not 1 <= n_action_steps <= chunk_size:
+        raise ValueError(f"n_action_steps ({n_action_steps}) must be in [1, chunk_size ({chunk_size})]")

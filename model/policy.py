@@ -2,7 +2,7 @@
 
     policy = WAMPolicy("runs/geosem")           # run folder, step folder or export folder
     policy.reset()
-    chunk = policy.act(observation)             # (n_action_steps, ACTION_DIM) float32
+    chunk = policy.act(observation)             # (H, ACTION_DIM) float32, the whole chunk
     full = policy.predict_chunk(observation)    # (H, ACTION_DIM), the whole predicted chunk
     policy.last_latency_s                       # seconds inside the last act / predict_chunk
     policy.last_aux                             # {"depth": (K, Ho, Wo) m, "seg": (K, Ho, Wo)} or None
@@ -39,8 +39,7 @@ def default_n_action_steps(chunk: int) -> int:
 
 
 class WAMPolicy:
-    def __init__(self, path, n_action_steps: int | None = None, device: str = "cpu", steps: int | None = None,
-                 seed: int | None = None):
+    def __init__(self, path, device: str = "cpu", steps: int | None = None, seed: int | None = None):
         self.path = str(path)
         self.device = torch.device(device)
         loaded = ckpt.load(Path(path), map_location="cpu")
@@ -53,9 +52,6 @@ class WAMPolicy:
         self.autoencoder = _build_autoencoder(self.model_cfg, loaded.autoencoder, loaded.folder).to(self.device).eval()
         self.stats = NormStats.from_dict(loaded.stats)
         self.chunk_size = int(self.model_cfg.chunk_size)
-        if n_action_steps is not None and not 1 <= n_action_steps <= self.chunk_size:
-            raise ValueError(f"n_action_steps ({n_action_steps}) must be in [1, chunk_size ({self.chunk_size})]")
-        self.n_action_steps = int(n_action_steps or default_n_action_steps(self.chunk_size))
         self.steps = steps
         self.variant = loaded.config.get("variant", self.model_cfg.variant)
         self.preset = loaded.config.get("preset", self.model_cfg.preset)
@@ -84,7 +80,7 @@ class WAMPolicy:
             self._gen = torch.Generator(device=self.device).manual_seed(int(seed))
 
     def act(self, observation: dict) -> np.ndarray:
-        return self.predict_chunk(observation)[: self.n_action_steps]
+        return self.predict_chunk(observation)
 
     @torch.no_grad()
     def predict_chunk(self, observation: dict, noise: torch.Tensor | None = None) -> np.ndarray:

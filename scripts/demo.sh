@@ -24,7 +24,7 @@ else
     "$GEOSEM" train "$data" --variant geosem --preset tiny --seed 0 --out "$run"
 fi
 
-"$GEOSEM" eval "$run" --task easy-pick --variant base,b1,b2,d --episodes "$EVAL_EPISODES" \
+"$GEOSEM" eval "$run" --task easy-pick --scene base,b1,b2,d --episodes "$EVAL_EPISODES" \
     --workers "$WORKERS" --threads 1 --seed 0 --out "$OUT/eval"
 
 "$GEOSEM" probe "$run" --data "$data" --out "$OUT/probe"

@@ -8,7 +8,7 @@ The defaults are the budget that fits this 2-core machine: rgb, geo, sem and geo
 50 demos per task at 64 px, 1000 WAM steps of 32 windows, 8 episodes per evaluation cell.
 
 Stages, each skipped when its output is complete and resumed when it is not:
-1. collect: base-variant demos of easy-pick, multi-pick, multi-goal and pick-pour;
+1. collect: base-scene demos of easy-pick, multi-pick, multi-goal and pick-pour;
 2. train:   rgb, geo, sem, geosem (and plain if asked) on identical data, preset, steps and seeds;
 3. eval:    every checkpoint on every task x {base, b1, b2, d}, identical episodes;
 4. probe:   depth probe and token clustering of every checkpoint on identical samples;
@@ -35,9 +35,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sim.evaluate import wilson_interval as wilson  # noqa: E402  the same interval as the eval table
+from sim.evaluation.stats import wilson_interval as wilson  # noqa: E402  the same interval as the eval table
+from sim.tasks import SCENES  # noqa: E402  every scene is evaluated
+
 TASKS = ("easy-pick", "multi-pick", "multi-goal", "pick-pour")
-EVAL_VARIANTS = ("base", "b1", "b2", "d")
 MODEL_VARIANTS = ("plain", "rgb", "geo", "sem", "geosem")
 STUDY_VARIANTS = ("rgb", "geo", "sem", "geosem")  # the paper's ablation (Table 3)
 # The default budget (about 2 hours on 2 CPU cores; see docs/results.md for the measured stages):
@@ -109,7 +110,7 @@ class Study:
 
     def evaluate(self):
         runs = [str(r) for _, _, r in self.runs()]
-        self.run("eval", ["eval", *runs, "--task", ",".join(self.a.tasks), "--variant", ",".join(EVAL_VARIANTS),
+        self.run("eval", ["eval", *runs, "--task", ",".join(self.a.tasks), "--scene", ",".join(SCENES),
                           "--episodes", str(self.a.eval_episodes), "--workers", str(self.a.workers), "--threads", "1",
                           "--seed", str(self.a.eval_seed), "--out", str(self.out / "eval"), "--no-progress"])
 
@@ -278,12 +279,13 @@ def render_report(study: Study) -> str:
               f"- Model variants: {', '.join(a.variants)}; preset `{a.preset}`; training seeds {list(a.seeds)}; "
               f"steps: {a.train_steps or 'preset default'}; batch size: {a.batch_size or 'preset default'}; "
               f"overrides: {' '.join(a.overrides) or 'none'}.",
-              f"- Evaluation: {a.eval_episodes} episodes per task x scene cell ({', '.join(EVAL_VARIANTS)}); episode i "
+              f"- Evaluation: {a.eval_episodes} episodes per task x scene cell ({', '.join(SCENES)}); episode i "
               f"of a cell uses `episode_seed({a.eval_seed}, i, 'eval')`, the same for every checkpoint and disjoint "
               "from the training seeds. Policies run with the default action execution (5 of 16 per replan).",
               "- Intervals: 95% Wilson score intervals for rates; Newcombe's hybrid score interval for differences.", ""]
 
     eval_file = study.out / "eval" / "eval_info.json"
+    # eval_info.json's episode records name their scene "variant" (the file's format, version 1).
     records = json.loads(eval_file.read_text())["episodes"] if eval_file.exists() else []
     by_variant = _episodes_by_variant(study, records)
 
@@ -321,7 +323,7 @@ def render_report(study: Study) -> str:
         lines += [f"![success per task]({rel(fig_dir / 'success.png')})", ""]
 
     # Table B: per task x scene, rgb vs geosem (and plain when it was trained).
-    cols = [(t, s) for t in a.tasks for s in EVAL_VARIANTS]
+    cols = [(t, s) for t in a.tasks for s in SCENES]
     shown = [v for v in ("plain", "rgb", "geo", "sem", "geosem") if v in by_variant]
     lines += ["## Table B: per task and scene variant (success %, 95% CI)", "",
               "| cell | " + " | ".join(shown) + " | geosem - rgb [95% CI] |", "|---" * (len(shown) + 2) + "|"]

@@ -30,7 +30,7 @@ class CameraRig:
     """Renders named cameras of the current model at a square resolution."""
 
     def __init__(self, resolution: int, cameras: tuple[str, ...]):
-        import mujoco
+        import mujoco  # loaded with the first renderer, not when the CLI imports sim (about 0.5 s)
 
         self._mj = mujoco
         self.resolution = resolution

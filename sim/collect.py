@@ -7,6 +7,8 @@ same command gives bit-identical data. Failed expert episodes are discarded and 
 
 from __future__ import annotations
 
+import multiprocessing as mp
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -14,11 +16,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from geosem_common.schema import CAMERAS
-from sim import scene as S
+from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
+from sim.env import check_resolution, make_env
 from sim.recording import DatasetWriter, EpisodeRecord, record_episode
 from sim.seeds import episode_seed
-from sim.tasks import TASKS, VARIANTS
+from sim.tasks import check_scene, check_task
 
 
 @dataclass
@@ -26,26 +28,22 @@ class CollectConfig:
     task: str
     episodes: int
     out: Path
-    variant: str = "base"
+    scene: str = "base"
     workers: int = 1
     seed: int = 0
-    resolution: int = 96
+    resolution: int = DEFAULT_RESOLUTION
     mode: str = "w"  # "w": new file (replaces at the end), "a": append to an existing one
     max_attempts: int | None = None  # default: 2 * episodes + 10
 
     def __post_init__(self):
         self.out = Path(self.out)
-        if self.task not in TASKS:
-            raise ValueError(f"unknown task {self.task!r}; expected one of {sorted(TASKS)}")
-        if self.variant not in VARIANTS:
-            raise ValueError(f"unknown variant {self.variant!r}; expected one of {list(VARIANTS)}")
+        check_task(self.task)
+        check_scene(self.scene)
         if self.episodes <= 0:
             raise ValueError(f"episodes ({self.episodes}) must be positive")
         if self.workers <= 0:
             raise ValueError(f"workers ({self.workers}) must be positive")
-        if not S.MIN_RESOLUTION <= self.resolution <= S.MAX_RESOLUTION:
-            raise ValueError(f"resolution ({self.resolution}) must be between {S.MIN_RESOLUTION} and "
-                             f"{S.MAX_RESOLUTION} pixels")
+        check_resolution(self.resolution)
         if self.mode not in ("w", "a"):
             raise ValueError(f"mode must be 'w' or 'a', got {self.mode!r}")
         if self.max_attempts is None:
@@ -73,14 +71,10 @@ class CollectSummary:
 _ENV = None
 
 
-def _init_worker(task: str, variant: str, resolution: int) -> None:
-    import os
-
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from sim.env import make_env
-
+def _init_worker(task: str, scene: str, resolution: int) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # before the environment loads mujoco
     global _ENV
-    _ENV = make_env(task, variant, resolution)
+    _ENV = make_env(task, scene, resolution)
 
 
 def _run_episode(index: int, base_seed: int) -> EpisodeRecord:
@@ -91,7 +85,7 @@ def _run_episode(index: int, base_seed: int) -> EpisodeRecord:
 def _records(cfg: CollectConfig, start: int):
     """Yield (index, record) in index order from `start`, running ahead by a few episodes."""
     if cfg.workers == 1:
-        _init_worker(cfg.task, cfg.variant, cfg.resolution)
+        _init_worker(cfg.task, cfg.scene, cfg.resolution)
         try:
             index = start
             while True:
@@ -100,10 +94,8 @@ def _records(cfg: CollectConfig, start: int):
         finally:
             _ENV.close()
         return
-    import multiprocessing as mp
-
     pool = ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                               initargs=(cfg.task, cfg.variant, cfg.resolution))
+                               initargs=(cfg.task, cfg.scene, cfg.resolution))
     pending = {}
     next_submit = start
     try:
@@ -132,7 +124,7 @@ def collect(cfg: CollectConfig, progress: Callable[[int, int], None] | None = No
     t0 = time.perf_counter()
     kept = failed = steps = 0
     with DatasetWriter(cfg.out, cfg.resolution, CAMERAS, mode=cfg.mode) as writer:
-        done_before = writer.existing_indices(cfg.task, cfg.variant, cfg.seed)
+        done_before = writer.existing_indices(cfg.task, cfg.scene, cfg.seed)
         start = max(done_before) + 1 if done_before else 0
         records = _records(cfg, start)
         try:
@@ -150,7 +142,7 @@ def collect(cfg: CollectConfig, progress: Callable[[int, int], None] | None = No
                 if kept + failed >= cfg.max_attempts:
                     raise RuntimeError(
                         f"the expert succeeded in only {kept} of {kept + failed} episodes of "
-                        f"{cfg.task}/{cfg.variant}; stopping before {cfg.episodes} were collected")
+                        f"{cfg.task}/{cfg.scene}; stopping before {cfg.episodes} were collected")
         finally:
             records.close()
         path = writer.close()

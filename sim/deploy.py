@@ -14,12 +14,16 @@ ideal schedule). Everything is logged to a rerun recording (`DeployLogger`).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from geosem_common.schema import ACTION_DIM, CAMERAS
-from sim.evaluate import actions_to_execute, divergence_reason, is_expert, reset_policy
+from geosem_common.policy import reset_policy
+from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
+from sim.env import CONTROL_HZ, make_env
+from sim.loop import LoopHooks, run_loop
+from sim.visualize import log_action, log_cameras, log_class_table, log_observation
 
 # --------------------------------------------------------------------------------------------
 # rerun logging
@@ -48,7 +52,7 @@ class DeployLogger:
     """
 
     def __init__(self, rrd: str | None = None, spawn: bool = False, application_id: str = "geosem_deploy"):
-        import rerun as rr
+        import rerun as rr  # heavy (about a second to import), and only needed for a recording
 
         self.rr = rr
         self.rec = rr.RecordingStream(application_id)
@@ -65,16 +69,14 @@ class DeployLogger:
         self.intrinsics: dict[str, np.ndarray] = {}
         self._cameras_logged = False
 
-    def start(self, task: str, variant: str, seed: int, instruction: str, policy: str, intrinsics=None) -> None:
+    def start(self, task: str, scene: str, seed: int, instruction: str, policy: str, intrinsics=None) -> None:
         if not self.enabled:
             return
-        from sim.visualize import log_class_table
-
         rr = self.rr
         self.intrinsics = {c: np.asarray(k, np.float64) for c, k in (intrinsics or {}).items()}
         log_class_table(self.rec)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # robot base frame
-        text = f"task: {task}  variant: {variant}  seed: {seed}\npolicy: {policy}\ninstruction: {instruction}"
+        text = f"task: {task}  scene: {scene}  seed: {seed}\npolicy: {policy}\ninstruction: {instruction}"
         self.rec.log("episode", rr.TextDocument(text), static=True)
 
     def _time(self, step: int, hz: float) -> None:
@@ -84,8 +86,6 @@ class DeployLogger:
     def observation(self, step: int, hz: float, obs: dict) -> None:
         if not self.enabled:
             return
-        from sim.visualize import log_cameras, log_observation
-
         rr = self.rr
         if not self._cameras_logged and self.intrinsics:
             first = next(c for c in CAMERAS if f"{c}_rgb" in obs)
@@ -122,8 +122,6 @@ class DeployLogger:
     def action(self, step: int, hz: float, action: np.ndarray, period_s: float | None) -> None:
         if not self.enabled:
             return
-        from sim.visualize import log_action
-
         self._time(step, hz)
         log_action(self.rec, action, prefix="action")
         if period_s is not None:
@@ -142,7 +140,7 @@ class DeployLogger:
 @dataclass
 class DeployReport:
     task: str
-    variant: str
+    scene: str
     seed: int
     success: bool
     steps: int
@@ -179,7 +177,7 @@ class DeployReport:
     def format(self) -> str:
         s = self.summary()
         outcome = "success" if self.success else f"failure ({self.failure})"
-        lines = [f"{self.task}/{self.variant} seed {self.seed}: {outcome} after {self.steps} steps"]
+        lines = [f"{self.task}/{self.scene} seed {self.seed}: {outcome} after {self.steps} steps"]
         if self.warmup_s is not None:
             lines.append(f"  warm-up request (before the loop): {1e3 * self.warmup_s:.0f} ms")
         for name, key in (("end-to-end latency", "end_to_end_ms"), ("policy inference", "inference_ms")):
@@ -194,19 +192,84 @@ class DeployReport:
         return "\n".join(lines)
 
 
+class _ControlLoop(LoopHooks):
+    """What deployment adds to the episode loop: a warm-up request, the timings, the rerun
+    recording, and the pacing to the control rate."""
+
+    def __init__(self, report: DeployReport, logger: DeployLogger | None, seed: int, label: str, env,
+                 warmup: bool, realtime: bool, clock: Callable[[], float], sleep: Callable[[float], None]):
+        self.report, self.logger, self.seed, self.label, self.env = report, logger, seed, label, env
+        self.warmup, self.realtime, self.clock, self.sleep = warmup, realtime, clock, sleep
+        self.period = 1.0 / report.control_hz
+        self.next_tick: float | None = None
+        self.last_tick: float | None = None
+
+    def started(self, obs: dict, actor) -> None:
+        hz = self.report.control_hz
+        if self.warmup:
+            # One discarded request before the clock starts, as a robot would do: a policy's first
+            # call loads what it builds lazily (a checkpoint's text encoder: seconds), which is
+            # start-up, not control latency. The reset after it makes the episode the same as without.
+            t0 = self.clock()
+            actor.act(obs)
+            self.report.warmup_s = self.clock() - t0
+            reset_policy(actor, self.seed)
+        if self.logger is not None:
+            r = self.report
+            self.logger.start(r.task, r.scene, r.seed, str(self.env.instruction), self.label,
+                              getattr(self.env, "intrinsics", None))
+            self.logger.observation(0, hz, obs)
+        self.next_tick = self.clock()
+
+    def tick(self, step: int) -> None:
+        tick = self.clock()
+        self.report.tick_error_s.append(tick - self.next_tick)
+        if self.last_tick is not None:
+            self.report.periods_s.append(tick - self.last_tick)
+        self.last_tick = tick
+
+    def chunk(self, step: int, chunk: np.ndarray, n_exec: int, act_s: float, actor) -> None:
+        inference = getattr(actor, "last_latency_s", None)
+        self.report.roundtrip_s.append(act_s)
+        self.report.inference_s.append(float(inference) if inference is not None else act_s)
+        if self.logger is not None:
+            self.logger.chunk(step, self.report.control_hz, chunk, n_exec, self.report.inference_s[-1], act_s,
+                              getattr(actor, "last_aux", None))
+
+    def stepped(self, step: int, action: np.ndarray, obs: dict) -> None:
+        hz = self.report.control_hz
+        if self.logger is not None:
+            periods = self.report.periods_s
+            self.logger.action(step - 1, hz, action, periods[-1] if periods else None)
+            self.logger.observation(step, hz, obs)
+        # Keep the schedule: sleep to the next tick; after an overrun, restart the schedule from
+        # now instead of firing a burst of late ticks (a robot would see that burst as a jump).
+        self.next_tick += self.period
+        now = self.clock()
+        if now > self.next_tick + self.period:
+            self.report.overruns += 1
+            self.next_tick = now
+        elif self.realtime and self.next_tick > now:
+            self.sleep(self.next_tick - now)
+        if not self.realtime:
+            self.next_tick = self.clock()
+
+
 def run_deploy(
     task: str,
-    variant: str,
+    scene: str,
     seed: int,
     policy,
     n_action_steps: int | None = None,
     *,
     logger: DeployLogger | None = None,
-    resolution: int = 96,
+    resolution: int = DEFAULT_RESOLUTION,
     max_steps: int | None = None,
     realtime: bool = True,
     warmup: bool = True,
     label: str = "",
+    clock: Callable[[], float] = time.perf_counter,
+    sleep: Callable[[float], None] = time.sleep,
 ) -> DeployReport:
     """Run one episode at the task's control rate and return its outcome and timings.
 
@@ -214,82 +277,12 @@ def run_deploy(
     simulator's privileged state and so runs in this process). realtime=False skips the sleeps
     (the same actions, as fast as the machine allows; for tests). warmup: send one discarded
     request before the loop so that lazy loading does not count as control latency.
+    clock, sleep: the time source and the wait of the control loop (a test passes a fake pair).
     """
-    from sim.env import CONTROL_HZ, SimulationDiverged, make_env
-
-    env = make_env(task, variant=variant, resolution=resolution)
+    env = make_env(task, scene=scene, resolution=resolution)
     hz = float(getattr(env, "control_hz", CONTROL_HZ))
-    period = 1.0 / hz
-    limit = max_steps if max_steps is not None else int(env.max_steps)
-    obs = env.reset(seed)
-    actor = env.expert() if is_expert(policy) else policy
-    report = DeployReport(task, variant, int(seed), False, 0, None, hz)
-    if warmup:
-        # One discarded request before the clock starts, as a robot would do: a policy's first call
-        # loads what it builds lazily (a checkpoint's text encoder: seconds), which is start-up,
-        # not control latency. The reset after it makes the episode the same as without.
-        reset_policy(actor, seed)
-        t0 = time.perf_counter()
-        actor.act(obs)
-        report.warmup_s = time.perf_counter() - t0
-    reset_policy(actor, seed)
-    if logger is not None:
-        logger.start(task, variant, seed, str(env.instruction), label, getattr(env, "intrinsics", None))
-        logger.observation(0, hz, obs)
-
-    queue: list[np.ndarray] = []
-    done = False
-    next_tick = time.perf_counter()
-    last_tick = None
-    while not done and report.steps < limit:
-        tick = time.perf_counter()
-        report.tick_error_s.append(tick - next_tick)
-        if last_tick is not None:
-            report.periods_s.append(tick - last_tick)
-        last_tick = tick
-        step = report.steps
-        if not queue:
-            t0 = time.perf_counter()
-            chunk = np.asarray(actor.act(obs), dtype=np.float32).reshape(-1, ACTION_DIM)
-            roundtrip = time.perf_counter() - t0
-            inference = getattr(actor, "last_latency_s", None)
-            report.roundtrip_s.append(roundtrip)
-            report.inference_s.append(float(inference) if inference is not None else roundtrip)
-            if not np.all(np.isfinite(chunk)):
-                report.failure = f"policy returned non-finite actions at step {step}"
-                break
-            queue = list(chunk[: actions_to_execute(actor, len(chunk), n_action_steps)])
-            if logger is not None:
-                # Draw the whole predicted chunk when the policy tells it (it may return only the
-                # part it wants executed).
-                predicted = getattr(actor, "last_predicted", None)
-                predicted = chunk if predicted is None else np.asarray(predicted, np.float32).reshape(-1, ACTION_DIM)
-                logger.chunk(step, hz, predicted, len(queue), report.inference_s[-1], roundtrip,
-                             getattr(actor, "last_aux", None))
-        action = queue.pop(0)
-        try:
-            obs, done, _ = env.step(action)
-        except SimulationDiverged as e:
-            report.failure = divergence_reason(step, e)
-            break
-        report.steps += 1
-        if logger is not None:
-            logger.action(step, hz, action, report.periods_s[-1] if report.periods_s else None)
-            logger.observation(report.steps, hz, obs)
-        # Keep the schedule: sleep to the next tick; after an overrun, restart the schedule from
-        # now instead of firing a burst of late ticks (a robot would see that burst as a jump).
-        next_tick += period
-        now = time.perf_counter()
-        if now > next_tick + period:
-            report.overruns += 1
-            next_tick = now
-        elif realtime and next_tick > now:
-            time.sleep(next_tick - now)
-        if not realtime:
-            next_tick = time.perf_counter()
-
-    if report.failure is None:
-        report.success = bool(env.success())
-        if not report.success:
-            report.failure = f"step limit ({limit}) reached" if report.steps >= limit else "episode ended without success"
+    report = DeployReport(task, scene, int(seed), False, 0, None, hz)
+    hooks = _ControlLoop(report, logger, int(seed), label, env, warmup, realtime, clock, sleep)
+    result = run_loop(env, seed, policy, n_action_steps, max_steps=max_steps, hooks=hooks, clock=clock)
+    report.success, report.steps, report.failure = result.success, result.steps, result.message
     return report

@@ -1,6 +1,6 @@
 """The environment loop: one 10 Hz control step = IK of the TCP target + 50 physics steps of 2 ms.
 
-    env = make_env("easy-pick", variant="base", resolution=96)
+    env = make_env("easy-pick", scene="base", resolution=DEFAULT_RESOLUTION)
     obs = env.reset(seed)
     obs, done, info = env.step(action)     # action (ACTION_DIM,) in schema.ACTION_CONVENTION
 
@@ -14,10 +14,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geosem_common.schema import ACTION_DIM, CAMERAS, IMAGE_MODALITIES
+from geosem_common.schema import (ACTION_DIM, CAMERAS, DEFAULT_RESOLUTION, IMAGE_MODALITIES, MAX_RESOLUTION,
+                                  MIN_RESOLUTION)
 from sim import scene as S
+from sim.camera import CameraRig
+from sim.experts import make_expert
 from sim.robot import FINGER_MAX, HOME_QPOS, PandaKinematics, rot6d, rot6d_to_matrix
-from sim.tasks import TASKS, VARIANTS, Episode, inside_container, sample_episode
+from sim.tasks import TASKS, Episode, check_scene, check_task, inside_container, sample_episode
 
 CONTROL_HZ = 10.0
 PHYSICS_DT = 0.002
@@ -32,24 +35,27 @@ class SimulationDiverged(RuntimeError):
     """The physics state became non-finite (or MuJoCo reset it after a bad acceleration)."""
 
 
+def check_resolution(resolution: int) -> int:
+    """The resolution itself, or a ValueError: the renderer draws squares of 16 to 512 pixels."""
+    if not MIN_RESOLUTION <= resolution <= MAX_RESOLUTION:
+        raise ValueError(f"resolution ({resolution}) must be between {MIN_RESOLUTION} and {MAX_RESOLUTION} pixels")
+    return resolution
+
+
 @dataclass
 class EnvConfig:
     task: str
-    variant: str = "base"
-    resolution: int = 96
+    scene: str = "base"
+    resolution: int = DEFAULT_RESOLUTION
     cameras: tuple[str, ...] = CAMERAS
     # Image modalities to render each step ("rgb", "depth", "seg", "instance"); extrinsics are
     # always included. Dropping depth/seg/instance skips the second render pass.
     modalities: tuple[str, ...] = ("rgb", "depth", "seg", "instance")
 
     def __post_init__(self):
-        if self.task not in TASKS:
-            raise ValueError(f"unknown task {self.task!r}; expected one of {sorted(TASKS)}")
-        if self.variant not in VARIANTS:
-            raise ValueError(f"unknown variant {self.variant!r}; expected one of {list(VARIANTS)}")
-        if not S.MIN_RESOLUTION <= self.resolution <= S.MAX_RESOLUTION:
-            raise ValueError(f"resolution ({self.resolution}) must be between {S.MIN_RESOLUTION} "
-                             f"and {S.MAX_RESOLUTION} pixels")
+        check_task(self.task)
+        check_scene(self.scene)
+        check_resolution(self.resolution)
         bad = [c for c in self.cameras if c not in CAMERAS]
         if bad or not self.cameras:
             raise ValueError(f"cameras {list(self.cameras)} must be a non-empty subset of {list(CAMERAS)}")
@@ -63,9 +69,7 @@ class PandaEnv:
     """A task of the suite in MuJoCo; rebuilds its scene at every reset."""
 
     def __init__(self, config: EnvConfig):
-        import mujoco
-
-        from sim.camera import CameraRig
+        import mujoco  # lazily: the CLI and the task listing import this module without a renderer
 
         self._mj = mujoco
         self.config = config
@@ -94,7 +98,7 @@ class PandaEnv:
 
     def reset(self, seed: int) -> dict:
         mj = self._mj
-        self.episode = sample_episode(self.config.task, self.config.variant, int(seed))
+        self.episode = sample_episode(self.config.task, self.config.scene, int(seed))
         xml = S.scene_mjcf(self.episode.layout)
         self.model = mj.MjModel.from_xml_string(xml)
         self.data = mj.MjData(self.model)
@@ -222,8 +226,6 @@ class PandaEnv:
 
     def expert(self):
         """The scripted expert for the current episode (privileged: it reads the simulator state)."""
-        from sim.experts import make_expert
-
         self._require_episode()
         return make_expert(self)
 
@@ -241,6 +243,7 @@ class PandaEnv:
         self.close()
 
 
-def make_env(task: str, variant: str = "base", resolution: int = 96, cameras: tuple[str, ...] = CAMERAS,
+def make_env(task: str, scene: str = "base", resolution: int = DEFAULT_RESOLUTION,
+             cameras: tuple[str, ...] = CAMERAS,
              modalities: tuple[str, ...] = ("rgb", "depth", "seg", "instance")) -> PandaEnv:
-    return PandaEnv(EnvConfig(task, variant, resolution, tuple(cameras), tuple(modalities)))
+    return PandaEnv(EnvConfig(task, scene, resolution, tuple(cameras), tuple(modalities)))

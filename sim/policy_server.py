@@ -9,19 +9,20 @@ Messages (dicts; arrays are numpy, every reply carries ``ok``)::
 
     {"op": "hello"}              -> {"ok": True, "version": 1, "info": {...}}
     {"op": "reset", "seed": int|None} -> {"ok": True}
-    {"op": "act", "obs": OBS}    -> {"ok": True, "chunk": (n, ACTION_DIM) float32 to execute,
-                                     "predicted": (H, ACTION_DIM) float32, the whole chunk,
+    {"op": "act", "obs": OBS}    -> {"ok": True, "chunk": (n, ACTION_DIM) float32, the whole chunk,
                                      "latency_s": float (inside the policy),
                                      "aux": {"depth": (K, H, W), "seg": (K, H, W)} or None}
     {"op": "close"}              -> {"ok": True}; the server exits
     any failure                  -> {"ok": False, "error": "<one sentence>", "exception": exc}
 
 OBS is one observation of the policy protocol (geosem_common/policy.py): numpy arrays keyed as in
-the dataset schema plus "instruction" (str).
+the dataset schema plus "instruction" (str). How much of a chunk runs is the client's loop's
+choice (`sim.loop`), as for an in-process policy.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 import pickle
 import sys
@@ -32,7 +33,11 @@ from multiprocessing.connection import Client, Listener
 
 import numpy as np
 
-PROTOCOL_VERSION = 1
+from geosem_common.policy import reset_policy
+
+# 2: "act" replies with the whole chunk (version 1 cut it to the policy's own n_action_steps and
+# sent the whole one apart as "predicted").
+PROTOCOL_VERSION = 2
 AUX_ATTRS = ("last_aux", "last_predictions")  # where a policy may leave its heads' predictions
 
 
@@ -42,7 +47,7 @@ class PolicyServerError(RuntimeError):
 
 def _policy_info(policy) -> dict:
     info = {"class": type(policy).__name__}
-    for name in ("chunk_size", "n_action_steps", "resolution", "has_aux", "path"):
+    for name in ("chunk_size", "resolution", "has_aux", "path"):
         value = getattr(policy, name, None)
         if isinstance(value, (int, float, str, bool)) or value is None:
             info[name] = value
@@ -59,18 +64,6 @@ def _aux_of(policy) -> dict | None:
     return None
 
 
-def _predict(policy, obs: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(whole predicted chunk, the part to execute). A policy with predict_chunk and its own
-    n_action_steps (WAMPolicy: act = predict_chunk[:n_action_steps]) shows its whole chunk;
-    any other policy's act() result is both."""
-    n = getattr(policy, "n_action_steps", None)
-    if hasattr(policy, "predict_chunk") and isinstance(n, int):
-        full = np.asarray(policy.predict_chunk(obs), dtype=np.float32)
-        return full, full[:n]
-    chunk = np.asarray(policy.act(obs), dtype=np.float32)
-    return chunk, chunk
-
-
 def handle(policy, message: dict) -> dict:
     """Answer one request; the policy's own exceptions become error replies."""
     op = message.get("op") if isinstance(message, dict) else None
@@ -78,8 +71,6 @@ def handle(policy, message: dict) -> dict:
         if op == "hello":
             return {"ok": True, "version": PROTOCOL_VERSION, "info": _policy_info(policy)}
         if op == "reset":
-            from sim.evaluate import reset_policy
-
             if message.get("seed") is None:
                 policy.reset()
             else:
@@ -87,9 +78,9 @@ def handle(policy, message: dict) -> dict:
             return {"ok": True}
         if op == "act":
             t0 = time.perf_counter()
-            predicted, chunk = _predict(policy, message["obs"])
+            chunk = np.asarray(policy.act(message["obs"]), dtype=np.float32)
             latency = time.perf_counter() - t0
-            return {"ok": True, "chunk": chunk, "predicted": predicted, "latency_s": latency, "aux": _aux_of(policy)}
+            return {"ok": True, "chunk": chunk, "latency_s": latency, "aux": _aux_of(policy)}
         if op == "close":
             return {"ok": True}
         return {"ok": False, "error": f"unknown request {op!r}; expected hello, reset, act or close"}
@@ -184,8 +175,6 @@ class PolicyServer:
         self._clients: list[PolicyClient] = []
 
     def start(self) -> PolicyServer:
-        import multiprocessing as mp
-
         # spawn: the server must not inherit the simulator's EGL context or torch state.
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe()
@@ -260,14 +249,10 @@ class PolicyClient:
         self.last_latency_s: float | None = None
         self.last_roundtrip_s: float | None = None
         self.last_aux: dict | None = None
-        self.last_predicted: np.ndarray | None = None
         hello = self._request({"op": "hello"})
         if hello.get("version") != PROTOCOL_VERSION:
             raise PolicyServerError(f"server speaks protocol {hello.get('version')}, this client {PROTOCOL_VERSION}")
         self.info = hello["info"]
-        # The served policy's own replanning cadence, if it has one: its chunks arrive cut to it.
-        n = self.info.get("n_action_steps")
-        self.n_action_steps = int(n) if isinstance(n, int) else None
 
     def _request(self, message: dict) -> dict:
         self.conn.send(message)
@@ -289,7 +274,6 @@ class PolicyClient:
         self.last_roundtrip_s = time.perf_counter() - t0
         self.last_latency_s = float(reply["latency_s"])
         self.last_aux = reply.get("aux")
-        self.last_predicted = reply.get("predicted")
         return reply["chunk"]
 
     def close_server(self) -> None:

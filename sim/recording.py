@@ -17,7 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from geosem_common import schema
-from sim.env import CONTROL_HZ, SimulationDiverged
+from geosem_common.policy import EXPERT
+from sim.env import CONTROL_HZ
+from sim.loop import LoopHooks, run_loop
 
 IMAGE_KEYS = ("rgb", "depth", "seg", "instance")
 
@@ -40,42 +42,41 @@ class EpisodeRecord:
         return int(self.actions.shape[0])
 
 
+class _Demonstration(LoopHooks):
+    """Keeps every observation and the action applied to it."""
+
+    def __init__(self):
+        self.frames: list[dict] = []
+        self.actions: list[np.ndarray] = []
+
+    def applying(self, step: int, obs: dict, action: np.ndarray) -> None:
+        self.frames.append(obs)
+        self.actions.append(np.asarray(action, np.float32))
+
+
 def record_episode(env, seed: int, index: int = 0, base_seed: int = 0) -> EpisodeRecord:
     """Run the scripted expert for one episode and keep every observation and action.
 
     Step t holds the observation before action t; the episode ends at success or the step limit
     (the schema's convention). A diverged simulation yields a failed record, not an exception.
     """
-    obs = env.reset(seed)
-    expert = env.expert()
-    expert.reset()
-    frames: list[dict] = []
-    actions: list[np.ndarray] = []
-    success = False
-    try:
-        done = False
-        while not done:
-            action = expert.act(obs)[0]
-            frames.append(obs)
-            actions.append(np.asarray(action, np.float32))
-            obs, done, info = env.step(action)
-            success = bool(info["success"])
-    except SimulationDiverged:
-        success = False
+    demo = _Demonstration()
+    result = run_loop(env, seed, EXPERT, hooks=demo)
+    frames = demo.frames
     keys = [k for k in frames[0] if k != "instruction"]
     stacked = {k: np.stack([f[k] for f in frames]) for k in keys}
     attrs = {
         "instruction": env.instruction,
         "seed": int(seed),
         "task": env.config.task,
-        "variant": env.config.variant,
-        "num_samples": len(actions),
-        "success": success,
+        "variant": env.config.scene,  # the file format's name for the scene
+        "num_samples": len(demo.actions),
+        "success": result.success,
         "episode_index": int(index),
         "base_seed": int(base_seed),
     }
     intr = {c: env.intrinsics[c].tolist() for c in env.config.cameras}
-    return EpisodeRecord(stacked, np.stack(actions).astype(np.float32), attrs, intr)
+    return EpisodeRecord(stacked, np.stack(demo.actions).astype(np.float32), attrs, intr)
 
 
 def _chunks(shape: tuple[int, ...], image: bool) -> tuple[int, ...]:
@@ -92,7 +93,7 @@ class DatasetWriter:
     """
 
     def __init__(self, path: str | Path, resolution: int, cameras: tuple[str, ...], mode: str = "w"):
-        import h5py
+        import h5py  # heavy, loaded where used (as geosem_common.schema does) so the CLI starts fast
 
         if mode not in ("w", "a"):
             raise ValueError(f"mode must be 'w' or 'a', got {mode!r}")
@@ -122,12 +123,12 @@ class DatasetWriter:
         if "total_steps" in self.data.attrs:
             del self.data.attrs["total_steps"]
 
-    def existing_indices(self, task: str, variant: str, base_seed: int) -> list[int]:
-        """Episode indices already in the file for this task, variant and base seed."""
+    def existing_indices(self, task: str, scene: str, base_seed: int) -> list[int]:
+        """Episode indices already in the file for this task, scene and base seed."""
         out = []
         for name in self.data:
             a = self.data[name].attrs
-            if (a.get("task") == task and a.get("variant") == variant
+            if (a.get("task") == task and a.get("variant") == scene
                     and int(a.get("base_seed", -1)) == base_seed):
                 out.append(int(a.get("episode_index", -1)))
         return out

@@ -66,7 +66,7 @@ def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat(mat: np.ndarray) -> np.ndarray:
-    import mujoco
+    import mujoco  # loaded on first use, not when the CLI imports sim (about 0.5 s)
 
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, np.asarray(mat, np.float64).reshape(9))
@@ -259,7 +259,7 @@ class PandaKinematics:
     """Pinocchio model of the arm with the fingers locked: FK and damped-least-squares IK of the TCP."""
 
     def __init__(self, damping: float = 1e-2):
-        import pinocchio as pin
+        import pinocchio as pin  # loaded with the first kinematics, not when the CLI imports sim
 
         self._pin = pin
         full = pin.buildModelFromUrdf(str(urdf_path()))

@@ -12,11 +12,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from geosem_common.schema import CLASS_IDS, DEPTH_RANGE
+from geosem_common.schema import CLASS_IDS, DEPTH_RANGE, MAX_RESOLUTION
 from sim.robot import HOME_QPOS, robot_mjcf
 
 # Geometry of the world (m). The robot base is the world origin; the table top is at z=0 for the
-# base variant and raised by TABLE_RAISE for variant "d".
+# base scene and raised by TABLE_RAISE for scene "d".
 TABLE_RAISE = 0.04
 MAT_THICKNESS = 0.004
 MAT_CENTER = (0.5, 0.0)
@@ -48,7 +48,7 @@ COLORS = {
     "cyan": (0.1, 0.75, 0.8),
 }
 
-# Mats per variant: the base mat is a muted grey-green; b1 a uniform yellow; b2 a blue-yellow
+# Mats per scene: the base mat is a muted grey-green; b1 a uniform yellow; b2 a blue-yellow
 # checker texture; d keeps the base mat on a raised table.
 MAT_RGBA = {"base": "0.36 0.42 0.38 1", "b1": "0.92 0.8 0.12 1", "d": "0.36 0.42 0.38 1"}
 
@@ -76,12 +76,12 @@ class ObjectSpec:
 
 @dataclass
 class EpisodeLayout:
-    variant: str
+    scene: str
     objects: list[ObjectSpec] = field(default_factory=list)
 
     @property
     def table_top(self) -> float:
-        return TABLE_RAISE if self.variant == "d" else 0.0
+        return TABLE_RAISE if self.scene == "d" else 0.0
 
     @property
     def mat_top(self) -> float:
@@ -172,22 +172,20 @@ def look_at_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> str:
 # camera lost the cube at the end of the descent, measured on this setup).
 THIRD_CAMERA = {"pos": (1.08, 0.42, 0.68), "target": (0.42, 0.0, 0.06), "fovy": 52.0}
 WRIST_CAMERA = {"name": "wrist", "pos": "0 0 0.066", "xyaxes": "0 1 0 1 0 0", "fovy": "80"}
-MAX_RESOLUTION = 512  # offscreen framebuffer size
-MIN_RESOLUTION = 16
 
 
 def scene_mjcf(layout: EpisodeLayout) -> str:
     """The complete MJCF of one episode."""
     assets, robot_body, robot_extra = robot_mjcf(WRIST_CAMERA)
     top = layout.table_top
-    if layout.variant == "b2":
+    if layout.scene == "b2":
         mat_material = ('<texture name="mat_tex" type="2d" builtin="checker" width="256" height="256" '
                         'rgb1="0.12 0.25 0.8" rgb2="0.93 0.8 0.12"/>'
                         '<material name="mat_mat" texture="mat_tex" texrepeat="6 9"/>')
         mat_attr = 'material="mat_mat"'
     else:
         mat_material = ""
-        mat_attr = f'rgba="{MAT_RGBA[layout.variant]}"'
+        mat_attr = f'rgba="{MAT_RGBA[layout.scene]}"'
     objects = "".join(object_mjcf(i, o, layout.mat_top) for i, o in enumerate(layout.objects))
     # statistic extent is 1, so znear / zfar are in metres; zfar beyond the depth clip range
     znear, zfar = 0.01, DEPTH_RANGE[1] + 1.0
@@ -243,7 +241,7 @@ def class_lookup(model, layout: EpisodeLayout) -> tuple[np.ndarray, np.ndarray]:
     The owner is the geom name's prefix: "robot/..." -> robot, "table", "mat", and "obj<i>/..."
     -> the class of object i's kind in the layout.
     """
-    import mujoco
+    import mujoco  # loaded on first use, not when the CLI imports sim (about 0.5 s)
 
     classes = np.zeros(model.ngeom, np.uint8)
     instances = np.full(model.ngeom, -1, np.int16)

@@ -1,12 +1,12 @@
-"""The task suite (the paper's Franka study, its Table 4 and Figure 4) and its variants.
+"""The task suite (the paper's Franka study, its Table 4 and Figure 4) and its scenes.
 
 Each task draws an episode from a seed: object kinds, colours and placements, the instruction
 naming the goal, and the goal itself (which object goes into which container). Success is read
-from the simulator state by `episode_success`.
+from the simulator state by `sim.env.PandaEnv.success`.
 
-Variants change the scene, never the task: `base` has its own grey-green mat, `b1` a uniform
-yellow mat, `b2` a blue-yellow checker mat, `d` raises the table by 4 cm. Only `base` is meant
-for training data; the others test generalization.
+Scenes change the appearance or geometry, never the task: `base` has its own grey-green mat,
+`b1` a uniform yellow mat, `b2` a blue-yellow checker mat, `d` raises the table by 4 cm. Only
+`base` is meant for training data; the others test generalization.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 from sim import scene as S
 from sim.scene import EpisodeLayout, ObjectSpec
 
-VARIANTS = ("base", "b1", "b2", "d")
+SCENES = ("base", "b1", "b2", "d")
 
 PICKABLE = ("cube", "cylinder")
 OBJECT_COLORS = ("red", "green", "blue", "purple", "orange", "pink", "cyan")
@@ -96,17 +96,17 @@ def _put_phrase(rng: np.random.Generator, obj: str, container: str) -> str:
     return templates[int(rng.integers(len(templates)))].format(o=obj, c=container)
 
 
-def sample_easy_pick(rng: np.random.Generator, variant: str, seed: int) -> Episode:
+def sample_easy_pick(rng: np.random.Generator, scene: str, seed: int) -> Episode:
     kind = _choose(rng, PICKABLE)
     bowl_color = _choose(rng, CONTAINER_COLORS)
     obj_color = _choose(rng, OBJECT_COLORS, exclude=(bowl_color,))
     (po, pb) = _place(rng, [kind, "bowl"])
-    layout = EpisodeLayout(variant, [ObjectSpec(kind, obj_color, po, _yaw(rng)),
-                                     ObjectSpec("bowl", bowl_color, pb)])
+    layout = EpisodeLayout(scene, [ObjectSpec(kind, obj_color, po, _yaw(rng)),
+                                   ObjectSpec("bowl", bowl_color, pb)])
     return Episode("easy-pick", seed, layout, _put_phrase(rng, layout.objects[0].name, "bowl"), [Goal(0, 1)])
 
 
-def sample_multi_pick(rng: np.random.Generator, variant: str, seed: int) -> Episode:
+def sample_multi_pick(rng: np.random.Generator, scene: str, seed: int) -> Episode:
     n_distractors = int(rng.integers(2, 5))
     bowl_color = _choose(rng, CONTAINER_COLORS)
     colors = [c for c in OBJECT_COLORS if c != bowl_color]
@@ -125,12 +125,12 @@ def sample_multi_pick(rng: np.random.Generator, variant: str, seed: int) -> Epis
     specs = [ObjectSpec(objs[i][0], objs[i][1], places[k], _yaw(rng)) for k, i in enumerate(order)]
     specs.append(ObjectSpec("bowl", bowl_color, places[-1]))
     target_index = int(np.where(order == 0)[0][0])
-    layout = EpisodeLayout(variant, specs)
+    layout = EpisodeLayout(scene, specs)
     return Episode("multi-pick", seed, layout, _put_phrase(rng, specs[target_index].name, "bowl"),
                    [Goal(target_index, len(specs) - 1)])
 
 
-def sample_multi_goal(rng: np.random.Generator, variant: str, seed: int) -> Episode:
+def sample_multi_goal(rng: np.random.Generator, scene: str, seed: int) -> Episode:
     n = int(rng.integers(2, 4))
     bowl_colors = list(rng.choice(CONTAINER_COLORS, size=n, replace=False))
     colors = [c for c in OBJECT_COLORS if c not in bowl_colors]
@@ -143,10 +143,10 @@ def sample_multi_goal(rng: np.random.Generator, variant: str, seed: int) -> Epis
     goals = [Goal(i, n + int(assignment[i])) for i in range(n)]
     parts = [f"the {specs[g.obj].name} in the {specs[g.container].name}" for g in goals]
     text = "put " + (", ".join(parts[:-1]) + " and " + parts[-1])
-    return Episode("multi-goal", seed, EpisodeLayout(variant, specs), text, goals)
+    return Episode("multi-goal", seed, EpisodeLayout(scene, specs), text, goals)
 
 
-def sample_pick_pour(rng: np.random.Generator, variant: str, seed: int) -> Episode:
+def sample_pick_pour(rng: np.random.Generator, scene: str, seed: int) -> Episode:
     cup_color = _choose(rng, OBJECT_COLORS)
     bowl_color = _choose(rng, CONTAINER_COLORS, exclude=(cup_color,))
     ball_color = _choose(rng, ("orange", "green", "purple", "red", "blue"), exclude=(cup_color,))
@@ -161,7 +161,7 @@ def sample_pick_pour(rng: np.random.Generator, variant: str, seed: int) -> Episo
                                 z=0.006 + (k // 3) * 2.1 * S.BALL_RADIUS))
     templates = ("pour the balls from the {c} into the {b}", "pick up the {c} and pour the balls into the {b}")
     text = templates[int(rng.integers(len(templates)))].format(c=specs[0].name, b=specs[1].name)
-    return Episode("pick-pour", seed, EpisodeLayout(variant, specs), text, cup=0,
+    return Episode("pick-pour", seed, EpisodeLayout(scene, specs), text, cup=0,
                    balls=tuple(range(2, 2 + POUR_BALLS)), min_balls=POUR_MIN_BALLS)
 
 
@@ -177,16 +177,28 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
-def sample_episode(task: str, variant: str, seed: int) -> Episode:
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; expected one of {sorted(TASKS)}")
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}; expected one of {list(VARIANTS)}")
+def check_task(name: str) -> str:
+    """The task name itself, or a ValueError that names the tasks there are."""
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; expected one of {', '.join(TASKS)}")
+    return name
+
+
+def check_scene(name: str) -> str:
+    """The scene name itself, or a ValueError that names the scenes there are."""
+    if name not in SCENES:
+        raise ValueError(f"unknown scene {name!r}; expected one of {', '.join(SCENES)}")
+    return name
+
+
+def sample_episode(task: str, scene: str, seed: int) -> Episode:
+    check_task(task)
+    check_scene(scene)
     rng = np.random.default_rng(seed)
-    return TASKS[task].sample(rng, variant, seed)
+    return TASKS[task].sample(rng, scene, seed)
 
 
-def inside_container(pos: np.ndarray, container_pos: np.ndarray, kind: str = "bowl") -> bool:
+def inside_container(pos: np.ndarray, container_pos: np.ndarray) -> bool:
     """A point is inside a bowl when it is within the inner radius and below the rim."""
     r_in = S.BOWL_RADIUS - S.BOWL_WALL
     dx, dy, dz = pos - container_pos

@@ -11,9 +11,14 @@ Shared by `geosem dataset view` (a recorded episode) and the deploy loop (a live
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-from geosem_common.schema import CAMERAS, CLASS_NAMES, STATE_KEYS
+from geosem_common.schema import CAMERAS, CLASS_NAMES, STATE_KEYS, DatasetInfo
+
+# rerun (about a second to import) and h5py load inside the functions that use them: importing
+# this module must not slow down the commands that never record.
 
 # One colour per class, background black (ids index into CLASS_NAMES).
 CLASS_COLORS = (
@@ -99,3 +104,16 @@ def log_episode(rec, demo, intrinsics: dict, resolution: tuple[int, int], camera
         log_observation(rec, {k: v[t] for k, v in arrays.items()}, cameras=cameras)
         log_action(rec, actions[t])
     return int(actions.shape[0])
+
+
+def write_dataset_episode(info: DatasetInfo, index: int, rrd: str | Path) -> int:
+    """Write episode `index` of a validated dataset file to the rerun recording `rrd`; its steps."""
+    import h5py
+    import rerun as rr
+
+    rec = rr.RecordingStream("geosem-dataset")
+    rec.save(str(rrd))
+    with h5py.File(info.path, "r") as f:
+        steps = log_episode(rec, f["data"][info.episodes[index]], info.intrinsics, info.resolution, info.cameras)
+    rec.flush()
+    return steps

@@ -2,7 +2,7 @@
 
 `tiny_dataset` is 4 easy-pick episodes at 48x48 (both cameras, every modality), collected once
 per test session; training and probe tests read it like any user dataset.
-`tiny_dataset_factory(task=..., episodes=..., resolution=..., variant=..., seed=...)` collects
+`tiny_dataset_factory(task=..., episodes=..., resolution=..., scene=..., seed=...)` collects
 (and caches for the session) other small datasets.
 """
 
@@ -21,13 +21,13 @@ def tiny_dataset_factory(tmp_path_factory):
 
     cache: dict = {}
 
-    def make(task: str = "easy-pick", episodes: int = 4, resolution: int = 48, variant: str = "base",
+    def make(task: str = "easy-pick", episodes: int = 4, resolution: int = 48, scene: str = "base",
              seed: int = 0):
-        key = (task, episodes, resolution, variant, seed)
+        key = (task, episodes, resolution, scene, seed)
         if key not in cache:
             folder = tmp_path_factory.mktemp("datasets")
-            out = folder / f"{task}-{variant}-{episodes}x{resolution}-s{seed}.hdf5"
-            collect(CollectConfig(task, episodes, out, variant=variant, workers=1, seed=seed,
+            out = folder / f"{task}-{scene}-{episodes}x{resolution}-s{seed}.hdf5"
+            collect(CollectConfig(task, episodes, out, scene=scene, workers=1, seed=seed,
                                   resolution=resolution))
             cache[key] = out
         return cache[key]
@@ -37,5 +37,5 @@ def tiny_dataset_factory(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tiny_dataset_factory):
-    """Path of a 4-episode easy-pick dataset at 48x48 (base variant, seed 0)."""
+    """Path of a 4-episode easy-pick dataset at 48x48 (base scene, seed 0)."""
     return tiny_dataset_factory()

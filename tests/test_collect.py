@@ -81,8 +81,8 @@ def test_cli_errors(cli, tmp_path):
     out = tmp_path / "d.hdf5"
     text = one_sentence_error(cli("pick-everything", "--out", out))
     assert "easy-pick" in text and "pick-pour" in text
-    text = one_sentence_error(cli("easy-pick", "--variant", "b9", "--out", out))
-    assert "b1" in text and "d" in text
+    text = one_sentence_error(cli("easy-pick", "--scene", "b9", "--out", out))
+    assert "unknown scene 'b9'" in text and "b1" in text and "d" in text
     assert "positive" in one_sentence_error(cli("easy-pick", "--episodes", 0, "--out", out))
     assert "positive" in one_sentence_error(cli("easy-pick", "--workers", -1, "--out", out))
     assert "does not exist" in one_sentence_error(cli("easy-pick", "--out", tmp_path / "no" / "d.hdf5"))
@@ -103,7 +103,7 @@ def test_cli_refuses_existing_output_unless_asked(cli, tmp_path):
     assert len(validate(out).episodes) == 1
 
 
-def test_cli_lists_tasks_and_variants(cli):
+def test_cli_lists_tasks_and_scenes(cli):
     result = cli("--list")
     assert result.exit_code == 0
     for name in ("easy-pick", "multi-pick", "multi-goal", "pick-pour", "b1", "b2"):

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from geosem_common.policy import EXPERT
 from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES
-from sim.evaluate import EXPERT
+from sim.deploy import DeployLogger, run_deploy
 from sim.policy_server import PolicyServer, handle
 from sim.seeds import episode_seed
 
@@ -72,9 +73,8 @@ def test_server_and_client_agree_on_a_chunk():
         assert client.info["class"] == "ReachPolicy" and client.info["chunk_size"] == 12
         client.reset(seed=7)
         served = client.act(obs)
-        assert served.dtype == np.float32 and served.shape == (12, ACTION_DIM)
+        assert served.dtype == np.float32 and served.shape == (12, ACTION_DIM)  # the whole chunk
         np.testing.assert_array_equal(served, direct)
-        np.testing.assert_array_equal(client.last_predicted, direct)
         assert client.last_aux["depth"].shape == (2, 32, 32)
         assert 0 < client.last_latency_s <= client.last_roundtrip_s
         # The server keeps the policy's state between requests, like an in-process policy.
@@ -116,8 +116,6 @@ def _entities(path):
 
 
 def test_deploy_recording_has_the_expected_entities(tmp_path):
-    from sim.deploy import DeployLogger, run_deploy
-
     rrd = tmp_path / "deploy.rrd"
     logger = DeployLogger(str(rrd))
     with PolicyServer(ReachPolicy) as server:
@@ -149,19 +147,69 @@ def test_deploy_recording_has_the_expected_entities(tmp_path):
     assert all(name in context for name in CLASS_NAMES)
 
 
-def test_deploy_expert_runs_at_the_control_rate_and_reports_jitter(tmp_path):
-    from sim.deploy import run_deploy
+class FakeClock:
+    """Time that passes only when the loop sleeps or a policy says it computed: the pacing is then
+    a fact about the loop's arithmetic, not about how fast this machine runs the simulator."""
 
-    report = run_deploy(TASK, "base", episode_seed(0, 2, "eval"), EXPERT, resolution=32, max_steps=8, realtime=True)
-    assert report.steps == 8 and len(report.periods_s) == 7
-    # Sleeping to the schedule: the average tick is one period (0.1 s) whatever the step cost,
-    # unless the machine is too loaded to keep up, which the overrun count says.
-    if report.overruns == 0:
-        assert np.mean(report.periods_s) == pytest.approx(0.1, abs=0.03)
+    def __init__(self):
+        self.now = 0.0
+        self.sleeps: list[float] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.sleeps.append(seconds)
+        self.now += seconds
+
+
+class SlowPolicy:
+    """Holds the arm still with chunks of 4 and takes `cost` seconds of the fake clock per call."""
+
+    def __init__(self, clock: FakeClock, cost: float):
+        self.clock, self.cost = clock, cost
+
+    def reset(self):
+        pass
+
+    def act(self, obs):
+        self.clock.now += self.cost
+        chunk = np.zeros((4, ACTION_DIM), np.float32)
+        chunk[:, :3], chunk[:, 3:9] = obs["ee_pos"], obs["ee_rot6d"]
+        return chunk
+
+
+def test_deploy_sleeps_the_rest_of_each_control_period():
+    clock = FakeClock()
+    report = run_deploy(TASK, "base", episode_seed(0, 2, "eval"), SlowPolicy(clock, 0.03), n_action_steps=4,
+                        resolution=32, max_steps=8, clock=clock, sleep=clock.sleep)
+    assert report.steps == 8 and report.warmup_s == pytest.approx(0.03)
+    # A tick that asks the policy (steps 0 and 4) sleeps what is left of its 0.1 s; the others all of it.
+    assert clock.sleeps == pytest.approx([0.07, 0.1, 0.1, 0.1, 0.07, 0.1, 0.1, 0.1])
+    assert report.periods_s == pytest.approx([0.1] * 7) and report.tick_error_s == pytest.approx([0.0] * 8)
+    assert report.roundtrip_s == pytest.approx([0.03, 0.03]) and report.overruns == 0
     s = report.summary()
-    assert s["requests"] == 8 and s["period_jitter_ms"]["median"] >= 0
+    assert s["requests"] == 2 and s["period_jitter_ms"]["max"] == pytest.approx(0.0, abs=1e-9)
     text = report.format()
     assert "end-to-end latency" in text and "jitter" in text
+
+
+def test_deploy_restarts_the_schedule_after_an_overrun():
+    clock = FakeClock()
+    report = run_deploy(TASK, "base", episode_seed(0, 2, "eval"), SlowPolicy(clock, 0.25), n_action_steps=4,
+                        resolution=32, max_steps=5, warmup=False, clock=clock, sleep=clock.sleep)
+    # A 0.25 s request makes its tick late by more than a period: no burst of catch-up ticks, the
+    # schedule starts again from then (no sleep), and the ticks after it keep the period again.
+    assert report.overruns == 2 and report.steps == 5
+    assert clock.sleeps == pytest.approx([0.1, 0.1, 0.1])
+    assert report.periods_s == pytest.approx([0.25, 0.1, 0.1, 0.1])
+
+
+def test_deploy_without_realtime_never_sleeps():
+    clock = FakeClock()
+    report = run_deploy(TASK, "base", episode_seed(0, 2, "eval"), EXPERT, resolution=32, max_steps=4,
+                        realtime=False, clock=clock, sleep=clock.sleep)
+    assert report.steps == 4 and clock.sleeps == [] and report.overruns == 0
 
 
 def test_cli_deploy_sim_expert_writes_a_recording(tmp_path):
@@ -186,8 +234,8 @@ def test_cli_deploy_sim_refuses_bad_input_in_one_sentence(tmp_path):
     runner = CliRunner()
     res = runner.invoke(app, ["deploy-sim", "--task", TASK])
     assert res.exit_code == 2 and "exactly one of CHECKPOINT or --policy expert" in res.output
-    res = runner.invoke(app, ["deploy-sim", "--policy", "expert", "--task", TASK, "--variant", "b7"])
-    assert res.exit_code == 2 and "unknown variant 'b7'" in res.output
+    res = runner.invoke(app, ["deploy-sim", "--policy", "expert", "--task", TASK, "--scene", "b7"])
+    assert res.exit_code == 2 and "unknown scene 'b7'" in res.output
     res = runner.invoke(app, ["deploy-sim", str(tmp_path / "nothing"), "--task", TASK])
     assert res.exit_code == 2 and "does not exist" in res.output
     assert len(res.output.strip().splitlines()) == 1

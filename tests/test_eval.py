@@ -7,19 +7,15 @@ import json
 import numpy as np
 import pytest
 
+from geosem_common.policy import EXPERT, actions_to_execute, default_n_action_steps
 from geosem_common.schema import ACTION_DIM
-from sim.evaluate import (
-    EXPERT,
-    EvalConfig,
-    EvalResumeError,
-    default_n_action_steps,
-    evaluate,
-    format_table,
-    plan_jobs,
-    run_episode,
-    summarize,
-    wilson_interval,
-)
+from sim.evaluation.config import EvalConfig, plan_jobs
+from sim.evaluation.episode import EpisodeRecord, run_episode
+from sim.evaluation.evaluate import evaluate
+from sim.evaluation.log import EvalResumeError
+from sim.evaluation.stats import summarize, wilson_interval
+from sim.evaluation.table import format_table
+from sim.loop import Failure
 from sim.seeds import episode_seed, split_of
 
 TASK = "easy-pick"
@@ -53,13 +49,15 @@ def test_default_replan_follows_the_reference_ratio():
     assert default_n_action_steps(32) == 10  # Fast-WAM: predict 32, execute 10
     assert default_n_action_steps(16) == 5
     assert default_n_action_steps(1) == 1
+    # One rule, whatever the policy: the user's count (at most the chunk), else a third of it.
+    assert actions_to_execute(16, None) == 5 and actions_to_execute(16, 20) == 16 and actions_to_execute(1, None) == 1
 
 
 def test_config_rejects_bad_values_with_the_value():
     with pytest.raises(ValueError, match="unknown task"):
         EvalConfig(tasks=("no-such-task",))
-    with pytest.raises(ValueError, match=r"unknown variant.*'b3'"):
-        EvalConfig(tasks=(TASK,), variants=("base", "b3"))
+    with pytest.raises(ValueError, match=r"unknown scene 'b3'"):
+        EvalConfig(tasks=(TASK,), scenes=("base", "b3"))
     with pytest.raises(ValueError, match=r"episodes \(0\)"):
         EvalConfig(tasks=(TASK,), episodes=0)
     with pytest.raises(ValueError, match=r"n_action_steps \(0\)"):
@@ -70,14 +68,14 @@ def test_config_rejects_bad_values_with_the_value():
 
 
 def test_eval_seeds_never_overlap_training_seeds():
-    config = EvalConfig(tasks=(TASK, "multi-pick"), variants=("base", "b1"), episodes=200, seed=0)
+    config = EvalConfig(tasks=(TASK, "multi-pick"), scenes=("base", "b1"), episodes=200, seed=0)
     jobs = plan_jobs(config, ["a", "b"])
     eval_seeds = {j.seed for j in jobs}
     assert all(split_of(s) == "eval" for s in eval_seeds)
     train = {episode_seed(base, i, "train") for base in range(5) for i in range(500)}
     assert not eval_seeds & train
-    # Every policy and every (task, variant) cell sees the same seeds: side-by-side comparison.
-    by_policy = {p: sorted((j.task, j.variant, j.seed) for j in jobs if j.policy == p) for p in ("a", "b")}
+    # Every policy and every (task, scene) cell sees the same seeds: side-by-side comparison.
+    by_policy = {p: sorted((j.task, j.scene, j.seed) for j in jobs if j.policy == p) for p in ("a", "b")}
     assert by_policy["a"] == by_policy["b"]
     assert len(eval_seeds) == 200
 
@@ -107,7 +105,7 @@ def test_expert_evaluation_succeeds_like_collection():
     The simulator's own expert tests show >= 95% success on easy-pick; three eval seeds must all
     succeed (a broken loop, e.g. skipping actions, fails them) within the task's step limit.
     """
-    config = EvalConfig(tasks=(TASK,), variants=("base",), episodes=3, seed=11, resolution=32)
+    config = EvalConfig(tasks=(TASK,), scenes=("base",), episodes=3, seed=11, resolution=32)
     result = evaluate(config, {EXPERT: EXPERT}, None, progress=False)
     assert [r.success for r in result.records] == [True, True, True], [r.failure for r in result.records]
     from sim.tasks import TASKS
@@ -149,13 +147,13 @@ def test_expert_through_the_harness_replays_the_collected_demos(tiny_dataset):
 
 
 def _short(**kw):
-    base = dict(tasks=(TASK,), variants=("base", "d"), episodes=2, seed=5, resolution=32, max_steps=6)
+    base = dict(tasks=(TASK,), scenes=("base", "d"), episodes=2, seed=5, resolution=32, max_steps=6)
     base.update(kw)
     return EvalConfig(**base)
 
 
 def _outcome(records):
-    return sorted((r.policy, r.task, r.variant, r.index, r.seed, r.success, r.steps, r.failure) for r in records)
+    return sorted((r.policy, r.task, r.scene, r.index, r.seed, r.success, r.steps, r.failure) for r in records)
 
 
 def test_interrupted_evaluation_continues_where_it_stopped(tmp_path):
@@ -164,12 +162,12 @@ def test_interrupted_evaluation_continues_where_it_stopped(tmp_path):
     assert first.interrupted and len(first.records) == 3
     saved = json.loads((tmp_path / "a" / "eval_info.json").read_text())
     assert len(saved["episodes"]) == 3
-    kept = {(r["variant"], r["seed"]): r["wall_s"] for r in saved["episodes"]}
+    kept = {(r["variant"], r["seed"]): r["wall_s"] for r in saved["episodes"]}  # the file's name for the scene
 
     second = evaluate(config, {EXPERT: EXPERT}, tmp_path / "a", progress=False)
     assert not second.interrupted and len(second.records) == 4
     # The three finished episodes were not run again (their timings are the stored ones) ...
-    again = {(r.variant, r.seed): r.wall_s for r in second.records}
+    again = {(r.scene, r.seed): r.wall_s for r in second.records}
     assert all(again[k] == v for k, v in kept.items())
     # ... and the result equals an uninterrupted evaluation.
     whole = evaluate(config, {EXPERT: EXPERT}, tmp_path / "b", progress=False)
@@ -181,10 +179,22 @@ def test_interrupted_evaluation_continues_where_it_stopped(tmp_path):
         assert {k: stored[cell][k] for k in keys} == {k: fresh[cell][k] for k in keys}
 
 
+def test_eval_info_keeps_its_key_names(tmp_path):
+    """eval_info.json (format version 1) names the scene "variant": files written before and after
+    the code called it a scene read the same."""
+    evaluate(_short(episodes=1), {EXPERT: EXPERT}, tmp_path, progress=False)
+    saved = json.loads((tmp_path / "eval_info.json").read_text())
+    assert saved["config"]["variants"] == ["base", "d"] and "scenes" not in saved["config"]
+    first = saved["episodes"][0]
+    assert list(first)[:4] == ["policy", "task", "variant", "index"] and "scene" not in first
+    rec = EpisodeRecord.from_json(first)
+    assert rec.scene == first["variant"] and rec.to_json() == first
+
+
 def test_resume_refuses_another_protocol(tmp_path):
-    evaluate(_short(episodes=1, variants=("base",)), {EXPERT: EXPERT}, tmp_path, progress=False)
+    evaluate(_short(episodes=1, scenes=("base",)), {EXPERT: EXPERT}, tmp_path, progress=False)
     with pytest.raises(EvalResumeError, match="n_action_steps=None there but 3 now"):
-        evaluate(_short(episodes=1, variants=("base",), n_action_steps=3), {EXPERT: EXPERT}, tmp_path, progress=False)
+        evaluate(_short(episodes=1, scenes=("base",), n_action_steps=3), {EXPERT: EXPERT}, tmp_path, progress=False)
 
 
 # --- failures ------------------------------------------------------------------------------------
@@ -213,15 +223,16 @@ class _DivergesAt:
 
 
 def test_diverging_simulation_fails_the_episode_and_evaluation_goes_on(monkeypatch, tmp_path):
-    import sim.env
+    import sim.evaluation.pool as pool
 
-    real = sim.env.make_env
-    monkeypatch.setattr(sim.env, "make_env", lambda task, variant="base", resolution=96: _DivergesAt(real(task, variant, resolution), 3))
-    config = _short(variants=("base",), max_steps=10)
+    real = pool.make_env
+    monkeypatch.setattr(pool, "make_env", lambda task, scene, resolution: _DivergesAt(real(task, scene, resolution), 3))
+    config = _short(scenes=("base",), max_steps=10)
     result = evaluate(config, {EXPERT: EXPERT}, tmp_path, progress=False)
     assert len(result.records) == 2
     for r in result.records:
         assert not r.success and r.steps == 2 and r.failure.startswith("simulation diverged at step 2")
+        assert r.failure_kind is Failure.DIVERGED
     assert result.summary[EXPERT]["cells"]["easy-pick/base"]["failures"] == {"simulation diverged": 2}
 
 
@@ -237,7 +248,8 @@ class _NaNPolicy:
 
 def test_non_finite_actions_fail_the_episode():
     rec = run_episode(TASK, "base", episode_seed(0, 0, "eval"), _NaNPolicy(), resolution=32, max_steps=5)
-    assert not rec.success and rec.steps == 0 and "non-finite actions" in rec.failure
+    assert not rec.success and rec.steps == 0 and rec.failure == "policy returned non-finite actions at step 0"
+    assert rec.failure_kind is Failure.NON_FINITE_ACTIONS
 
 
 class _CountingPolicy:
@@ -263,14 +275,14 @@ def test_executes_a_third_of_each_chunk_then_replans():
     assert rec.steps == 25 and rec.inferences == 3 == policy.calls  # 10 + 10 + 5
     rec = run_episode(TASK, "base", episode_seed(0, 0, "eval"), _CountingPolicy(32), 4, resolution=32, max_steps=10)
     assert rec.inferences == 3  # 4 + 4 + 2
-    assert rec.failure == "step limit (10) reached"
+    assert rec.failure == "step limit (10) reached" and rec.failure_kind is Failure.STEP_LIMIT
 
 
 # --- workers, videos, table -------------------------------------------------------------------
 
 
 def test_two_workers_give_the_same_episodes_as_one(tmp_path):
-    config = _short(episodes=2, variants=("base",), max_steps=8)
+    config = _short(episodes=2, scenes=("base",), max_steps=8)
     one = evaluate(config, {EXPERT: EXPERT}, None, progress=False)
     config.workers = 2
     two = evaluate(config, {EXPERT: EXPERT}, tmp_path, progress=False)
@@ -280,7 +292,7 @@ def test_two_workers_give_the_same_episodes_as_one(tmp_path):
 def test_videos_of_the_first_episodes(tmp_path):
     import cv2
 
-    config = _short(episodes=2, variants=("base",), videos=1, max_steps=5)
+    config = _short(episodes=2, scenes=("base",), videos=1, max_steps=5)
     result = evaluate(config, {EXPERT: EXPERT}, tmp_path, progress=False)
     with_video = [r for r in result.records if r.video]
     assert [r.index for r in with_video] == [0]
@@ -293,14 +305,14 @@ def test_videos_of_the_first_episodes(tmp_path):
 
 
 def test_table_has_a_row_per_policy_and_the_average(tmp_path):
-    from sim.evaluate import EpisodeRecord
-
     recs = []
     for policy, wins in (("ckpt-a", (1, 1, 0, 1)), ("ckpt-b", (1, 0, 0, 0))):
-        for variant, w in zip(("base", "base", "d", "d"), wins):
-            recs.append(EpisodeRecord(policy, TASK, variant, len(recs), len(recs), bool(w), 3, None if w else "x"))
+        for scene, w in zip(("base", "base", "d", "d"), wins):
+            recs.append(EpisodeRecord(policy, TASK, scene, len(recs), len(recs), bool(w), 3,
+                                      None if w else "step limit (3) reached"))
     summary = summarize(recs)
     assert summary["ckpt-a"]["average"]["success_rate"] == pytest.approx((1.0 + 0.5) / 2)
+    assert summary["ckpt-b"]["cells"][f"{TASK}/d"]["failures"] == {"step limit": 2}
     table = format_table(summary, [TASK], ["base", "d"], ["ckpt-a", "ckpt-b"])
     lines = table.splitlines()
     assert lines[0].split() == ["policy", "easy-pick", "easy-pick-d", "average"]
@@ -316,7 +328,7 @@ def test_cli_eval_expert_writes_records(tmp_path):
     from geosem_cli.main import app
 
     out = tmp_path / "ev"
-    res = CliRunner().invoke(app, ["eval", "--policy", "expert", "--task", TASK, "--variant", "base,b2",
+    res = CliRunner().invoke(app, ["eval", "--policy", "expert", "--task", TASK, "--scene", "base,b2",
                                    "--episodes", "1", "--max-steps", "4", "--resolution", "32",
                                    "--out", str(out), "--no-progress"])
     assert res.exit_code == 0, res.output

@@ -36,9 +36,9 @@ def run_dir(tiny_dataset, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def policy(run_dir):
-    from geosem_cli.eval import checkpoint_policy
+    from model.policy import WAMPolicy
 
-    return checkpoint_policy(str(run_dir))
+    return WAMPolicy(str(run_dir))
 
 
 def _obs(policy, index=0):
@@ -57,14 +57,14 @@ def test_checkpoint_policy_is_seeded_per_episode(policy):
     b = policy.act(obs)  # ... and a reset with the episode's seed starts it over
     policy.reset(seed=6)
     c = policy.act(obs)
-    assert a.shape == (policy.n_action_steps, ACTION_DIM) == (5, ACTION_DIM)  # 16-step chunk, a third run
+    assert a.shape == (policy.chunk_size, ACTION_DIM) == (16, ACTION_DIM)  # the whole chunk; the loop runs a third
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
 
 
 def test_checkpoint_episode_replays_identically(policy):
     from sim.env import make_env
-    from sim.evaluate import run_episode
+    from sim.evaluation.episode import run_episode
     from sim.seeds import episode_seed
 
     env = make_env(TASK, resolution=policy.resolution)
@@ -80,7 +80,7 @@ def test_checkpoint_episode_replays_identically(policy):
 
 def test_served_checkpoint_matches_the_direct_call_and_drives_deploy(run_dir, policy, tmp_path):
     """One server for both checks: starting one (torch import, checkpoint load) is the slow part."""
-    from geosem_cli.eval import checkpoint_policy
+    from model.policy import WAMPolicy
     from sim.deploy import DeployLogger, run_deploy
     from sim.policy_server import PolicyServer
     from sim.seeds import episode_seed
@@ -89,13 +89,12 @@ def test_served_checkpoint_matches_the_direct_call_and_drives_deploy(run_dir, po
     policy.reset(seed=9)
     direct = policy.predict_chunk(obs)
     rrd = tmp_path / "ck.rrd"
-    with PolicyServer(functools.partial(checkpoint_policy, str(run_dir), "cpu")) as server:
+    with PolicyServer(functools.partial(WAMPolicy, str(run_dir), device="cpu")) as server:
         client = server.client(timeout_s=300)
-        assert client.n_action_steps == 5 and client.info["resolution"] == policy.resolution
+        assert client.info["chunk_size"] == 16 and client.info["resolution"] == policy.resolution
         client.reset(seed=9)
         served = client.act(obs)
-        np.testing.assert_allclose(client.last_predicted, direct, rtol=0, atol=1e-6)
-        np.testing.assert_allclose(served, direct[:5], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(served, direct, rtol=0, atol=1e-6)  # the whole chunk comes back
         # A step folder still has its training heads: their future depth and classes come along.
         aux = client.last_aux
         assert aux is not None and aux["depth"].ndim == 3 and aux["seg"].shape == aux["depth"].shape
@@ -137,6 +136,7 @@ def test_cli_compares_a_checkpoint_and_the_expert_on_identical_seeds(run_dir, tm
     ck = [e for e in info["episodes"] if e["policy"] == str(run_dir)]
     assert all(e["inferences"] == 2 and e["latency_ms_median"] > 0 for e in ck)
     assert info["policies"][str(run_dir)]["chunk_size"] == 16
+    assert info["policies"][str(run_dir)]["n_action_steps"] == 5  # what ran of each chunk, as the file has always said
     assert info["config"]["resolution"] == 48  # taken from the checkpoint, not the default 96
 
 
@@ -166,4 +166,11 @@ def test_cli_refuses_damaged_or_mismatched_checkpoints(run_dir, tmp_path):
     weights.write_bytes(weights.read_bytes()[:1000])
     assert "damaged weights" in refuse(damaged)
 
-    assert "n_action_steps (99)" in refuse(run_dir, "--n-action-steps", "99")
+    # The count is checked against the chunk of the built policy, whose text encoder may announce
+    # its loading first: the error is the last line, one sentence.
+    for cmd in (["eval", str(run_dir), "--task", TASK, "--episodes", "1", "--n-action-steps", "20"],
+                ["deploy-sim", str(run_dir), "--task", TASK, "--n-action-steps", "20", "--no-realtime"]):
+        res = runner.invoke(app, cmd)
+        assert res.exit_code == 2, res.output
+        assert res.output.strip().splitlines()[-1] == "error: n_action_steps (20) must be in [1, chunk_size (16)]"
+        assert "Traceback" not in res.output

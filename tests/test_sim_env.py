@@ -109,7 +109,7 @@ def test_steps_are_deterministic(env):
         np.testing.assert_array_equal(runs[0][key], runs[1][key])
 
 
-def test_variants_change_the_scene():
+def test_each_scene_changes_the_mat_or_the_table():
     obs, top, std = {}, {}, {}
     for v in ("base", "b1", "b2", "d"):
         e = make_env("easy-pick", v, 64, cameras=("third",), modalities=("rgb", "seg"))
@@ -132,7 +132,7 @@ def test_bad_actions_and_configs_are_rejected(env):
         env.step(np.full(ACTION_DIM, np.nan))
     with pytest.raises(ValueError, match="unknown task"):
         EnvConfig("nope")
-    with pytest.raises(ValueError, match="unknown variant"):
+    with pytest.raises(ValueError, match="unknown scene 'b3'"):
         EnvConfig("easy-pick", "b3")
     with pytest.raises(ValueError, match=r"resolution \(4\)"):
         EnvConfig("easy-pick", resolution=4)

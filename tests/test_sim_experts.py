@@ -1,4 +1,4 @@
-"""The scripted experts solve every task and variant on a few seeds; success is not free."""
+"""The scripted experts solve every task and scene on a few seeds; success is not free."""
 
 import numpy as np
 import pytest
@@ -19,22 +19,22 @@ def run(env, policy, seed):
     return info["success"], trace
 
 
-def small_env(task, variant):
+def small_env(task, scene):
     # The experts read the simulator state, not pixels: the smallest images keep this fast.
-    return make_env(task, variant, 16, cameras=("third",), modalities=("rgb",))
+    return make_env(task, scene, 16, cameras=("third",), modalities=("rgb",))
 
 
 @pytest.mark.parametrize(
-    "task,variant,index",
+    "task,scene,index",
     [("easy-pick", "base", 0), ("easy-pick", "b1", 1), ("easy-pick", "b2", 2), ("easy-pick", "d", 3),
      ("multi-pick", "base", 0), ("multi-pick", "d", 1), ("multi-goal", "base", 1), ("pick-pour", "base", 0),
      ("pick-pour", "d", 2)],
 )
-def test_expert_succeeds(task, variant, index):
-    env = small_env(task, variant)
+def test_expert_succeeds(task, scene, index):
+    env = small_env(task, scene)
     try:
         ok, _ = run(env, None, episode_seed(0, index, "train"))
-        assert ok, f"{task}/{variant} expert failed on episode {index}"
+        assert ok, f"{task}/{scene} expert failed on episode {index}"
     finally:
         env.close()
 

@@ -12,7 +12,7 @@ from geosem_common import schema
 from geosem_common.policy import Policy
 from model import checkpoint as ckpt
 from model import train as T
-from model.policy import WAMPolicy, default_n_action_steps
+from model.policy import WAMPolicy
 from test_train_loop import tiny_config
 
 torch.set_num_threads(1)
@@ -41,12 +41,10 @@ def test_policy_loads_every_checkpoint_form_and_follows_the_protocol(trained):
         assert isinstance(policy, Policy)
         policy.reset()
         chunk = policy.act(obs)
-        assert chunk.shape == (default_n_action_steps(8), schema.ACTION_DIM) and chunk.dtype == np.float32
+        # the whole chunk: how much of it runs is the episode loop's choice
+        assert chunk.shape == (policy.chunk_size, schema.ACTION_DIM) == (8, schema.ACTION_DIM)
+        assert chunk.dtype == np.float32
         assert policy.last_latency_s > 0
-    assert default_n_action_steps(32) == 10  # the reference executes 10 of 32
-    assert WAMPolicy(run_dir, n_action_steps=8).act(obs).shape == (8, schema.ACTION_DIM)
-    with pytest.raises(ValueError, match="n_action_steps \\(9\\)"):
-        WAMPolicy(run_dir, n_action_steps=9)
 
 
 def test_inference_inputs_equal_the_training_inputs(trained):

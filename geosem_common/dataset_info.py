@@ -1,0 +1,57 @@
+"""A summary of a dataset file (what `geosem dataset info` prints): episodes, steps, tasks,
+instructions and the semantic class histogram."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from geosem_common.schema import CLASS_NAMES, validate
+
+
+def summarize(path: Path, max_frames: int = 2000) -> dict:
+    """Episodes, steps, instructions and the class histogram (pixel share per class).
+
+    The histogram reads every k-th frame so that it stays fast on a large file (at most
+    max_frames frames per camera). Tasks are counted per "task/scene".
+    """
+    import h5py  # heavy, loaded where used (as geosem_common.schema does)
+
+    info = validate(path)
+    counts = np.zeros(len(CLASS_NAMES), np.int64)
+    instructions: dict[str, int] = {}
+    tasks: dict[str, int] = {}
+    successes = 0
+    total = sum(info.lengths)
+    stride = max(1, total // max_frames)
+    with h5py.File(path, "r") as f:
+        for name in info.episodes:
+            g = f["data"][name]
+            text = str(g.attrs["instruction"])
+            instructions[text] = instructions.get(text, 0) + 1
+            key = f"{g.attrs['task']}/{g.attrs['variant']}"  # the file format's name for the scene
+            tasks[key] = tasks.get(key, 0) + 1
+            successes += bool(g.attrs["success"])
+            if info.has_seg:
+                for cam in info.cameras:
+                    seg = g["obs"][f"{cam}_seg"][::stride]
+                    counts += np.bincount(seg.reshape(-1), minlength=len(CLASS_NAMES))[: len(CLASS_NAMES)]
+        attrs = dict(f["data"].attrs)
+    share = counts / max(counts.sum(), 1)
+    return {
+        "path": str(path),
+        "episodes": len(info.episodes),
+        "steps": int(total),
+        "mean_length": float(np.mean(info.lengths)),
+        "successes": successes,
+        "cameras": list(info.cameras),
+        "resolution": list(info.resolution),
+        "control_hz": info.control_hz,
+        "tasks": tasks,
+        "instructions": instructions,
+        "class_share": {n: float(s) for n, s in zip(CLASS_NAMES, share)} if info.has_seg else None,
+        "action_convention": str(attrs.get("action_convention", "")),
+        "intrinsics": json.loads(attrs["intrinsics"]),
+    }

@@ -1,0 +1,92 @@
+"""evaluate(): every policy on every (task, scene, episode) of a config, resumable from a folder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from geosem_common.policy import PolicyFactory
+from sim.evaluation.config import EvalConfig, plan_jobs
+from sim.evaluation.episode import EpisodeRecord
+from sim.evaluation.log import EvalLog, record_order
+from sim.evaluation.pool import EpisodeRunner, run_pool, slug
+from sim.evaluation.stats import summarize
+from sim.evaluation.table import format_table
+
+
+@dataclass
+class EvalResult:
+    records: list[EpisodeRecord]
+    summary: dict
+    table: str
+    path: Path | None
+    interrupted: bool = False
+
+
+def _progress_postfix(tally: dict[str, list[int]]) -> str:
+    parts = [f"{slug(k)[-16:]} {100 * s / n:.0f}% ({s}/{n})" for k, (s, n) in tally.items() if n]
+    return "success " + " | ".join(parts) if parts else ""
+
+
+def evaluate(
+    config: EvalConfig,
+    policies: dict[str, PolicyFactory | str],
+    out: str | Path | None = None,
+    *,
+    policy_info: dict[str, dict] | None = None,
+    progress: bool = True,
+    max_new_episodes: int | None = None,
+) -> EvalResult:
+    """Evaluate every policy on every (task, scene, episode) of config; resume from `out`.
+
+    policies: label -> picklable zero-argument factory, or EXPERT.
+    max_new_episodes: stop after this many newly run episodes (a deterministic interruption,
+    used by tests and for a quick look); the result is marked interrupted.
+    KeyboardInterrupt stops the workers; finished episodes stay in eval_info.json and the result
+    comes back marked interrupted.
+    """
+    out = Path(out) if out is not None else None
+    labels = list(policies)
+    log = EvalLog(out, config, policy_info or {k: {} for k in labels})
+    pending = [j for j in plan_jobs(config, labels) if not log.done(j)]
+    jobs = pending if max_new_episodes is None else pending[:max_new_episodes]
+    video_dir = out / "videos" if (out is not None and config.videos) else None
+    tally = {k: [0, 0] for k in labels}
+    for r in log.selected(config, labels):
+        tally[r.policy][0] += int(r.success)
+        tally[r.policy][1] += 1
+
+    bar = tqdm(total=len(jobs), desc="eval", unit="ep", disable=not progress, dynamic_ncols=True)
+    interrupted = len(jobs) < len(pending)
+
+    def finished(record: EpisodeRecord) -> None:
+        log.add(record)
+        tally[record.policy][0] += int(record.success)
+        tally[record.policy][1] += 1
+        bar.set_postfix_str(_progress_postfix(tally), refresh=False)
+        bar.update(1)
+
+    try:
+        if config.workers == 1 or len(jobs) <= 1:
+            runner = EpisodeRunner(policies, config, video_dir)
+            for job in jobs:
+                finished(runner.run(job))
+        else:
+            run_pool(jobs, policies, config, video_dir, finished)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        log.write()
+
+    records = log.selected(config, labels)
+    summary = summarize(records)
+    return EvalResult(
+        records=sorted(records, key=record_order),
+        summary=summary,
+        table=format_table(summary, config.tasks, config.scenes, labels),
+        path=log.path,
+        interrupted=interrupted,
+    )

@@ -1,0 +1,111 @@
+"""Many episodes: the runner of one process, and the worker pool.
+
+Each worker process (spawn context) builds every policy once and keeps one environment per
+(task, scene).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import pickle
+import signal
+from collections.abc import Callable
+from pathlib import Path
+
+from geosem_common.policy import EXPERT, is_expert
+from sim.env import CONTROL_HZ, make_env
+from sim.evaluation.config import EpisodeJob, EvalConfig
+from sim.evaluation.episode import EpisodeRecord, run_episode
+from sim.evaluation.video import write_video
+from sim.policy_server import limit_threads
+
+
+def slug(label: str) -> str:
+    """A policy label (often a path) as a short file-name part."""
+    keep = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in label.strip("/"))
+    return keep[-60:] or "policy"
+
+
+class EpisodeRunner:
+    """Runs jobs in one process: builds each policy once, keeps one env per (task, scene)."""
+
+    def __init__(self, factories: dict, config: EvalConfig, video_dir: Path | None):
+        self.factories = factories
+        self.config = config
+        self.video_dir = video_dir
+        self.policies: dict[str, object] = {}
+        self.envs: dict[tuple[str, str], object] = {}
+
+    def policy(self, label: str):
+        if label not in self.policies:
+            factory = self.factories[label]
+            self.policies[label] = EXPERT if is_expert(factory) else factory()
+        return self.policies[label]
+
+    def env(self, task: str, scene: str):
+        if (task, scene) not in self.envs:
+            self.envs[(task, scene)] = make_env(task, scene=scene, resolution=self.config.resolution)
+        return self.envs[(task, scene)]
+
+    def run(self, job: EpisodeJob) -> EpisodeRecord:
+        frames = [] if (job.video and self.video_dir is not None) else None
+        record = run_episode(
+            job.task,
+            job.scene,
+            job.seed,
+            self.policy(job.policy),
+            self.config.n_action_steps,
+            env=self.env(job.task, job.scene),
+            max_steps=self.config.max_steps,
+            frames=frames,
+            label=job.policy,
+            index=job.index,
+        )
+        if frames:
+            name = f"{slug(job.policy)}_{job.task}_{job.scene}_{job.index:03d}.mp4"
+            hz = float(getattr(self.env(job.task, job.scene), "control_hz", CONTROL_HZ))
+            record.video = str(write_video(frames, self.video_dir / name, fps=hz))
+        return record
+
+
+_RUNNER: EpisodeRunner | None = None
+
+
+def _worker_init(blob: bytes, threads: int) -> None:
+    # Ctrl-C reaches the whole process group; the parent alone handles it and terminates us.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Unpickling the factories may import torch: limit its threads first so that W workers
+    # share the cores instead of each spawning one thread per core.
+    limit_threads(threads)
+    global _RUNNER
+    factories, config, video_dir = pickle.loads(blob)
+    _RUNNER = EpisodeRunner(factories, config, video_dir)
+
+
+def _worker_run(job: EpisodeJob) -> EpisodeRecord:
+    assert _RUNNER is not None, "worker used before its initializer ran"
+    return _RUNNER.run(job)
+
+
+def run_pool(jobs: list[EpisodeJob], policies: dict, config: EvalConfig, video_dir: Path | None,
+             finished: Callable[[EpisodeRecord], None]) -> None:
+    """Run jobs on min(config.workers, len(jobs)) spawned processes; finished(record) as each ends."""
+    try:
+        blob = pickle.dumps((policies, config, video_dir))
+    except (pickle.PicklingError, AttributeError, TypeError) as e:
+        raise ValueError(f"a policy factory cannot be sent to worker processes ({e}); use workers=1") from None
+    workers = min(config.workers, len(jobs))
+    threads = config.threads or max(1, (os.cpu_count() or 1) // workers)
+    # spawn, not fork: MuJoCo's EGL context and torch's thread pools do not survive a fork.
+    ctx = mp.get_context("spawn")
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(blob, threads))
+    try:
+        for record in pool.imap_unordered(_worker_run, jobs):
+            finished(record)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()

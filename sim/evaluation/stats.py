@@ -1,0 +1,84 @@
+"""Success statistics of an evaluation: Wilson intervals and the per-cell aggregates."""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.evaluation.episode import EpisodeRecord
+
+# Two-sided 95% normal quantile for the Wilson interval.
+Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (Wilson 1927; Brown, Cai & DasGupta 2001).
+
+    Preferred over the normal approximation because it stays inside [0, 1] and keeps its
+    coverage at 0/n and n/n, which is where good policies and experts sit.
+    """
+    if n <= 0:
+        return (0.0, 1.0)
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes ({successes}) must lie in [0, n={n}]")
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@dataclass
+class Cell:
+    n: int = 0
+    successes: int = 0
+    steps: list = field(default_factory=list)
+    latencies: list = field(default_factory=list)
+    failures: dict = field(default_factory=dict)
+
+    def add(self, r: EpisodeRecord) -> None:
+        self.n += 1
+        self.successes += int(r.success)
+        self.steps.append(r.steps)
+        if r.latency_ms_median is not None:
+            self.latencies.append(r.latency_ms_median)
+        kind = r.failure_kind
+        if kind is not None:
+            self.failures[kind.value] = self.failures.get(kind.value, 0) + 1
+
+    def as_dict(self) -> dict:
+        lo, hi = wilson_interval(self.successes, self.n)
+        return {
+            "episodes": self.n,
+            "successes": self.successes,
+            "success_rate": self.successes / self.n if self.n else None,
+            "ci95": [lo, hi],
+            "mean_steps": float(np.mean(self.steps)) if self.steps else None,
+            "latency_ms_median": float(statistics.median(self.latencies)) if self.latencies else None,
+            "failures": dict(sorted(self.failures.items())),
+        }
+
+
+def summarize(records: Iterable[EpisodeRecord]) -> dict:
+    """{policy: {"cells": {"task/scene": stats}, "average": stats}}.
+
+    The average is the mean of the per-cell success rates (the paper's "Average SR"); its
+    interval is Wilson's on the pooled episodes, which is exact when every cell has as many
+    episodes, as they do in one call.
+    """
+    cells: dict[str, dict[str, Cell]] = {}
+    pooled: dict[str, Cell] = {}
+    for r in records:
+        cells.setdefault(r.policy, {}).setdefault(f"{r.task}/{r.scene}", Cell()).add(r)
+        pooled.setdefault(r.policy, Cell()).add(r)
+    out = {}
+    for label, by_cell in cells.items():
+        stats = {k: c.as_dict() for k, c in sorted(by_cell.items())}
+        avg = pooled[label].as_dict()
+        avg["success_rate"] = float(np.mean([s["success_rate"] for s in stats.values()]))
+        out[label] = {"cells": stats, "average": avg}
+    return out

@@ -1,0 +1,39 @@
+"""The terminal table of an evaluation: policies x (task, scene) cells, then the average."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+
+def column_name(task: str, scene: str) -> str:
+    """Paper-style column names: easy-pick, easy-pick-b1, ... (its Table 4)."""
+    return task if scene == "base" else f"{task}-{scene}"
+
+
+def format_table(summary: dict, tasks: Iterable[str], scenes: Iterable[str], labels: Iterable[str]) -> str:
+    """Rows: policies; columns: task x scene then the average. Cells: SR% [95% CI]."""
+    cols = [(t, s) for t in tasks for s in scenes]
+    header = ["policy"] + [column_name(t, s) for t, s in cols] + ["average"]
+
+    def cell(stats: dict | None, digits: int = 0) -> str:
+        # Whole percents in the cells (50 episodes give steps of 2%), one decimal for the average,
+        # as in the paper's table.
+        if not stats or not stats["episodes"]:
+            return "-"
+        lo, hi = stats["ci95"]
+        return f"{100 * stats['success_rate']:.{digits}f} [{100 * lo:.0f},{100 * hi:.0f}]"
+
+    rows = []
+    for label in labels:
+        s = summary.get(label, {"cells": {}, "average": None})
+        row = [label] + [cell(s["cells"].get(f"{t}/{sc}")) for t, sc in cols] + [cell(s["average"], 1)]
+        rows.append(row)
+    widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
+
+    def line(r):
+        return "  ".join(x.rjust(w) if i else x.ljust(w) for i, (x, w) in enumerate(zip(r, widths)))
+
+    rule = "-" * len(line(header))
+    n = max((c["episodes"] for s in summary.values() for c in s["cells"].values()), default=0)
+    note = f"success rate % [95% Wilson interval], up to {n} episodes per cell"
+    return "\n".join([line(header), rule] + [line(r) for r in rows] + [rule, note])
