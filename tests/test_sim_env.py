@@ -6,6 +6,7 @@ import pytest
 from geosem_common.schema import (ACTION_DIM, CAMERAS, CLASS_IDS, CLASS_NAMES, DEPTH_RANGE, STATE_DIMS,
                                   obs_keys)
 from sim.env import EnvConfig, SimulationDiverged, make_env
+from sim.tasks import check_scene, check_task
 
 RES = 32
 
@@ -143,3 +144,11 @@ def test_non_finite_physics_raises(env):
     env.data.qvel[0] = np.nan
     with pytest.raises(SimulationDiverged):
         env.step(env.expert().act(obs)[0])
+
+
+def test_tasks_and_scenes_have_one_check_with_one_sentence():
+    assert check_task("pick-pour") == "pick-pour" and check_scene("d") == "d"
+    with pytest.raises(ValueError, match=r"^unknown task 'fly'; expected one of easy-pick, multi-pick, multi-goal, pick-pour$"):
+        check_task("fly")
+    with pytest.raises(ValueError, match=r"^unknown scene 'b3'; expected one of base, b1, b2, d$"):
+        check_scene("b3")
