@@ -17,6 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from geosem_common.schema import DEFAULT_RESOLUTION
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
@@ -24,7 +26,7 @@ def make_dataset(folder: Path, episodes: int, resolution: int) -> Path:
     from sim.collect import CollectConfig, collect
 
     out = folder / f"bench-probe-{episodes}x{resolution}.hdf5"
-    collect(CollectConfig("easy-pick", episodes, out, variant="base", workers=1, seed=0, resolution=resolution))
+    collect(CollectConfig("easy-pick", episodes, out, scene="base", workers=1, seed=0, resolution=resolution))
     return out
 
 
@@ -42,7 +44,7 @@ def make_checkpoint(folder: Path, data: Path, steps: int) -> Path:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, help="dataset (default: collect 12 easy-pick episodes at 96 px)")
+    ap.add_argument("--data", type=Path, help="dataset (default: collect 12 easy-pick episodes at the default resolution)")
     ap.add_argument("--checkpoint", type=Path, help="checkpoint (default: a tiny run trained for --train-steps)")
     ap.add_argument("--train-steps", type=int, default=5)
     ap.add_argument("--samples", type=int, default=None, help="default: geosem probe's default")
@@ -57,7 +59,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     work = Path(tempfile.mkdtemp(prefix="geosem-bench-probe-"))
     t = time.perf_counter()
-    data = args.data or make_dataset(work, 12, 96)
+    data = args.data or make_dataset(work, 12, DEFAULT_RESOLUTION)
     ckpt = args.checkpoint or make_checkpoint(work, data, args.train_steps)
     setup = time.perf_counter() - t
     cfg = P.ProbeConfig() if args.samples is None else P.ProbeConfig(samples=args.samples)
