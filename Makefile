@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test demo bench study
+.PHONY: setup test test-fast demo bench study
 
 $(PY): pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
@@ -13,6 +13,9 @@ setup: $(PY)
 
 test: $(PY)
 	$(PY) -m pytest tests
+
+test-fast: $(PY)  # the tier to run while working: everything not marked slow (about a minute)
+	$(PY) -m pytest tests -m "not slow"
 
 demo: $(PY)
 	bash scripts/demo.sh

@@ -18,6 +18,7 @@ def arrays(path):
     return out
 
 
+@pytest.mark.slow
 def test_same_command_gives_identical_data_with_one_or_two_workers(tmp_path):
     a, b = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
     collect(CollectConfig("easy-pick", 2, a, workers=1, seed=3, resolution=24))
@@ -28,6 +29,7 @@ def test_same_command_gives_identical_data_with_one_or_two_workers(tmp_path):
         np.testing.assert_array_equal(da[key], db[key], err_msg=key)
 
 
+@pytest.mark.slow
 def test_interrupted_collection_leaves_no_file(tmp_path):
     out = tmp_path / "x.hdf5"
 
@@ -39,6 +41,7 @@ def test_interrupted_collection_leaves_no_file(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_append_continues_with_new_seeds(tiny_dataset, tmp_path):
     out = tmp_path / "app.hdf5"
     out.write_bytes(tiny_dataset.read_bytes())

@@ -65,6 +65,7 @@ def test_schema_check_names_what_is_damaged(tiny_dataset, tmp_path):
         validate(incomplete)
 
 
+@pytest.mark.slow
 def test_dataset_info_and_view(tiny_dataset, tmp_path):
     from geosem_cli.main import app
 

@@ -65,6 +65,7 @@ def _observation(seed_index: int = 0, resolution: int = 32):
     return env.reset(episode_seed(0, seed_index, "eval"))
 
 
+@pytest.mark.slow
 def test_server_and_client_agree_on_a_chunk():
     obs = _observation()
     direct = ReachPolicy().act(obs)
@@ -226,6 +227,7 @@ def test_cli_deploy_sim_expert_writes_a_recording(tmp_path):
     assert rows["/world/third/rgb"] == 4
 
 
+@pytest.mark.slow
 def test_cli_deploy_sim_refuses_bad_input_in_one_sentence(tmp_path):
     from typer.testing import CliRunner
 

@@ -99,6 +99,7 @@ def test_same_seed_gives_the_same_episode():
 # --- the scripted expert through the harness ---------------------------------------------------
 
 
+@pytest.mark.slow
 def test_expert_evaluation_succeeds_like_collection():
     """The harness drives the expert as collection does: it succeeds on unseen evaluation seeds.
 
@@ -114,6 +115,7 @@ def test_expert_evaluation_succeeds_like_collection():
     assert result.summary[EXPERT]["average"]["success_rate"] == 1.0
 
 
+@pytest.mark.slow
 def test_expert_through_the_harness_replays_the_collected_demos(tiny_dataset):
     """On the collection's own seeds, the harness's expert episodes are the demos: same outcome,
     same length, same actions (a harness that drops, repeats or reorders actions fails this)."""
@@ -156,6 +158,7 @@ def _outcome(records):
     return sorted((r.policy, r.task, r.scene, r.index, r.seed, r.success, r.steps, r.failure) for r in records)
 
 
+@pytest.mark.slow
 def test_interrupted_evaluation_continues_where_it_stopped(tmp_path):
     config = _short()
     first = evaluate(config, {EXPERT: EXPERT}, tmp_path / "a", progress=False, max_new_episodes=3)
@@ -281,6 +284,7 @@ def test_executes_a_third_of_each_chunk_then_replans():
 # --- workers, videos, table -------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_two_workers_give_the_same_episodes_as_one(tmp_path):
     config = _short(episodes=2, scenes=("base",), max_steps=8)
     one = evaluate(config, {EXPERT: EXPERT}, None, progress=False)
@@ -353,6 +357,7 @@ def test_cli_eval_refuses_bad_input_in_one_sentence(tmp_path):
     assert res.exit_code == 2 and "does not exist" in res.output and len(res.output.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_finished_episodes_and_a_rerun_completes(tmp_path):
     """A real SIGINT to `geosem eval` with two workers: the file stays complete and resumable."""
     import os

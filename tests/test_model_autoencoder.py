@@ -37,6 +37,7 @@ def test_latent_stats_normalize():
     torch.testing.assert_close(fresh.normalize(z), zn)
 
 
+@pytest.mark.slow
 def test_round_trip_learns():
     """A short fit on a few structured images must beat the untrained reconstruction clearly."""
     torch.manual_seed(0)

@@ -271,6 +271,7 @@ def test_masks_are_honoured():
     assert none["act"].item() == 0.0
 
 
+@pytest.mark.slow
 def test_loss_decreases_on_a_fixed_batch():
     cfg = small_cfg("geosem")
     torch.manual_seed(0)

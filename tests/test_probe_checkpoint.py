@@ -15,6 +15,8 @@ from model.clustering import ClusterConfig
 
 torch.set_num_threads(1)
 
+pytestmark = pytest.mark.slow  # minutes of multi-process or trained-checkpoint work
+
 
 @pytest.fixture(scope="module")
 def tiny_run(tiny_dataset, tmp_path_factory):

@@ -129,6 +129,7 @@ def scenes(tmp_path):
     return write_scenes(tmp_path / "scenes.hdf5")
 
 
+@pytest.mark.slow
 def test_informative_backbone_beats_noise_on_identical_samples(scenes, tmp_path):
     out = tmp_path / "out"
     report = P.run_probe([tmp_path / "good", tmp_path / "noise"], scenes, out, small_cfg(),
@@ -165,6 +166,7 @@ def test_informative_backbone_beats_noise_on_identical_samples(scenes, tmp_path)
     assert "per-pixel mean" in table
 
 
+@pytest.mark.slow
 def test_same_seed_same_numbers_and_cache_skips_extraction(scenes, tmp_path):
     FakeExtractor.calls.clear()
     cache = tmp_path / "cache"
@@ -182,6 +184,7 @@ def test_same_seed_same_numbers_and_cache_skips_extraction(scenes, tmp_path):
     assert FakeExtractor.calls == {"good": 2}
 
 
+@pytest.mark.slow
 def test_all_layers_gives_a_curve(scenes, tmp_path):
     report = P.run_probe([tmp_path / "good"], scenes, tmp_path / "o", small_cfg(layer="all"), cache_dir=None,
                          extractor_factory=factory, progress=False, log=lambda m: None)

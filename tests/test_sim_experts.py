@@ -26,9 +26,10 @@ def small_env(task, scene):
 
 @pytest.mark.parametrize(
     "task,scene,index",
-    [("easy-pick", "base", 0), ("easy-pick", "b1", 1), ("easy-pick", "b2", 2), ("easy-pick", "d", 3),
-     ("multi-pick", "base", 0), ("multi-pick", "d", 1), ("multi-goal", "base", 1), ("pick-pour", "base", 0),
-     ("pick-pour", "d", 2)],
+    [("easy-pick", "base", 0), ("multi-pick", "base", 0)]
+    + [pytest.param(*case, marks=pytest.mark.slow) for case in (
+        ("easy-pick", "b1", 1), ("easy-pick", "b2", 2), ("easy-pick", "d", 3), ("multi-pick", "d", 1),
+        ("multi-goal", "base", 1), ("pick-pour", "base", 0), ("pick-pour", "d", 2))],
 )
 def test_expert_succeeds(task, scene, index):
     env = small_env(task, scene)

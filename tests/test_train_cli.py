@@ -31,6 +31,7 @@ def _train(*args):
     return result.exit_code, result.output
 
 
+@pytest.mark.slow
 def test_train_resume_and_refusals(setup):
     root, data, config = setup
     out = root / "run"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 import os
 import socket
 
@@ -20,6 +22,8 @@ from test_data_pipeline import write_synthetic
 from test_train_loop import tiny_config
 
 SEED = 0
+
+pytestmark = pytest.mark.slow  # minutes of multi-process or trained-checkpoint work
 
 
 def _free_port() -> int:

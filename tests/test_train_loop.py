@@ -56,6 +56,7 @@ def geosem_run(tiny_dataset, tmp_path_factory):
     return run_dir, summary
 
 
+@pytest.mark.slow
 def test_training_lowers_every_loss_term(geosem_run):
     run_dir, summary = geosem_run
     val = wam_records(run_dir, "val")
@@ -91,6 +92,7 @@ def test_run_folder_layout_and_stats(geosem_run):
     assert (run_dir / "export" / ckpt.MODEL).is_file() and not (run_dir / "export" / ckpt.TRAINING_STATE).exists()
 
 
+@pytest.mark.slow
 def test_resumed_run_reproduces_the_uninterrupted_loss_curve(data, tmp_path):
     cfg = tiny_config(data)
     full = T.run(tmp_path / "full", cfg, progress=False)
@@ -106,6 +108,7 @@ def test_resumed_run_reproduces_the_uninterrupted_loss_curve(data, tmp_path):
     assert resumed.steps == full.steps == 12
 
 
+@pytest.mark.slow
 def test_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(data, tmp_path, monkeypatch):
     real = T.GeoSemWAM
 
@@ -143,6 +146,7 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(dat
     assert all(torch.isfinite(v).all() for v in ckpt.load(last).model.values())
 
 
+@pytest.mark.slow
 def test_geosem_export_has_exactly_the_tensors_of_an_rgb_export(tiny_dataset, geosem_run, tmp_path):
     run_dir, _ = geosem_run
     T.run(tmp_path / "rgb", tiny_config(tiny_dataset, "rgb", steps=2, ckpt_every=2), progress=False)
@@ -154,6 +158,7 @@ def test_geosem_export_has_exactly_the_tensors_of_an_rgb_export(tiny_dataset, ge
     assert any(k.startswith("dense.") for k in full) and not any(k.startswith("dense.") for k in geo)
 
 
+@pytest.mark.slow
 def test_plain_computes_no_video_or_aux_loss_and_needs_no_depth(tmp_path):
     path = write_synthetic(tmp_path / "rgb_only.hdf5", episodes=5, depth=False, seg=False)
     with pytest.raises(schema.SchemaError, match="no depth"):
