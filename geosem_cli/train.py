@@ -34,6 +34,8 @@ def train_command(
     ae_steps: int = typer.Option(None, "--ae-steps", help="Autoencoder optimizer steps (stage 1)."),
     batch_size: int = typer.Option(None, "--batch-size", help="Global batch size (split across processes)."),
     seed: int = typer.Option(None, "--seed", help="Seed of the split, initialization, noise and data order."),
+    autoencoder: Path = typer.Option(None, "--autoencoder",
+                                     help="Reuse this finished run's stage-1 autoencoder and latent statistics."),
     config: Path = typer.Option(None, "--config", help="JSON config (the layout of RUN_DIR/config.json, or part of it)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete an existing run folder in --out first."),
@@ -56,6 +58,8 @@ def train_command(
                                 ("seed", seed), ("device", device)):
                 if value is not None:
                     overrides[f"train.{name}"] = value
+            if autoencoder is not None:
+                overrides["train.autoencoder_from"] = str(autoencoder.resolve())
             summary = train(out, data, variant, preset, _read_config(config), overrides, resume=resume,
                             overwrite=overwrite, progress=progress)
         except (ConfigError, NonFiniteLoss) as e:

@@ -3,12 +3,14 @@
     ae = ImageAutoencoder(model_cfg.autoencoder)
     psnr = train_autoencoder(ae, store, train_eps, val_eps, train_cfg, dist, log)   # held-out dB
     save_autoencoder(run_dir, ae); load_autoencoder(run_dir, model_cfg, device)     # resume skips it
+    ae = reuse_autoencoder(other_run, model_cfg, device)   # `geosem train --autoencoder RUN`
 
 One autoencoder per dataset and seed, shared by every variant (docs/training.md).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +22,7 @@ from model import checkpoint as ckpt
 from model import data as D
 from model.autoencoder import ImageAutoencoder, psnr
 from model.distributed import Dist, all_finite, average_gradients
+from model.overrides import ConfigError
 from model.runlog import MetricsLog, NonFiniteLoss
 from model.schedule import lr_at
 
@@ -54,7 +57,7 @@ def train_autoencoder(ae, store: D.FrameStore, train_eps, val_eps, cfg, dist: Di
     device = torch.device(cfg.device)
     frames = store.frames_of(train_eps)
     gen = np.random.default_rng([cfg.seed, 0xAE])
-    opt = torch.optim.AdamW(ae.parameters(), lr=cfg.ae_lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(ae.parameters(), lr=cfg.ae_lr, betas=cfg.betas, weight_decay=cfg.weight_decay, fused=True)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_at(s, cfg.ae_steps, cfg.warmup_frac))
     bar = tqdm(range(cfg.ae_steps), desc="autoencoder", disable=not (progress and dist.main), dynamic_ncols=True)
     per_rank = max(1, cfg.ae_batch_size // dist.world)
@@ -68,7 +71,7 @@ def train_autoencoder(ae, store: D.FrameStore, train_eps, val_eps, cfg, dist: Di
         opt.zero_grad(set_to_none=True)
         loss.backward()
         average_gradients(ae, dist)
-        torch.nn.utils.clip_grad_norm_(ae.parameters(), cfg.grad_clip)
+        torch.nn.utils.clip_grad_norm_(ae.parameters(), cfg.grad_clip, foreach=True)
         opt.step()
         sched.step()
         if step % cfg.log_every == 0 or step == cfg.ae_steps - 1:
@@ -106,3 +109,25 @@ def load_autoencoder(run_dir: Path, model_cfg, device) -> ImageAutoencoder | Non
     ae = ImageAutoencoder(model_cfg.autoencoder).to(device)
     ae.load_state_dict(load_file(str(path), device=str(device)))
     return ae
+
+
+def reuse_autoencoder(source: Path, model_cfg, device) -> ImageAutoencoder:
+    """The frozen autoencoder (with its latent statistics) of another finished run, for a run of
+    `model_cfg`; refused in one sentence when it was trained for other images or another shape."""
+    source = Path(source)
+    path = source / AUTOENCODER_FILE
+    if not path.is_file():
+        raise ConfigError(f"{source} has no {AUTOENCODER_FILE}: pass a run folder whose stage 1 has finished")
+    theirs = ckpt.model_config(ckpt.read_config(source), source)
+    for name in ("image_size", "cameras", "autoencoder"):
+        a, b = getattr(theirs, name), getattr(model_cfg, name)
+        if a != b:
+            raise ConfigError(f"the autoencoder of {source} was trained with {name} {_show(a)}, "
+                              f"but this run has {_show(b)}")
+    ae = ImageAutoencoder(model_cfg.autoencoder).to(device)
+    ae.load_state_dict(load_file(str(path), device=str(device)))
+    return ae.eval().requires_grad_(False)
+
+
+def _show(value) -> str:
+    return str(list(value)) if isinstance(value, tuple) else str(dataclasses.asdict(value)) if dataclasses.is_dataclass(value) else str(value)

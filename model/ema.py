@@ -28,8 +28,8 @@ class EMA:
     @torch.no_grad()
     def update(self, model: torch.nn.Module) -> None:
         d = self.current_decay()
-        for e, p in zip(self.model.parameters(), model.parameters()):
-            e.lerp_(p.detach(), 1.0 - d)
+        ema = list(self.model.parameters())
+        torch._foreach_lerp_(ema, [p.detach() for p in model.parameters()], 1.0 - d)  # one call, not one per tensor
         for e, b in zip(self.model.buffers(), model.buffers()):
             e.copy_(b)
         self.updates += 1

@@ -50,6 +50,21 @@ class FeedForward(nn.Module):
         return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))  # Wan's FFN: Linear-GELU(tanh)-Linear
 
 
+# Masked reductions of the losses -------------------------------------------------------------
+def masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Per-sample mean of x (B, M) over the True entries of mask (B, M) -> (B,), and validity (B,)."""
+    if mask is None:
+        return x.mean(1), torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
+    m = mask.to(x.dtype)
+    n = m.sum(1)
+    return (x * m).sum(1) / n.clamp_min(1.0), n > 0
+
+
+def batch_mean(per_sample: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    w = valid.to(per_sample.dtype) if weight is None else weight * valid.to(per_sample.dtype)
+    return (per_sample * w).sum() / valid.to(per_sample.dtype).sum().clamp_min(1.0)
+
+
 # Rotary position embedding ------------------------------------------------------------------
 def rope_split(head_dim: int) -> tuple[int, int, int]:
     """Channels of each head given to (time, height, width): Wan's split d - 4(d//6), 2(d//6), 2(d//6)."""

@@ -2,10 +2,10 @@
 
 Following the reference design (Fast-WAM / Wan2.2-TI2V-5B): both experts have the same depth
 and head layout (nh heads x hd), each has its own weights for adaLN modulation, Q/K/V, RMSNorm on
-Q and K, output projection, text cross-attention and FFN; per layer the Q/K/V of both experts are
-concatenated and go through ONE scaled-dot-product attention under a boolean mask, then split.
-Block internals follow Wan2.2's DiT block (self-attn with adaLN, un-gated cross-attn after an
-affine LayerNorm, FFN with adaLN); the action expert with width Da projects Da -> nh*hd for Q/K/V.
+Q and K, output projection, text cross-attention and FFN; per layer the Q/K/V of both experts go
+through ONE attention under the first-frame-causal mask, then split. Block internals follow
+Wan2.2's DiT block (self-attn with adaLN, un-gated cross-attn after an affine LayerNorm, FFN with
+adaLN); the action expert with width Da projects Da -> nh*hd for Q/K/V.
 
 Token groups and the first-frame-causal mask (True = may attend):
 
@@ -14,12 +14,18 @@ Token groups and the first-frame-causal mask (True = may attend):
     FUT                      yes                   yes                 no
     ACT                      yes                   no                  yes
 
-Current-frame representations therefore never depend on future frames or actions, so at
-inference the CUR group is run once (prefill), its per-layer K/V cached, and the action tokens
-are denoised alone against that cache (`MoTBlock.forward` with `kv_prefix`).
+Every row of the mask is "CUR, plus the query's own group". The blocks apply it by structure
+instead of as a boolean matrix: the tokens travel as `Part`s, one per group, and each part's
+queries attend to the keys of CUR and of itself. That is the same attention as the masked one
+(masked entries carry zero weight), without the (N, N) mask, the FLOPs of the masked blocks or
+the per-group splitting and concatenation of one long sequence. `attention_mask` spells the
+matrix out for the tests and the docs.
 
-Shapes: B batch, Nv / Na video / action tokens, Dv / Da widths, nh heads, hd head width,
-L text tokens, G timestep groups.
+Current-frame representations therefore never depend on future frames or actions, so at
+inference the CUR part is run once (prefill), its per-layer K/V cached, and the action tokens
+are denoised alone against that cache (`ExpertBlock.cached_step`).
+
+Shapes: B batch, n tokens of a part, D expert width, nh heads, hd head width, L text tokens.
 """
 
 from __future__ import annotations
@@ -39,12 +45,7 @@ CUR, FUT, ACT = 0, 1, 2
 def attention_mask(groups: torch.Tensor) -> torch.Tensor:
     """(N,) group ids (CUR / FUT / ACT) -> (N, N) bool, True where query row may attend key column."""
     q, k = groups[:, None], groups[None, :]
-    cur_k = k == CUR
-    return torch.where(
-        q == CUR,
-        cur_k,
-        torch.where(q == FUT, cur_k | (k == FUT), cur_k | (k == ACT)),
-    )
+    return (k == CUR) | ((q == k) & (q != CUR))
 
 
 class TimeEmbedding(nn.Module):
@@ -93,39 +94,16 @@ class TextProjection(nn.Module):
 
 
 @dataclass
-class Stream:
-    """One expert's tokens entering a block.
+class Part:
+    """A run of one expert's tokens that share a noise level and a row of the mask.
 
-    x (B, N, D); mod (B, G, 6, D) adaLN base per timestep group; sizes: the G contiguous group
-    lengths along N (None: G == 1, broadcast); rope: complex rotations (N, 1, hd/2); ctx: text
-    (B, L, D) projected to this expert, or a per-block list of precomputed cross-attention (k, v).
+    x (B, n, D); mod (B, 1, 6, D) the adaLN base of their noise level; rope (n, 1, hd/2) complex
+    rotations of their positions.
     """
 
     x: torch.Tensor
     mod: torch.Tensor
-    sizes: tuple[int, ...] | None
     rope: torch.Tensor
-    ctx: object
-
-
-def _per_group(x, sizes, fn, *vectors):
-    """fn(x, *vectors) with per-group (B, G, D) vectors on the G contiguous token groups of x.
-
-    Modulating per group with (B, 1, D) vectors avoids materializing (B, N, 6, D) per-token
-    modulation, which profiling showed cost as much as the FFN at tiny sizes.
-    """
-    if sizes is None:
-        return fn(x, *vectors)
-    parts = x.split(sizes, dim=1)
-    return torch.cat([fn(p, *(v[:, g : g + 1] for v in vectors)) for g, p in enumerate(parts)], dim=1)
-
-
-def _modulate(x, shift, scale1):
-    return torch.addcmul(shift, x, scale1)  # x * (1 + scale) + shift, scale1 = 1 + scale
-
-
-def _gate(y, gate):
-    return y * gate
 
 
 class ExpertBlock(nn.Module):
@@ -144,65 +122,54 @@ class ExpertBlock(nn.Module):
         self.cross_kv = nn.Linear(dim, 2 * inner)
         self.cross_q_norm, self.cross_k_norm = RMSNorm(inner), RMSNorm(inner)
         self.cross_o = nn.Linear(inner, dim)
-        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.norm2 = nn.LayerNorm(dim, eps=1e-6, elementwise_affine=False)
         self.ffn = FeedForward(dim, ffn)
         # Per-block learned modulation added to the expert's shared projection (Wan's block.modulation).
         self.modulation = nn.Parameter(torch.zeros(6, dim))
 
     def _heads(self, t):
-        return t.unflatten(-1, (self.heads, self.head_dim)).transpose(1, 2)  # (B, nh, N, hd)
+        return t.unflatten(-1, (self.heads, self.head_dim)).transpose(1, 2)  # (B, nh, n, hd)
 
-    def modulation_of(self, s: Stream) -> tuple[torch.Tensor, ...]:
-        """6 x (B, G, D): shift, 1 + scale, gate for attention, then the same for the FFN."""
-        m = (s.mod + self.modulation).unbind(-2)
+    def modulation_of(self, mod: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """adaLN base (..., 6, D) -> 6 x (..., D): shift, 1 + scale, gate for attention, then the
+        same for the FFN."""
+        m = (mod + self.modulation).unbind(-2)
         return m[0], m[1] + 1, m[2], m[3], m[4] + 1, m[5]
 
-    def attn_inputs(self, s: Stream, mod) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        h = _per_group(self.norm1(s.x), s.sizes, _modulate, mod[0], mod[1])  # (B, N, D)
-        q, k, v = self.qkv(h).split(self.inner, dim=-1)  # 3 x (B, N, nh*hd)
-        q = apply_rope(self.q_norm(q).unflatten(-1, (self.heads, self.head_dim)), s.rope).transpose(1, 2)
-        k = apply_rope(self.k_norm(k).unflatten(-1, (self.heads, self.head_dim)), s.rope).transpose(1, 2)
-        return q, k, self._heads(v)  # (B, nh, N, hd) each
+    def step_modulations(self, mod: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
+        """Modulations of every denoising step at once: mod (S, B, 1, 6, D) -> S tuples as
+        `modulation_of` returns them (the inference loop's are fixed by the schedule)."""
+        return list(zip(*(t.unbind(0) for t in self.modulation_of(mod))))
+
+    def self_qkv(self, x, mod, rope) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Tokens (B, n, D) -> rotated, normalized q, k and v (B, nh, n, hd) for the shared attention."""
+        h = torch.addcmul(mod[0], self.norm1(x), mod[1])  # x * (1 + scale) + shift
+        q, k, v = self.qkv(h).split(self.inner, dim=-1)  # 3 x (B, n, nh*hd)
+        q = apply_rope(self.q_norm(q).unflatten(-1, (self.heads, self.head_dim)), rope).transpose(1, 2)
+        k = apply_rope(self.k_norm(k).unflatten(-1, (self.heads, self.head_dim)), rope).transpose(1, 2)
+        return q, k, self._heads(v)
 
     def context_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Projected text (B, L, D) -> cross-attention k, v (B, nh, L, hd)."""
         k, v = self.cross_kv(ctx).split(self.inner, dim=-1)
         return self._heads(self.cross_k_norm(k)), self._heads(v)
 
-    def step_modulations(self, mod: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
-        """Precomputed modulation of every denoising step: mod (S, B, 1, 6, D) -> S tuples as
-        `modulation_of` returns them (used by `cached_step`)."""
-        m = (mod + self.modulation).unbind(-2)  # 6 x (S, B, 1, D)
-        m = (m[0], m[1] + 1, m[2], m[3], m[4] + 1, m[5])
-        return list(zip(*(t.unbind(0) for t in m)))
-
-    def cached_step(self, x, mod, rot, kv_prefix, ctx_kv, text_mask) -> torch.Tensor:
-        """This expert alone against cached prefix K/V: the same math as MoTBlock.forward with a
-        single stream and `kv_prefix`, in fewer Python steps, since the Euler loop runs it
-        steps x depth times per chunk. x (B, N, D); mod from `step_modulations`."""
-        shift, scale1, gate, shift2, scale2, gate2 = mod
-        q, k, v = self.qkv(torch.addcmul(shift, self.norm1(x), scale1)).split(self.inner, dim=-1)
-        q = apply_rope(self.q_norm(q).unflatten(-1, (self.heads, self.head_dim)), rot).transpose(1, 2)
-        k = apply_rope(self.k_norm(k).unflatten(-1, (self.heads, self.head_dim)), rot).transpose(1, 2)
-        k = torch.cat([kv_prefix[0], k], dim=2)  # (B, nh, Np + N, hd)
-        v = torch.cat([kv_prefix[1], self._heads(v)], dim=2)
-        o = F.scaled_dot_product_attention(q, k, v)  # (B, nh, N, hd): sees the prefix and itself
-        x = torch.addcmul(x, self.o(o.transpose(1, 2).flatten(2)), gate)
-        cq = self._heads(self.cross_q_norm(self.cross_q(self.norm_cross(x))))
-        c = F.scaled_dot_product_attention(cq, ctx_kv[0], ctx_kv[1], attn_mask=text_mask)
+    def finish(self, x, o, mod, ctx_kv, text_mask) -> torch.Tensor:
+        """The rest of the block after the shared attention: o (B, nh, n, hd) -> new x (B, n, D)."""
+        x = torch.addcmul(x, self.o(o.transpose(1, 2).flatten(2)), mod[2])  # gated residual
+        cq = self._heads(self.cross_q_norm(self.cross_q(self.norm_cross(x))))  # (B, nh, n, hd)
+        c = F.scaled_dot_product_attention(cq, ctx_kv[0], ctx_kv[1], attn_mask=text_mask)  # (B, nh, n, hd)
         x = x + self.cross_o(c.transpose(1, 2).flatten(2))
-        return torch.addcmul(x, self.ffn(torch.addcmul(shift2, self.norm2(x), scale2)), gate2)
+        return torch.addcmul(x, self.ffn(torch.addcmul(mod[3], self.norm2(x), mod[4])), mod[5])
 
-    def attn_outputs(self, s: Stream, mod, o: torch.Tensor, ctx_kv, text_mask) -> torch.Tensor:
-        """o (B, nh, N, hd) from the joint attention -> updated x (B, N, D)."""
-        y = self.o(o.transpose(1, 2).flatten(2))  # (B, N, D)
-        x = s.x + _per_group(y, s.sizes, _gate, mod[2])
-        ck, cv = ctx_kv
-        cq = self._heads(self.cross_q_norm(self.cross_q(self.norm_cross(x))))  # (B, nh, N, hd)
-        c = F.scaled_dot_product_attention(cq, ck, cv, attn_mask=text_mask)  # (B, nh, N, hd)
-        x = x + self.cross_o(c.transpose(1, 2).flatten(2))
-        h = _per_group(self.norm2(x), s.sizes, _modulate, mod[3], mod[4])
-        return x + _per_group(self.ffn(h), s.sizes, _gate, mod[5])
+    def cached_step(self, x, mod, rope, kv_prefix, ctx_kv, text_mask) -> torch.Tensor:
+        """This expert alone against cached CUR K/V (an Euler step of the action tokens): the
+        math of MoTBlock.forward for one part that attends to the prefix and itself.
+        x (B, n, D); mod from `step_modulations`; kv_prefix (B, nh, Np, hd) each."""
+        q, k, v = self.self_qkv(x, mod, rope)
+        k = torch.cat([kv_prefix[0], k], dim=2)  # (B, nh, Np + n, hd)
+        v = torch.cat([kv_prefix[1], v], dim=2)
+        return self.finish(x, F.scaled_dot_product_attention(q, k, v), mod, ctx_kv, text_mask)
 
 
 class MoTBlock(nn.Module):
@@ -211,37 +178,26 @@ class MoTBlock(nn.Module):
         self.video = ExpertBlock(cfg.video_dim, cfg.video_ffn, cfg.heads, cfg.head_dim)
         self.action = ExpertBlock(cfg.action_dim_model, cfg.action_ffn, cfg.heads, cfg.head_dim)
 
-    def forward(
-        self,
-        layer: int,
-        video: Stream | None,
-        action: Stream | None,
-        text_mask: torch.Tensor | None,
-        mask: torch.Tensor | None = None,
-        kv_prefix: tuple[torch.Tensor, torch.Tensor] | None = None,
-    ):
-        """One layer. Returns (video x, action x, video (k, v)); absent streams give None.
+    def forward(self, video: list[Part], action: Part | None, ctx_kv: dict, text_mask: torch.Tensor | None):
+        """One layer of the joint pass (or of the prefill, with action None).
 
-        mask: (Nq, Nk) bool over [kv_prefix, video, action] keys and [video, action] queries;
-        None means full attention. kv_prefix: cached (k, v) (B, nh, Np, hd) of the CUR group.
+        video: the video expert's parts, CUR first, then FUT if any; action: the ACT part or None.
+        ctx_kv: {"video": (k, v), "action": (k, v)} this block's cross-attention keys and values.
+        CUR attends to itself; every other part attends to CUR and to itself (module docstring).
+        Returns (new x of each video part, new action x or None, CUR's (k, v) for a cache).
         """
-        experts = [(e, s) for e, s in ((self.video, video), (self.action, action)) if s is not None]
-        mods = [e.modulation_of(s) for e, s in experts]
-        qkv = [e.attn_inputs(s, m) for (e, s), m in zip(experts, mods)]
-        qs = [t[0] for t in qkv]
-        ks = ([kv_prefix[0]] if kv_prefix is not None else []) + [t[1] for t in qkv]
-        vs = ([kv_prefix[1]] if kv_prefix is not None else []) + [t[2] for t in qkv]
-        q = qs[0] if len(qs) == 1 else torch.cat(qs, dim=2)  # (B, nh, Nv+Na, hd)
-        k = ks[0] if len(ks) == 1 else torch.cat(ks, dim=2)  # (B, nh, Np+Nv+Na, hd)
-        v = vs[0] if len(vs) == 1 else torch.cat(vs, dim=2)
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, nh, Nv+Na, hd): the one joint attention
-        outs = o.split([s.x.shape[1] for _, s in experts], dim=2)
+        parts = [(self.video, p, ctx_kv["video"]) for p in video]
+        if action is not None:
+            parts.append((self.action, action, ctx_kv["action"]))
+        mods = [e.modulation_of(p.mod) for e, p, _ in parts]
+        qkv = [e.self_qkv(p.x, m, p.rope) for (e, p, _), m in zip(parts, mods)]
+        kc, vc = qkv[0][1], qkv[0][2]  # CUR: the keys every part sees
         new = []
-        for (e, s), m, oi in zip(experts, mods, outs):
-            ctx_kv = s.ctx[layer] if isinstance(s.ctx, (list, tuple)) else e.context_kv(s.ctx)
-            new.append(e.attn_outputs(s, m, oi, ctx_kv, text_mask))
-        it = iter(new)
-        xv = next(it) if video is not None else None
-        xa = next(it) if action is not None else None
-        video_kv = (qkv[0][1], qkv[0][2]) if video is not None else None
-        return xv, xa, video_kv
+        for i, ((e, p, ckv), m, (q, k, v)) in enumerate(zip(parts, mods, qkv)):
+            if i > 0:
+                k, v = torch.cat([kc, k], dim=2), torch.cat([vc, v], dim=2)  # (B, nh, n_cur + n, hd)
+            o = F.scaled_dot_product_attention(q, k, v)  # (B, nh, n, hd)
+            new.append(e.finish(p.x, o, m, ckv, text_mask))
+        xv = new[: len(video)]
+        xa = new[-1] if action is not None else None
+        return xv, xa, (kc, vc)

@@ -60,6 +60,10 @@ class WAMPolicy:
         # loaded here, not on the first act(), so the first chunk's latency is like the others'
         self._text_encoder = TextEncoder(device=self.device)
         self._text: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        # What depends on the instruction alone, or on the schedule alone, computed once: the
+        # weights are frozen, so these are constants of the deployed model.
+        self._contexts: dict[str, dict] = {}
+        self._plan: dict | None = None
         self._last_inputs: dict | None = None
         self._last_aux: dict | None = None
         self.last_latency_s: float | None = None
@@ -86,8 +90,10 @@ class WAMPolicy:
         inputs = self.encode_observation(observation)
         if noise is None and self._gen is not None:
             noise = torch.randn((1, self.chunk_size, schema.ACTION_DIM), generator=self._gen, device=self.device)
+        if self._plan is None:
+            self._plan = self.model.sampling_plan(self.steps, inputs["latent0"].dtype, self.device)
         pred = self.model.predict_actions(
-            inputs["latent0"], inputs["state"], inputs["text"], inputs["text_mask"], noise=noise, steps=self.steps
+            inputs["latent0"], inputs["state"], noise=noise, context=inputs["context"], plan=self._plan
         )  # (1, H, A) normalized
         chunk = self.stats.unnormalize_actions(pred[0].float().cpu().numpy())  # (H, A)
         self._last_inputs, self._last_aux = inputs, None
@@ -96,15 +102,20 @@ class WAMPolicy:
 
     # -- pieces --------------------------------------------------------------------------------
     def encode_observation(self, observation: dict) -> dict[str, torch.Tensor]:
-        """Observation -> the network's inputs: latent0 (1, C, h, w), state (1, S), text, text_mask."""
+        """Observation -> the network's inputs: latent0 (1, C, h, w), state (1, S), text, text_mask
+        and the instruction's cross-attention context (GeoSemWAM.instruction_context)."""
         missing = [k for k in schema.STATE_KEYS if k not in observation]
         if missing or "instruction" not in observation:
             raise KeyError(f"observation lacks {missing + ([] if 'instruction' in observation else ['instruction'])}")
         img = observation_mosaic(observation, size=self.model_cfg.image_size, cameras=self.cameras)  # (1, 3, H, nW)
         latent0 = self.autoencoder.encode_normalized(img.to(self.device))  # (1, C, h, w)
         state = self.stats.normalize_state(schema.state_vector(observation))[None]  # (1, S)
-        text, mask = self.instruction_states(str(observation["instruction"]))
-        return {"latent0": latent0, "state": torch.from_numpy(state).to(self.device), "text": text, "text_mask": mask}
+        instruction = str(observation["instruction"])
+        text, mask = self.instruction_states(instruction)
+        if instruction not in self._contexts:
+            self._contexts[instruction] = self.model.instruction_context(text, mask)
+        return {"latent0": latent0, "state": torch.from_numpy(state).to(self.device), "text": text, "text_mask": mask,
+                "context": self._contexts[instruction]}
 
     def instruction_states(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, L, Dt), (1, L) token states of an instruction, encoded once and cached."""

@@ -53,6 +53,9 @@ class TrainConfig:
     keep_checkpoints: int = 3
     num_threads: int = 0  # torch intra-op threads per process; 0 keeps torch's choice
     device: str = "cpu"
+    # A finished run whose frozen stage-1 autoencoder and latent statistics this run reuses
+    # instead of training its own (the paper's one frozen VAE for every variant); None trains one.
+    autoencoder_from: str | None = None
 
     def __post_init__(self):
         self.betas = tuple(float(b) for b in self.betas)

@@ -24,4 +24,6 @@ def make_optimizer(model, cfg) -> torch.optim.Optimizer:
     decay = [p for p in params if p.ndim >= 2]
     rest = [p for p in params if p.ndim < 2]
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": rest, "weight_decay": 0.0}]
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas)
+    # fused: one kernel over all tensors instead of ~10 per tensor (the per-tensor loop cost a
+    # quarter of a tiny step on the CPU, measured in docs/model.md); the same update rule.
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, fused=True)

@@ -30,7 +30,7 @@ from tqdm import tqdm
 from model import checkpoint as ckpt
 from model import data as D
 from model.config import DEFAULT_PRESET, DEFAULT_VARIANT
-from model.autoencoder_stage import load_autoencoder, save_autoencoder
+from model.autoencoder_stage import AUTOENCODER_FILE, load_autoencoder, reuse_autoencoder, save_autoencoder
 from model.distributed import Dist, all_finite, barrier, gather_rng, init_distributed, mean_over_ranks, wrap_ddp
 from model.ema import EMA
 from model.overrides import ConfigError
@@ -158,7 +158,7 @@ def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, d
     if out is None:
         where = f"the last good checkpoint is {t.folder}" if t.folder else "no checkpoint was written yet"
         raise NonFiniteLoss(f"the training loss became non-finite at step {t.step}; {where}")
-    gnorm = torch.nn.utils.clip_grad_norm_(t.wam.parameters(), cfg.grad_clip)
+    gnorm = torch.nn.utils.clip_grad_norm_(t.wam.parameters(), cfg.grad_clip, foreach=True)
     t.opt.step()
     t.sched.step()
     t.ema.update(t.wam)
@@ -217,9 +217,14 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
     # -- resume: the newest complete step folder, its stats, the frozen autoencoder
     last, state, stats = _resume_point(run_dir) if resume else (None, None, None)
     ae = load_autoencoder(run_dir, config.model, device) if resume else None
-    data, ae, ae_psnr = prepare_data(config, config.data, run_dir, dist, stats, ae, progress, log)
-    if ae_psnr is not None and dist.main:
-        save_autoencoder(run_dir, ae)
+    if ae is None and cfg.autoencoder_from is not None:
+        ae = reuse_autoencoder(Path(cfg.autoencoder_from), config.model, device)
+        if dist.main:
+            log.write({"stage": "autoencoder", "reused": str(cfg.autoencoder_from)})
+    data, ae, ae_psnr = prepare_data(config, config.data, run_dir, dist, stats, ae, progress, log,
+                                     reuse_stats=cfg.autoencoder_from is not None)
+    if dist.main and not (run_dir / AUTOENCODER_FILE).is_file():
+        save_autoencoder(run_dir, ae)  # the run folder carries its stage 1, trained or reused
 
     t = _build_training(config, cfg, data, device, dist, state)
     t.folder = last

@@ -24,30 +24,14 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from . import flow
 from .config import ModelConfig
 from .dpt import DenseHeads
-from .layers import patchify, rope_1d, rope_3d, rope_rotations, unpatchify
-from .mot import ACT, CUR, FUT, FinalLayer, MoTBlock, Stream, TextProjection, TimeEmbedding, attention_mask
-from .preprocess import normalize_depth
+from .layers import batch_mean, masked_mean, patchify, rope_1d, rope_3d, rope_rotations, unpatchify
+from .mot import FinalLayer, MoTBlock, Part, TextProjection, TimeEmbedding
 
 TRAINING_ONLY_PREFIXES = ("dense.",)
-
-
-def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    """Per-sample mean of x (B, M) over the True entries of mask (B, M) -> (B,), and validity (B,)."""
-    if mask is None:
-        return x.mean(1), torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
-    m = mask.to(x.dtype)
-    n = m.sum(1)
-    return (x * m).sum(1) / n.clamp_min(1.0), n > 0
-
-
-def _batch_mean(per_sample: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
-    w = valid.to(per_sample.dtype) if weight is None else weight * valid.to(per_sample.dtype)
-    return (per_sample * w).sum() / valid.to(per_sample.dtype).sum().clamp_min(1.0)
 
 
 class GeoSemWAM(nn.Module):
@@ -157,37 +141,39 @@ class GeoSemWAM(nn.Module):
 
     # Token construction ---------------------------------------------------------------------
     def _text_contexts(self, text, text_mask):
-        ctx_v, ctx_a = self.video_text(text), self.action_text(text)  # (B, L, Dv), (B, L, Da)
-        attn = text_mask[:, None, None, :].bool()  # (B, 1, 1, L) key padding for cross-attention
-        if bool(attn.all()):
-            attn = None  # nothing padded: unmasked attention is the same and cheaper
-        return ctx_v, ctx_a, attn
+        """Text states projected to each expert, and the key-padding mask (B, 1, 1, L) of the
+        cross-attention (always passed: deciding to drop it would need a host sync)."""
+        return self.video_text(text), self.action_text(text), text_mask[:, None, None, :].bool()
 
-    def _video_stream(self, video_latents, state, s_video, ctx_v) -> Stream:
-        """video_latents (B, F, C, h, w) with frame 0 clean -> video Stream over [frame 0, state, frames 1..]."""
+    def _context_kv(self, ctx_v, ctx_a) -> list[dict]:
+        """Every block's cross-attention keys and values of both experts."""
+        return [{"video": blk.video.context_kv(ctx_v), "action": blk.action.context_kv(ctx_a)} for blk in self.blocks]
+
+    def _video_parts(self, video_latents, state, s_video) -> list[Part]:
+        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state)] + [FUT] if F > 1."""
         cfg = self.config
         B, Fr = video_latents.shape[:2]
         N = cfg.tokens_per_frame
         x = self.patch_embed(patchify(video_latents, cfg.patch_size))  # (B, F*N, Dv)
         st = self.state_embed(state)[:, None]  # (B, 1, Dv)
-        x = torch.cat([x[:, :N], st, x[:, N:]], dim=1)  # (B, F*N + 1, Dv)
-        ang = torch.cat([self.rope_video[:N], self.rope_state, self.rope_video[N : Fr * N]])  # (F*N + 1, hd/2)
-        rot = rope_rotations(ang, x.dtype)
+        cur = torch.cat([x[:, :N], st], dim=1)  # (B, N + 1, Dv)
+        ang = torch.cat([self.rope_video[:N], self.rope_state])  # (N + 1, hd/2)
+        zero = torch.zeros(B, 1, device=x.device, dtype=x.dtype)
         if Fr == 1:
-            _, mod = self.video_time(torch.zeros(B, 1, device=x.device, dtype=x.dtype))  # (B, 1, 6, Dv)
-            return Stream(x, mod, None, rot, ctx_v)
-        levels = torch.stack([torch.zeros_like(s_video), s_video], dim=1)  # (B, 2): CUR clean, FUT noisy
-        _, mod = self.video_time(levels)  # (B, 2, 6, Dv)
-        return Stream(x, mod, (N + 1, (Fr - 1) * N), rot, ctx_v)  # per-token timestep groups
+            _, mod = self.video_time(zero)  # (B, 1, 6, Dv)
+            return [Part(cur, mod, rope_rotations(ang, x.dtype))]
+        _, mod = self.video_time(torch.cat([zero, s_video[:, None]], dim=1))  # (B, 2, 6, Dv): CUR clean, FUT noisy
+        fut = Part(x[:, N:], mod[:, 1:], rope_rotations(self.rope_video[N : Fr * N], x.dtype))  # (B, K*N, Dv)
+        return [Part(cur, mod[:, :1], rope_rotations(ang, x.dtype)), fut]
 
-    def _action_stream(self, actions_noisy, s_action, ctx_a, rot=None, time=None):
+    def _action_part(self, actions_noisy, s_action, rot=None, time=None) -> tuple[Part, torch.Tensor]:
         H = actions_noisy.shape[1]
         x = self.action_embed(actions_noisy)  # (B, H, Da)
         # (B, 1, Da), (B, 1, 6, Da): one level per sample; `time` passes them precomputed
         emb, mod = time if time is not None else self.action_time(s_action[:, None])
         if rot is None:
             rot = rope_rotations(self.rope_action[:H], x.dtype)
-        return Stream(x, mod, None, rot, ctx_a), emb
+        return Part(x, mod, rot), emb
 
     def _check_chunk(self, H):
         if H > self.config.chunk_size:
@@ -197,33 +183,24 @@ class GeoSemWAM(nn.Module):
     def _joint(self, video_latents, s_video, actions_noisy, s_action, state, text, text_mask, taps=()):
         """Full MoT pass. video_latents (B, 1+K, C, h, w) with frame 0 clean.
 
-        Returns (video out (B, K*N, Dv) future tokens, action out (B, H, Da), action time emb,
-        video time emb of FUT, {tap: (B, K*N, Dv)}).
+        Returns (video out (B, K*N, Dv) future tokens or None, action out (B, H, Da), action time
+        emb, video time emb of FUT, {tap: (B, K*N, Dv)}).
         """
-        cfg = self.config
-        N, Fr = cfg.tokens_per_frame, video_latents.shape[1]
+        Fr = video_latents.shape[1]
         ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask)
-        vs = self._video_stream(video_latents, state, s_video, ctx_v)
-        as_, emb_a = self._action_stream(actions_noisy, s_action, ctx_a)
-        Nv, H = vs.x.shape[1], as_.x.shape[1]
-        groups = torch.cat(
-            [
-                torch.full((N + 1,), CUR),
-                torch.full((Nv - N - 1,), FUT),
-                torch.full((H,), ACT),
-            ]
-        ).to(vs.x.device)
-        mask = attention_mask(groups)  # (Nv + H, Nv + H)
+        video = self._video_parts(video_latents, state, s_video)
+        action, emb_a = self._action_part(actions_noisy, s_action)
         tapped = {}
-        for i, blk in enumerate(self.blocks):
-            xv, xa, _ = blk(i, vs, as_, tmask, mask=mask)
-            vs.x, as_.x = xv, xa
+        for i, (blk, ckv) in enumerate(zip(self.blocks, self._context_kv(ctx_v, ctx_a))):
+            xv, action.x, _ = blk(video, action, ckv, tmask)
+            for part, x in zip(video, xv):
+                part.x = x
             if i in taps:
-                tapped[i] = xv[:, N + 1 :]
+                tapped[i] = video[1].x
         emb_v = None
         if Fr > 1:
             emb_v, _ = self.video_time(s_video[:, None])  # (B, 1, Dv)
-        return vs.x[:, N + 1 :], as_.x, emb_a, emb_v, tapped
+        return (video[1].x if Fr > 1 else None), action.x, emb_a, emb_v, tapped
 
     def joint_velocity(self, latent0, future_noisy, s_video, actions_noisy, s_action, state, text, text_mask):
         """Velocities of the full joint forward: (video (B, K, C, h, w) or None, actions (B, H, A))."""
@@ -280,8 +257,8 @@ class GeoSemWAM(nn.Module):
         )
         # Action flow loss: MSE per step, padded steps masked, bell weight per sample.
         err_a = (self.action_head(xa, emb_a) - flow.velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
-        per, valid = _masked_mean(err_a, batch.get("action_mask"))
-        out["act"] = _batch_mean(per, valid, self._weight(s_a, cfg.flow.action_shift))
+        per, valid = masked_mean(err_a, batch.get("action_mask"))
+        out["act"] = batch_mean(per, valid, self._weight(s_a, cfg.flow.action_shift))
         frame_mask = batch.get("frame_mask")
         if frame_mask is not None:
             frame_mask = frame_mask[:, :K]
@@ -290,97 +267,95 @@ class GeoSemWAM(nn.Module):
                 self.video_head(xv, emb_v), K, cfg.autoencoder.latent_channels, cfg.token_grid, cfg.patch_size
             )  # (B, K, C, h, w)
             err_v = (v - flow.velocity_target(z_fut, eps_v)).pow(2).flatten(2).mean(-1)  # (B, K)
-            per, valid = _masked_mean(err_v, frame_mask)
-            out["rgb"] = _batch_mean(per, valid, self._weight(s_v, cfg.flow.video_shift))
+            per, valid = masked_mean(err_v, frame_mask)
+            out["rgb"] = batch_mean(per, valid, self._weight(s_v, cfg.flow.video_shift))
         if self.dense is not None:
-            out.update(self._dense_losses(batch, [tapped[t] for t in taps], K, frame_mask))
+            out.update(self.dense.losses([tapped[t] for t in taps], K, batch, frame_mask))
         out["loss"] = w.rgb * out["rgb"] + w.geo * out["geo"] + w.sem * out["sem"] + w.act * out["act"]
         return out
 
     def _weight(self, s, shift):
         return flow.bell_weight(s, shift) if self.config.flow.bell_weight else None
 
-    def _dense_losses(self, batch, taps, K, frame_mask) -> dict[str, torch.Tensor]:
-        """Paper Eq. L_geo / L_sem: per-frame L1 / pixel-wise CE, averaged over the K future frames."""
-        pred = self.dense(taps, K)
-        out = {}
-        if "depth" in pred:
-            if "depth" not in batch:
-                raise KeyError("the geometry loss is on but the batch has no 'depth' (B, K, Ho, Wo)")
-            target = normalize_depth(batch["depth"][:, :K])
-            self._check_aux(target, "depth")
-            err = (pred["depth"] - target).abs().flatten(2).mean(-1)  # (B, K)
-            out["geo"] = _batch_mean(*_masked_mean(err, frame_mask))
-        if "seg" in pred:
-            if "seg" not in batch:
-                raise KeyError("the semantic loss is on but the batch has no 'seg' (B, K, Ho, Wo)")
-            target = batch["seg"][:, :K].long()
-            self._check_aux(target, "seg")
-            logits = pred["seg"]  # (B, K, classes, Ho, Wo)
-            ce = F.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1), reduction="none")  # (B*K, Ho, Wo)
-            err = ce.reshape(target.shape).flatten(2).mean(-1)  # (B, K)
-            out["sem"] = _batch_mean(*_masked_mean(err, frame_mask))
-        return out
-
-    def _check_aux(self, target, name):
-        if tuple(target.shape[-2:]) != tuple(self.config.aux_size):
-            raise ValueError(
-                f"batch {name} maps are {tuple(target.shape[-2:])}, expected the aux size {self.config.aux_size}"
-            )
-
     # Inference ------------------------------------------------------------------------------
     @torch.no_grad()
-    def prefill(self, latent0, state, text, text_mask, collect=()):
+    def instruction_context(self, text, text_mask) -> dict:
+        """What the deployable path computes from the instruction alone, once per instruction:
+        both experts' per-block cross-attention keys and values and the key-padding mask."""
+        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask)
+        return {"kv": self._context_kv(ctx_v, ctx_a), "text_mask": tmask}
+
+    @torch.no_grad()
+    def sampling_plan(self, steps: int | None = None, dtype=torch.float32, device=None) -> dict:
+        """What the Euler loop of `predict_actions` needs that depends on the schedule alone:
+        the levels, every step's action time embedding and per-block modulations, the action
+        RoPE rotations. Fixed for fixed weights, so a deployed policy computes it once."""
+        cfg = self.config
+        steps = steps or cfg.flow.sample_steps
+        levels = flow.sample_schedule(steps, cfg.flow.sample_shift, device=device, dtype=dtype)  # (steps + 1,)
+        emb, mod = self.action_time(levels[:-1, None, None])  # (steps, 1, 1, Da), (steps, 1, 1, 6, Da)
+        return {
+            "steps": steps,
+            "levels": levels,
+            "emb": emb,
+            "mods": [blk.action.step_modulations(mod) for blk in self.blocks],  # [layer][step] -> 6 tensors
+            "rope": rope_rotations(self.rope_action, dtype),
+        }
+
+    @torch.no_grad()
+    def prefill(self, latent0, state, text=None, text_mask=None, collect=(), context=None):
         """Run the video expert once over CUR (frame 0 + state).
 
+        context: `instruction_context(text, text_mask)`, computed here when not given.
         Returns (cache, outputs): cache = {"kv": per-layer (k, v) (B, nh, N+1, hd), "ctx": per-layer
         action cross-attention (k, v), "text_mask"}; outputs = {layer: (B, N+1, Dv)} for `collect`.
         """
-        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask)
-        vs = self._video_stream(latent0[:, None], state, None, ctx_v)
+        context = context if context is not None else self.instruction_context(text, text_mask)
+        tmask = context["text_mask"]
+        (cur,) = self._video_parts(latent0[:, None], state, None)
         kvs, outputs = [], {}
-        for i, blk in enumerate(self.blocks):
-            xv, _, kv = blk(i, vs, None, tmask)  # CUR attends to CUR only: no mask needed
-            vs.x = xv
+        for i, (blk, ckv) in enumerate(zip(self.blocks, context["kv"])):
+            (cur.x,), _, kv = blk([cur], None, ckv, tmask)  # CUR attends to CUR only
             kvs.append(kv)
             if i in collect:
-                outputs[i] = xv
-        ctx = [blk.action.context_kv(ctx_a) for blk in self.blocks]  # computed once for all Euler steps
-        rot = rope_rotations(self.rope_action, ctx_a.dtype)
+                outputs[i] = cur.x
+        ctx = [ckv["action"] for ckv in context["kv"]]
+        rot = rope_rotations(self.rope_action, latent0.dtype)
         return {"kv": kvs, "ctx": ctx, "text_mask": tmask, "rope": rot}, outputs
 
     def action_velocity(self, actions_noisy, s_action, cache, time=None) -> torch.Tensor:
         """Action-expert velocity (B, H, A) against a prefill cache; s_action (B,), or `time` =
         its precomputed action time embedding and modulation."""
         rot = cache["rope"][: actions_noisy.shape[1]]
-        as_, emb = self._action_stream(actions_noisy, s_action, cache["ctx"], rot, time)
+        part, emb = self._action_part(actions_noisy, s_action, rot, time)
+        x = part.x
         for i, blk in enumerate(self.blocks):
-            _, xa, _ = blk(i, None, as_, cache["text_mask"], kv_prefix=cache["kv"][i])
-            as_.x = xa
-        return self.action_head(as_.x, emb)
+            mod = blk.action.modulation_of(part.mod)
+            x = blk.action.cached_step(x, mod, rot, cache["kv"][i], cache["ctx"][i], cache["text_mask"])
+        return self.action_head(x, emb)
 
     @torch.inference_mode()
-    def predict_actions(self, latent0, state, text, text_mask, noise=None, steps=None) -> torch.Tensor:
+    def predict_actions(self, latent0, state, text=None, text_mask=None, noise=None, steps=None,
+                        context=None, plan=None) -> torch.Tensor:
         """The deployable path: (B, C, h, w) current latent -> (B, H, A) normalized action chunk.
 
-        Euler from s = 1 to 0 on the shifted schedule (flow.sample_schedule), as flow.euler_sample,
-        with the action time embeddings of all steps computed in one batch up front.
+        Euler from s = 1 to 0 on the shifted schedule (flow.sample_schedule), as flow.euler_sample.
+        context / plan: `instruction_context` and `sampling_plan`, precomputed by a caller that
+        asks often (the policy); computed here when not given.
         """
         cfg = self.config
-        cache, _ = self.prefill(latent0, state, text, text_mask)
+        cache, _ = self.prefill(latent0, state, text, text_mask, context=context)
         B, dev, dt = latent0.shape[0], latent0.device, latent0.dtype
         x = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=dev, dtype=dt)
         self._check_chunk(x.shape[1])
-        steps = steps or cfg.flow.sample_steps
-        levels = flow.sample_schedule(steps, cfg.flow.sample_shift, device=dev, dtype=dt)  # (steps + 1,)
-        emb, mod = self.action_time(levels[:-1, None, None].expand(steps, B, 1))  # (steps, B, 1, Da), (steps, B, 1, 6, Da)
-        mods = [blk.action.step_modulations(mod) for blk in self.blocks]  # [layer][step] -> 6 tensors
-        rot = cache["rope"][: x.shape[1]]
-        for i in range(steps):
+        if plan is None or (steps is not None and plan["steps"] != steps):
+            plan = self.sampling_plan(steps, dt, dev)
+        levels, rot = plan["levels"], plan["rope"][: x.shape[1]]
+        for i in range(plan["steps"]):
             h = self.action_embed(x)  # (B, H, Da)
             for j, blk in enumerate(self.blocks):
-                h = blk.action.cached_step(h, mods[j][i], rot, cache["kv"][j], cache["ctx"][j], cache["text_mask"])
-            x = x + (levels[i + 1] - levels[i]) * self.action_head(h, emb[i])
+                h = blk.action.cached_step(h, plan["mods"][j][i], rot, cache["kv"][j], cache["ctx"][j], cache["text_mask"])
+            x = x + (levels[i + 1] - levels[i]) * self.action_head(h, plan["emb"][i])
         return x
 
     @torch.inference_mode()

@@ -102,18 +102,24 @@ def _latents(ae, store, train_eps, device, run_dir: Path | None, stats: dict | N
     latents = D.LatentCache.load(cache_path, store.num_frames) if cache_path is not None and stats else None
     if latents is None:
         latents, lat_mean, lat_std = encode_all(ae, store, train_eps, device, mean=lat_mean, std=lat_std)
-        if cache_path is not None and dist.main:
-            cache_path.parent.mkdir(parents=True, exist_ok=True)
-            latents.save(cache_path)
+        _cache_latents(latents, run_dir, dist)
     return latents, lat_mean, lat_std
 
 
+def _cache_latents(latents: D.LatentCache, run_dir: Path | None, dist: Dist) -> None:
+    if run_dir is not None and dist.main:
+        path = run_dir / "cache" / "latents.npy"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        latents.save(path)
+
+
 def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: Dist, stats: dict | None = None,
-                 ae=None, progress: bool = True, log: MetricsLog | None = None):
+                 ae=None, progress: bool = True, log: MetricsLog | None = None, reuse_stats: bool = False):
     """Load frames, split, normalization, autoencoder (trained or reused), latents and text.
 
     Returns (WAMData, autoencoder, ae_psnr). `stats` from a checkpoint skips recomputing the
-    normalization; `ae` given skips stage 1.
+    normalization; `ae` given skips stage 1, and with `reuse_stats` its latent statistics are
+    kept (the autoencoder of another run, `TrainConfig.autoencoder`) instead of measured here.
     """
     model_cfg, cfg = run_config.model, run_config.train
     log = log or MetricsLog(None)
@@ -135,7 +141,12 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
         ae = ImageAutoencoder(model_cfg.autoencoder).to(device)
         ae_psnr = train_autoencoder(ae, store, train_eps, val_eps, cfg, dist, log, progress)
     ae.eval().requires_grad_(False)
-    latents, lat_mean, lat_std = _latents(ae, store, train_eps, device, run_dir, stats, dist)
+    if reuse_stats and stats is None:
+        latents, lat_mean, lat_std = encode_all(ae, store, train_eps, device, mean=ae.latent_mean.cpu().numpy(),
+                                                std=ae.latent_std.cpu().numpy())
+        _cache_latents(latents, run_dir, dist)
+    else:
+        latents, lat_mean, lat_std = _latents(ae, store, train_eps, device, run_dir, stats, dist)
     text = encode_text(store.instructions)
     spec = D.WindowSpec(model_cfg.chunk_size, model_cfg.future_frames, model_cfg.frame_stride)
     data = WAMData(store, spec, norm, latents, text, train_eps, val_eps, need_depth, need_seg,

@@ -22,6 +22,7 @@ import numpy as np
 from geosem_common.policy import actions_to_execute, is_expert, reset_policy
 from geosem_common.schema import ACTION_DIM, STATE_KEYS
 from sim.env import SimulationDiverged
+from sim.outcome import EpisodeWatch, Reason, classify
 
 
 class Failure(StrEnum):
@@ -68,6 +69,7 @@ class LoopResult:
     failure: Failure | None  # None on success
     message: str | None  # the failure in one sentence, e.g. "step limit (120) reached"
     limit: int
+    reason: Reason | None = None  # None on success; what went wrong in the scene (sim.outcome)
     act_s: list = field(default_factory=list)  # per policy call, measured around act()
     env_s: float = 0.0  # inside reset and step (physics, IK, rendering)
 
@@ -114,6 +116,7 @@ def run_loop(
     result.env_s += clock() - t0
     actor = env.expert() if is_expert(policy) else policy
     reset_policy(actor, seed)
+    watch = EpisodeWatch.start(env)
     hooks.started(obs, actor)
 
     queue: list[np.ndarray] = []
@@ -146,6 +149,7 @@ def run_loop(
             result.message = f"{Failure.DIVERGED} at step {step}: non-finite robot state"
             break
         result.steps += 1
+        watch.update(env, action)
         hooks.stepped(result.steps, action, obs)
 
     if result.failure is None:
@@ -154,4 +158,6 @@ def run_loop(
             result.failure, result.message = Failure.STEP_LIMIT, f"{Failure.STEP_LIMIT} ({limit}) reached"
         elif not result.success:
             result.failure, result.message = Failure.NO_SUCCESS, str(Failure.NO_SUCCESS)
+    if result.failure is not None:
+        result.reason = classify(env, watch, diverged=result.failure in (Failure.DIVERGED, Failure.NON_FINITE_ACTIONS))
     return result

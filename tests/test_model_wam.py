@@ -78,7 +78,6 @@ def test_current_frame_ignores_future_and_actions():
     cfg = small_cfg("rgb")
     model = randomize(GeoSemWAM(cfg).double()).eval()
     b = {k: (v.double() if v.is_floating_point() else v) for k, v in make_batch(cfg).items()}
-    N = cfg.tokens_per_frame
     s = torch.full((3,), 0.5, dtype=torch.float64)
     args = (b["state"], b["text"], b["text_mask"])
     ref = model._joint(b["latents"], s, b["actions"], s, *args, taps=(0, 1, 2, 3))
@@ -102,7 +101,7 @@ def _joint_cur_tokens(model, lat, actions, s, args):
     seen = {}
 
     def hook(_m, _inp, out):
-        seen["xv"] = out[0]
+        seen["xv"] = out[0][0]  # the CUR part of the video expert's parts
 
     h = model.blocks[-1].register_forward_hook(hook)
     try:

@@ -200,3 +200,39 @@ def test_plain_loss_does_not_depend_on_future_frames_but_trains_the_video_expert
     # the video expert still learns, through the action objective alone
     assert grads["patch_embed.weight"].abs().sum() > 0
     assert any(n.startswith("blocks.0.video.") and g.abs().sum() > 0 for n, g in grads.items())
+
+
+def test_a_reused_autoencoder_gives_bit_identical_latents(data, tmp_path):
+    """`--autoencoder RUN`: stage 1 of another run, with its latent statistics, not a new one."""
+    first = tmp_path / "rgb"
+    T.run(first, tiny_config(data, "rgb", steps=2, ckpt_every=2), progress=False)
+    second = tmp_path / "geosem"
+    T.run(second, tiny_config(data, "geosem", steps=2, ckpt_every=2, ae_steps=0, autoencoder_from=str(first)),
+          progress=False)
+    a, b = (np.load(r / "cache" / "latents.npy") for r in (first, second))
+    assert np.array_equal(a, b)
+    from safetensors.torch import load_file
+
+    wa, wb = (load_file(str(r / "autoencoder.safetensors")) for r in (first, second))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    recs = [json.loads(line) for line in (second / "metrics.jsonl").read_text().splitlines()]
+    assert {"stage": "autoencoder", "reused": str(first)} in [{k: r[k] for k in r if k != "elapsed_s"} for r in recs]
+    assert not any(r.get("stage") == "autoencoder" and "loss" in r for r in recs)  # no stage 1 was trained
+    # a resume keeps the reused statistics
+    T.run(second, tiny_config(data, "geosem", steps=4, ckpt_every=2, ae_steps=0, autoencoder_from=str(first)),
+          resume=True, progress=False)
+    assert np.array_equal(a, np.load(second / "cache" / "latents.npy"))
+
+
+def test_an_autoencoder_for_other_images_is_refused(data, tmp_path):
+    from model.overrides import ConfigError
+
+    first = tmp_path / "rgb"
+    T.run(first, tiny_config(data, "rgb", steps=1, ckpt_every=1), progress=False)
+    other = tiny_config(data, "rgb", steps=1, autoencoder_from=str(first))
+    other.model.image_size = (48, 48)
+    with pytest.raises(ConfigError, match=r"trained with image_size \[32, 32\], but this run has \[48, 48\]"):
+        T.run(tmp_path / "other", other, progress=False)
+    missing = tiny_config(data, "rgb", steps=1, autoencoder_from=str(tmp_path / "nothing"))
+    with pytest.raises(ConfigError, match="has no autoencoder.safetensors"):
+        T.run(tmp_path / "other2", missing, progress=False)

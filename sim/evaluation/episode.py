@@ -30,6 +30,7 @@ class EpisodeRecord:
     success: bool
     steps: int
     failure: str | None  # None on success; the failure in one sentence otherwise (starts with its Failure)
+    reason: str | None = None  # None on success; what went wrong in the scene (a sim.outcome.Reason)
     instruction: str = ""
     inferences: int = 0
     latency_ms_mean: float | None = None  # per policy call, measured around act()
@@ -103,6 +104,7 @@ def run_episode(
         success=result.success,
         steps=result.steps,
         failure=result.message,
+        reason=result.reason.value if result.reason is not None else None,
         instruction=str(getattr(env, "instruction", "")),
         inferences=len(lat_ms),
         latency_ms_mean=float(np.mean(lat_ms)) if lat_ms else None,

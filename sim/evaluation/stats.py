@@ -39,6 +39,7 @@ class Cell:
     steps: list = field(default_factory=list)
     latencies: list = field(default_factory=list)
     failures: dict = field(default_factory=dict)
+    reasons: dict = field(default_factory=dict)
 
     def add(self, r: EpisodeRecord) -> None:
         self.n += 1
@@ -49,6 +50,8 @@ class Cell:
         kind = r.failure_kind
         if kind is not None:
             self.failures[kind.value] = self.failures.get(kind.value, 0) + 1
+        if r.reason is not None:
+            self.reasons[r.reason] = self.reasons.get(r.reason, 0) + 1
 
     def as_dict(self) -> dict:
         lo, hi = wilson_interval(self.successes, self.n)
@@ -60,6 +63,7 @@ class Cell:
             "mean_steps": float(np.mean(self.steps)) if self.steps else None,
             "latency_ms_median": float(statistics.median(self.latencies)) if self.latencies else None,
             "failures": dict(sorted(self.failures.items())),
+            "reasons": dict(sorted(self.reasons.items(), key=lambda kv: (-kv[1], kv[0]))),
         }
 
 

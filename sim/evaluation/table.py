@@ -36,4 +36,15 @@ def format_table(summary: dict, tasks: Iterable[str], scenes: Iterable[str], lab
     rule = "-" * len(line(header))
     n = max((c["episodes"] for s in summary.values() for c in s["cells"].values()), default=0)
     note = f"success rate % [95% Wilson interval], up to {n} episodes per cell"
-    return "\n".join([line(header), rule] + [line(r) for r in rows] + [rule, note])
+    return "\n".join([line(header), rule] + [line(r) for r in rows] + [rule, note] + failure_lines(summary, labels))
+
+
+def failure_lines(summary: dict, labels: Iterable[str]) -> list[str]:
+    """One line per policy that failed: its failed episodes counted by reason (sim.outcome)."""
+    out = []
+    for label in labels:
+        avg = summary.get(label, {}).get("average") or {}
+        reasons = avg.get("reasons") or {}
+        if reasons:
+            out.append(f"failed {label}: " + ", ".join(f"{k} {v}" for k, v in reasons.items()))
+    return out

@@ -1,0 +1,111 @@
+"""The failure classifier names what scripted failures did, from the simulator state alone."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.env import make_env
+from sim.experts import ScriptedExpert, pick_and_place, script_pick_place
+from sim.loop import run_loop
+from sim.outcome import Reason
+from sim.seeds import episode_seed
+
+
+def small_env(task):
+    # the classifier reads object poses and contacts, not pixels: the smallest images keep this fast
+    return make_env(task, "base", 16, cameras=("third",), modalities=("rgb",))
+
+
+class Scripted:
+    """A policy from an expert script, built against the episode's env at reset."""
+
+    def __init__(self, env, script):
+        self.env, self.script = env, script
+
+    def reset(self):
+        self.expert = ScriptedExpert(self.env, self.script)
+
+    def act(self, obs):
+        return self.expert.act(obs)
+
+
+def run(env, script, seed_index=0, max_steps=None):
+    policy = Scripted(env, script)
+    return run_loop(env, episode_seed(0, seed_index, "train"), policy, max_steps=max_steps)
+
+
+def test_the_expert_succeeds_without_a_reason():
+    env = small_env("easy-pick")
+    result = run(env, script_pick_place)
+    assert result.success and result.reason is None
+
+
+def test_a_disabled_gripper_is_a_missed_grasp():
+    env = small_env("easy-pick")
+    simulate = env._simulate
+
+    def fingers_stay_open(q_from, q_to):  # the command reaches the env, the fingers never close
+        env.gripper_cmd = 0.0
+        simulate(q_from, q_to)
+
+    env._simulate = fingers_stay_open
+    result = run(env, script_pick_place)
+    assert not result.success and result.reason == Reason.MISSED_GRASP
+
+
+def test_the_wrong_object_is_named():
+    env = small_env("multi-pick")
+
+    def other_object(ex):
+        goal = ex.env.episode.goals[0]
+        objects = ex.env.episode.layout.objects
+        other = next(i for i, o in enumerate(objects) if o.kind != "bowl" and i != goal.obj)
+        yield from pick_and_place(ex, other, goal.container)
+        yield from ex.hold(30)
+
+    result = run(env, other_object)
+    assert not result.success and result.reason == Reason.WRONG_OBJECT
+
+
+def test_standing_still_times_out():
+    env = small_env("easy-pick")
+    result = run(env, lambda ex: ex.hold(1000), max_steps=20)
+    assert not result.success and result.reason == Reason.TIMEOUT
+
+
+def test_letting_go_on_the_way_is_a_drop():
+    env = small_env("easy-pick")
+
+    def drop_early(ex):
+        for item in script_pick_place(ex):
+            yield item
+            if ex.grip > 0.5 and ex.pos[2] > ex.env.episode.layout.mat_top + 0.12:
+                break  # lifted high enough: open the hand here, away from the bowl
+        yield from ex.hold(20, grip=0.0)
+
+    result = run(env, drop_early)
+    assert not result.success and result.reason == Reason.DROPPED
+
+
+def test_reasons_reach_the_records_and_the_table(tmp_path):
+    from sim.evaluation.config import EvalConfig
+    from sim.evaluation.evaluate import evaluate
+
+    class Still:
+        def reset(self):
+            pass
+
+        def act(self, obs):
+            a = np.zeros((1, 10), np.float32)
+            a[0, :3] = obs["ee_pos"]
+            a[0, 3:9] = obs["ee_rot6d"]
+            return a
+
+    cfg = EvalConfig(tasks=("easy-pick",), episodes=2, max_steps=5, resolution=16)
+    result = evaluate(cfg, {"still": Still}, tmp_path, progress=False)
+    assert all(r.reason == "timeout" for r in result.records)
+    assert "failed still: timeout 2" in result.table
+    import json
+
+    records = json.loads((tmp_path / "eval_info.json").read_text())["episodes"]
+    assert [r["reason"] for r in records] == ["timeout", "timeout"]
