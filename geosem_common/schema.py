@@ -60,6 +60,8 @@ CLASS_NAMES: tuple[str, ...] = (
     "cup",
 )
 CLASS_IDS = {name: i for i, name in enumerate(CLASS_NAMES)}
+# The classes a task manipulates: what the policy must see to act (small next to the scene).
+OBJECT_CLASSES = ("cube", "cylinder", "ball", "cup")
 
 # Depth clip range (m): the far value is what an empty background pixel reads.
 DEPTH_RANGE = (0.01, 3.0)

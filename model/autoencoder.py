@@ -124,11 +124,15 @@ class ImageAutoencoder(nn.Module):
         self.latent_mean.copy_(zc.mean(1).float())
         self.latent_std.copy_(zc.std(1).clamp_min(1e-6).float())
 
-    def reconstruction_loss(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def reconstruction_loss(self, x: torch.Tensor, weight: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Training loss of the AE stage on a batch of mosaics in [0, 1]: MSE + L1 (L1 keeps
-        small objects sharp at this size). Returns (loss, reconstruction)."""
+        small objects sharp at this size), each a weighted mean over pixels when `weight`
+        (B, 1, H, W) is given. Returns (loss, reconstruction)."""
         rec = self(x)
-        return F.mse_loss(rec, x) + F.l1_loss(rec, x), rec
+        if weight is None:
+            return F.mse_loss(rec, x) + F.l1_loss(rec, x), rec
+        d = rec - x  # (B, 3, H, W); the weight broadcasts over the colour channels
+        return ((d.square() + d.abs()) * weight).mean() / weight.mean(), rec
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor, peak: float = 1.0) -> float:

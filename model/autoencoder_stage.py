@@ -48,6 +48,52 @@ def random_crops(x: torch.Tensor, size: int, align: int, gen: np.random.Generato
     return torch.stack([img[:, y : y + size, c : c + size] for img, y, c in zip(x, ys, xs)])
 
 
+# A pixel is foreground for the label-free weight when one of its colour channels is this far
+# from the dataset's per-pixel median image (RGB in [0, 1]; the measured setup used 0.08).
+MEDIAN_THRESHOLD = 0.08
+
+
+class Foreground:
+    """Stage 1's foreground masks (B, 1, H, W) float of training mosaics (TrainConfig.ae_weight)."""
+
+    def __init__(self, store: D.FrameStore, frames: np.ndarray, mode: str, device):
+        self.store, self.mode, self.device = store, mode, device
+        if mode == "median":
+            pick = frames[np.linspace(0, len(frames) - 1, min(512, len(frames))).astype(np.int64)]
+            self.median = mosaic_to_tensor(np.median(store.rgb[pick], axis=0)[None].astype(np.uint8), device)
+        elif mode == "objects" and store.objects is None:
+            raise ValueError("ae_weight 'objects' needs the object masks: load the frames with load_objects=True")
+
+    def masks(self, idx: np.ndarray, x: torch.Tensor) -> torch.Tensor:
+        if self.mode == "objects":
+            return torch.from_numpy(self.store.objects[idx]).to(self.device, torch.float32)[:, None]
+        return ((x - self.median).abs().amax(1, keepdim=True) > MEDIAN_THRESHOLD).float()
+
+
+def focused_crops(x: torch.Tensor, fg: torch.Tensor, size: int, align: int, focus: float,
+                  gen: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Crops of images (B, 3, H, W) and their masks (B, 1, H, W), each on the latent grid; a
+    fraction `focus` of them (those with any foreground) placed so that a random foreground
+    pixel falls inside, at a random place in the crop. The others as random_crops."""
+    H, W = x.shape[-2:]
+    size = (min(size, H, W) // align) * align
+    if size <= 0 or (size == H and size == W):
+        return x, fg
+    xs, ms = [], []
+    for img, m in zip(x, fg):
+        ys_, xs_ = torch.nonzero(m[0], as_tuple=True)
+        if len(ys_) and gen.random() < focus:
+            k = int(gen.integers(len(ys_)))
+            y0 = int(np.clip(int(ys_[k]) - int(gen.integers(size)), 0, H - size)) // align * align
+            x0 = int(np.clip(int(xs_[k]) - int(gen.integers(size)), 0, W - size)) // align * align
+        else:
+            y0 = int(gen.integers(0, (H - size) // align + 1)) * align
+            x0 = int(gen.integers(0, (W - size) // align + 1)) * align
+        xs.append(img[:, y0 : y0 + size, x0 : x0 + size])
+        ms.append(m[:, y0 : y0 + size, x0 : x0 + size])
+    return torch.stack(xs), torch.stack(ms)
+
+
 def train_autoencoder(ae, store: D.FrameStore, train_eps, val_eps, cfg, dist: Dist, log: MetricsLog,
                       progress: bool = True) -> float | None:
     """Fit the autoencoder on training mosaics; returns the held-out PSNR (dB), or None without validation.
@@ -61,11 +107,16 @@ def train_autoencoder(ae, store: D.FrameStore, train_eps, val_eps, cfg, dist: Di
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_at(s, cfg.ae_steps, cfg.warmup_frac))
     bar = tqdm(range(cfg.ae_steps), desc="autoencoder", disable=not (progress and dist.main), dynamic_ncols=True)
     per_rank = max(1, cfg.ae_batch_size // dist.world)
+    fg = Foreground(store, frames, cfg.ae_weight, device) if cfg.ae_weight != "none" else None
     for step in bar:
         idx = gen.choice(frames, size=cfg.ae_batch_size, replace=len(frames) < cfg.ae_batch_size)
         idx = idx[dist.rank :: dist.world][:per_rank]
-        x = random_crops(mosaic_to_tensor(store.rgb[idx], device), cfg.ae_crop, ae.downsample, gen)  # (B, 3, c, c)
-        loss, _ = ae.reconstruction_loss(x)
+        x = mosaic_to_tensor(store.rgb[idx], device)  # (B, 3, H, W)
+        if fg is None:
+            loss, _ = ae.reconstruction_loss(random_crops(x, cfg.ae_crop, ae.downsample, gen))  # (B, 3, c, c) crops
+        else:
+            x, m = focused_crops(x, fg.masks(idx, x), cfg.ae_crop, ae.downsample, cfg.ae_focus, gen)
+            loss, _ = ae.reconstruction_loss(x, 1.0 + cfg.ae_weight_gain * m)
         if not all_finite(loss, dist):
             raise NonFiniteLoss(f"the autoencoder loss became non-finite at step {step}; lower ae_lr")
         opt.zero_grad(set_to_none=True)

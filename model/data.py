@@ -47,6 +47,8 @@ class FrameStore:
     rgb:     (N, Hm, Wm, 3) uint8   camera mosaic at the dataset resolution
     depth:   (N, Ho, Wo) float32    depth mosaic (m) at the auxiliary resolution, or None
     seg:     (N, Ho, Wo) uint8      semantic class mosaic at the auxiliary resolution, or None
+    objects: (N, Hm, Wm) bool       pixels of the manipulated objects (schema.OBJECT_CLASSES) at the
+                                    mosaic's resolution, or None (only stage 1 may read it)
     state:   (N, S) float32         schema.state_vector order
     actions: (N, A) float32         schema action convention
     """
@@ -63,6 +65,7 @@ class FrameStore:
     episode_names: list[str]  # "<file>:<demo_i>", for messages and split records
     cameras: tuple[str, ...]
     control_hz: float
+    objects: np.ndarray | None = None
 
     @property
     def num_episodes(self) -> int:
@@ -112,20 +115,23 @@ def load_frames(
     aux_size: tuple[int, int] | None = None,
     load_depth: bool = True,
     load_seg: bool = True,
+    load_objects: bool = False,
 ) -> FrameStore:
     """Read every episode of every file into one FrameStore.
 
     image_size: per-camera (H, W) the autoencoder sees, None keeps the dataset resolution;
     aux_size: (Ho, Wo) of the whole depth/seg mosaic the auxiliary heads predict. Depth and
-    segmentation are only read when the caller asks (a variant without heads never pays for them).
+    segmentation are only read when the caller asks (a variant without heads never pays for them);
+    load_objects adds the object masks at the mosaic's resolution, for stage 1's object weighting.
     Mosaics come from model.preprocess, the same code the policy runs on live observations.
     """
-    infos = validate_datasets([Path(p) for p in paths], require=require)
+    infos = validate_datasets([Path(p) for p in paths], require=tuple(require) + (("seg",) if load_objects else ()))
     cameras = infos[0].cameras
     with_depth = load_depth and all(i.has_depth for i in infos)
     with_seg = load_seg and all(i.has_seg for i in infos)
     map_size = aux_map_size(aux_size, len(cameras)) if aux_size is not None else None
-    rgb, depth, seg, state, actions = [], [], [], [], []
+    rgb, depth, seg, state, actions, objects = [], [], [], [], [], []
+    object_ids = [schema.CLASS_IDS[c] for c in schema.OBJECT_CLASSES]
     starts, lengths, instr_ids, names = [], [], [], []
     instructions: list[str] = []
     offset = 0
@@ -145,6 +151,10 @@ def load_frames(
                     if with_seg:
                         s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], map_size, "seg", cameras)
                         seg.append(s.numpy().astype(np.uint8))  # (T, Ho, Wo) class ids
+                    if load_objects:
+                        size = (m.shape[-2], m.shape[-1] // len(cameras))  # per camera, as the images
+                        s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], size, "seg", cameras)
+                        objects.append(np.isin(s.numpy(), object_ids))  # (T, H, n*W)
                     state.append(schema.state_vector({k: obs[k][()] for k in schema.STATE_KEYS}))
                     actions.append(np.asarray(g["actions"][()], np.float32))
                     text = str(g.attrs["instruction"])
@@ -168,6 +178,7 @@ def load_frames(
         episode_names=names,
         cameras=tuple(cameras),
         control_hz=infos[0].control_hz,
+        objects=np.concatenate(objects) if load_objects else None,
     )
 
 

@@ -26,6 +26,9 @@ from model.config import PRESETS, ModelConfig, make_config
 from model.overrides import ConfigError, check_section, leaves, set_path
 
 
+AE_WEIGHTS = ("none", "median", "objects")
+
+
 @dataclass
 class TrainConfig:
     """Everything about optimization and bookkeeping; the network lives in ModelConfig."""
@@ -37,6 +40,14 @@ class TrainConfig:
     # The autoencoder is fully convolutional: it trains on random square crops of the mosaics
     # (0 = whole mosaics). A 48 px crop costs 1/8 of a 96 x 192 mosaic per sample.
     ae_crop: int = 48
+    # Stage 1's reconstruction loss weighs foreground pixels (1 + ae_weight_gain) times more, and
+    # ae_focus of the crops are centred on a foreground pixel. Foreground: "median", pixels that
+    # differ from the dataset's per-pixel median image (label-free); "objects", the pixels of the
+    # manipulated objects from the recorded segmentation (stage 1 then sees object masks; the WAM
+    # stage never does); "none", a plain pixel average (small objects are then mostly lost).
+    ae_weight: str = "none"
+    ae_weight_gain: float = 20.0
+    ae_focus: float = 0.0
     lr: float = 1e-4  # reference default; presets may override (model.config.PRESETS)
     ae_lr: float = 1e-3
     betas: tuple[float, float] = (0.9, 0.95)
@@ -64,6 +75,12 @@ class TrainConfig:
                 raise ValueError(f"{name} ({getattr(self, name)}) must be >= 1")
         if self.ae_crop < 0:
             raise ValueError(f"ae_crop ({self.ae_crop}) must be >= 0 (0 trains on whole mosaics)")
+        if self.ae_weight not in AE_WEIGHTS:
+            raise ValueError(f"ae_weight ({self.ae_weight!r}) must be one of {', '.join(AE_WEIGHTS)}")
+        if self.ae_weight_gain < 0 or not 0.0 <= self.ae_focus <= 1.0:
+            raise ValueError(f"ae_weight_gain ({self.ae_weight_gain}) must be >= 0 and ae_focus ({self.ae_focus}) in [0, 1]")
+        if self.ae_focus > 0 and self.ae_weight == "none":
+            raise ValueError(f"ae_focus ({self.ae_focus}) centres crops on the foreground: it needs an ae_weight other than 'none'")
         if self.ae_steps < 0:
             raise ValueError(f"ae_steps ({self.ae_steps}) must be >= 0")
         if not (self.lr > 0 and self.ae_lr > 0):

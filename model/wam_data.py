@@ -131,6 +131,7 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
         aux_size=model_cfg.aux_size,
         load_depth=need_depth,
         load_seg=need_seg,
+        load_objects=cfg.ae_weight == "objects" and ae is None,  # only stage 1 reads them
     )
     train_eps, val_eps = D.split_episodes(store.num_episodes, cfg.val_fraction, cfg.seed)
     norm = D.NormStats.from_dict(stats) if stats else D.compute_stats(store, train_eps)
