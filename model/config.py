@@ -119,6 +119,10 @@ class FlowConfig:
             raise ValueError(f"flow sample_steps ({self.sample_steps}) must be >= 1")
 
 
+DENSE_GATES = ("none", "linear", "threshold")
+STATE_INPUTS = ("context", "token")
+
+
 @dataclass
 class DenseHeadConfig:
     """DPT-style auxiliary heads (training only).
@@ -131,12 +135,31 @@ class DenseHeadConfig:
     taps: tuple[int, ...] = ()
     features: int = 16
     reassemble_channels: tuple[int, ...] = (16, 32, 48, 64)  # per tap, fine to coarse (DPT: 96..768)
+    # Which noise levels the dense losses supervise (the paper says nothing; ours): the heads read
+    # the future tokens at the sampled video noise level s, whose median is 0.83 at shift 5, so
+    # most of their targets are asked from nearly pure noise. "none": every sample, as the paper's
+    # loss reads; "linear": each sample weighted by 1 - s; "threshold": only samples with
+    # s < gate_threshold. Weighted means over the batch, so the loss scale stays comparable.
+    gate: str = "none"
+    gate_threshold: float = 0.5
 
     def __post_init__(self):
         self.taps = tuple(int(t) for t in self.taps)
         self.reassemble_channels = tuple(int(c) for c in self.reassemble_channels)
         if self.features < 1:
             raise ValueError(f"dense features ({self.features}) must be positive")
+        if self.gate not in DENSE_GATES:
+            raise ValueError(f"dense gate ({self.gate!r}) must be one of {', '.join(DENSE_GATES)}")
+        if not 0.0 < self.gate_threshold <= 1.0:
+            raise ValueError(f"dense gate_threshold ({self.gate_threshold}) must be in (0, 1]")
+
+    def gate_weight(self, s):
+        """Per-sample weight (B,) of the dense losses at video noise levels s (B,)."""
+        if self.gate == "linear":
+            return 1.0 - s
+        if self.gate == "threshold":
+            return (s < self.gate_threshold).to(s.dtype)
+        return None
 
 
 @dataclass
@@ -159,6 +182,11 @@ class ModelConfig:
     head_dim: int = 32
     # conditioning
     text_dim: int = 384  # MiniLM-L6 hidden size
+    # How the robot state reaches the experts. "context" (the reference code's path): projected to
+    # the text width and appended to the instruction tokens, so both experts read it through their
+    # cross-attention in every block. "token": one more token of the video expert's current-frame
+    # group, which both experts see through the shared self-attention.
+    state_input: str = "context"
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -187,6 +215,8 @@ class ModelConfig:
             self.flow = FlowConfig(**self.flow)
         if isinstance(self.loss, dict):
             self.loss = LossWeights(**self.loss)
+        if self.state_input not in STATE_INPUTS:
+            raise ValueError(f"state_input ({self.state_input!r}) must be one of {', '.join(STATE_INPUTS)}")
         if not self.cameras:
             raise ValueError("cameras () must name at least one camera")
         total = self.autoencoder.downsample * self.patch_size
@@ -255,6 +285,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
         d = dict(d)
+        d.setdefault("state_input", "token")  # configs written before the option had only this path
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:

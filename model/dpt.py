@@ -164,6 +164,15 @@ class DenseHead(nn.Module):
         return _pointwise(self.conv3, F.relu(_spatial(self.conv2, F.relu(x))))  # (B*K, out, Ho, Wo)
 
 
+def _weighted_mean(err: torch.Tensor, frame_mask, weight: torch.Tensor | None) -> torch.Tensor:
+    """err (B, K) -> scalar: mean over valid frames per sample, then over samples (weighted)."""
+    per, valid = masked_mean(err, frame_mask)
+    if weight is None:
+        return batch_mean(per, valid)
+    w = weight * valid.to(per.dtype)
+    return (per * w).sum() / w.sum().clamp_min(1e-8)
+
+
 class DenseHeads(nn.Module):
     """Shared reassemble + fusion neck, and the geometry and/or semantic heads that are on."""
 
@@ -203,20 +212,23 @@ class DenseHeads(nn.Module):
             out["seg"] = self.semantic(path).unflatten(0, (B, frames))  # (B, K, classes, Ho, Wo)
         return out
 
-    def losses(self, taps: list[torch.Tensor], frames: int, batch: dict, frame_mask) -> dict[str, torch.Tensor]:
+    def losses(self, taps: list[torch.Tensor], frames: int, batch: dict, frame_mask,
+               weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Paper Eq. L_geo / L_sem: per-frame L1 on normalized depth / pixel-wise cross-entropy,
-        averaged over the K future frames (frame_mask (B, K): frames past the episode end are out)."""
+        averaged over the K future frames (frame_mask (B, K): frames past the episode end are out).
+        weight (B,): per-sample weights (the noise gate, DenseHeadConfig.gate); the batch mean is
+        then weighted, and zero when every weight is."""
         pred = self(taps, frames)
         out = {}
         if "depth" in pred:
             target = normalize_depth(self._target(batch, "depth", frames))
             err = (pred["depth"] - target).abs().flatten(2).mean(-1)  # (B, K)
-            out["geo"] = batch_mean(*masked_mean(err, frame_mask))
+            out["geo"] = _weighted_mean(err, frame_mask, weight)
         if "seg" in pred:
             target = self._target(batch, "seg", frames).long()
             logits = pred["seg"]  # (B, K, classes, Ho, Wo)
             ce = F.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1), reduction="none")  # (B*K, Ho, Wo)
-            out["sem"] = batch_mean(*masked_mean(ce.reshape(target.shape).flatten(2).mean(-1), frame_mask))
+            out["sem"] = _weighted_mean(ce.reshape(target.shape).flatten(2).mean(-1), frame_mask, weight)
         return out
 
     def _target(self, batch: dict, name: str, frames: int) -> torch.Tensor:

@@ -7,13 +7,14 @@
 
 Joint token sequence (video expert stream first, then the action expert stream):
 
-    [ frame 0: gh*gw tokens | state: 1 token | frames 1..K: K*gh*gw tokens | actions: H tokens ]
-      CUR, t = 0 (clean)      CUR, t = 0        FUT, t = s_video             ACT, t = s_action
+    [ frame 0: gh*gw tokens | frames 1..K: K*gh*gw tokens | actions: H tokens ]
+      CUR, t = 0 (clean)      FUT, t = s_video             ACT, t = s_action
 
-The robot state token belongs to the video expert's CUR group: every group attends to CUR, so
-both experts see it, and CUR never attends outside itself, so it does not break the K/V cache.
-Its 3D RoPE position is (t = -1, 0, 0), just before frame 0, so it does not share a rotation
-with the top-left patch.
+The robot state reaches both experts as one more token of the cross-attention context, after
+the instruction's tokens (ModelConfig.state_input "context", the reference code's path). With
+state_input "token" it is one more token of the video expert's CUR group instead:
+every group attends to CUR, so both experts see it, and CUR never attends outside itself, so
+it does not break the K/V cache; its 3D RoPE position is (t = -1, 0, 0), just before frame 0.
 
 The deployable path is: video expert once over CUR (prefill, per-layer K/V cached), then H action
 tokens alone for `sample_steps` Euler steps. Dense heads (`dense.*`) are training only and not
@@ -42,7 +43,9 @@ class GeoSemWAM(nn.Module):
         Dv, Da = cfg.video_dim, cfg.action_dim_model
         # Inputs. The patch embedding is a linear map of p x p latent patches (Wan: Conv3d (1, 2, 2)).
         self.patch_embed = nn.Linear(C * p * p, Dv)
-        self.state_embed = nn.Linear(cfg.state_dim, Dv)
+        # The state as a context token at the text width (reference code: its proprio encoder) or
+        # as a current-frame token at the video width (ModelConfig.state_input).
+        self.state_embed = nn.Linear(cfg.state_dim, cfg.text_dim if cfg.state_input == "context" else Dv)
         self.action_embed = nn.Linear(cfg.action_dim, Da)
         # Per-expert conditioning.
         self.video_time = TimeEmbedding(cfg.time_freq_dim, Dv)
@@ -140,9 +143,13 @@ class GeoSemWAM(nn.Module):
         )
 
     # Token construction ---------------------------------------------------------------------
-    def _text_contexts(self, text, text_mask):
+    def _text_contexts(self, text, text_mask, state=None):
         """Text states projected to each expert, and the key-padding mask (B, 1, 1, L) of the
-        cross-attention (always passed: deciding to drop it would need a host sync)."""
+        cross-attention (always passed: deciding to drop it would need a host sync). With the
+        state as context, its token is appended to the text first, as the reference code does."""
+        if self.config.state_input == "context":
+            text = torch.cat([text, self.state_embed(state)[:, None]], dim=1)  # (B, L + 1, Dt)
+            text_mask = torch.cat([text_mask.bool(), text_mask.new_ones(text_mask.shape[0], 1, dtype=torch.bool)], 1)
         return self.video_text(text), self.action_text(text), text_mask[:, None, None, :].bool()
 
     def _context_kv(self, ctx_v, ctx_a) -> list[dict]:
@@ -155,9 +162,10 @@ class GeoSemWAM(nn.Module):
         B, Fr = video_latents.shape[:2]
         N = cfg.tokens_per_frame
         x = self.patch_embed(patchify(video_latents, cfg.patch_size))  # (B, F*N, Dv)
-        st = self.state_embed(state)[:, None]  # (B, 1, Dv)
-        cur = torch.cat([x[:, :N], st], dim=1)  # (B, N + 1, Dv)
-        ang = torch.cat([self.rope_video[:N], self.rope_state])  # (N + 1, hd/2)
+        cur, ang = x[:, :N], self.rope_video[:N]  # (B, N, Dv), (N, hd/2)
+        if cfg.state_input == "token":
+            cur = torch.cat([cur, self.state_embed(state)[:, None]], dim=1)  # (B, N + 1, Dv)
+            ang = torch.cat([ang, self.rope_state])  # (N + 1, hd/2)
         zero = torch.zeros(B, 1, device=x.device, dtype=x.dtype)
         if Fr == 1:
             _, mod = self.video_time(zero)  # (B, 1, 6, Dv)
@@ -187,7 +195,7 @@ class GeoSemWAM(nn.Module):
         emb, video time emb of FUT, {tap: (B, K*N, Dv)}).
         """
         Fr = video_latents.shape[1]
-        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask)
+        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state)
         video = self._video_parts(video_latents, state, s_video)
         action, emb_a = self._action_part(actions_noisy, s_action)
         tapped = {}
@@ -270,7 +278,8 @@ class GeoSemWAM(nn.Module):
             per, valid = masked_mean(err_v, frame_mask)
             out["rgb"] = batch_mean(per, valid, self._weight(s_v, cfg.flow.video_shift))
         if self.dense is not None:
-            out.update(self.dense.losses([tapped[t] for t in taps], K, batch, frame_mask))
+            gate = cfg.dense.gate_weight(s_v)  # (B,) or None: which noise levels the heads learn from
+            out.update(self.dense.losses([tapped[t] for t in taps], K, batch, frame_mask, gate))
         out["loss"] = w.rgb * out["rgb"] + w.geo * out["geo"] + w.sem * out["sem"] + w.act * out["act"]
         return out
 
@@ -281,9 +290,26 @@ class GeoSemWAM(nn.Module):
     @torch.no_grad()
     def instruction_context(self, text, text_mask) -> dict:
         """What the deployable path computes from the instruction alone, once per instruction:
-        both experts' per-block cross-attention keys and values and the key-padding mask."""
-        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask)
-        return {"kv": self._context_kv(ctx_v, ctx_a), "text_mask": tmask}
+        both experts' per-block cross-attention keys and values of the instruction tokens and
+        their key-padding mask (B, 1, 1, L)."""
+        kv = self._context_kv(self.video_text(text), self.action_text(text))
+        return {"kv": kv, "text_mask": text_mask[:, None, None, :].bool()}
+
+    def _with_state(self, context: dict, state) -> dict:
+        """The instruction context completed with this observation's state token (state_input
+        "context"): the projections and K/V are per token, so the instruction's stay cached."""
+        if self.config.state_input != "context":
+            return context
+        st = self.state_embed(state)[:, None]  # (B, 1, Dt)
+        sv, sa = self.video_text(st), self.action_text(st)  # (B, 1, Dv), (B, 1, Da)
+
+        def cat(a, b):
+            return torch.cat([a[0], b[0]], dim=2), torch.cat([a[1], b[1]], dim=2)  # (B, nh, L + 1, hd)
+
+        kv = [{"video": cat(c["video"], blk.video.context_kv(sv)), "action": cat(c["action"], blk.action.context_kv(sa))}
+              for blk, c in zip(self.blocks, context["kv"])]
+        m = context["text_mask"]
+        return {"kv": kv, "text_mask": torch.cat([m, m.new_ones(*m.shape[:-1], 1)], dim=-1)}
 
     @torch.no_grad()
     def sampling_plan(self, steps: int | None = None, dtype=torch.float32, device=None) -> dict:
@@ -304,13 +330,14 @@ class GeoSemWAM(nn.Module):
 
     @torch.no_grad()
     def prefill(self, latent0, state, text=None, text_mask=None, collect=(), context=None):
-        """Run the video expert once over CUR (frame 0 + state).
+        """Run the video expert once over CUR (frame 0, and the state token with state_input "token").
 
         context: `instruction_context(text, text_mask)`, computed here when not given.
         Returns (cache, outputs): cache = {"kv": per-layer (k, v) (B, nh, N+1, hd), "ctx": per-layer
         action cross-attention (k, v), "text_mask"}; outputs = {layer: (B, N+1, Dv)} for `collect`.
         """
         context = context if context is not None else self.instruction_context(text, text_mask)
+        context = self._with_state(context, state)
         tmask = context["text_mask"]
         (cur,) = self._video_parts(latent0[:, None], state, None)
         kvs, outputs = [], {}

@@ -148,7 +148,11 @@ def test_cached_prediction_equals_joint_forward(steps):
             _, v = model.joint_velocity(lat0, fut, s, a, s, st, tx, tm)
             a = a + (levels[i + 1] - levels[i]) * v
     torch.testing.assert_close(cached, a, atol=1e-10, rtol=0)
-    assert cached.abs().max() > 0.1  # a real prediction, not a zero-init artefact
+    # a real prediction: not the input noise passed through (what a zero-initialised model
+    # returns), and one that reads the current frame
+    assert (cached - noise).abs().max() > 0.1
+    moved = model.predict_actions(lat0 + 0.5, st, tx, tm, noise=noise, steps=steps)
+    assert (moved - cached).abs().max() > 1e-3
     # imagine (joint video + action denoising) gives the same actions: actions never see FUT.
     imag = model.imagine(lat0, st, tx, tm, noise=noise, steps=steps)
     torch.testing.assert_close(imag["actions"], cached, atol=1e-10, rtol=0)
@@ -373,3 +377,111 @@ def test_predict_dense_and_imagine_need_their_heads():
     assert plain.predict_dense(*inputs(b)[:1], b["latents"][:, 1:], *inputs(b)[1:]) == {}
     with pytest.raises(ValueError, match="imagine needs the video head"):
         plain.imagine(*inputs(b))
+
+
+# The robot state's two paths -------------------------------------------------------------------
+def test_state_reaches_both_experts_through_cross_attention():
+    cfg = small_cfg("geosem")
+    assert cfg.state_input == "context"  # the reference code's path is the default
+    model = randomize(GeoSemWAM(cfg).double()).eval()
+    b = {k: (v.double() if v.is_floating_point() else v) for k, v in make_batch(cfg).items()}
+    lat0, st, tx, tm = inputs(b)
+    noise = torch.randn(3, cfg.chunk_size, cfg.action_dim, dtype=torch.float64)
+    a1 = model.predict_actions(lat0, st, tx, tm, noise=noise, steps=2)
+    a2 = model.predict_actions(lat0, -st, tx, tm, noise=noise, steps=2)
+    assert (a1 - a2).abs().max() > 1e-3
+    v1 = model.video_tokens(lat0, st, tx, tm, layers=[0])[0]
+    v2 = model.video_tokens(lat0, -st, tx, tm, layers=[0])[0]
+    assert (v1 - v2).abs().max() > 1e-3  # the video expert reads it too, in its first block
+    # ... and only through the cross-attention: no state token in the current-frame group
+    assert v1.shape[1] == cfg.tokens_per_frame
+    assert model.state_embed.weight.shape == (cfg.text_dim, cfg.state_dim)
+    # the cached path (instruction context computed once, the state token added per call)
+    # equals the joint forward
+    s = torch.full((3,), 0.7, dtype=torch.float64)
+    with torch.no_grad():
+        _, v = model.joint_velocity(lat0, torch.randn_like(b["latents"][:, 1:]), s, noise, s, st, tx, tm)
+    cache, _ = model.prefill(lat0, st, tx, tm)
+    torch.testing.assert_close(model.action_velocity(noise, s, cache), v, atol=1e-10, rtol=0)
+
+
+def test_the_state_token_path_is_the_earlier_model():
+    """state_input="token" computes what the model computed before the option existed: outputs
+    of the earlier code on the same seeded model and inputs, in float64 (tests/data)."""
+    import json
+    from pathlib import Path
+
+    ref = json.loads((Path(__file__).parent / "data" / "state_token_reference.json").read_text())
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        torch.manual_seed(0)
+        cfg = small_cfg("geosem", state_input="token")
+        model = randomize(GeoSemWAM(cfg)).eval()
+        b = make_batch(cfg)
+        noise = torch.randn(3, cfg.chunk_size, cfg.action_dim, generator=torch.Generator().manual_seed(1))
+        lat0, st, tx, tm = inputs(b)
+        acts = model.predict_actions(lat0, st, tx, tm, noise=noise, steps=3)
+        tok = model.video_tokens(lat0, st, tx, tm, layers=[3])[3]
+        torch.manual_seed(5)
+        with torch.no_grad():
+            loss = model(b)
+    finally:
+        torch.set_default_dtype(previous)
+    got = {"actions": acts.flatten()[::7].tolist(), "tokens": tok.flatten()[::37].tolist(),
+           "losses": [float(loss[k]) for k in ("rgb", "geo", "sem", "act", "loss")]}
+    for key, values in ref.items():
+        # equal but for the summation order of the attention (masked then, by structure now)
+        torch.testing.assert_close(torch.tensor(got[key]), torch.tensor(values), atol=1e-12, rtol=0, msg=key)
+
+
+def test_configs_without_the_option_load_as_the_token_path():
+    from model.config import ModelConfig
+
+    d = small_cfg("rgb").to_dict()
+    d.pop("state_input")
+    assert ModelConfig.from_dict(d).state_input == "token"
+
+
+# The dense losses' noise gate --------------------------------------------------------------------
+def _dense_terms(gate: dict, s_video):
+    """The geo and sem terms of one forward at the given video noise levels (samples `keep`)."""
+    from unittest import mock
+
+    from model import flow
+
+    cfg = small_cfg("geosem", dense=dict(features=8, reassemble_channels=(4, 4, 8, 8), **gate))
+    torch.manual_seed(0)
+    model = randomize(GeoSemWAM(cfg).double())
+    b = {k: (v.double() if v.is_floating_point() else v) for k, v in make_batch(cfg).items()}
+    s_video = torch.tensor(s_video, dtype=torch.float64)
+    levels = iter([torch.full((len(s_video),), 0.5, dtype=torch.float64), s_video])  # actions first, then video
+    with mock.patch.object(flow, "sample_levels", lambda n, shift, device=None, generator=None: next(levels)):
+        torch.manual_seed(0)
+        with torch.no_grad():
+            out = model(b)
+    return float(out["geo"]), float(out["sem"])
+
+
+def test_the_noise_gate_off_matches_the_ungated_loss_and_zeroes_above_its_threshold():
+    s = [0.2, 0.9, 0.95]
+    off = _dense_terms({}, s)
+    assert off == _dense_terms({"gate": "none"}, s) and min(off) > 0
+    threshold = {"gate": "threshold", "gate_threshold": 0.5}
+    assert _dense_terms(threshold, [0.6, 0.9, 0.95]) == (0.0, 0.0)  # nothing below the threshold
+    gated = _dense_terms(threshold, s)  # only the first sample is supervised
+    assert min(gated) > 0 and gated != pytest.approx(off, abs=1e-6)
+    # weight 1 - s: at s = 0 every weight is one, so the ungated loss
+    assert _dense_terms({"gate": "linear"}, [0.0, 0.0, 0.0]) == pytest.approx(_dense_terms({}, [0.0, 0.0, 0.0]), abs=1e-12)
+    assert _dense_terms({"gate": "linear"}, s) != pytest.approx(off, abs=1e-6)
+
+
+def test_the_gated_batch_mean_keeps_the_supervised_samples_only():
+    from model.dpt import _weighted_mean
+
+    err = torch.tensor([[1.0, 3.0], [10.0, 10.0], [5.0, 7.0]])  # (B, K) per-frame losses
+    mask = torch.tensor([[True, True], [True, True], [True, False]])
+    assert float(_weighted_mean(err, mask, None)) == pytest.approx((2.0 + 10.0 + 5.0) / 3)
+    assert float(_weighted_mean(err, mask, torch.tensor([1.0, 0.0, 0.0]))) == pytest.approx(2.0)
+    assert float(_weighted_mean(err, mask, torch.tensor([0.5, 0.0, 0.5]))) == pytest.approx(3.5)
+    assert float(_weighted_mean(err, mask, torch.zeros(3))) == 0.0
