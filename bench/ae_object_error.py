@@ -6,7 +6,8 @@ Encodes and decodes first frames of the dataset's episodes with the checkpoint's
 autoencoder and prints the mean absolute reconstruction error (RGB in [0, 1]) over the whole
 mosaic and over the pixels of the graspable objects (cube, cylinder, ball, cup; from the
 recorded segmentation), per camera. A ratio far above 1 means the latent erases the objects, so
-no policy built on it can localise them. It needs a trained run, so `make bench` leaves it out.
+no policy built on it can localise them. It needs a run whose stage 1 has finished (its RUN/autoencoder.safetensors), or a checkpoint
+folder, so `make bench` leaves it out.
 """
 
 from __future__ import annotations
@@ -15,9 +16,6 @@ import argparse
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-
-OBJECT_CLASSES = ("cube", "cylinder", "ball", "cup")
-
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -30,12 +28,22 @@ def main(argv=None):
     import numpy as np
     import torch
 
-    from geosem_common.schema import CLASS_NAMES, validate
-    from model.policy import WAMPolicy
+    from pathlib import Path
+
+    from geosem_common.schema import CLASS_NAMES, OBJECT_CLASSES, validate
+    from model import checkpoint as ckpt
+    from model.autoencoder_stage import load_autoencoder
     from model.preprocess import observation_mosaic
 
-    policy = WAMPolicy(a.run)
-    ae, size, cams = policy.autoencoder, policy.model_cfg.image_size, policy.cameras
+    # the run's frozen stage 1 (RUN/autoencoder.safetensors exists as soon as stage 1 is done),
+    # or the autoencoder of a step or export folder: both files have the same name
+    folder = Path(a.run)
+    model_cfg = ckpt.model_config(ckpt.read_config(folder), folder)
+    ae = load_autoencoder(folder, model_cfg, "cpu")
+    if ae is None:
+        raise SystemExit(f"{folder} has no autoencoder.safetensors: its stage 1 has not finished")
+    ae.eval()
+    size, cams = model_cfg.image_size, tuple(model_cfg.cameras)
     obj_ids = [CLASS_NAMES.index(c) for c in OBJECT_CLASSES]
     err_all, err_obj, obj_px = ({c: [] for c in cams} for _ in range(3))
     demos = validate(a.data).episodes[: a.frames]  # sorted by demo index

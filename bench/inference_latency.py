@@ -1,12 +1,17 @@
-"""Inference latency per action chunk from a raw observation, rgb vs geosem (and imagine mode).
+"""Inference latency per action chunk, observation in, chunk out: rgb vs geosem, and imagine mode.
 
-    python bench/inference_latency.py [--preset tiny] [--threads 2] [--iters 100] [--steps 10]
+    python bench/inference_latency.py [--preset tiny] [--threads 1] [--iters 100] [--steps 10]
 
-Each timed call goes from a policy-protocol observation dict (uint8 camera images, robot state,
-instruction) to an action chunk: camera mosaic + resize, autoencoder encode + latent
-normalization, cached instruction states, video prefill, Euler steps on the action tokens. The
-weights are random (latency does not depend on their values). On a shared machine the figures
-are pessimistic: rerun on an idle one for the real numbers.
+Each timed call is `WAMPolicy.act` on a checkpoint of the preset (trained for one step on
+synthetic data, so its weights are real tensors of the right shapes: latency does not depend on
+their values): camera mosaic, autoencoder encode and latent normalization, the instruction's
+cached cross-attention context, video prefill, Euler steps on the action tokens, unnormalize.
+"imagine" denoises the future video with the actions (the reference's slower joint mode) from
+the same encoded observation. Calls alternate between the policies, so that load on a shared
+machine hits all alike; the figures are pessimistic when the load average exceeds the cores.
+
+Bars: median <= 15 ms per chunk on the cached path at the preset's resolution on one thread;
+geosem / rgb = 1.00 +- 0.03 (the dense heads cost nothing at inference).
 """
 
 from __future__ import annotations
@@ -14,17 +19,23 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from geosem_common.schema import CAMERAS, STATE_DIM, state_vector
-from model.autoencoder import ImageAutoencoder
-from model.config import make_config
-from model.preprocess import observation_mosaic
-from model.text import TextEncoder
-from model.wam import GeoSemWAM
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from geosem_common.schema import CAMERAS  # noqa: E402
+from model import train as T  # noqa: E402
+from model.config import PRESETS  # noqa: E402
+from model.policy import WAMPolicy  # noqa: E402
+from model.runconfig import add_layout, resolve_run_config  # noqa: E402
+
+BAR_MS = 15.0
 
 
 def fake_observation(resolution: int, rng: np.random.Generator) -> dict:
@@ -34,32 +45,30 @@ def fake_observation(resolution: int, rng: np.random.Generator) -> dict:
         gripper_opening=np.array([0.04], np.float32),
         ee_pos=rng.standard_normal(3).astype(np.float32),
         ee_rot6d=rng.standard_normal(6).astype(np.float32),
-        instruction="pick up the red cube",
+        instruction="pick up the red cube and put it in the bowl",
     )
     return obs
 
 
-def make_runner(cfg, text_encoder, mode: str, steps: int):
-    torch.manual_seed(0)
-    model = GeoSemWAM(cfg).eval()
-    ae = ImageAutoencoder(cfg.autoencoder).eval()
+def checkpoint(work: Path, data: Path, preset: str, variant: str) -> Path:
+    """A one-step run of the preset: a real checkpoint with the preset's shapes."""
+    config = add_layout(resolve_run_config([data], variant, preset, None, {
+        "train.steps": 1, "train.ae_steps": 1, "train.batch_size": 2, "train.ae_batch_size": 2,
+        "train.val_fraction": 0.0, "train.ckpt_every": 1}))
+    T.run(work / variant, config, progress=False)
+    return work / variant / "export"
 
-    @torch.no_grad()
+
+def imagine_runner(policy: WAMPolicy, steps: int | None):
     def run(obs):
-        img = observation_mosaic(obs, cfg.image_size, cfg.cameras)  # (1, 3, H, n*W)
-        z0 = ae.encode_normalized(img)  # (1, C, h, w)
-        state = torch.from_numpy(state_vector(obs))[None].clamp(-1, 1)  # stands in for min/max normalization
-        text, mask = text_encoder([obs["instruction"]])
-        if mode == "imagine":
-            return model.imagine(z0, state, text, mask, steps=steps)["actions"]
-        return model.predict_actions(z0, state, text, mask, steps=steps)
-
-    return run, model
+        with torch.no_grad():
+            x = policy.encode_observation(obs)
+            return policy.model.imagine(x["latent0"], x["state"], x["text"], x["text_mask"], steps=steps)["actions"]
+    return run
 
 
 def time_interleaved(fns: dict, obs, iters: int, warmup: int) -> dict[str, dict[str, list[float]]]:
-    """Alternate the runners call by call, so that load changes on a shared machine hit all
-    equally. Records wall time and this process's CPU time (ms) per call."""
+    """Alternate the runners call by call; wall and CPU time (ms) per call."""
     for fn in fns.values():
         for _ in range(warmup):
             fn(obs)
@@ -73,43 +82,38 @@ def time_interleaved(fns: dict, obs, iters: int, warmup: int) -> dict[str, dict[
     return out
 
 
-def summary(ms: list[float]) -> tuple[float, float]:
-    return statistics.median(ms), float(np.percentile(ms, 95))
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--iters", type=int, default=60)
-    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--iters", type=int, default=100)
+    ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--steps", type=int, default=None, help="Euler steps (default: the config's)")
-    ap.add_argument("--resolution", type=int, default=96, help="camera resolution of the fake observation")
     ap.add_argument("--imagine-iters", type=int, default=10)
     args = ap.parse_args()
+    from test_data_pipeline import write_synthetic
+
+    resolution = PRESETS[args.preset].model["image_size"][0]
+    work = Path(tempfile.mkdtemp(prefix="geosem-bench-latency-"))
+    data = write_synthetic(work / "synth.hdf5", episodes=3, length=20, res=resolution)
     torch.set_num_threads(args.threads)
-    obs = fake_observation(args.resolution, np.random.default_rng(0))
-    text_encoder = TextEncoder()
-    cfgs = {v: make_config(args.preset, v) for v in ("rgb", "geosem")}
-    steps = args.steps or cfgs["rgb"].flow.sample_steps
-    runners = {v: make_runner(cfgs[v], text_encoder, "cached", steps)[0] for v in cfgs}
-    res = time_interleaved(runners, obs, args.iters, args.warmup)
-    imag = time_interleaved(
-        {"imagine": make_runner(cfgs["geosem"], text_encoder, "imagine", steps)[0]}, obs, args.imagine_iters, 1
-    )
-    res.update(imag)
-    cfg = cfgs["geosem"]
-    print(
-        f"preset {args.preset}, {args.threads} threads, {steps} Euler steps, cameras {args.resolution}px -> "
-        f"{cfg.image_size[0]}px, {cfg.tokens_per_frame} tokens/frame, chunk {cfg.chunk_size}"
-    )
+    policies = {v: WAMPolicy(checkpoint(work, data, args.preset, v), steps=args.steps) for v in ("rgb", "geosem")}
+    obs = fake_observation(resolution, np.random.default_rng(0))
+    res = time_interleaved({v: p.act for v, p in policies.items()}, obs, args.iters, args.warmup)
+    res.update(time_interleaved({"imagine": imagine_runner(policies["geosem"], args.steps)}, obs,
+                                args.imagine_iters, 1))
+    cfg = policies["geosem"].model_cfg
+    print(f"preset {args.preset}, {args.threads} thread(s), {cfg.flow.sample_steps if args.steps is None else args.steps} "
+          f"Euler steps, cameras {resolution} px, {cfg.tokens_per_frame} tokens/frame, chunk {cfg.chunk_size}")
     print(f"{'mode':<18}{'median ms':>10}{'p95 ms':>9}{'cpu median ms':>15}")
     for name, label in (("rgb", "rgb cached"), ("geosem", "geosem cached"), ("imagine", "geosem imagine")):
-        med, p95 = summary(res[name]["wall"])
+        med, p95 = statistics.median(res[name]["wall"]), float(np.percentile(res[name]["wall"], 95))
         print(f"{label:<18}{med:>10.2f}{p95:>9.2f}{statistics.median(res[name]['cpu']):>15.2f}")
     g, r = statistics.median(res["geosem"]["wall"]), statistics.median(res["rgb"]["wall"])
     gc, rc = statistics.median(res["geosem"]["cpu"]), statistics.median(res["rgb"]["cpu"])
-    print(f"geosem / rgb median: {g / r:.3f} wall, {gc / rc:.3f} cpu time (the robust one on a loaded machine)")
+    verdict = "met" if g <= BAR_MS else "NOT met"
+    print(f"bar: geosem cached median {g:.2f} ms <= {BAR_MS:.0f} ms: {verdict}")
+    print(f"geosem / rgb median: {g / r:.3f} wall, {gc / rc:.3f} cpu time (bar 1.00 +- 0.03)")
     print(f"imagine / cached median: {statistics.median(res['imagine']['wall']) / g:.2f}")
     print(f"load average at the end: {' '.join(f'{x:.1f}' for x in os.getloadavg())} (figures are pessimistic when > cores)")
 

@@ -24,6 +24,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
+# The figure the throughput work started from: tiny geosem at 64 px, batch 32, 2 threads, 770 ms
+# per step (docs/results.md, Table D, of the study run before it).
+BEFORE = {"samples_per_s": 41.6, "batch_size": 32, "source": "tiny geosem, 64 px, batch 32, 2 threads"}
+
+
 def matmul_peak_gflops(n: int = 2048, reps: int = 10) -> float:
     a, b = torch.randn(n, n), torch.randn(n, n)
     for _ in range(2):
@@ -131,7 +136,7 @@ def bench_autoencoder(data_path, preset: str, batch_size: int, steps: int = 5) -
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=None, help="dataset file; default: synthetic at 96 px")
+    ap.add_argument("--data", type=Path, default=None, help="dataset file; default: synthetic at the preset's resolution")
     ap.add_argument("--presets", default="tiny")
     ap.add_argument("--variants", default="rgb,geosem,plain")
     ap.add_argument("--steps", type=int, default=10)
@@ -144,7 +149,10 @@ def main() -> None:
     if data is None:
         from test_data_pipeline import write_synthetic
 
-        data = write_synthetic(Path(tempfile.mkdtemp()) / "synth.hdf5", episodes=8, length=40, res=96)
+        from model.config import PRESETS
+
+        res = PRESETS[args.presets.split(",")[0]].model["image_size"][0]
+        data = write_synthetic(Path(tempfile.mkdtemp()) / "synth.hdf5", episodes=8, length=40, res=res)
     peak = matmul_peak_gflops()
     print(f"threads {args.threads}; matmul peak (2048x2048 fp32) {peak:.0f} GFLOP/s; data {data}")
     print("(shared machine: other jobs may be running; compare figures from the same invocation)")
@@ -164,7 +172,11 @@ def main() -> None:
         if (preset, "rgb") in results and (preset, "geosem") in results:
             ratio = results[(preset, "geosem")]["step_s"] / results[(preset, "rgb")]["step_s"]
             cpu_ratio = results[(preset, "geosem")]["cpu_s"] / results[(preset, "rgb")]["cpu_s"]
-            print(f"[{preset}] step-time ratio geosem / rgb = {ratio:.2f} wall, {cpu_ratio:.2f} CPU (target <= 1.3)")
+            print(f"[{preset}] bar: step-time ratio geosem / rgb = {ratio:.2f} wall, {cpu_ratio:.2f} CPU (<= 1.3)")
+        if (preset, "geosem") in results and preset == "tiny" and args.batch_size == BEFORE["batch_size"]:
+            sps = results[(preset, "geosem")]["samples_per_s"]
+            print(f"[{preset}] bar: geosem {sps:.1f} samples/s = {sps / BEFORE['samples_per_s']:.2f}x the "
+                  f"{BEFORE['samples_per_s']} before ({BEFORE['source']}; >= 3x)")
 
 
 if __name__ == "__main__":

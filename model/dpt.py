@@ -28,54 +28,13 @@ from .layers import batch_mean, masked_mean
 from .preprocess import denormalize_depth, normalize_depth
 
 
-# The volumes (B, C, K, h, w) of the DPT neck are kept as K frames batched, (B*K, C, h, w), in
-# channels-last memory: the spatial (1, 3, 3) kernels are then 2D convolutions, which oneDNN runs
-# forward and backward several times faster than 3D ones with these few channels (measured in
-# docs/model.md), and the temporal (3, 1, 1) kernels one matmul over a window of frames. The
-# parameters are those of the 3D convolutions (Conv3d weights), so the math is theirs.
-
-
-def _frames_last(x: torch.Tensor) -> torch.Tensor:
-    return x.contiguous(memory_format=torch.channels_last)
-
-
 def _resize(x: torch.Tensor, size) -> torch.Tensor:
-    """Frames (N, C, h, w) -> (N, C, *size), bilinear (per frame: time untouched)."""
+    """(B, C, K, h, w) -> (B, C, K, *size), bilinear in space, time untouched."""
     if tuple(x.shape[-2:]) == tuple(size):
         return x
-    return F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
-
-
-def _spatial(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
-    """A (1, kh, kw) Conv3d applied to frames (N, C, h, w) as the 2D convolution it is."""
-    return F.conv2d(x, conv.weight[:, :, 0], conv.bias, conv.stride[1:], conv.padding[1:])
-
-
-def _temporal(conv: nn.Conv3d, x: torch.Tensor, frames: int) -> torch.Tensor:
-    """A (kt, 1, 1) Conv3d with zero padding (kt - 1) / 2 over time, on frames (B*K, C, h, w).
-
-    One matmul gives every tap's contribution of every frame; output frame k sums tap j of frame
-    k + j - pad (frames past either end are the zero padding, so they add nothing)."""
-    kt = conv.kernel_size[0]
-    pad = (kt - 1) // 2
-    N, C, h, w = x.shape
-    xl = x.permute(0, 2, 3, 1)  # (B*K, h, w, C), a view when channels-last
-    cout = conv.out_channels
-    taps = F.linear(xl, conv.weight[:, :, :, 0, 0].permute(2, 0, 1).reshape(kt * cout, C))  # (B*K, h, w, kt*Cout)
-    taps = taps.unflatten(0, (N // frames, frames)).unflatten(-1, (kt, cout))  # (B, K, h, w, kt, Cout)
-    out = []
-    for k in range(frames):
-        terms = [taps[:, k + j - pad, ..., j, :] for j in range(kt) if 0 <= k + j - pad < frames]
-        y = terms[0] if conv.bias is None else terms[0] + conv.bias
-        for t in terms[1:]:
-            y = y + t
-        out.append(y)
-    return torch.stack(out, dim=1).flatten(0, 1).permute(0, 3, 1, 2)  # (B*K, Cout, h, w), channels-last
-
-
-def _pointwise(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
-    """A 1x1x1 Conv3d on frames (N, C, h, w)."""
-    return F.conv2d(x, conv.weight[:, :, 0], conv.bias)
+    B, C, K, h, w = x.shape
+    y = F.interpolate(x.transpose(1, 2).reshape(B * K, C, h, w), size=tuple(size), mode="bilinear", align_corners=False)
+    return y.reshape(B, K, C, *size).transpose(1, 2)
 
 
 class Conv2p1d(nn.Module):
@@ -86,8 +45,8 @@ class Conv2p1d(nn.Module):
         self.spatial = nn.Conv3d(cin, cout, (1, 3, 3), padding=(0, 1, 1), bias=bias)
         self.temporal = nn.Conv3d(cout, cout, (3, 1, 1), padding=(1, 0, 0), bias=bias)
 
-    def forward(self, x, frames: int):
-        return _temporal(self.temporal, _spatial(self.spatial, x), frames)
+    def forward(self, x):
+        return self.temporal(self.spatial(x))
 
 
 class ResidualConvUnit3d(nn.Module):
@@ -96,12 +55,12 @@ class ResidualConvUnit3d(nn.Module):
         self.conv1 = Conv2p1d(features, features)
         self.conv2 = Conv2p1d(features, features)
 
-    def forward(self, x, frames: int):
-        return x + self.conv2(F.relu(self.conv1(F.relu(x), frames)), frames)
+    def forward(self, x):
+        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
 
 
 class Reassemble3d(nn.Module):
-    """Tokens of one tap -> a volume of K frames (B*K, c, s*gh, s*gw) (DPT Reassemble_s, 'ignore' readout)."""
+    """Tokens of one tap -> a (B, c, K, s*gh, s*gw) volume (DPT Reassemble_s, 'ignore' readout)."""
 
     def __init__(self, dim: int, channels: int, features: int, scale: float):
         super().__init__()
@@ -118,14 +77,8 @@ class Reassemble3d(nn.Module):
     def forward(self, tokens: torch.Tensor, frames: int, grid: tuple[int, int]) -> torch.Tensor:
         B, _, D = tokens.shape
         gh, gw = grid
-        w = self.project.weight[:, :, 0, 0, 0]  # (c, Dv): the 1x1x1 projection is a matmul per token
-        x = F.linear(tokens.reshape(B * frames, gh, gw, D), w, self.project.bias).permute(0, 3, 1, 2)  # (B*K, c, gh, gw)
-        r = self.resample
-        if isinstance(r, nn.ConvTranspose3d):
-            x = F.conv_transpose2d(x, r.weight[:, :, 0], r.bias, r.stride[1:])
-        elif isinstance(r, nn.Conv3d):
-            x = _spatial(r, x)
-        return _spatial(self.out, _frames_last(x))  # (B*K, F, s*gh, s*gw)
+        x = tokens.reshape(B, frames, gh, gw, D).permute(0, 4, 1, 2, 3)  # (B, Dv, K, gh, gw)
+        return self.out(self.resample(self.project(x)))  # (B, F, K, s*gh, s*gw)
 
 
 class FusionBlock3d(nn.Module):
@@ -143,9 +96,9 @@ class FusionBlock3d(nn.Module):
         self.rcu2 = ResidualConvUnit3d(features)
         self.out = nn.Conv3d(features, features, 1)
 
-    def forward(self, path: torch.Tensor | None, skip: torch.Tensor, frames: int) -> torch.Tensor:
-        x = skip if self.rcu1 is None else _resize(path, skip.shape[-2:]) + self.rcu1(skip, frames)
-        return _pointwise(self.out, self.rcu2(x, frames))  # (B*K, F, h, w) at the skip's size
+    def forward(self, path: torch.Tensor | None, skip: torch.Tensor) -> torch.Tensor:
+        x = skip if self.rcu1 is None else _resize(path, skip.shape[-2:]) + self.rcu1(skip)
+        return self.out(self.rcu2(x))  # (B, F, K, h, w) at the skip's size
 
 
 class DenseHead(nn.Module):
@@ -160,8 +113,8 @@ class DenseHead(nn.Module):
         self.conv3 = nn.Conv3d(hidden, out, 1)
 
     def forward(self, x):
-        x = _resize(_spatial(self.conv1, x), self.size)  # (B*K, F/2, Ho, Wo)
-        return _pointwise(self.conv3, F.relu(_spatial(self.conv2, F.relu(x))))  # (B*K, out, Ho, Wo)
+        x = _resize(self.conv1(x), self.size)  # (B, F/2, K, Ho, Wo)
+        return self.conv3(F.relu(self.conv2(F.relu(x))))  # (B, out, K, Ho, Wo)
 
 
 def _weighted_mean(err: torch.Tensor, frame_mask, weight: torch.Tensor | None) -> torch.Tensor:
@@ -200,16 +153,15 @@ class DenseHeads(nn.Module):
         Returns {"depth": (B, K, Ho, Wo) normalized depth in [0, 1], "seg": (B, K, classes, Ho, Wo)
         logits} for the heads that exist.
         """
-        B = taps[0].shape[0]
-        vols = [r(t, frames, self.grid) for r, t in zip(self.reassemble, taps)]  # (B*K, F, h_i, w_i)
+        vols = [r(t, frames, self.grid) for r, t in zip(self.reassemble, taps)]
         path = None
         for fuse, vol in zip(reversed(self.fusion), reversed(vols)):  # coarse to fine
-            path = fuse(path, vol, frames)  # (B*K, F, h_i, w_i)
+            path = fuse(path, vol)  # (B, F, K, h_i, w_i)
         out = {}
         if self.geometry is not None:
-            out["depth"] = torch.sigmoid(self.geometry(path)[:, 0]).unflatten(0, (B, frames))  # (B, K, Ho, Wo)
+            out["depth"] = torch.sigmoid(self.geometry(path)[:, 0])  # (B, K, Ho, Wo)
         if self.semantic is not None:
-            out["seg"] = self.semantic(path).unflatten(0, (B, frames))  # (B, K, classes, Ho, Wo)
+            out["seg"] = self.semantic(path).transpose(1, 2)  # (B, K, classes, Ho, Wo)
         return out
 
     def losses(self, taps: list[torch.Tensor], frames: int, batch: dict, frame_mask,

@@ -97,18 +97,34 @@ def rope_1d(positions: torch.Tensor, head_dim: int, theta: float) -> torch.Tenso
 
 
 def rope_rotations(angles: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """Angles (N, hd/2) -> unit complex rotations (N, 1, hd/2) in the complex type matching dtype."""
-    a = angles.to(dtype)
-    return torch.polar(torch.ones_like(a), a)[:, None, :]
+    """Angles (N, hd/2) -> the rotations (N, 1, hd/2, 2) as (cos, sin) pairs, in dtype.
+
+    Real pairs rather than complex numbers so that a compiled graph (inductor generates no code
+    for complex operators) and the eager path share one table; `apply_rope` views them as complex
+    numbers where that is the faster kernel.
+    """
+    a = angles.to(dtype)[:, None, :]
+    return torch.stack([torch.cos(a), torch.sin(a)], dim=-1)
 
 
 def apply_rope(x: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
-    """Rotate channel pairs (2i, 2i+1) as complex numbers (Wan's rope_apply).
+    """Rotate channel pairs (2i, 2i+1) by the angles of `rot` (Wan's rope_apply).
 
-    x (B, N, nh, hd) contiguous in the last dim; rot (N, 1, hd/2) complex -> (B, N, nh, hd).
+    x (B, N, nh, hd) contiguous in the last dim; rot (N, 1, hd/2, 2) from `rope_rotations`.
+    Eager: one complex multiplication (one kernel). Under torch.compile: the same rotation in
+    real arithmetic, which inductor fuses; the two agree to float rounding (tested).
     """
+    if torch.compiler.is_compiling():
+        return apply_rope_real(x, rot)
     xc = torch.view_as_complex(x.unflatten(-1, (-1, 2)))  # (B, N, nh, hd/2) complex
-    return torch.view_as_real(xc * rot).flatten(-2)
+    return torch.view_as_real(xc * torch.view_as_complex(rot)).flatten(-2)
+
+
+def apply_rope_real(x: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+    """apply_rope in real arithmetic: (x0, x1) -> (x0 cos - x1 sin, x0 sin + x1 cos)."""
+    x0, x1 = x.unflatten(-1, (-1, 2)).unbind(-1)  # (B, N, nh, hd/2) each
+    c, s = rot.unbind(-1)  # (N, 1, hd/2) each
+    return torch.stack([x0 * c - x1 * s, x0 * s + x1 * c], dim=-1).flatten(-2)
 
 
 # Patchify -----------------------------------------------------------------------------------

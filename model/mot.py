@@ -97,8 +97,8 @@ class TextProjection(nn.Module):
 class Part:
     """A run of one expert's tokens that share a noise level and a row of the mask.
 
-    x (B, n, D); mod (B, 1, 6, D) the adaLN base of their noise level; rope (n, 1, hd/2) complex
-    rotations of their positions.
+    x (B, n, D); mod (B, 1, 6, D) the adaLN base of their noise level; rope (n, 1, hd/2, 2) the
+    (cos, sin) rotations of their positions (layers.rope_rotations).
     """
 
     x: torch.Tensor

@@ -64,6 +64,13 @@ class TrainConfig:
     keep_checkpoints: int = 3
     num_threads: int = 0  # torch intra-op threads per process; 0 keeps torch's choice
     device: str = "cpu"
+    # torch.compile the training forward (inductor): the same math as eager to float rounding
+    # (tested), about 1.5x faster per step on the CPU; the first run of a config compiles for
+    # minutes, later ones reuse inductor's on-disk cache (the time is logged as "compile_s").
+    compile: bool = False
+    # bf16 autocast of the forward on a GPU ("bf16"); "none" keeps float32 (CPUs without bf16
+    # matrix units gain nothing from it, but it runs there and stays close to float32, tested).
+    amp: str = "none"
     # A finished run whose frozen stage-1 autoencoder and latent statistics this run reuses
     # instead of training its own (the paper's one frozen VAE for every variant); None trains one.
     autoencoder_from: str | None = None
@@ -75,6 +82,8 @@ class TrainConfig:
                 raise ValueError(f"{name} ({getattr(self, name)}) must be >= 1")
         if self.ae_crop < 0:
             raise ValueError(f"ae_crop ({self.ae_crop}) must be >= 0 (0 trains on whole mosaics)")
+        if self.amp not in ("none", "bf16"):
+            raise ValueError(f"amp ({self.amp!r}) must be 'none' or 'bf16'")
         if self.ae_weight not in AE_WEIGHTS:
             raise ValueError(f"ae_weight ({self.ae_weight!r}) must be one of {', '.join(AE_WEIGHTS)}")
         if self.ae_weight_gain < 0 or not 0.0 <= self.ae_focus <= 1.0:
@@ -201,7 +210,7 @@ def resolve_run_config(data_paths, variant: str, preset: str, file_config: dict 
 
 # Config keys a resume may change: they extend or re-pace the run without changing what it learns.
 RESUMABLE_KEYS = {"train.steps", "train.log_every", "train.val_every", "train.ckpt_every",
-                  "train.keep_checkpoints", "train.num_threads", "train.device"}
+                  "train.keep_checkpoints", "train.num_threads", "train.device", "train.compile"}
 
 
 def config_differences(old: dict, new: dict, ignore=RESUMABLE_KEYS) -> list[str]:

@@ -59,12 +59,16 @@ class TrainSummary:
     is_main: bool = True  # rank 0 (the only rank that writes and reports)
 
 
-def forward_backward(model, opt, batch: dict, dist: Dist) -> dict | None:
+def forward_backward(model, opt, batch: dict, dist: Dist, amp: str = "none") -> dict | None:
     """Losses and gradients of this rank's share of the global batch (DDP averages them).
 
+    amp "bf16": the forward under bf16 autocast (the losses and the backward stay float32).
     None, with no gradient computed, when the loss is non-finite on any rank.
     """
-    out = model(batch)
+    device = next(iter(batch.values())).device.type
+    with torch.autocast(device, dtype=torch.bfloat16, enabled=amp == "bf16"):
+        out = model(batch)
+    out = {k: v.float() if torch.is_tensor(v) else v for k, v in out.items()}
     if not all_finite(out["loss"], dist):
         return None
     opt.zero_grad(set_to_none=True)
@@ -147,6 +151,8 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
         # different noise per rank; rank 0 of a DDP run draws what a single process draws
         torch.manual_seed(cfg.seed * 1000 + 1 + dist.rank)
     model = wrap_ddp(wam, dist, cfg.device)
+    if cfg.compile:
+        model = torch.compile(model)  # compiles on the first step (inductor; cached on disk)
     model.train()
     return _Training(wam, model, opt, sched, ema, sampler, step)
 
@@ -154,7 +160,7 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
 def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, device) -> float:
     """One step on the next batch; returns the gradient norm before clipping."""
     batch = to_torch(data.batch(t.sampler.next()), device)
-    out = forward_backward(t.model, t.opt, batch, dist)
+    out = forward_backward(t.model, t.opt, batch, dist, cfg.amp)
     if out is None:
         where = f"the last good checkpoint is {t.folder}" if t.folder else "no checkpoint was written yet"
         raise NonFiniteLoss(f"the training loss became non-finite at step {t.step}; {where}")
@@ -236,8 +242,15 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
         log.write({"stage": "wam", "split": "val", "step": 0, **validate(t.ema.model, data, cfg, device)})
     barrier(dist)
     t.t_loop = time.perf_counter()
+    first = t.step
     while t.step < end:
         gnorm = _optimizer_step(t, data, cfg, dist, device)
+        if cfg.compile and t.step == first + 1:  # the first compiled step pays for the compilation
+            compile_s = time.perf_counter() - t.t_loop
+            bar.write(f"compiled the training step in {compile_s:.1f} s")
+            if dist.main:
+                log.write({"stage": "wam", "compile_s": compile_s})
+            t.t_loop, t.samples = time.perf_counter(), 0  # samples/s of the compiled steps
         bar.update(1)
         if t.step % cfg.log_every == 0 or t.step == end:
             _log_step(t, gnorm, dist, log, bar)

@@ -70,7 +70,7 @@ class GeoSemWAM(nn.Module):
         t, i, j = torch.meshgrid(torch.arange(frames), torch.arange(gh), torch.arange(gw), indexing="ij")
         video_pos = torch.stack([t, i, j], -1).reshape(-1, 3)  # (F*gh*gw, 3) frame-major like patchify
         state_pos = torch.tensor([[-1, 0, 0]])
-        # Angles (not complex rotations) as buffers so that .double() / .to() convert them; the
+        # Angles (not rotation tables) as buffers so that .double() / .to() convert them; the
         # rotations are built once per forward. Non-persistent: derived from the config.
         self.register_buffer("rope_video", rope_3d(video_pos, cfg.head_dim, cfg.rope_theta), persistent=False)
         self.register_buffer("rope_state", rope_3d(state_pos, cfg.head_dim, cfg.rope_theta), persistent=False)

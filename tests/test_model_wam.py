@@ -485,3 +485,62 @@ def test_the_gated_batch_mean_keeps_the_supervised_samples_only():
     assert float(_weighted_mean(err, mask, torch.tensor([1.0, 0.0, 0.0]))) == pytest.approx(2.0)
     assert float(_weighted_mean(err, mask, torch.tensor([0.5, 0.0, 0.5]))) == pytest.approx(3.5)
     assert float(_weighted_mean(err, mask, torch.zeros(3))) == 0.0
+
+
+def test_real_rope_equals_the_complex_rotation():
+    from model.layers import apply_rope, apply_rope_real, rope_3d, rope_rotations
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 7, 3, 12, generator=g)
+    pos = torch.randint(0, 5, (7, 3), generator=g)
+    angles = rope_3d(pos, 12, 10000.0)  # (7, 6)
+    rot = rope_rotations(angles, x.dtype)
+    # the earlier implementation: unit complex rotations from torch.polar, one complex product
+    old = torch.polar(torch.ones_like(angles), angles)[:, None, :]
+    ref = torch.view_as_real(torch.view_as_complex(x.unflatten(-1, (-1, 2))) * old).flatten(-2)
+    torch.testing.assert_close(apply_rope(x, rot), ref, atol=1e-5, rtol=0)
+    torch.testing.assert_close(apply_rope_real(x, rot), apply_rope(x, rot), atol=1e-5, rtol=0)
+    assert (apply_rope(x, rot) - x).abs().max() > 0.1  # it does rotate
+
+
+# Compiled and mixed-precision paths ---------------------------------------------------------------
+def _loss_and_grads(model, batch, fwd=None):
+    torch.manual_seed(0)
+    model.zero_grad(set_to_none=True)
+    out = (fwd if fwd is not None else model)(batch)
+    out["loss"].backward()
+    return float(out["loss"]), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
+def test_the_compiled_forward_equals_eager(backend):
+    # aot_eager traces the graph as inductor does (the real-arithmetic RoPE included) without
+    # generating code; inductor also generates it. Each takes about a minute on this small model.
+    torch._dynamo.reset()
+    cfg = small_cfg("geosem")
+    model = randomize(GeoSemWAM(cfg))
+    batch = make_batch(cfg)
+    loss, grads = _loss_and_grads(model, batch)
+    c_loss, c_grads = _loss_and_grads(model, batch, torch.compile(model, backend=backend))
+    assert c_loss == pytest.approx(loss, abs=1e-5)
+    assert grads.keys() == c_grads.keys()
+    for name in grads:
+        torch.testing.assert_close(c_grads[name], grads[name], atol=1e-5, rtol=1e-4, msg=name)
+
+
+def test_bf16_autocast_runs_and_stays_close_to_float32():
+    from model.distributed import Dist
+    from model.train import forward_backward
+
+    cfg = small_cfg("geosem")
+    model = randomize(GeoSemWAM(cfg))
+    opt = torch.optim.SGD(model.parameters(), lr=0.0)
+    batch = make_batch(cfg)
+    torch.manual_seed(0)
+    full = forward_backward(model, opt, batch, Dist())
+    torch.manual_seed(0)
+    half = forward_backward(model, opt, batch, Dist(), amp="bf16")
+    assert half["loss"].dtype == torch.float32
+    for k in ("rgb", "geo", "sem", "act", "loss"):
+        assert float(half[k]) == pytest.approx(float(full[k]), rel=0.05), k
