@@ -106,6 +106,18 @@ class Part:
     rope: torch.Tensor
 
 
+def _linear(m: nn.Linear, x):
+    return F.linear(x, m.weight, m.bias)
+
+
+def _norm(m: nn.LayerNorm, x):
+    return F.layer_norm(x, m.normalized_shape, m.weight, m.bias, m.eps)
+
+
+def _rms(m: RMSNorm, x):
+    return F.rms_norm(x, (x.shape[-1],), m.weight, m.eps)
+
+
 class ExpertBlock(nn.Module):
     """One expert's weights in one MoT layer (everything but the attention op itself)."""
 
@@ -141,26 +153,30 @@ class ExpertBlock(nn.Module):
         `modulation_of` returns them (the inference loop's are fixed by the schedule)."""
         return list(zip(*(t.unbind(0) for t in self.modulation_of(mod))))
 
+    # The block's submodules are called in their functional form: the same parameters and math
+    # without nn.Module's call machinery, which the Euler loop would pay ~40 x 10 times per chunk.
     def self_qkv(self, x, mod, rope) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Tokens (B, n, D) -> rotated, normalized q, k and v (B, nh, n, hd) for the shared attention."""
-        h = torch.addcmul(mod[0], self.norm1(x), mod[1])  # x * (1 + scale) + shift
-        q, k, v = self.qkv(h).split(self.inner, dim=-1)  # 3 x (B, n, nh*hd)
-        q = apply_rope(self.q_norm(q).unflatten(-1, (self.heads, self.head_dim)), rope).transpose(1, 2)
-        k = apply_rope(self.k_norm(k).unflatten(-1, (self.heads, self.head_dim)), rope).transpose(1, 2)
+        h = torch.addcmul(mod[0], _norm(self.norm1, x), mod[1])  # x * (1 + scale) + shift
+        q, k, v = _linear(self.qkv, h).split(self.inner, dim=-1)  # 3 x (B, n, nh*hd)
+        q = apply_rope(_rms(self.q_norm, q).unflatten(-1, (self.heads, self.head_dim)), rope).transpose(1, 2)
+        k = apply_rope(_rms(self.k_norm, k).unflatten(-1, (self.heads, self.head_dim)), rope).transpose(1, 2)
         return q, k, self._heads(v)
 
     def context_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Projected text (B, L, D) -> cross-attention k, v (B, nh, L, hd)."""
-        k, v = self.cross_kv(ctx).split(self.inner, dim=-1)
-        return self._heads(self.cross_k_norm(k)), self._heads(v)
+        k, v = _linear(self.cross_kv, ctx).split(self.inner, dim=-1)
+        return self._heads(_rms(self.cross_k_norm, k)), self._heads(v)
 
     def finish(self, x, o, mod, ctx_kv, text_mask) -> torch.Tensor:
         """The rest of the block after the shared attention: o (B, nh, n, hd) -> new x (B, n, D)."""
-        x = torch.addcmul(x, self.o(o.transpose(1, 2).flatten(2)), mod[2])  # gated residual
-        cq = self._heads(self.cross_q_norm(self.cross_q(self.norm_cross(x))))  # (B, nh, n, hd)
+        x = torch.addcmul(x, _linear(self.o, o.transpose(1, 2).flatten(2)), mod[2])  # gated residual
+        cq = self._heads(_rms(self.cross_q_norm, _linear(self.cross_q, _norm(self.norm_cross, x))))  # (B, nh, n, hd)
         c = F.scaled_dot_product_attention(cq, ctx_kv[0], ctx_kv[1], attn_mask=text_mask)  # (B, nh, n, hd)
-        x = x + self.cross_o(c.transpose(1, 2).flatten(2))
-        return torch.addcmul(x, self.ffn(torch.addcmul(mod[3], self.norm2(x), mod[4])), mod[5])
+        x = x + _linear(self.cross_o, c.transpose(1, 2).flatten(2))
+        h = torch.addcmul(mod[3], _norm(self.norm2, x), mod[4])
+        ffn = _linear(self.ffn.fc2, F.gelu(_linear(self.ffn.fc1, h), approximate="tanh"))  # layers.FeedForward
+        return torch.addcmul(x, ffn, mod[5])
 
     def cached_step(self, x, mod, rope, kv_prefix, ctx_kv, text_mask) -> torch.Tensor:
         """This expert alone against cached CUR K/V (an Euler step of the action tokens): the

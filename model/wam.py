@@ -293,7 +293,10 @@ class GeoSemWAM(nn.Module):
         both experts' per-block cross-attention keys and values of the instruction tokens and
         their key-padding mask (B, 1, 1, L)."""
         kv = self._context_kv(self.video_text(text), self.action_text(text))
-        return {"kv": kv, "text_mask": text_mask[:, None, None, :].bool()}
+        # Nothing padded (one instruction): no key-padding mask at all, which halves the cost
+        # of the small cross-attentions (measured); the check is once per instruction.
+        mask = None if bool(text_mask.all()) else text_mask[:, None, None, :].bool()
+        return {"kv": kv, "text_mask": mask}
 
     def _with_state(self, context: dict, state) -> dict:
         """The instruction context completed with this observation's state token (state_input
@@ -309,7 +312,7 @@ class GeoSemWAM(nn.Module):
         kv = [{"video": cat(c["video"], blk.video.context_kv(sv)), "action": cat(c["action"], blk.action.context_kv(sa))}
               for blk, c in zip(self.blocks, context["kv"])]
         m = context["text_mask"]
-        return {"kv": kv, "text_mask": torch.cat([m, m.new_ones(*m.shape[:-1], 1)], dim=-1)}
+        return {"kv": kv, "text_mask": None if m is None else torch.cat([m, m.new_ones(*m.shape[:-1], 1)], dim=-1)}
 
     @torch.no_grad()
     def sampling_plan(self, steps: int | None = None, dtype=torch.float32, device=None) -> dict:
