@@ -6,6 +6,7 @@ import contextlib
 
 import typer
 
+from geosem_common.lifetime import sigterm_as_interrupt
 from geosem_common.schema import SchemaError
 
 
@@ -15,9 +16,14 @@ class UserError(Exception):
 
 @contextlib.contextmanager
 def user_errors():
-    """Turn UserError and the libraries' own input errors into `error: <sentence>` and exit 2."""
+    """Turn UserError and the libraries' own input errors into `error: <sentence>` and exit 2.
+
+    SIGTERM (`kill PID`) is handled like Ctrl-C: the command unwinds, removes what it had not
+    finished writing, and exits 130.
+    """
     try:
-        yield
+        with sigterm_as_interrupt():
+            yield
     except (UserError, SchemaError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from geosem_common.lifetime import watch_parent
 from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
 from sim.env import check_resolution, make_env
 from sim.recording import DatasetWriter, EpisodeRecord, record_episode
@@ -71,7 +73,11 @@ class CollectSummary:
 _ENV = None
 
 
-def _init_worker(task: str, scene: str, resolution: int) -> None:
+def _init_worker(task: str, scene: str, resolution: int, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        watch_parent(parent_pid)  # a killed collection must not leave its workers running
+        # Ctrl-C reaches the whole process group; the parent alone handles it and ends us.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ.setdefault("MUJOCO_GL", "egl")  # before the environment loads mujoco
     global _ENV
     _ENV = make_env(task, scene, resolution)
@@ -95,7 +101,7 @@ def _records(cfg: CollectConfig, start: int):
             _ENV.close()
         return
     pool = ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                               initargs=(cfg.task, cfg.scene, cfg.resolution))
+                               initargs=(cfg.task, cfg.scene, cfg.resolution, os.getpid()))
     pending = {}
     next_submit = start
     try:
@@ -111,9 +117,22 @@ def _records(cfg: CollectConfig, start: int):
             yield index, rec
             index += 1
     finally:
-        for f in pending.values():
-            f.cancel()
-        pool.shutdown(wait=False, cancel_futures=True)
+        _stop(pool, pending)
+
+
+def _stop(pool: ProcessPoolExecutor, pending: dict) -> None:
+    """End the workers now: the episodes still running are not needed (enough were kept, or the
+    collection was interrupted), and waiting for them would keep an interrupted command alive."""
+    for f in pending.values():
+        f.cancel()
+    # The executor has no public way to stop running tasks before Python 3.14's terminate_workers().
+    processes = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        if p.is_alive():
+            p.terminate()
+    for p in processes:
+        p.join(5.0)
 
 
 def collect(cfg: CollectConfig, progress: Callable[[int, int], None] | None = None) -> CollectSummary:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import pickle
+import signal
 import sys
 import threading
 import time
@@ -33,6 +34,7 @@ from multiprocessing.connection import Client, Listener
 
 import numpy as np
 
+from geosem_common.lifetime import watch_parent
 from geosem_common.policy import reset_policy
 
 # 2: "act" replies with the whole chunk (version 1 cut it to the policy's own n_action_steps and
@@ -107,12 +109,18 @@ def limit_threads(threads: int | None) -> None:
         torch.set_num_threads(threads)
 
 
-def serve(factory, host: str, port: int, authkey: bytes, ready, threads: int | None = None) -> None:
+def serve(factory, host: str, port: int, authkey: bytes, ready, threads: int | None = None,
+          parent_pid: int | None = None) -> None:
     """Server process body: build the policy, report the address on `ready`, answer clients.
 
     One client at a time; the server exits on a "close" request or when `ready` (the parent's
     end of the pipe) closes, so it never outlives the process that started it.
     """
+    # Ctrl-C reaches the whole process group: the parent handles it and stops this server (a
+    # KeyboardInterrupt here would only print a traceback of a process nobody watches).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent_pid is not None:
+        watch_parent(parent_pid)  # also while the policy loads, before the pipe below is watched
     limit_threads(threads)
     try:
         policy = factory()
@@ -179,7 +187,8 @@ class PolicyServer:
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe()
         self.process = ctx.Process(
-            target=serve, args=(self.factory, self.host, self.port, self.authkey, child, self.threads), daemon=True
+            target=serve, args=(self.factory, self.host, self.port, self.authkey, child, self.threads, os.getpid()),
+            daemon=True
         )
         self.process.start()
         child.close()

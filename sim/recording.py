@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from geosem_common import schema
+from geosem_common.lifetime import partial_path, remove_stale_partials
 from geosem_common.policy import EXPERT
 from sim.env import CONTROL_HZ
 from sim.loop import LoopHooks, run_loop
@@ -98,7 +99,8 @@ class DatasetWriter:
         if mode not in ("w", "a"):
             raise ValueError(f"mode must be 'w' or 'a', got {mode!r}")
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.partial-{os.getpid()}")
+        remove_stale_partials(self.path)  # what killed collections into this path left behind
+        self.tmp = partial_path(self.path)
         self.resolution = (int(resolution), int(resolution))
         self.cameras = tuple(cameras)
         if mode == "a":

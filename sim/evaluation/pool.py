@@ -13,6 +13,7 @@ import signal
 from collections.abc import Callable
 from pathlib import Path
 
+from geosem_common.lifetime import watch_parent
 from geosem_common.policy import EXPERT, is_expert
 from sim.env import CONTROL_HZ, make_env
 from sim.evaluation.config import EpisodeJob, EvalConfig
@@ -72,7 +73,9 @@ class EpisodeRunner:
 _RUNNER: EpisodeRunner | None = None
 
 
-def _worker_init(blob: bytes, threads: int) -> None:
+def _worker_init(blob: bytes, threads: int, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        watch_parent(parent_pid)  # a killed evaluation must not leave its workers running
     # Ctrl-C reaches the whole process group; the parent alone handles it and terminates us.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # Unpickling the factories may import torch: limit its threads first so that W workers
@@ -99,7 +102,7 @@ def run_pool(jobs: list[EpisodeJob], policies: dict, config: EvalConfig, video_d
     threads = config.threads or max(1, (os.cpu_count() or 1) // workers)
     # spawn, not fork: MuJoCo's EGL context and torch's thread pools do not survive a fork.
     ctx = mp.get_context("spawn")
-    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(blob, threads))
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(blob, threads, os.getpid()))
     try:
         for record in pool.imap_unordered(_worker_run, jobs):
             finished(record)

@@ -1,0 +1,110 @@
+"""How long the processes of a command live, and what a killed one leaves behind.
+
+    with sigterm_as_interrupt():          # `kill PID` unwinds like Ctrl-C: finally blocks run
+        ...
+    watch_parent(parent_pid)              # in a worker: exit as soon as the parent is gone
+    tmp = partial_path(out)               # .out.partial-<pid>, renamed into place when complete
+    remove_stale_partials(out)            # partial files of writers that no longer run
+
+A worker blocked on its task queue never notices that its parent was killed (it holds its own
+copy of the queue's write end, so it never reads end-of-file), and a writer killed with SIGKILL
+runs no cleanup. The first is handled by each worker watching its parent, the second by the next
+writer of the same output, which removes the partial files of processes that are gone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import glob
+import os
+import shutil
+import signal
+import threading
+import time
+from pathlib import Path
+
+# How often a worker checks that its parent still runs (s): well inside the 5 s a killed
+# command's processes may outlive it, and a negligible cost (one getppid per period).
+PARENT_POLL_S = 0.25
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """Within the block, SIGTERM raises KeyboardInterrupt in the main thread, as Ctrl-C does.
+
+    Outside the main thread (where signal handlers cannot be set) the block runs unchanged.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _watch(parent_pid: int, period_s: float) -> None:
+    while True:
+        if os.getppid() != parent_pid:
+            os._exit(1)  # the parent is gone (we were re-parented): nothing left to work for
+        time.sleep(period_s)
+
+
+def watch_parent(parent_pid: int, period_s: float = PARENT_POLL_S) -> None:
+    """Exit this process within `period_s` of its parent's death, however the parent died.
+
+    Call it first in a worker's initializer with the parent's pid (os.getpid() in the parent):
+    a parent that died before the worker started is then noticed too.
+    """
+    threading.Thread(target=_watch, args=(int(parent_pid), period_s), daemon=True,
+                     name="watch-parent").start()
+
+
+def partial_path(path: str | Path, pid: int | None = None) -> Path:
+    """The hidden file a writer fills before renaming it to `path`: .NAME.partial-PID."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.partial-{os.getpid() if pid is None else pid}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # it exists, under another user
+    return True
+
+
+def remove_stale_partials(path: str | Path) -> list[Path]:
+    """Remove the partial files of `path` whose writer process is gone; returns what was removed.
+
+    A live writer's file (another collection into the same path, still running) is left alone.
+    """
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    removed = []
+    prefix = f".{path.name}.partial-"
+    try:
+        candidates = list(parent.glob(f"{glob.escape(prefix)}*"))
+    except OSError:
+        return removed
+    for p in candidates:
+        pid = p.name[len(prefix):]
+        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
+            continue
+        try:
+            if p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            removed.append(p)
+        except FileNotFoundError:
+            pass  # another cleaner was faster
+    return removed
+
