@@ -11,7 +11,7 @@ import typer
 from geosem_cli.errors import UserError, as_user_error, user_errors
 from geosem_common.policy import EXPERT, check_n_action_steps
 from geosem_common.schema import DEFAULT_RESOLUTION
-from sim.deploy import DeployLogger, run_deploy
+from sim.deploy import DeployLogger, limit_simulation_threads, run_deploy, split_cores
 from sim.policy_server import PolicyServer, PolicyServerError
 from sim.seeds import episode_seed
 from sim.tasks import SCENES, check_scene, check_task
@@ -30,7 +30,7 @@ def deploy_command(
     resolution: int = typer.Option(None, "--resolution", help=f"Camera resolution (default: the checkpoint's, else {DEFAULT_RESOLUTION})."),
     realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="Keep the task's control rate (sleep between ticks)."),
     device: str = typer.Option("cpu", "--device", help="Torch device for the policy server."),
-    threads: int = typer.Option(None, "--threads", help="Torch threads of the policy server (default: torch's)."),
+    threads: int = typer.Option(None, "--threads", help="Torch threads of the policy server (default: the cores less one, which the simulation keeps)."),
 ) -> None:
     """Deploy a policy on the simulated robot and report its outcome, latency and loop jitter."""
     with user_errors():
@@ -62,7 +62,9 @@ def deploy_command(
             else:
                 from model.policy import WAMPolicy  # torch: only when a checkpoint is deployed
 
-                server = PolicyServer(functools.partial(WAMPolicy, checkpoint, device=device), threads=threads)
+                policy_threads, sim_threads = split_cores(threads)
+                limit_simulation_threads(sim_threads)
+                server = PolicyServer(functools.partial(WAMPolicy, checkpoint, device=device), threads=policy_threads)
                 try:
                     with as_user_error():  # a bad checkpoint raises its own CheckpointError here
                         server.start()

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from tqdm import tqdm
 
 from model import checkpoint as ckpt
@@ -97,7 +97,7 @@ def autoencoder_psnr(ae, store: D.FrameStore, frames: np.ndarray, device, max_fr
 def save_autoencoder(run_dir: Path, ae) -> None:
     """RUN_DIR/autoencoder.safetensors, written once stage 1 is complete (resume skips stage 1)."""
     tmp = run_dir / (AUTOENCODER_FILE + ".tmp")
-    save_file({k: v.contiguous().cpu() for k, v in ae.state_dict().items()}, str(tmp))
+    ckpt.save_tensors(ae.state_dict(), tmp)
     tmp.replace(run_dir / AUTOENCODER_FILE)
 
 

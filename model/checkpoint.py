@@ -13,6 +13,7 @@ replaced atomically afterwards, so an interrupted save never leaves a folder tha
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +50,19 @@ def _write_text_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def _file_mode() -> int:
+    """The mode open() gives a new file under this process's umask (0644 under the usual 022)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def save_tensors(tensors: dict, path: Path) -> None:
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(path))
+    # safetensors creates its files 0600; the weights are as readable as the JSON beside them
+    os.chmod(path, _file_mode())
+
+
 def _save_folder(folder: Path, config: dict, model_sd: dict, ae_sd: dict, stats: dict, extra=None) -> None:
     """Write a complete checkpoint folder atomically (temp folder + rename)."""
     folder = Path(folder)
@@ -58,8 +72,8 @@ def _save_folder(folder: Path, config: dict, model_sd: dict, ae_sd: dict, stats:
     tmp.mkdir(parents=True)
     (tmp / CONFIG).write_text(json.dumps(config, indent=2))
     (tmp / STATS).write_text(json.dumps(stats, indent=2))
-    save_file({k: v.detach().contiguous().cpu() for k, v in model_sd.items()}, str(tmp / MODEL))
-    save_file({k: v.detach().contiguous().cpu() for k, v in ae_sd.items()}, str(tmp / AUTOENCODER))
+    save_tensors(model_sd, tmp / MODEL)
+    save_tensors(ae_sd, tmp / AUTOENCODER)
     if extra is not None:
         torch.save(extra, tmp / TRAINING_STATE)
     if folder.exists():
@@ -98,6 +112,20 @@ def export(step_folder: Path, out: Path, drop_prefixes: tuple[str, ...]) -> Path
     config["exported_from"] = str(Path(ck.folder).resolve())
     _save_folder(Path(out), config, model_sd, ck.autoencoder, ck.stats)
     return Path(out)
+
+
+def remove_partial_folders(run_dir: Path) -> list[Path]:
+    """Remove what saves interrupted by a kill left in a run folder (step_N.partial, export.partial,
+    half-written .tmp files); a resume calls it before it writes anything."""
+    run_dir = Path(run_dir)
+    found = [*run_dir.glob("checkpoints/*.partial"), *run_dir.glob("*.partial"),
+             *run_dir.glob("checkpoints/*.tmp"), *run_dir.glob("*.tmp")]
+    for p in found:
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    return found
 
 
 def last_step_folder(run_dir: Path) -> Path | None:

@@ -91,6 +91,18 @@ class Layout:
     control_hz: float
     schema_version: int
     episodes: int
+    # How the data's images reach the network: model.image_size may differ from the resolution
+    # (the tiny preset's 96 px on the study's 64 px data). None in configs written before it.
+    image_resize: str | None = None
+
+
+def describe_resize(resolution, image_size) -> str:
+    """One line for Layout.image_resize, with model.preprocess.resize_images' methods."""
+    (h, w), (H, W) = tuple(resolution), tuple(image_size)
+    if (h, w) == (H, W):
+        return f"none: the data's {h}x{w} images are model.image_size"
+    how = "downsampled (area)" if h >= H and w >= W else "upsampled (bilinear)"
+    return f"{how} from the data's {h}x{w} to model.image_size {H}x{W} per camera"
 
 
 @dataclass
@@ -119,7 +131,10 @@ class RunConfig:
         out = {"variant": self.variant, "preset": self.preset, "data": list(self.data),
                "model": self.model.to_dict(), "train": asdict(self.train)}
         if self.layout is not None:
-            out["layout"] = asdict(self.layout)
+            layout = asdict(self.layout)
+            if layout["image_resize"] is None:  # a config written before the field keeps its keys
+                del layout["image_resize"]
+            out["layout"] = layout
         return out
 
     @classmethod
@@ -230,5 +245,6 @@ def add_layout(cfg: RunConfig) -> RunConfig:
         control_hz=first.control_hz,
         schema_version=schema.SCHEMA_VERSION,
         episodes=int(sum(len(i.episodes) for i in infos)),
+        image_resize=describe_resize(first.resolution, cfg.model.image_size),
     )
     return dataclasses.replace(cfg, layout=layout)

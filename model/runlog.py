@@ -26,3 +26,37 @@ class MetricsLog:
             return
         with open(self.path, "a") as f:
             f.write(json.dumps({**record, "elapsed_s": round(time.time() - self.t0, 3)}) + "\n")
+
+    def rewind(self, resumed_step: int | None, stage1_done: bool) -> int:
+        """Before a resume: keep only the records of what the resume does not redo; returns
+        how many were dropped.
+
+        A resume continues from its last checkpoint (resumed_step; None before the first one)
+        and retrains stage 1 unless it had finished, so the records written after those points
+        would otherwise appear twice. A line cut short by a killed process is dropped as well.
+        """
+        if self.path is None or not self.path.is_file():
+            return 0
+        kept, dropped = [], 0
+        for line in self.path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                dropped += 1
+                continue
+            if keep_on_resume(record, resumed_step, stage1_done):
+                kept.append(line)
+            else:
+                dropped += 1
+        if dropped:
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text("".join(line + "\n" for line in kept))
+            tmp.replace(self.path)
+        return dropped
+
+
+def keep_on_resume(record: dict, resumed_step: int | None, stage1_done: bool) -> bool:
+    """Whether a metrics record stays when a run resumes from resumed_step (None: no checkpoint)."""
+    if record.get("stage") == "autoencoder":
+        return stage1_done
+    return resumed_step is not None and int(record.get("step", 0)) <= resumed_step

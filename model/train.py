@@ -216,6 +216,9 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
 
     # -- resume: the newest complete step folder, its stats, the frozen autoencoder
     last, state, stats = _resume_point(run_dir) if resume else (None, None, None)
+    if resume and dist.main:
+        log.rewind(int(state["step"]) if state is not None else None, (run_dir / AUTOENCODER_FILE).is_file())
+        ckpt.remove_partial_folders(run_dir)
     ae = load_autoencoder(run_dir, config.model, device) if resume else None
     if ae is None and cfg.autoencoder_from is not None:
         ae = reuse_autoencoder(Path(cfg.autoencoder_from), config.model, device)

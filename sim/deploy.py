@@ -13,6 +13,7 @@ ideal schedule). Everything is logged to a rerun recording (`DeployLogger`).
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,6 +24,7 @@ from geosem_common.policy import reset_policy
 from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
 from sim.env import CONTROL_HZ, make_env
 from sim.loop import LoopHooks, run_loop
+from sim.policy_server import limit_threads
 from sim.visualize import log_action, log_cameras, log_class_table, log_observation
 
 # --------------------------------------------------------------------------------------------
@@ -131,6 +133,37 @@ class DeployLogger:
         if self.enabled:
             self.rec.flush()
             self.rec.disconnect()
+
+
+# --------------------------------------------------------------------------------------------
+# The cores
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its affinity mask, which a container or taskset narrows)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def split_cores(policy_threads: int | None = None, cores: int | None = None) -> tuple[int, int]:
+    """(policy server threads, simulation threads) that together fit the cores.
+
+    The simulation (MuJoCo, and Mesa's software rasterizer, which starts a thread per core by
+    default) gets one core, the policy the rest. Oversubscribed, both slow down badly: 1.9 s per
+    chunk measured with the defaults on a loaded 2-core machine, 86 ms with one policy thread.
+    A user's --threads is kept and the simulation gets what is left, at least one thread.
+    """
+    cores = available_cores() if cores is None else int(cores)
+    policy = policy_threads if policy_threads is not None else max(1, cores - 1)
+    return policy, max(1, cores - policy)
+
+
+def limit_simulation_threads(threads: int) -> None:
+    """Cap this process's rendering and OpenMP threads; call before the first environment is made."""
+    os.environ["LP_NUM_THREADS"] = str(threads)  # Mesa llvmpipe, read when EGL initializes
+    limit_threads(threads)
 
 
 # --------------------------------------------------------------------------------------------

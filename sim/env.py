@@ -114,6 +114,7 @@ class PandaEnv:
         self.q_target = HOME_QPOS.copy()
         self.gripper_cmd = 0.0
         mj.mj_step(self.model, self.data, SETTLE_STEPS)
+        mj.mj_forward(self.model, self.data)  # positions of the settled state (see _simulate)
         self._check_finite()
         self.t = 0
         return self.observation()
@@ -146,6 +147,10 @@ class PandaEnv:
         for k in range(1, SUBSTEPS + 1):
             d.ctrl[:7] = q_from + (q_to - q_from) * (k / SUBSTEPS)
             mj.mj_step(m, d)
+        # mj_step computes positions, contacts and camera poses before it integrates: without
+        # this, the observation's TCP pose, images and contacts would be those of one substep
+        # (2 ms) before its joint positions (measured: up to 0.5 mm of TCP position).
+        mj.mj_forward(m, d)
         self._check_finite()
 
     def _check_finite(self) -> None:

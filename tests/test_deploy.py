@@ -241,3 +241,13 @@ def test_cli_deploy_sim_refuses_bad_input_in_one_sentence(tmp_path):
     res = runner.invoke(app, ["deploy-sim", str(tmp_path / "nothing"), "--task", TASK])
     assert res.exit_code == 2 and "does not exist" in res.output
     assert len(res.output.strip().splitlines()) == 1
+
+
+def test_the_policy_and_the_simulation_share_the_cores_without_oversubscribing():
+    from sim.deploy import split_cores
+
+    assert split_cores(None, cores=2) == (1, 1)
+    assert split_cores(None, cores=16) == (15, 1)
+    assert split_cores(3, cores=8) == (3, 5)  # the user's count is kept, the simulation gets the rest
+    for cores in range(2, 33):
+        assert sum(split_cores(None, cores=cores)) == cores

@@ -121,3 +121,10 @@ def test_cli_reports_a_bad_override_in_one_sentence(tmp_path):
     r = CliRunner().invoke(app, ["train", "d.hdf5", "--out", str(tmp_path / "run"), "lr=abc", "--no-progress"])
     assert r.exit_code == 2 and "error: lr='abc' must be a number" in r.output
     assert not (tmp_path / "run").exists()
+
+
+def test_the_layout_says_how_images_are_resized_to_the_network():
+    from model.runconfig import describe_resize
+
+    assert describe_resize((64, 64), (96, 96)) == "upsampled (bilinear) from the data's 64x64 to model.image_size 96x96 per camera"
+    assert describe_resize((96, 96), (96, 96)).startswith("none")

@@ -152,3 +152,24 @@ def test_tasks_and_scenes_have_one_check_with_one_sentence():
         check_task("fly")
     with pytest.raises(ValueError, match=r"^unknown scene 'b3'; expected one of base, b1, b2, d$"):
         check_scene("b3")
+
+
+def test_tcp_state_is_the_forward_kinematics_of_the_joints_it_is_recorded_with(env):
+    from sim.robot import PandaKinematics, rot6d
+
+    kin = PandaKinematics()
+    obs = env.reset(3)
+    expert = env.expert()
+    worst = 0.0
+    for _ in range(8):
+        # in float64, from the simulator's own state: the observation is taken after mj_forward
+        q = env.data.qpos[env._arm_qadr]
+        pos, rot = kin.fk(q)
+        sim_pos, sim_rot = env.tcp_pose()
+        worst = max(worst, np.abs(sim_pos - pos).max(), np.abs(rot6d(sim_rot) - rot6d(rot)).max())
+        # and what is recorded (float32) is that pose rounded
+        pos32, rot32 = kin.fk(obs["joint_pos"].astype(np.float64))
+        np.testing.assert_allclose(obs["ee_pos"], pos32, atol=2e-6)
+        np.testing.assert_allclose(obs["ee_rot6d"], rot6d(rot32), atol=2e-6)
+        obs, done, _ = env.step(expert.act(obs)[0])
+    assert worst < 1e-9

@@ -89,6 +89,8 @@ def test_run_folder_layout_and_stats(geosem_run):
     assert set(stats["split"]["train"]).isdisjoint(stats["split"]["val"]) and stats["split"]["val"]
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["layout"]["cameras"] == list(schema.CAMERAS) and saved["train"]["steps"] == 40
+    # the file says how the 48 px data meets the 32 px network
+    assert saved["layout"]["image_resize"] == "downsampled (area) from the data's 48x48 to model.image_size 32x32 per camera"
     assert (run_dir / "export" / ckpt.MODEL).is_file() and not (run_dir / "export" / ckpt.TRAINING_STATE).exists()
 
 
@@ -236,3 +238,27 @@ def test_an_autoencoder_for_other_images_is_refused(data, tmp_path):
     missing = tiny_config(data, "rgb", steps=1, autoencoder_from=str(tmp_path / "nothing"))
     with pytest.raises(ConfigError, match="has no autoencoder.safetensors"):
         T.run(tmp_path / "other2", missing, progress=False)
+
+
+def test_a_resume_before_the_first_checkpoint_repeats_no_metrics_record(data, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "run"
+    cfg = tiny_config(data, steps=4, ckpt_every=100, ae_steps=2)
+    T.run(run_dir, cfg, progress=False, stop_after=2)
+    # as if killed before the first save: no checkpoint, a half-written save, a line cut short
+    shutil.rmtree(run_dir / "checkpoints")
+    (run_dir / "checkpoints" / "step_0000002.partial").mkdir(parents=True)
+    with open(run_dir / "metrics.jsonl", "a") as f:
+        f.write('{"stage": "wam", "st')
+    T.run(run_dir, cfg, resume=True, progress=False)
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    recs = [json.loads(line) for line in lines]  # every line parses
+    keys = [(r["stage"], r.get("split"), r.get("step")) for r in recs]
+    assert len(keys) == len(set(keys)), keys
+    assert [r["step"] for r in wam_records(run_dir)] == [1, 2, 3, 4]
+    assert not list((run_dir / "checkpoints").glob("*.partial"))
+    # the weights are as readable as the JSON beside them
+    last = ckpt.last_step_folder(run_dir)
+    modes = {p.name: p.stat().st_mode & 0o777 for p in [*last.iterdir(), run_dir / "autoencoder.safetensors"]}
+    assert modes[ckpt.MODEL] == modes[ckpt.CONFIG] == modes["autoencoder.safetensors"], modes
