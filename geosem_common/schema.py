@@ -1,17 +1,21 @@
 """The dataset schema: written once by `sim` (collect), read by `model` (train, probe) and by eval.
 
-Layout (HDF5, the robomimic / LIBERO convention)::
+Layout (HDF5, the robomimic / LIBERO convention, read by robomimic's own dataset code)::
 
-    /data                               attrs: see DATASET_ATTRS
+    /data                               attrs: see DATASET_ATTRS and ROBOMIMIC_ATTRS
     /data/demo_<i>                      attrs: see EPISODE_ATTRS
     /data/demo_<i>/actions              (T, ACTION_DIM) float32   see ACTION_CONVENTION
+    /data/demo_<i>/rewards              (T,) float32              sparse: 1 on the step that succeeds
     /data/demo_<i>/dones                (T,) uint8                1 on the last step
     /data/demo_<i>/obs/<key>            see obs_keys(cameras)
+    /mask/train, /mask/valid            demo names (bytes): robomimic's filter keys, a fixed split
 
 Per camera ``c`` (``third`` = fixed third-person, ``wrist`` = on the hand), per step:
 
     <c>_rgb         (T, H, W, 3) uint8
-    <c>_depth       (T, H, W)    float32  metres along the optical axis, clipped to DEPTH_RANGE
+    <c>_depth       (T, H, W, 1) float32  metres along the optical axis, clipped to DEPTH_RANGE;
+                                          (T, H, W) in version 1 files, which stay readable:
+                                          read it through depth_frames()
     <c>_seg         (T, H, W)    uint8    semantic class id, an index into the class table
     <c>_instance    (T, H, W)    int16    instance id (MuJoCo body id of the object, -1 for none)
     <c>_extrinsics  (T, 4, 4)    float32  camera-to-base transform (OpenCV camera axes:
@@ -37,7 +41,9 @@ from pathlib import Path
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+# 2: depth with a channel axis, and robomimic's total, env_args, rewards and masks.
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 CAMERAS = ("third", "wrist")
 
@@ -100,6 +106,12 @@ DATASET_ATTRS = (
     "state_keys",  # json list
     "total_steps",  # int
 )
+# What robomimic reads beside them (version 2 on): its name for the step count, and the
+# environment's description as JSON (see env_args()).
+ROBOMIMIC_ATTRS = ("total", "env_args")
+# robomimic's type codes name its own simulators (robosuite 1, gym 2, iGibson 3); this one is none.
+ENV_TYPE = "geosem-mujoco"
+VALID_FRACTION = 0.1  # share of demos in /mask/valid (robomimic's split_train_val default)
 EPISODE_ATTRS = ("instruction", "seed", "task", "variant", "num_samples", "success")
 
 
@@ -113,6 +125,37 @@ def obs_keys(cameras=CAMERAS) -> dict[str, type]:
 def state_vector(obs: dict) -> np.ndarray:
     """Concatenate the robot state in STATE_KEYS order: (..., STATE_DIM) float32."""
     return np.concatenate([np.asarray(obs[k], np.float32) for k in STATE_KEYS], axis=-1)
+
+
+def depth_frames(depth) -> np.ndarray:
+    """A stored depth array (T, H, W, 1), or (T, H, W) from a version 1 file, as (T, H, W)."""
+    depth = np.asarray(depth)
+    return depth[..., 0] if depth.ndim == 4 and depth.shape[-1] == 1 else depth
+
+
+def env_args(tasks, scenes, control_hz: float, cameras, resolution) -> str:
+    """data.attrs["env_args"]: robomimic's env_meta (env_name, type, env_kwargs) as JSON."""
+    tasks, scenes = sorted(set(tasks)), sorted(set(scenes))
+    kwargs = {
+        "task": tasks[0] if len(tasks) == 1 else tasks,
+        "scene": scenes[0] if len(scenes) == 1 else scenes,
+        "control_hz": float(control_hz),
+        "cameras": list(cameras),
+        "resolution": list(resolution),
+        "camera_depths": True,
+    }
+    return json.dumps({"env_name": "+".join(tasks), "type": ENV_TYPE, "env_kwargs": kwargs})
+
+
+def split_masks(num_demos: int) -> dict[str, list[str]]:
+    """/mask/train and /mask/valid: a fixed tenth of the demos held out (at least one of two or
+    more), the same for the same count, so that the same collection writes the same file."""
+    order = np.random.default_rng(0).permutation(num_demos)
+    n_valid = max(1, int(round(VALID_FRACTION * num_demos))) if num_demos >= 2 else 0
+    valid = set(order[:n_valid].tolist())
+    names = [f"demo_{i}" for i in range(num_demos)]
+    return {"train": [n for i, n in enumerate(names) if i not in valid],
+            "valid": [n for i, n in enumerate(names) if i in valid]}
 
 
 class SchemaError(ValueError):
@@ -162,8 +205,8 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
         if missing:
             raise SchemaError(f"{path}: /data is missing attributes {missing} (incomplete file?)")
         version = int(data.attrs["schema_version"])
-        if version != SCHEMA_VERSION:
-            raise SchemaError(f"{path}: schema version {version}, expected {SCHEMA_VERSION}")
+        if version not in READABLE_VERSIONS:
+            raise SchemaError(f"{path}: schema version {version}, expected one of {list(READABLE_VERSIONS)}")
         cameras = tuple(json.loads(data.attrs["cameras"]))
         class_names = tuple(json.loads(data.attrs["class_names"]))
         if class_names != CLASS_NAMES:
@@ -201,6 +244,8 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
                     raise SchemaError(
                         f"{path}: {name}/obs/{key} is {ds.dtype}{ds.shape}, expected {np.dtype(dtype)} with {T} steps"
                     )
+                if key.endswith("_depth") and not (ds.ndim == 3 or (ds.ndim == 4 and ds.shape[-1] == 1)):
+                    raise SchemaError(f"{path}: {name}/obs/{key} has shape {ds.shape}, expected (T, H, W, 1)")
                 here.add(key)
             for key in required:
                 if key not in here:

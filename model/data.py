@@ -140,7 +140,8 @@ def load_frames(
                     # kept as uint8 HWC: exact when the dataset is already at image_size
                     rgb.append((m * 255).round_().to(torch.uint8).permute(0, 2, 3, 1).numpy())  # (T, H, n*W, 3)
                     if with_depth:
-                        d = mosaic_maps([obs[f"{c}_depth"][()] for c in cameras], map_size, "depth", cameras)
+                        d = mosaic_maps([schema.depth_frames(obs[f"{c}_depth"][()]) for c in cameras], map_size,
+                                        "depth", cameras)
                         depth.append(d.numpy().astype(np.float32))  # (T, Ho, Wo) m
                     if with_seg:
                         s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], map_size, "seg", cameras)

@@ -243,7 +243,7 @@ def add_layout(cfg: RunConfig) -> RunConfig:
         action_dim=schema.ACTION_DIM,
         state_dim=schema.STATE_DIM,
         control_hz=first.control_hz,
-        schema_version=schema.SCHEMA_VERSION,
+        schema_version=first.schema_version,
         episodes=int(sum(len(i.episodes) for i in infos)),
         image_resize=describe_resize(first.resolution, cfg.model.image_size),
     )

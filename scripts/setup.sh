@@ -28,4 +28,7 @@ if ! "$VENV/bin/python" -c 'import torch, sys; sys.exit(0 if torch.__version__.s
     "$VENV/bin/python" -m pip install -q torch==2.13.0
 fi
 "$VENV/bin/python" -m pip install -q -e '.[test]'
+# robomimic's own dataset code reads our files in tests/test_robomimic.py. Without its
+# dependencies: they would replace torch 2.13.0 (pip resolves torchvision and a newer torch).
+"$VENV/bin/python" -m pip install -q --no-deps 'robomimic==0.3.0'
 echo "geosem is set up in $VENV (activate with: source $VENV/bin/activate)"

@@ -105,6 +105,10 @@ class DatasetWriter:
         self.cameras = tuple(cameras)
         if mode == "a":
             info = schema.validate(self.path)
+            if info.schema_version != schema.SCHEMA_VERSION:
+                raise schema.SchemaError(
+                    f"{self.path} has schema version {info.schema_version} (depth without a channel axis, no "
+                    f"rewards); appending needs version {schema.SCHEMA_VERSION}: collect into a new file")
             if info.resolution != self.resolution or info.cameras != self.cameras:
                 raise schema.SchemaError(
                     f"{self.path} has resolution {list(info.resolution)} and cameras {list(info.cameras)}, "
@@ -146,12 +150,18 @@ class DatasetWriter:
         dones = np.zeros(T, np.uint8)
         dones[-1] = 1
         g.create_dataset("dones", data=dones)
+        # robomimic's sparse reward: 1 for the action after which the task is done
+        rewards = np.zeros(T, np.float32)
+        rewards[-1] = float(rec.success)
+        g.create_dataset("rewards", data=rewards)
         obs = g.create_group("obs")
         expected = schema.obs_keys(self.cameras)
         for key, dtype in expected.items():
             if key not in rec.obs:
                 continue
             arr = np.asarray(rec.obs[key], dtype)
+            if key.endswith("_depth") and arr.ndim == 3:
+                arr = arr[..., None]  # (T, H, W, 1): the channel axis robomimic's depth modality expects
             image = any(key.endswith(f"_{m}") for m in IMAGE_KEYS)
             # Byte shuffling before LZF more than halves the wrist camera's float depth (measured
             # 1.65 -> 0.66 MB per episode at 96x96) and barely changes the other arrays.
@@ -172,10 +182,22 @@ class DatasetWriter:
         a["action_convention"] = schema.ACTION_CONVENTION
         a["action_dim"] = schema.ACTION_DIM
         a["state_keys"] = json.dumps(list(schema.STATE_KEYS))
+        episodes = [self.data[f"demo_{i}"].attrs for i in range(self.count)]
+        a["env_args"] = schema.env_args([e["task"] for e in episodes], [e["variant"] for e in episodes],
+                                        CONTROL_HZ, self.cameras, self.resolution)
+        a["total"] = int(self.total_steps)
+        self._write_masks()
         a["total_steps"] = int(self.total_steps)
         self.file.close()
         os.replace(self.tmp, self.path)
         return self.path
+
+    def _write_masks(self) -> None:
+        if "mask" in self.file:
+            del self.file["mask"]  # an appended file gets the split of all its demos
+        mask = self.file.create_group("mask")
+        for name, demos in schema.split_masks(self.count).items():
+            mask.create_dataset(name, data=np.array(demos, dtype="S"))
 
     def abort(self) -> None:
         try:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geosem_common.schema import CAMERAS, CLASS_NAMES, STATE_KEYS, DatasetInfo
+from geosem_common.schema import CAMERAS, CLASS_NAMES, STATE_KEYS, DatasetInfo, depth_frames
 
 # rerun (about a second to import) and h5py load inside the functions that use them: importing
 # this module must not slow down the commands that never record.
@@ -95,6 +95,9 @@ def log_episode(rec, demo, intrinsics: dict, resolution: tuple[int, int], camera
     actions = demo["actions"][()]
     keys = list(obs_group.keys())
     arrays = {k: obs_group[k][()] for k in keys}
+    for k in keys:
+        if k.endswith("_depth"):
+            arrays[k] = depth_frames(arrays[k])  # (T, H, W): version 1 files have no channel axis
     instruction = str(demo.attrs.get("instruction", ""))
     import rerun as rr
 

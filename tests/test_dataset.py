@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DATASET_ATTRS, SchemaError, validate
+from geosem_common.schema import (ACTION_DIM, CAMERAS, CLASS_NAMES, DATASET_ATTRS, SchemaError, depth_frames,
+                                  validate)
 from sim.env import make_env
 from sim.recording import DatasetWriter, record_episode
 
@@ -29,7 +30,11 @@ def test_round_trip_keeps_every_array(tmp_path):
         g = f["data/demo_0"]
         np.testing.assert_array_equal(g["actions"][()], rec.actions)
         for key, value in rec.obs.items():
-            np.testing.assert_array_equal(g["obs"][key][()], value, err_msg=key)
+            stored = g["obs"][key][()]
+            if key.endswith("_depth"):
+                assert stored.shape == value.shape + (1,)  # robomimic's depth layout: a channel axis
+                stored = depth_frames(stored)
+            np.testing.assert_array_equal(stored, value, err_msg=key)
         assert g["dones"][()].tolist() == [0] * (rec.num_samples - 1) + [1]
         assert g.attrs["instruction"] == rec.attrs["instruction"] and g.attrs["seed"] == 21
     # the first observation of each step precedes its action: action 0 moves from obs 0's pose
@@ -79,3 +84,28 @@ def test_dataset_info_and_view(tiny_dataset, tmp_path):
     assert rrd.read_bytes()[:4] == b"RRF2" and rrd.stat().st_size > 10_000
     result = runner.invoke(app, ["dataset", "view", str(tiny_dataset), "--episode", "7", "--rrd", str(rrd)])
     assert result.exit_code == 2 and "between 0 and 3" in result.output
+
+
+def test_a_version_1_file_with_depth_without_a_channel_axis_still_reads(tiny_dataset, tmp_path):
+    from model.data import load_frames
+
+    old = tmp_path / "v1.hdf5"
+    old.write_bytes(tiny_dataset.read_bytes())
+    with h5py.File(old, "a") as f:  # what the previous writer made
+        f["data"].attrs["schema_version"] = 1
+        for key in ("total", "env_args"):
+            del f["data"].attrs[key]
+        del f["mask"]
+        for name in f["data"]:
+            del f[f"data/{name}/rewards"]
+            for cam in CAMERAS:
+                depth = f[f"data/{name}/obs/{cam}_depth"][()]
+                del f[f"data/{name}/obs/{cam}_depth"]
+                f[f"data/{name}/obs"].create_dataset(f"{cam}_depth", data=depth[..., 0])
+    assert validate(old, require=("depth",)).schema_version == 1
+    a = load_frames([old], aux_size=(16, 32))
+    b = load_frames([tiny_dataset], aux_size=(16, 32))
+    np.testing.assert_array_equal(a.depth, b.depth)
+    result = CliRunner().invoke(__import__("geosem_cli.main", fromlist=["app"]).app,
+                                ["collect", "easy-pick", "-n", "1", "--out", str(old), "--append"])
+    assert result.exit_code == 2 and "schema version 1" in result.stderr

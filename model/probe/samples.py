@@ -129,7 +129,8 @@ def load_targets(info: schema.DatasetInfo, samples: SampleSet, depth_height: int
             m_rgb = (m_rgb * 255.0).round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()  # (k, Hm, Wm, 3)
             m_depth = m_seg = None
             if info.has_depth:
-                m_depth = mosaic_maps([obs[f"{c}_depth"][steps] for c in cams], kind="depth", cameras=cams).numpy()
+                m_depth = mosaic_maps([schema.depth_frames(obs[f"{c}_depth"][steps]) for c in cams], kind="depth",
+                                      cameras=cams).numpy()
             if info.has_seg:
                 m_seg = mosaic_maps([obs[f"{c}_seg"][steps] for c in cams], kind="seg", cameras=cams).numpy()
             for j, i in enumerate(idx):
