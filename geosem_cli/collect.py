@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Optional
 
@@ -10,6 +9,7 @@ import typer
 from tqdm import tqdm
 
 from geosem_cli.errors import UserError, as_user_error, user_errors
+from geosem_cli.paths import check_output_file
 from geosem_common.schema import DEFAULT_RESOLUTION, SchemaError, validate
 from sim.collect import CollectConfig, collect
 from sim.tasks import SCENES, TASKS
@@ -21,11 +21,7 @@ def _check_output(out: Path, overwrite: bool, append: bool) -> str:
         raise UserError("--overwrite and --append exclude each other; choose one")
     if out.is_dir():
         raise UserError(f"--out {out} is a directory; expected a file path such as {out / 'dataset.hdf5'}")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise UserError(f"cannot write {out}: the directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise UserError(f"cannot write {out}: the directory {parent} is not writable")
+    check_output_file(out, "--out")
     if out.exists():
         if append:
             return "a"

@@ -1,4 +1,5 @@
-"""`geosem dataset info PATH` and `geosem dataset view PATH --episode I --rrd OUT.rrd`."""
+"""`geosem dataset info PATH`, `geosem dataset check PATH` and
+`geosem dataset view PATH --episode I --rrd OUT.rrd`."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ from pathlib import Path
 import typer
 
 from geosem_cli.errors import UserError, user_errors
-from geosem_common.dataset_info import summarize
+from geosem_cli.paths import check_output_file
+from geosem_common.dataset_info import check_chunks, summarize
 from geosem_common.schema import validate
 from sim.visualize import write_dataset_episode
 
@@ -20,7 +22,8 @@ def register(app: typer.Typer) -> None:
     @sub.command()
     def info(path: Path = typer.Argument(..., help="Dataset file (.hdf5)."),
              instructions: int = typer.Option(10, help="How many distinct instructions to print.")) -> None:
-        """Episodes, steps, instructions and the semantic class histogram."""
+        """Episodes, steps, instructions and the semantic class histogram (from every k-th frame:
+        `geosem dataset check` reads every chunk)."""
         with user_errors():
             s = summarize(path)
             typer.echo(f"{s['path']}: {s['episodes']} episodes, {s['steps']} steps "
@@ -38,6 +41,22 @@ def register(app: typer.Typer) -> None:
                 typer.echo("class histogram (share of pixels, both cameras):")
                 for name, share in s["class_share"].items():
                     typer.echo(f"  {name:<10} {100 * share:6.2f}%")
+            typer.echo(f"(the file's structure and a sample of its frames were read; `geosem dataset check {path}` "
+                       "reads every chunk)")
+
+    @sub.command()
+    def check(path: Path = typer.Argument(..., help="Dataset file (.hdf5).")) -> None:
+        """Read every chunk of every array against its checksum; exit 2 naming the damaged ones."""
+        with user_errors():
+            r = check_chunks(path)
+            damaged = r["damaged"]
+            if damaged:
+                where = "; ".join(f"{name} chunk {i}" for name, i, _ in damaged[:3])
+                more = f" and {len(damaged) - 3} more" if len(damaged) > 3 else ""
+                raise UserError(f"{path} has {len(damaged)} damaged chunk{'s' if len(damaged) > 1 else ''} of "
+                                f"{r['chunks']}: {where}{more} ({damaged[0][2]})")
+            typer.echo(f"{path}: all {r['chunks']} chunks of {r['arrays']} arrays read "
+                       f"({r['bytes'] / 2**20:.1f} MiB decompressed), no damage found")
 
     @sub.command()
     def view(path: Path = typer.Argument(..., help="Dataset file (.hdf5)."),
@@ -45,11 +64,9 @@ def register(app: typer.Typer) -> None:
              rrd: Path = typer.Option(..., "--rrd", help="Output rerun recording (.rrd).")) -> None:
         """Write one episode to a rerun recording: RGB, depth, segmentation, state and action curves."""
         with user_errors():
+            check_output_file(rrd, "--rrd", suffix=".rrd")
             info = validate(path)
             if not 0 <= episode < len(info.episodes):
                 raise UserError(f"--episode must be between 0 and {len(info.episodes) - 1} for {path}, got {episode}")
-            parent = rrd.parent if str(rrd.parent) else Path(".")
-            if not parent.is_dir():
-                raise UserError(f"cannot write {rrd}: the directory {parent} does not exist")
             steps = write_dataset_episode(info, episode, rrd)
             typer.echo(f"wrote {info.episodes[episode]} ({steps} steps) to {rrd}; open it with `rerun {rrd}`")

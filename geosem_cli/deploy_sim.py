@@ -9,10 +9,12 @@ from pathlib import Path
 import typer
 
 from geosem_cli.errors import UserError, as_user_error, user_errors
+from geosem_cli.paths import check_output_file
 from geosem_common.policy import EXPERT, check_n_action_steps
 from geosem_common.schema import DEFAULT_RESOLUTION
 from sim.deploy import DeployLogger, limit_simulation_threads, run_deploy, split_cores
 from sim.policy_server import PolicyServer, PolicyServerError
+from sim.env import check_resolution
 from sim.seeds import episode_seed
 from sim.tasks import SCENES, check_scene, check_task
 
@@ -48,19 +50,28 @@ def deploy_command(
         if max_steps is not None and max_steps < 1:
             raise UserError(f"--max-steps must be >= 1, got {max_steps}")
         if rrd is not None:
-            if rrd.suffix != ".rrd":
-                raise UserError(f"--rrd must name a .rrd file, got {rrd}")
-            if not rrd.parent.exists():
-                raise UserError(f"the folder of --rrd ({rrd.parent}) does not exist")
+            check_output_file(rrd, "--rrd", suffix=".rrd")
+        if resolution is not None:
+            with as_user_error():
+                check_resolution(resolution)
         episode = episode_seed(seed, 0, "eval")
 
-        logger = DeployLogger(str(rrd) if rrd is not None else None, spawn=spawn)
+        logger = None
         server = None
         try:
             if policy == EXPERT:
                 actor, label, res = EXPERT, EXPERT, resolution or DEFAULT_RESOLUTION
             else:
+                from model.checkpoint import summary
+                from model.device import check_device
                 from model.policy import WAMPolicy  # torch: only when a checkpoint is deployed
+
+                with as_user_error():
+                    check_device(device)
+                    s = summary(checkpoint)  # refused here, before a server process starts
+                    check_n_action_steps(n_action_steps, s.chunk_size)
+                if resolution is not None and resolution != s.resolution:
+                    raise UserError(f"--resolution {resolution} differs from the checkpoint's {s.resolution}")
 
                 policy_threads, sim_threads = split_cores(threads)
                 limit_simulation_threads(sim_threads)
@@ -70,21 +81,16 @@ def deploy_command(
                         server.start()
                 except PolicyServerError as e:
                     raise UserError(str(e)) from None
-                actor = server.client()
-                label = checkpoint
-                with as_user_error():
-                    check_n_action_steps(n_action_steps, int(actor.info["chunk_size"]))
-                served = actor.info.get("resolution")
-                if resolution is not None and served is not None and int(served) != resolution:
-                    raise UserError(f"--resolution {resolution} differs from the checkpoint's {served}")
-                res = resolution or (int(served) if served is not None else DEFAULT_RESOLUTION)
+                actor, label, res = server.client(), checkpoint, s.resolution
                 typer.echo(f"policy server at {server.address[0]}:{server.address[1]} ({actor.info.get('class')})")
+            logger = DeployLogger(str(rrd) if rrd is not None else None, spawn=spawn)
             report = run_deploy(
                 task, scene, episode, actor, n_action_steps,
                 logger=logger, resolution=res, max_steps=max_steps, realtime=realtime, label=label,
             )
         finally:
-            logger.close()
+            if logger is not None:
+                logger.close()
             if server is not None:
                 server.stop()
         typer.echo(report.format())

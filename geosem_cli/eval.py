@@ -9,11 +9,12 @@ import numpy as np
 import typer
 
 from geosem_cli.errors import UserError, as_user_error, user_errors
+from geosem_cli.paths import check_output_dir
 from geosem_common.policy import EXPERT, Prebuilt, check_n_action_steps, default_n_action_steps
 from geosem_common.schema import DEFAULT_RESOLUTION
 from sim.evaluation.config import EvalConfig
 from sim.evaluation.evaluate import evaluate
-from sim.evaluation.log import EvalResumeError, describe_policy
+from sim.evaluation.log import EvalResumeError, check_resume, describe_policy
 from sim.tasks import SCENES
 
 
@@ -28,24 +29,43 @@ def split_list(values: list[str] | None) -> list[str]:
     return out
 
 
-def load_checkpoints(paths: list[str], device: str, n_action_steps: int | None, workers: int):
-    """Load every checkpoint once here (a bad one is refused before any episode runs).
+def inspect_checkpoints(paths: list[str], device: str) -> tuple[dict, list[str]]:
+    """Every checkpoint's summary (config and fingerprint, no weights), one per content: the same
+    checkpoint spelled twice is evaluated once. Returns (label -> summary, notes for the user)."""
+    from model.checkpoint import summary
+    from model.device import check_device
 
-    Returns (label -> factory, label -> eval_info.json description, the checkpoints' resolutions).
-    Workers build their own copy from a picklable factory; in-process, the loaded one is reused.
-    """
+    with as_user_error():
+        check_device(device)
+    found, notes = {}, []
+    for path in paths:
+        s = summary(path)
+        same = next((label for label, other in found.items() if other.fingerprint == s.fingerprint), None)
+        if same is not None:
+            notes.append(f"{path} is the same checkpoint as {same} (fingerprint {s.fingerprint[:12]}); evaluating it once")
+            continue
+        found[path] = s
+    return found, notes
+
+
+def load_policies(summaries: dict, device: str, workers: int) -> dict:
+    """Load every checkpoint once here (workers build their own copy from a picklable factory;
+    in-process, the loaded one is reused). Returns label -> factory."""
     from model.policy import WAMPolicy  # torch: only when there are checkpoints to load
 
-    factories, info, resolutions = {}, {}, set()
-    for path in paths:
+    factories = {}
+    for path in summaries:
         with as_user_error():
             loaded = WAMPolicy(path, device=device)
-            check_n_action_steps(n_action_steps, loaded.chunk_size)
-        executed = n_action_steps or default_n_action_steps(loaded.chunk_size)
-        info[path] = describe_policy(loaded, path, n_action_steps=executed)
-        resolutions.add(int(loaded.resolution))
         factories[path] = Prebuilt(loaded) if workers <= 1 else functools.partial(WAMPolicy, path, device=device)
-    return factories, info, resolutions
+    return factories
+
+
+def describe(path: str, s, n_action_steps: int | None) -> dict:
+    """A checkpoint's entry in eval_info.json's "policies" section, from its summary."""
+    return describe_policy(None, path, fingerprint=s.fingerprint, chunk_size=s.chunk_size,
+                           n_action_steps=n_action_steps or default_n_action_steps(s.chunk_size),
+                           resolution=s.resolution, variant=s.variant, preset=s.preset, step=s.step)
 
 
 def eval_command(
@@ -64,6 +84,7 @@ def eval_command(
     device: str = typer.Option("cpu", "--device", help="Torch device for checkpoints."),
     threads: int = typer.Option(None, "--threads", help="Torch threads per process (default: the cores shared among workers)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+    rerun: bool = typer.Option(False, "--rerun", help="Evaluate again a checkpoint whose content changed since --out recorded it."),
 ) -> None:
     """Evaluate policies in closed loop and print a success table with 95% intervals."""
     with user_errors():
@@ -72,35 +93,26 @@ def eval_command(
             raise UserError(f"--policy must be 'expert', got {policy!r}")
         if not paths and policy is None:
             raise UserError("nothing to evaluate: give at least one CHECKPOINT or --policy expert")
-        if len(set(paths)) != len(paths):
-            raise UserError(f"checkpoint paths repeat in {paths}")
         if videos and out is None:
             raise UserError("--videos needs --out, the folder the videos are written to")
-
+        if out is not None:
+            check_output_dir(out, "--out")
         if threads is not None and threads < 1:
             raise UserError(f"--threads must be >= 1, got {threads}")
-        if threads is not None and paths:
-            import torch  # heavy: only when checkpoints are evaluated
 
-            # In this process (workers=1) at once; workers get it through EvalConfig.threads. On a
-            # loaded machine fewer threads than cores is much faster (oversubscribed OpenMP spins).
-            torch.set_num_threads(threads)
-        factories: dict[str, object] = {}
-        info: dict[str, dict] = {}
-        if policy == EXPERT:
-            factories[EXPERT] = EXPERT
-            info[EXPERT] = describe_policy(None, None)
-        loaded, loaded_info, resolutions = load_checkpoints(paths, device, n_action_steps, workers)
-        factories.update(loaded)
-        info.update(loaded_info)
+        summaries, notes = inspect_checkpoints(paths, device) if paths else ({}, [])
+        for note in notes:
+            typer.echo(note)
+        resolutions = {s.resolution for s in summaries.values()}
         if len(resolutions) > 1:
             raise UserError(f"the checkpoints were trained at different resolutions {sorted(resolutions)}; evaluate them separately")
         if resolution is None:
             resolution = resolutions.pop() if resolutions else DEFAULT_RESOLUTION
         elif resolutions and resolution not in resolutions:
             raise UserError(f"--resolution {resolution} differs from the checkpoint's {resolutions.pop()}")
-
         with as_user_error():
+            for s in summaries.values():
+                check_n_action_steps(n_action_steps, s.chunk_size)
             config = EvalConfig(
                 tasks=tuple(split_list(task)),
                 scenes=tuple(split_list([scene])),
@@ -113,8 +125,24 @@ def eval_command(
                 videos=videos,
                 threads=threads,
             )
+        info: dict[str, dict] = {EXPERT: describe_policy(None, None)} if policy == EXPERT else {}
+        info.update({path: describe(path, s, n_action_steps) for path, s in summaries.items()})
+        try:  # a folder that cannot be continued is refused before any checkpoint loads
+            check_resume(out, config, info, rerun=rerun)
+        except EvalResumeError as e:
+            raise UserError(str(e)) from None
+
+        if threads is not None and paths:
+            import torch  # heavy: only when checkpoints are evaluated
+
+            # In this process (workers=1) at once; workers get it through EvalConfig.threads. On a
+            # loaded machine fewer threads than cores is much faster (oversubscribed OpenMP spins).
+            torch.set_num_threads(threads)
+        factories: dict[str, object] = {EXPERT: EXPERT} if policy == EXPERT else {}
+        factories.update(load_policies(summaries, device, workers))
+
         try:
-            result = evaluate(config, factories, out, policy_info=info, progress=progress)
+            result = evaluate(config, factories, out, policy_info=info, progress=progress, rerun=rerun)
         except EvalResumeError as e:
             raise UserError(str(e)) from None
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 
 from geosem_cli.errors import UserError, user_errors
+from geosem_cli.paths import check_output_dir
 
 
 def probe_command(
@@ -33,6 +34,9 @@ def probe_command(
     """Probe what frozen checkpoints' video tokens encode: depth (AbsRel, RMSE, delta) and classes
     (silhouette, kNN, linear accuracy), on identical samples with identical probe training."""
     with user_errors():
+        check_output_dir(out, "--out")
+        if cache is not None and not no_cache:
+            check_output_dir(cache, "--cache")
         from model import probe as P
         from model.clustering import ClusterConfig
 

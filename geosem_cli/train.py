@@ -15,6 +15,7 @@ from typing import Literal
 import typer
 
 from geosem_cli.errors import UserError, user_errors
+from geosem_cli.paths import check_output_dir
 # plain dataclasses and dicts (no torch), so that `--help` stays fast
 from model.config import DEFAULT_PRESET, DEFAULT_VARIANT, PRESETS, VARIANTS
 
@@ -48,12 +49,14 @@ def train_command(
         from model.runlog import NonFiniteLoss
         from model.train import train
 
-        args = list(args or [])
-        data = [a for a in args if "=" not in a]
+        data, pairs = split_args(list(args or []))
         if resume and overwrite:
             raise UserError("--resume and --overwrite contradict each other; pick one")
+        check_output_dir(out, "--out")
+        if autoencoder is not None and not autoencoder.is_dir():
+            raise UserError(f"--autoencoder {autoencoder} is not a folder; expected a finished run folder")
         try:
-            overrides = parse_overrides([a for a in args if "=" in a])
+            overrides = parse_overrides(pairs)
             for name, value in (("steps", steps), ("ae_steps", ae_steps), ("batch_size", batch_size),
                                 ("seed", seed), ("device", device)):
                 if value is not None:
@@ -68,13 +71,29 @@ def train_command(
             typer.echo(_summary_text(summary))
 
 
+DATA_SUFFIXES = (".hdf5", ".h5")
+
+
+def split_args(args: list[str]) -> tuple[list[str], list[str]]:
+    """(dataset paths, key=value overrides): an existing file or a name ending in .hdf5/.h5 is a
+    dataset even when it contains '=' (a=b.hdf5), anything else with '=' an override."""
+    data, pairs = [], []
+    for a in args:
+        is_data = "=" not in a or Path(a).is_file() or a.endswith(DATA_SUFFIXES)
+        (data if is_data else pairs).append(a)
+    return data, pairs
+
+
 def _read_config(path: Path | None) -> dict:
     if path is None:
         return {}
     try:
-        return json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        config = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise UserError(f"cannot read the config file {path} ({e})") from None
+    if not isinstance(config, dict):
+        raise UserError(f"the config file {path} must hold a JSON object, got {type(config).__name__}")
+    return config
 
 
 def _summary_text(s) -> str:

@@ -8,14 +8,15 @@ from pathlib import Path
 
 import numpy as np
 
-from geosem_common.schema import CLASS_NAMES, validate
+from geosem_common.schema import CLASS_NAMES, SchemaError, validate
 
 
 def summarize(path: Path, max_frames: int = 2000) -> dict:
     """Episodes, steps, instructions and the class histogram (pixel share per class).
 
     The histogram reads every k-th frame so that it stays fast on a large file (at most
-    max_frames frames per camera). Tasks are counted per "task/scene".
+    max_frames frames per camera), so a damaged chunk elsewhere goes unseen: check_chunks reads
+    them all. Tasks are counted per "task/scene".
     """
     import h5py  # heavy, loaded where used (as geosem_common.schema does)
 
@@ -36,7 +37,11 @@ def summarize(path: Path, max_frames: int = 2000) -> dict:
             successes += bool(g.attrs["success"])
             if info.has_seg:
                 for cam in info.cameras:
-                    seg = g["obs"][f"{cam}_seg"][::stride]
+                    try:
+                        seg = g["obs"][f"{cam}_seg"][::stride]
+                    except OSError as e:
+                        raise SchemaError(f"{path}: {name}/obs/{cam}_seg cannot be read ({e}); "
+                                          f"`geosem dataset check {path}` lists the damaged chunks") from None
                     counts += np.bincount(seg.reshape(-1), minlength=len(CLASS_NAMES))[: len(CLASS_NAMES)]
         attrs = dict(f["data"].attrs)
     share = counts / max(counts.sum(), 1)
@@ -55,3 +60,32 @@ def summarize(path: Path, max_frames: int = 2000) -> dict:
         "action_convention": str(attrs.get("action_convention", "")),
         "intrinsics": json.loads(attrs["intrinsics"]),
     }
+
+
+def check_chunks(path: Path) -> dict:
+    """Read every chunk of every array of a dataset file; what `geosem dataset check` reports.
+
+    Returns {"arrays": n, "chunks": n, "bytes": n, "damaged": [(array, chunk index, error)]}.
+    A chunk is damaged when it cannot be decompressed or fails its checksum (files written by
+    `geosem collect` carry one per chunk; older files only fail when decompression does).
+    """
+    import h5py
+
+    validate(path)
+    report = {"arrays": 0, "chunks": 0, "bytes": 0, "damaged": []}
+
+    def read(name: str, obj) -> None:
+        if not isinstance(obj, h5py.Dataset):
+            return
+        report["arrays"] += 1
+        slices = list(obj.iter_chunks()) if obj.chunks is not None else [()]
+        for i, where in enumerate(slices):
+            try:
+                report["bytes"] += obj[where].nbytes
+            except OSError as e:
+                report["damaged"].append((name, i, str(e).split("(", 1)[-1].rstrip(")") or str(e)))
+            report["chunks"] += 1
+
+    with h5py.File(path, "r") as f:
+        f.visititems(read)
+    return report

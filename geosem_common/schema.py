@@ -191,6 +191,8 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
     import h5py
 
     path = Path(path)
+    if path.is_dir():
+        raise SchemaError(f"dataset {path} is a directory; expected a file written by `geosem collect` (.hdf5)")
     if not path.is_file():
         raise SchemaError(f"dataset {path} does not exist")
     try:

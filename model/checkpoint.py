@@ -12,6 +12,7 @@ replaced atomically afterwards, so an interrupted save never leaves a folder tha
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -144,6 +145,11 @@ def resolve(path: Path) -> Path:
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    if path.name.endswith(".partial"):
+        raise CheckpointError(f"{path} is a checkpoint whose save was cut short; give the run folder or a "
+                              "complete step folder")
+    if not path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a file; expected a run folder, a step folder or an export folder")
     if (path / MODEL).is_file() or ((path / CONFIG).is_file() and (path / STATS).is_file()):
         return path
     last = last_step_folder(path)
@@ -154,6 +160,60 @@ def resolve(path: Path) -> Path:
     raise CheckpointError(
         f"{path} is neither a run folder with checkpoints/last, a step folder nor an export folder"
     )
+
+
+def file_fingerprint(path: Path, full_hash_below: int = 512 << 20) -> str:
+    """Content hash for files under 512 MiB (every CPU preset), size + mtime above (the 5B preset's
+    weights would take a minute to hash on every call)."""
+    st = Path(path).stat()
+    if st.st_size <= full_hash_below:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+        return h.hexdigest()
+    return f"{st.st_size}:{st.st_mtime_ns}"
+
+
+def fingerprint(path: Path) -> str:
+    """What a checkpoint is, whatever path names it: a hash of its config, weights and statistics.
+
+    A run folder, its `last` step folder and that folder under another spelling give the same
+    fingerprint; the same path after more training gives another.
+    """
+    folder = resolve(path)
+    parts = [f"{name}={file_fingerprint(folder / name) if (folder / name).is_file() else 'missing'}"
+             for name in REQUIRED]
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()[:20]
+
+
+@dataclass(frozen=True)
+class Summary:
+    """What a caller checks before it loads a checkpoint's weights (read from its config.json)."""
+
+    folder: Path
+    fingerprint: str
+    resolution: int  # camera images it was trained on (square, pixels)
+    chunk_size: int
+    variant: str
+    preset: str
+    step: int | None  # None for an export
+
+
+def step_of(folder: Path) -> int | None:
+    name = Path(folder).name
+    digits = name[len("step_"):]
+    return int(digits) if name.startswith("step_") and digits.isdigit() else None
+
+
+def summary(path: Path) -> Summary:
+    """A checkpoint's fingerprint and the settings a harness must match, without its weights."""
+    folder = resolve(path)
+    config = read_config(folder)
+    cfg = model_config(config, folder)
+    resolution = int(config.get("layout", {}).get("resolution", cfg.image_size)[0])
+    return Summary(folder, fingerprint(folder), resolution, int(cfg.chunk_size),
+                   str(config.get("variant", cfg.variant)), str(config.get("preset", cfg.preset)), step_of(folder))
 
 
 @dataclass

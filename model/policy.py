@@ -51,7 +51,7 @@ class WAMPolicy:
         self.steps = steps
         self.variant = loaded.config.get("variant", self.model_cfg.variant)
         self.preset = loaded.config.get("preset", self.model_cfg.preset)
-        self.step = _step_of(loaded.folder)
+        self.step = ckpt.step_of(loaded.folder)
         layout = loaded.config.get("layout", {})
         self.resolution = int(layout.get("resolution", self.model_cfg.image_size)[0])
         self.cameras = tuple(self.model_cfg.cameras)
@@ -169,8 +169,3 @@ def _build_autoencoder(cfg, state_dict: dict, folder: Path):
     except RuntimeError as e:
         raise ckpt.CheckpointError(f"{folder}/autoencoder.safetensors does not fit its config ({str(e)[:120]})") from None
     return ae.requires_grad_(False)
-
-
-def _step_of(folder: Path) -> int | None:
-    name = Path(folder).name
-    return int(name.split("_")[1]) if name.startswith("step_") else None

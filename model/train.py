@@ -31,6 +31,7 @@ from model import checkpoint as ckpt
 from model import data as D
 from model.config import DEFAULT_PRESET, DEFAULT_VARIANT
 from model.autoencoder_stage import AUTOENCODER_FILE, load_autoencoder, reuse_autoencoder, save_autoencoder
+from model.device import check_device
 from model.distributed import Dist, all_finite, barrier, gather_rng, init_distributed, mean_over_ranks, wrap_ddp
 from model.ema import EMA
 from model.overrides import ConfigError
@@ -261,6 +262,13 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
     return summary
 
 
+def _check_device(device: str) -> None:
+    try:
+        check_device(device)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
 def looks_like_run(path: Path) -> bool:
     return (path / "config.json").is_file() or (path / "checkpoints").is_dir() or (path / "metrics.jsonl").is_file()
 
@@ -275,6 +283,7 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
     """
     out = Path(out)
     overrides = dict(overrides or {})
+    _check_device(overrides.get("train.device", "cpu"))  # before anything is created in `out`
     dist = init_distributed(overrides.get("train.device", "cpu"))
     if resume:
         config = resolve_for_resume(out, data_paths, variant, preset, file_config, overrides)
@@ -288,6 +297,7 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
             raise ConfigError("no dataset given: pass at least one .hdf5 file written by `geosem collect`")
         config = add_layout(resolve_run_config(data_paths, variant or DEFAULT_VARIANT, preset or DEFAULT_PRESET,
                                                file_config, overrides))
+        _check_device(config.train.device)  # also a device from --config
         barrier(dist)  # every rank has checked the folder before rank 0 replaces it
         if overwrite and dist.main and out.exists():
             shutil.rmtree(out)

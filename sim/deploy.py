@@ -17,9 +17,11 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from geosem_common.lifetime import partial_path, remove_stale_partials
 from geosem_common.policy import reset_policy
 from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
 from sim.env import CONTROL_HZ, make_env
@@ -59,8 +61,12 @@ class DeployLogger:
         self.rr = rr
         self.rec = rr.RecordingStream(application_id)
         sinks = []
+        self.rrd = Path(rrd) if rrd is not None else None
+        self._tmp = None
         if rrd is not None:
-            sinks.append(rr.FileSink(str(rrd)))
+            remove_stale_partials(self.rrd)  # what killed deployments to this path left behind
+            self._tmp = partial_path(self.rrd)  # renamed to rrd by close(): a killed run leaves no .rrd
+            sinks.append(rr.FileSink(str(self._tmp)))
         if spawn:
             rr.spawn(connect=False)  # start a viewer; a GrpcSink then streams to it
             sinks.append(rr.GrpcSink())
@@ -130,9 +136,14 @@ class DeployLogger:
             self.rec.log("plots/loop_period_ms", self.rr.Scalars(1e3 * period_s))
 
     def close(self) -> None:
+        """Flush and end the recording; the .rrd appears only now, complete (also after an
+        interrupted episode, whose steps so far it holds)."""
         if self.enabled:
             self.rec.flush()
             self.rec.disconnect()
+            self.enabled = False
+            if self._tmp is not None and self._tmp.exists():
+                os.replace(self._tmp, self.rrd)
 
 
 # --------------------------------------------------------------------------------------------

@@ -146,7 +146,8 @@ class DatasetWriter:
         for k, v in rec.attrs.items():
             g.attrs[k] = v
         T = rec.num_samples
-        g.create_dataset("actions", data=rec.actions, chunks=_chunks(rec.actions.shape, False), compression="lzf")
+        g.create_dataset("actions", data=rec.actions, chunks=_chunks(rec.actions.shape, False), compression="lzf",
+                         fletcher32=True)
         dones = np.zeros(T, np.uint8)
         dones[-1] = 1
         g.create_dataset("dones", data=dones)
@@ -165,8 +166,10 @@ class DatasetWriter:
             image = any(key.endswith(f"_{m}") for m in IMAGE_KEYS)
             # Byte shuffling before LZF more than halves the wrist camera's float depth (measured
             # 1.65 -> 0.66 MB per episode at 96x96) and barely changes the other arrays.
+            # A Fletcher-32 checksum per chunk: LZF alone decodes many damaged chunks into wrong
+            # values without an error (`geosem dataset check` reads every chunk against it).
             obs.create_dataset(key, data=arr, chunks=_chunks(arr.shape, image), compression="lzf",
-                               shuffle=key.endswith("_depth"))
+                               shuffle=key.endswith("_depth"), fletcher32=True)
         self.count += 1
         self.total_steps += T
 

@@ -11,11 +11,13 @@ Shared by `geosem dataset view` (a recorded episode) and the deploy loop (a live
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
-from geosem_common.schema import CAMERAS, CLASS_NAMES, STATE_KEYS, DatasetInfo, depth_frames
+from geosem_common.lifetime import partial_path, remove_stale_partials
+from geosem_common.schema import CAMERAS, CLASS_NAMES, STATE_KEYS, DatasetInfo, SchemaError, depth_frames
 
 # rerun (about a second to import) and h5py load inside the functions that use them: importing
 # this module must not slow down the commands that never record.
@@ -114,9 +116,23 @@ def write_dataset_episode(info: DatasetInfo, index: int, rrd: str | Path) -> int
     import h5py
     import rerun as rr
 
+    rrd = Path(rrd)
+    remove_stale_partials(rrd)  # what killed writers of this recording left behind
+    tmp = partial_path(rrd)  # renamed to rrd when complete: a failed or killed run leaves no .rrd
     rec = rr.RecordingStream("geosem-dataset")
-    rec.save(str(rrd))
-    with h5py.File(info.path, "r") as f:
-        steps = log_episode(rec, f["data"][info.episodes[index]], info.intrinsics, info.resolution, info.cameras)
-    rec.flush()
+    rec.save(str(tmp))
+    name = info.episodes[index]
+    try:
+        with h5py.File(info.path, "r") as f:
+            steps = log_episode(rec, f["data"][name], info.intrinsics, info.resolution, info.cameras)
+        rec.flush()
+        rec.disconnect()
+    except BaseException as e:
+        rec.disconnect()
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError):  # h5py's error for a chunk that fails to decompress or its checksum
+            raise SchemaError(f"{info.path}: {name} cannot be read ({e}); `geosem dataset check {info.path}` "
+                              "lists the damaged chunks") from None
+        raise
+    os.replace(tmp, rrd)
     return steps

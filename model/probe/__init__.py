@@ -19,6 +19,7 @@ Only training-episode samples ever fit anything (feature standardization, probe 
 reference set, logistic regression); held-out-episode samples are only predicted.
 """
 
+from model.checkpoint import file_fingerprint  # re-exported: the probe's cache keys use it
 from model.probe.clusters import probe_clusters
 from model.probe.config import PROBES, DepthProbeConfig, ProbeConfig, ProbeInputError, parse_layer, resolve_layers
 from model.probe.depth import (
@@ -39,7 +40,6 @@ from model.probe.features import (
     dataset_fingerprint,
     default_cache_dir,
     features_for,
-    file_fingerprint,
 )
 from model.probe.report import CheckpointResult, format_table, probe_checkpoints, run_probe
 from model.probe.samples import (

@@ -32,25 +32,12 @@ class TokenFeatures:
     num_layers: int
 
 
-def file_fingerprint(path: Path, full_hash_below: int = 512 << 20) -> str:
-    """Content hash for files under 512 MiB (every CPU preset), size + mtime above (the 5B preset's
-    weights would take a minute to hash on every probe)."""
-    st = path.stat()
-    if st.st_size <= full_hash_below:
-        h = hashlib.sha256()
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-        return h.hexdigest()
-    return f"{st.st_size}:{st.st_mtime_ns}"
-
-
 def checkpoint_fingerprint(folder: Path) -> str:
     """Hash of what decides the tokens: config, backbone and autoencoder weights, statistics."""
     parts = [f"v{EXTRACTION_VERSION}"]
     for name in (ck.CONFIG, ck.MODEL, ck.AUTOENCODER, ck.STATS):
         p = Path(folder) / name
-        parts.append(f"{name}={file_fingerprint(p) if p.is_file() else 'missing'}")
+        parts.append(f"{name}={ck.file_fingerprint(p) if p.is_file() else 'missing'}")
     return hashlib.sha256("|".join(parts).encode()).hexdigest()[:20]
 
 
@@ -108,7 +95,10 @@ class TokenExtractor:
         self.device = device
         self.fingerprint = checkpoint_fingerprint(self.folder)
         # the config alone (no weights) says how many blocks there are, so a bad --layer fails fast
-        self.model_config = ck.model_config(ck.read_config(self.folder), self.folder)
+        config = ck.read_config(self.folder)
+        self.model_config = ck.model_config(config, self.folder)
+        # the camera resolution it was trained on (its data's), which the probed data must have
+        self.resolution = int(config.get("layout", {}).get("resolution", self.model_config.image_size)[0])
         self.num_layers = int(self.model_config.depth)
         self._policy = None
 

@@ -15,6 +15,7 @@ from tqdm.auto import tqdm
 
 from geosem_common import schema
 from model.clustering import plot_embeddings
+from model.device import check_device
 from model.probe.clusters import probe_clusters
 from model.probe.config import ProbeConfig, ProbeInputError, resolve_layers
 from model.probe.depth import camera_metrics, depth_metrics, depth_prior, probe_depth
@@ -159,8 +160,14 @@ def run_probe(
     """
     t0 = time.perf_counter()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     info = schema.validate(data)
+    extractors = [extractor_factory(Path(c), cfg.device) for c in checkpoints]  # no weights loaded yet
+    for ex in extractors:
+        trained = getattr(ex, "resolution", None)
+        if trained is not None and (trained, trained) != tuple(info.resolution):
+            raise ProbeInputError(
+                f"{_label(ex.name)} was trained on {trained}x{trained} images, but {info.path} holds "
+                f"{info.resolution[0]}x{info.resolution[1]}; probe it on data collected at its resolution")
     skipped = _skipped(info, log)
 
     samples = select_samples(info, cfg.samples, cfg.heldout_fraction, cfg.seed)
@@ -174,13 +181,13 @@ def run_probe(
         return observations
 
     bar = (lambda **kw: tqdm(**kw, leave=False)) if progress else None
-    extractors = [extractor_factory(Path(c), cfg.device) for c in checkpoints]
     # Check every layer request before any extraction, so a typo fails in seconds.
     plan = [resolve_layers(cfg.layer, ex.num_layers, _label(ex.name)) for ex in extractors]
     run = _Shared(cfg, samples, samples.key(dataset_fingerprint(info.path)), targets, info.cameras, get_obs,
                   FeatureCache(cache_dir) if cache_dir is not None else None, bar)
     results = [_probe_checkpoint(ex, layers, run) for ex, layers in zip(extractors, plan)]
 
+    out.mkdir(parents=True, exist_ok=True)  # only now: a refused input leaves no folder behind
     drawn = _draw_figures(out, results, run)
     report = {
         "dataset": str(info.path),
@@ -207,8 +214,10 @@ def probe_checkpoints(checkpoints: list[str | Path], data: str | Path, out: str 
         raise ProbeInputError(f"--threads must be >= 0, got {threads}")
     if threads:
         torch.set_num_threads(threads)
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ProbeInputError(f"--device {cfg.device} was asked for, but this machine has no CUDA device")
+    try:
+        check_device(cfg.device)
+    except ValueError as e:
+        raise ProbeInputError(str(e)) from None
     cache_dir = (cache or default_cache_dir()) if use_cache else None
     return run_probe(checkpoints, data, out, cfg, cache_dir=cache_dir, progress=progress, log=log)
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 from geosem_common.schema import DEFAULT_RESOLUTION
@@ -76,15 +76,29 @@ class EpisodeJob:
         return (self.policy, self.task, self.scene, self.seed)
 
 
-def plan_jobs(config: EvalConfig, policies: Iterable[str]) -> list[EpisodeJob]:
-    """Every (policy, task, scene, episode); the seed depends on the episode index only."""
+def iter_jobs(config: EvalConfig, policies: Iterable[str]) -> Iterator[EpisodeJob]:
+    """Every (policy, task, scene, episode), planned as they are needed (a seed costs ~10 us:
+    millions of episodes planned up front kept the command silent for a minute); the seed
+    depends on the episode index only."""
     labels = list(policies)
-    jobs = []
     # Index-major order so that an interrupted multi-policy run leaves comparable prefixes.
     for i in range(config.episodes):
         seed = episode_seed(config.seed, i, "eval")
         for task in config.tasks:
             for scene in config.scenes:
                 for label in labels:
-                    jobs.append(EpisodeJob(label, task, scene, i, seed, video=i < config.videos))
-    return jobs
+                    yield EpisodeJob(label, task, scene, i, seed, video=i < config.videos)
+
+
+def plan_jobs(config: EvalConfig, policies: Iterable[str]) -> list[EpisodeJob]:
+    return list(iter_jobs(config, policies))
+
+
+def count_jobs(config: EvalConfig, policies: Iterable[str]) -> int:
+    return config.episodes * len(config.tasks) * len(config.scenes) * len(list(policies))
+
+
+def is_planned(config: EvalConfig, task: str, scene: str, index: int, seed: int) -> bool:
+    """Whether an episode (of any policy) is one that `config` plans."""
+    return (task in config.tasks and scene in config.scenes and 0 <= index < config.episodes
+            and seed == episode_seed(config.seed, index, "eval"))

@@ -40,9 +40,12 @@ class EpisodeRecord:
     sim_s: float = 0.0  # wall time inside reset/step (physics, IK, rendering)
     wall_s: float = 0.0
     video: str | None = None
+    # What the policy was: a checkpoint's content fingerprint, "expert"; None in older files,
+    # whose records are known by their label alone.
+    fingerprint: str | None = None
 
     def key(self) -> tuple:
-        return (self.policy, self.task, self.scene, self.seed)
+        return (self.fingerprint or self.policy, self.task, self.scene, self.seed)
 
     @property
     def failure_kind(self) -> Failure | None:

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
 from geosem_common.policy import PolicyFactory
-from sim.evaluation.config import EvalConfig, plan_jobs
+from sim.evaluation.config import EvalConfig, count_jobs, iter_jobs
 from sim.evaluation.episode import EpisodeRecord
 from sim.evaluation.log import EvalLog, record_order
 from sim.evaluation.pool import EpisodeRunner, run_pool, slug
@@ -38,10 +39,14 @@ def evaluate(
     policy_info: dict[str, dict] | None = None,
     progress: bool = True,
     max_new_episodes: int | None = None,
+    rerun: bool = False,
 ) -> EvalResult:
     """Evaluate every policy on every (task, scene, episode) of config; resume from `out`.
 
     policies: label -> picklable zero-argument factory, or EXPERT.
+    policy_info: label -> its eval_info.json entry (describe_policy); its "fingerprint" keys the
+    records, so a changed checkpoint at a path evaluated before raises EvalResumeError unless
+    `rerun`, which evaluates it again in place of its old episodes.
     max_new_episodes: stop after this many newly run episodes (a deterministic interruption,
     used by tests and for a quick look); the result is marked interrupted.
     KeyboardInterrupt stops the workers; finished episodes stay in eval_info.json and the result
@@ -49,17 +54,19 @@ def evaluate(
     """
     out = Path(out) if out is not None else None
     labels = list(policies)
-    log = EvalLog(out, config, policy_info or {k: {} for k in labels})
-    pending = [j for j in plan_jobs(config, labels) if not log.done(j)]
-    jobs = pending if max_new_episodes is None else pending[:max_new_episodes]
+    log = EvalLog(out, config, policy_info or {k: {} for k in labels}, rerun=rerun)
+    done = log.selected(config, labels)
+    n_pending = count_jobs(config, labels) - len(done)
+    n_jobs = n_pending if max_new_episodes is None else min(n_pending, max_new_episodes)
+    jobs = itertools.islice((j for j in iter_jobs(config, labels) if not log.done(j)), n_jobs)
     video_dir = out / "videos" if (out is not None and config.videos) else None
     tally = {k: [0, 0] for k in labels}
-    for r in log.selected(config, labels):
+    for r in done:
         tally[r.policy][0] += int(r.success)
         tally[r.policy][1] += 1
 
-    bar = tqdm(total=len(jobs), desc="eval", unit="ep", disable=not progress, dynamic_ncols=True)
-    interrupted = len(jobs) < len(pending)
+    bar = tqdm(total=n_jobs, desc="eval", unit="ep", disable=not progress, dynamic_ncols=True)
+    interrupted = n_jobs < n_pending
 
     def finished(record: EpisodeRecord) -> None:
         log.add(record)
@@ -69,12 +76,12 @@ def evaluate(
         bar.update(1)
 
     try:
-        if config.workers == 1 or len(jobs) <= 1:
+        if config.workers == 1 or n_jobs <= 1:
             runner = EpisodeRunner(policies, config, video_dir)
             for job in jobs:
                 finished(runner.run(job))
         else:
-            run_pool(jobs, policies, config, video_dir, finished)
+            run_pool(jobs, n_jobs, policies, config, video_dir, finished)
     except KeyboardInterrupt:
         interrupted = True
     finally:

@@ -10,7 +10,7 @@ import multiprocessing as mp
 import os
 import pickle
 import signal
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from geosem_common.lifetime import watch_parent
@@ -91,14 +91,14 @@ def _worker_run(job: EpisodeJob) -> EpisodeRecord:
     return _RUNNER.run(job)
 
 
-def run_pool(jobs: list[EpisodeJob], policies: dict, config: EvalConfig, video_dir: Path | None,
+def run_pool(jobs: Iterable[EpisodeJob], n_jobs: int, policies: dict, config: EvalConfig, video_dir: Path | None,
              finished: Callable[[EpisodeRecord], None]) -> None:
-    """Run jobs on min(config.workers, len(jobs)) spawned processes; finished(record) as each ends."""
+    """Run the n_jobs jobs on min(config.workers, n_jobs) spawned processes; finished(record) as each ends."""
     try:
         blob = pickle.dumps((policies, config, video_dir))
     except (pickle.PicklingError, AttributeError, TypeError) as e:
         raise ValueError(f"a policy factory cannot be sent to worker processes ({e}); use workers=1") from None
-    workers = min(config.workers, len(jobs))
+    workers = min(config.workers, n_jobs)
     threads = config.threads or max(1, (os.cpu_count() or 1) // workers)
     # spawn, not fork: MuJoCo's EGL context and torch's thread pools do not survive a fork.
     ctx = mp.get_context("spawn")
