@@ -76,13 +76,15 @@ def register(app: typer.Typer) -> None:
 
 
 def _run(config: CollectConfig):
-    bar = tqdm(total=config.episodes, unit="ep", desc=f"{config.task}/{config.scene}", dynamic_ncols=True)
-    state = {"kept": 0}
+    state = {"kept": 0, "bar": None}
 
     def progress(kept: int, failed: int) -> None:
-        bar.update(kept - state["kept"])
+        if state["bar"] is None:  # drawn from the first episode on: a refusal before it prints one line
+            state["bar"] = tqdm(total=config.episodes, unit="ep", desc=f"{config.task}/{config.scene}",
+                                dynamic_ncols=True)
+        state["bar"].update(kept - state["kept"])
         state["kept"] = kept
-        bar.set_postfix(failed=failed)
+        state["bar"].set_postfix(failed=failed)
 
     try:
         summary = collect(config, progress)
@@ -91,6 +93,7 @@ def _run(config: CollectConfig):
     except RuntimeError as e:
         raise UserError(str(e)) from None
     finally:
-        bar.close()
+        if state["bar"] is not None:
+            state["bar"].close()
     validate(summary.path)
     return summary

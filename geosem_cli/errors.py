@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import contextlib
+import sys
 
 import typer
+from typer.core import TyperGroup
+
+try:  # typer >= 0.20 carries its own copy of click
+    from typer._click import exceptions as click_errors
+except ImportError:  # pragma: no cover - older typer runs on click itself
+    from click import exceptions as click_errors
 
 from geosem_common.lifetime import sigterm_as_interrupt
 from geosem_common.schema import SchemaError
@@ -40,3 +47,31 @@ def as_user_error():
         yield
     except ValueError as e:
         raise UserError(str(e)) from None
+
+
+class OneLineErrors(TyperGroup):
+    """The root command: click's own usage errors (a missing option, a value that is not a
+    number, an unknown command) are one `error:` line with exit 2, like every other user error,
+    instead of a framed block."""
+
+    def main(self, *args, standalone_mode: bool = True, **kwargs):
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            rv = super().main(*args, standalone_mode=False, **kwargs)
+        except click_errors.NoArgsIsHelpError as e:
+            e.show()
+            sys.exit(e.exit_code)
+        except click_errors.UsageError as e:
+            hint = f"; see `{e.ctx.command_path} --help`" if e.ctx is not None else ""
+            # one line: click wraps long messages; pydantic prefixes its own
+            message = " ".join(e.format_message().split()).replace("Value error, ", "").rstrip(".")
+            typer.echo(f"error: {message}{hint}", err=True)
+            sys.exit(2)
+        except click_errors.ClickException as e:
+            typer.echo(f"error: {' '.join(e.format_message().split())}", err=True)
+            sys.exit(e.exit_code)
+        except (click_errors.Abort, typer.Abort):
+            typer.echo("interrupted", err=True)
+            sys.exit(130)
+        sys.exit(rv if isinstance(rv, int) else 0)

@@ -13,6 +13,7 @@ import typer
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from geosem_cli import collect, dataset, deploy_sim, eval as eval_cmd, probe, train  # noqa: E402
+from geosem_cli.errors import OneLineErrors  # noqa: E402
 
 app = typer.Typer(
     name="geosem",
@@ -20,6 +21,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=OneLineErrors,
 )
 
 for module in (collect, dataset, train, eval_cmd, probe, deploy_sim):

@@ -111,9 +111,9 @@ def load_autoencoder(run_dir: Path, model_cfg, device) -> ImageAutoencoder | Non
     return ae
 
 
-def reuse_autoencoder(source: Path, model_cfg, device) -> ImageAutoencoder:
-    """The frozen autoencoder (with its latent statistics) of another finished run, for a run of
-    `model_cfg`; refused in one sentence when it was trained for other images or another shape."""
+def check_reusable(source: Path, model_cfg) -> Path:
+    """The autoencoder file of `source`, or a one-sentence ConfigError when it is missing or was
+    trained for other images or another shape (read from its config; no weights loaded)."""
     source = Path(source)
     path = source / AUTOENCODER_FILE
     if not path.is_file():
@@ -124,6 +124,13 @@ def reuse_autoencoder(source: Path, model_cfg, device) -> ImageAutoencoder:
         if a != b:
             raise ConfigError(f"the autoencoder of {source} was trained with {name} {_show(a)}, "
                               f"but this run has {_show(b)}")
+    return path
+
+
+def reuse_autoencoder(source: Path, model_cfg, device) -> ImageAutoencoder:
+    """The frozen autoencoder (with its latent statistics) of another finished run, for a run of
+    `model_cfg`; refused in one sentence when it was trained for other images or another shape."""
+    path = check_reusable(source, model_cfg)
     ae = ImageAutoencoder(model_cfg.autoencoder).to(device)
     ae.load_state_dict(load_file(str(path), device=str(device)))
     return ae.eval().requires_grad_(False)

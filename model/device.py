@@ -14,8 +14,8 @@ def check_device(device: str) -> torch.device:
         raise ValueError(f"unknown device {device!r}; expected cpu, cuda or cuda:N") from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            build = "the CPU build of torch" if torch.version.cuda is None else "no visible GPU"
-            raise ValueError(f"--device {device} needs a CUDA GPU, but this torch has {build}; use --device cpu")
+            have = "this is the CPU build of torch" if torch.version.cuda is None else "no GPU is visible"
+            raise ValueError(f"--device {device} needs a CUDA GPU, but {have}; use --device cpu")
         if dev.index is not None and dev.index >= torch.cuda.device_count():
             raise ValueError(f"--device {device}: this machine has {torch.cuda.device_count()} GPU(s)")
     elif dev.type != "cpu":

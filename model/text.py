@@ -36,6 +36,12 @@ class TextEncoder:
     def __init__(self, model_path: str | Path | None = None, max_length: int = 32, device: str | torch.device = "cpu"):
         # imported here: transformers takes seconds to import and only a built encoder needs it
         from transformers import AutoModel, AutoTokenizer
+        from transformers.utils import logging as hf_logging
+
+        # Its "Loading weights" bar and notes would interleave with the commands' own output
+        # (and a user error must stay one line on stderr): the encoder is frozen and local.
+        hf_logging.disable_progress_bar()
+        hf_logging.set_verbosity_error()
 
         path = Path(model_path) if model_path is not None else default_model_path()
         if not path.is_dir():

@@ -30,7 +30,8 @@ from tqdm import tqdm
 from model import checkpoint as ckpt
 from model import data as D
 from model.config import DEFAULT_PRESET, DEFAULT_VARIANT
-from model.autoencoder_stage import AUTOENCODER_FILE, load_autoencoder, reuse_autoencoder, save_autoencoder
+from model.autoencoder_stage import (AUTOENCODER_FILE, check_reusable, load_autoencoder, reuse_autoencoder,
+                                     save_autoencoder)
 from model.device import check_device
 from model.distributed import Dist, all_finite, barrier, gather_rng, init_distributed, mean_over_ranks, wrap_ddp
 from model.ema import EMA
@@ -298,6 +299,8 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
         config = add_layout(resolve_run_config(data_paths, variant or DEFAULT_VARIANT, preset or DEFAULT_PRESET,
                                                file_config, overrides))
         _check_device(config.train.device)  # also a device from --config
+        if config.train.autoencoder_from is not None:
+            check_reusable(Path(config.train.autoencoder_from), config.model)
         barrier(dist)  # every rank has checked the folder before rank 0 replaces it
         if overwrite and dist.main and out.exists():
             shutil.rmtree(out)
