@@ -251,3 +251,35 @@ def test_the_policy_and_the_simulation_share_the_cores_without_oversubscribing()
     assert split_cores(3, cores=8) == (3, 5)  # the user's count is kept, the simulation gets the rest
     for cores in range(2, 33):
         assert sum(split_cores(None, cores=cores)) == cores
+
+
+def test_ctrl_c_is_left_to_the_parent_and_a_server_dies_with_it():
+    """Ctrl-C reaches the whole process group: the server must not print a traceback of its own
+    (the parent stops it), and a server whose parent was killed must exit."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    with PolicyServer(ReachPolicy) as server:
+        os.kill(server.process.pid, signal.SIGINT)
+        client = server.client(timeout_s=60)  # still answering: the signal was ignored
+        assert client.info["class"] == "ReachPolicy"
+    code = ("import time; from sim.policy_server import PolicyServer; from test_deploy import ReachPolicy; "
+            "s = PolicyServer(ReachPolicy).start(); print(s.process.pid, flush=True); time.sleep(600)")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              cwd=os.path.dirname(__file__))
+    child = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 5.0
+    while os.path.exists(f"/proc/{child}") and time.monotonic() < deadline:
+        time.sleep(0.1)
+        try:
+            os.waitpid(child, os.WNOHANG)
+        except ChildProcessError:
+            pass
+    state = open(f"/proc/{child}/stat").read().rsplit(")", 1)[1].split()[0] if os.path.exists(f"/proc/{child}") else "gone"
+    assert state in ("gone", "Z")
+    assert b"Traceback" not in parent.stderr.read()

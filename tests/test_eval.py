@@ -391,3 +391,16 @@ def test_ctrl_c_keeps_finished_episodes_and_a_rerun_completes(tmp_path):
     episodes = json.loads(info.read_text())["episodes"]
     assert len(episodes) == 12 and len({e["seed"] for e in episodes}) == 12
     assert {e["seed"]: e["wall_s"] for e in kept}.items() <= {e["seed"]: e["wall_s"] for e in episodes}.items()
+
+
+def test_millions_of_episodes_are_planned_as_they_run(tmp_path):
+    """`--episodes 3000000` starts at once: jobs are planned lazily (planning them all first took
+    over a minute, with nothing printed)."""
+    from sim.evaluation.config import count_jobs, iter_jobs
+
+    config = EvalConfig(tasks=(TASK,), scenes=("base",), episodes=3_000_000, resolution=16, max_steps=1)
+    assert count_jobs(config, [EXPERT]) == 3_000_000
+    first = next(iter_jobs(config, [EXPERT]))
+    assert first.index == 0
+    result = evaluate(config, {EXPERT: EXPERT}, tmp_path, progress=False, max_new_episodes=2)
+    assert result.interrupted and len(result.records) == 2

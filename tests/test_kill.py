@@ -120,3 +120,15 @@ def test_a_worker_exits_when_its_parent_dies():
     parent.kill()
     parent.wait()
     assert wait_until(lambda: not alive({child}), GRACE_S)
+
+
+def test_one_random_kill_per_long_job_leaves_no_process_and_no_corrupt_output(tmp_path):
+    """The light version of bench/kill_points.py (10 points per job there): train, eval and
+    deploy-sim each killed once at a random point, then checked and continued."""
+    sys.path.insert(0, str(Path(__file__).parent.parent / "bench"))
+    from kill_points import main
+
+    figures = main(["--points", "1", "--jobs", "train,eval,deploy-sim", "--seed", "1", "--workdir", str(tmp_path)])
+    assert set(figures) == {"train", "eval", "deploy-sim"}
+    for name, t in figures.items():
+        assert t["surviving"] == 0 and t["corrupt"] == 0, (name, t)
