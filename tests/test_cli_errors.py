@@ -27,6 +27,10 @@ CASES = [
     # --- collect ---
     ("collect", "name a task"),
     ("collect fly-away --out x.hdf5", "unknown task"),
+    ("collect pick-everything --out x.hdf5", "expected one of easy-pick, multi-pick, multi-goal, pick-pour"),
+    ("collect easy-pick --out x.hdf5 --scene b9", "unknown scene 'b9'; expected one of base, b1, b2, d"),
+    ("collect easy-pick --out x.hdf5 --workers -1", "workers (-1) must be positive"),
+    ("collect easy-pick --out x.hdf5 --resolution 0", "resolution (0) must be between"),
     ("collect easy-pick", "--out is required"),
     ("collect easy-pick --out {dir}", "is a directory"),
     ("collect easy-pick --out " + UNWRITABLE + ".hdf5", "does not take new files"),
@@ -91,6 +95,9 @@ CASES = [
     ("train {data} --out r steps=abc", "steps='abc' must be an integer"),
     ("train {data} --out r depth=[1,2]", "depth=[1, 2] must be an integer"),
     ("train {data} --out r bogus=1", "unknown config key 'bogus'"),
+    ("train {data} --out r learning_rate=1", "unknown config key 'learning_rate'"),
+    ("train {data} --out r batch_size=0", "batch_size (0) must be >= 1"),
+    ("train {data} {hz20} --out r", "has control_hz 20.0"),
     ("train {data} --out r train.bogus=1", "unknown config key 'train.bogus'"),
     ("train {data} --out r model.autoencoder.bogus=3", "has no field 'bogus'"),
     ("train {data} --out r bogus.key=1", "unknown config key 'bogus.key'"),
@@ -173,6 +180,7 @@ CASES = [
     ("probe missing --data {data} --out p", "does not exist"),
     ("probe {partial} --data {data} --out p", "whose save was cut short"),
     ("probe {run} --data {data} --out p --layer abc", "--layer must be a block index"),
+    ("probe {run} --data {data} --out p --layer mid", "'middle' or 'all', got 'mid'"),
     ("probe {run} --data {data} --out p --layer 99", "layer 99 is out of range"),
     ("probe {run} --data {data} --out p --samples 1", "samples (1) must be >= 2"),
     ("probe {run} --data {data} --out p --heldout 1.5", "heldout_fraction (1.5) must be in (0, 1)"),
@@ -252,6 +260,7 @@ def workspace(tmp_path_factory):
             del f["data"][name]
 
     files["noeps"] = _edit(data, ws / "noeps.hdf5", no_episodes)
+    files["hz20"] = _edit(data, ws / "hz20.hdf5", lambda f: f["data"].attrs.__setitem__("control_hz", 20.0))
     files["v9"] = _edit(data, ws / "v9.hdf5", lambda f: f["data"].attrs.__setitem__("schema_version", 9))
     files["classes"] = _edit(data, ws / "classes.hdf5",
                              lambda f: f["data"].attrs.__setitem__("class_names", json.dumps(["a", "b"])))

@@ -80,21 +80,6 @@ def one_sentence_error(result):
     return text
 
 
-def test_cli_errors(cli, tmp_path):
-    out = tmp_path / "d.hdf5"
-    text = one_sentence_error(cli("pick-everything", "--out", out))
-    assert "easy-pick" in text and "pick-pour" in text
-    text = one_sentence_error(cli("easy-pick", "--scene", "b9", "--out", out))
-    assert "unknown scene 'b9'" in text and "b1" in text and "d" in text
-    assert "positive" in one_sentence_error(cli("easy-pick", "--episodes", 0, "--out", out))
-    assert "positive" in one_sentence_error(cli("easy-pick", "--workers", -1, "--out", out))
-    assert "does not exist" in one_sentence_error(cli("easy-pick", "--out", tmp_path / "no" / "d.hdf5"))
-    assert "resolution" in one_sentence_error(cli("easy-pick", "--resolution", 4096, "--out", out))
-    assert "resolution" in one_sentence_error(cli("easy-pick", "--resolution", 0, "--out", out))
-    assert "--append" in one_sentence_error(cli("easy-pick", "--append", "--out", out))
-    assert not out.exists()
-
-
 def test_cli_refuses_existing_output_unless_asked(cli, tmp_path):
     out = tmp_path / "d.hdf5"
     out.write_bytes(b"precious")

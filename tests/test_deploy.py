@@ -227,22 +227,6 @@ def test_cli_deploy_sim_expert_writes_a_recording(tmp_path):
     assert rows["/world/third/rgb"] == 4
 
 
-@pytest.mark.slow
-def test_cli_deploy_sim_refuses_bad_input_in_one_sentence(tmp_path):
-    from typer.testing import CliRunner
-
-    from geosem_cli.main import app
-
-    runner = CliRunner()
-    res = runner.invoke(app, ["deploy-sim", "--task", TASK])
-    assert res.exit_code == 2 and "exactly one of CHECKPOINT or --policy expert" in res.output
-    res = runner.invoke(app, ["deploy-sim", "--policy", "expert", "--task", TASK, "--scene", "b7"])
-    assert res.exit_code == 2 and "unknown scene 'b7'" in res.output
-    res = runner.invoke(app, ["deploy-sim", str(tmp_path / "nothing"), "--task", TASK])
-    assert res.exit_code == 2 and "does not exist" in res.output
-    assert len(res.output.strip().splitlines()) == 1
-
-
 def test_the_policy_and_the_simulation_share_the_cores_without_oversubscribing():
     from sim.deploy import split_cores
 

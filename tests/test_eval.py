@@ -343,20 +343,6 @@ def test_cli_eval_expert_writes_records(tmp_path):
         assert set(e) >= {"policy", "task", "variant", "seed", "success", "steps", "latency_ms_median", "failure"}
 
 
-def test_cli_eval_refuses_bad_input_in_one_sentence(tmp_path):
-    from typer.testing import CliRunner
-
-    from geosem_cli.main import app
-
-    runner = CliRunner()
-    res = runner.invoke(app, ["eval", "--policy", "expert", "--task", "fly-away", "--episodes", "1"])
-    assert res.exit_code == 2 and "unknown task" in res.output and len(res.output.strip().splitlines()) == 1
-    res = runner.invoke(app, ["eval", "--task", TASK])
-    assert res.exit_code == 2 and "nothing to evaluate" in res.output
-    res = runner.invoke(app, ["eval", str(tmp_path / "missing"), "--task", TASK, "--episodes", "1"])
-    assert res.exit_code == 2 and "does not exist" in res.output and len(res.output.strip().splitlines()) == 1
-
-
 @pytest.mark.slow
 def test_ctrl_c_keeps_finished_episodes_and_a_rerun_completes(tmp_path):
     """A real SIGINT to `geosem eval` with two workers: the file stays complete and resumable."""

@@ -216,18 +216,3 @@ def test_dataset_without_depth_and_seg_is_refused(tmp_path):
     with pytest.raises(P.ProbeInputError, match="neither depth nor segmentation"):
         P.run_probe([tmp_path / "good"], data, tmp_path / "o", small_cfg(), cache_dir=None,
                     extractor_factory=factory, progress=False, log=lambda m: None)
-
-
-def test_cli_reports_user_errors_in_one_sentence(scenes, tmp_path):
-    from geosem_cli.main import app
-
-    runner = CliRunner()
-    r = runner.invoke(app, ["probe", str(tmp_path / "nope"), "--data", str(scenes), "--out", str(tmp_path / "o")])
-    assert r.exit_code == 2
-    assert "error:" in r.output and "does not exist" in r.output
-    r = runner.invoke(app, ["probe", str(tmp_path / "nope"), "--data", str(scenes), "--out", str(tmp_path / "o"),
-                            "--layer", "mid"])
-    assert r.exit_code == 2 and "'middle' or 'all'" in r.output
-    r = runner.invoke(app, ["probe", str(tmp_path / "nope"), "--data", str(tmp_path / "x.hdf5"),
-                            "--out", str(tmp_path / "o")])
-    assert r.exit_code == 2 and "x.hdf5 does not exist" in r.output

@@ -117,12 +117,6 @@ def test_cli_choices_and_help_come_from_the_registries():
     assert r.exit_code == 2 and "'huge' is not one of " + ", ".join(repr(p) for p in PRESETS) in flat
 
 
-def test_cli_reports_a_bad_override_in_one_sentence(tmp_path):
-    r = CliRunner().invoke(app, ["train", "d.hdf5", "--out", str(tmp_path / "run"), "lr=abc", "--no-progress"])
-    assert r.exit_code == 2 and "error: lr='abc' must be a number" in r.output
-    assert not (tmp_path / "run").exists()
-
-
 def test_the_layout_says_how_images_are_resized_to_the_network():
     from model.runconfig import describe_resize
 

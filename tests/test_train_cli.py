@@ -60,23 +60,3 @@ def test_train_resume_and_refusals(setup):
 
     code, text = _train(data, "--out", out, "--config", config, "--overwrite")
     assert code == 0 and ckpt.last_step_folder(out).name == "step_0000004"
-
-
-def test_bad_inputs_are_one_sentence_errors(setup, tmp_path):
-    root, data, config = setup
-    nodepth = write_synthetic(tmp_path / "nodepth.hdf5", episodes=3, depth=False)
-    code, text = _train(nodepth, "--out", tmp_path / "a", "--config", config)
-    assert code == 2 and "has no depth observations" in text
-    code, text = _train(data, "--out", tmp_path / "b", "--config", config, "learning_rate=1")
-    assert code == 2 and "unknown config key 'learning_rate'" in text
-    code, text = _train(data, "--out", tmp_path / "c", "--config", config, "--variant", "nope")
-    flat = " ".join(text.replace("│", " ").split())  # the usage error is drawn in a wrapped box
-    assert code == 2 and "'nope' is not one of 'rgb', 'geo', 'sem', 'geosem', 'plain'" in flat
-    code, text = _train(data, "--out", tmp_path / "d", "--config", config, "batch_size=0")
-    assert code == 2 and "batch_size (0) must be >= 1" in text
-    other = write_synthetic(tmp_path / "hz.hdf5", episodes=3, hz=20.0)
-    code, text = _train(data, other, "--out", tmp_path / "e", "--config", config)
-    assert code == 2 and "control_hz" in text
-    code, text = _train("--out", tmp_path / "f", "--resume")
-    assert code == 2 and "nothing to resume" in text
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
