@@ -2,7 +2,8 @@
 
 For each job (collect with 2 workers, train, eval with 2 workers, deploy-sim with its policy
 server) the script starts the real `geosem` command, sends SIGKILL or SIGTERM (drawn at random)
-to the command's process at a random moment, and then checks:
+to the command's process at a random moment of its run (uniform between 1 s and 90 % of an
+uninterrupted run's duration, measured first), and then checks:
 
 - surviving processes: descendants of the killed command still running 5 s after the signal;
 - corrupt outputs: an output that exists but does not read (a dataset that fails validation or
@@ -114,7 +115,7 @@ def check_dataset(path: Path) -> str | None:
 
 
 class Collect:
-    name, window = "collect", (2.0, 14.0)
+    name = "collect"
 
     def __init__(self, work: Path):
         self.out = work / "collect" / "X.hdf5"
@@ -138,7 +139,7 @@ class Collect:
 
 
 class Train:
-    name, window = "train", (1.5, 9.5)
+    name = "train"
 
     def __init__(self, work: Path, data: Path):
         self.data, self.out = data, work / "train" / "run"
@@ -177,7 +178,7 @@ class Train:
 
 
 class Eval:
-    name, window = "eval", (2.0, 12.0)
+    name = "eval"
 
     def __init__(self, work: Path):
         self.out = work / "eval" / "E"
@@ -207,7 +208,7 @@ class Eval:
 
 
 class Deploy:
-    name, window = "deploy-sim", (2.0, 13.0)
+    name = "deploy-sim"
 
     def __init__(self, work: Path, checkpoint: Path):
         self.checkpoint, self.rrd = checkpoint, work / "deploy" / "D.rrd"
@@ -272,9 +273,15 @@ def main(argv=None) -> dict:
     figures = {}
     for name in jobs:
         job = makers[name]()
+        # the uninterrupted run's duration bounds the kill points, so that each lands while it works
+        job.reset()
+        t0 = time.monotonic()
+        done = run(job.command())
+        assert done.returncode == 0, f"{name} fails without a kill: {done.stderr[-500:]}"
+        window = (1.0, max(1.5, 0.9 * (time.monotonic() - t0)))
         tally = {"points": 0, "killed": 0, "sigkill": 0, "sigterm": 0, "surviving": 0, "corrupt": 0}
         for i in range(args.points):
-            delay = rng.uniform(*job.window)
+            delay = rng.uniform(*window)
             sig = rng.choice([signal.SIGKILL, signal.SIGTERM])
             job.reset()
             survivors, code = kill_at(job.command(), delay, sig)
