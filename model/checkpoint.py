@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from geosem_common.schema import SchemaError
+from geosem_common.schema import ACTION_DIM, STATE_DIM, SchemaError
 from model.config import ModelConfig
 
 CONFIG = "config.json"
@@ -211,6 +211,7 @@ def summary(path: Path) -> Summary:
     folder = resolve(path)
     config = read_config(folder)
     cfg = model_config(config, folder)
+    check_layout(config, cfg.cameras, ACTION_DIM, STATE_DIM)
     resolution = int(config.get("layout", {}).get("resolution", cfg.image_size)[0])
     return Summary(folder, fingerprint(folder), resolution, int(cfg.chunk_size),
                    str(config.get("variant", cfg.variant)), str(config.get("preset", cfg.preset)), step_of(folder))
