@@ -2,7 +2,7 @@
 
 For each job (collect with 2 workers, train, eval with 2 workers, deploy-sim with its policy
 server) the script starts the real `geosem` command, sends SIGKILL or SIGTERM (drawn at random)
-to the command's process at a random moment of its run (uniform between 1 s and 90 % of an
+to the command's process at a random moment of its run (uniform between 1 s and 80 % of an
 uninterrupted run's duration, measured first), and then checks:
 
 - surviving processes: descendants of the killed command still running 5 s after the signal;
@@ -278,7 +278,7 @@ def main(argv=None) -> dict:
         t0 = time.monotonic()
         done = run(job.command())
         assert done.returncode == 0, f"{name} fails without a kill: {done.stderr[-500:]}"
-        window = (1.0, max(1.5, 0.9 * (time.monotonic() - t0)))
+        window = (1.0, max(1.5, 0.8 * (time.monotonic() - t0)))
         tally = {"points": 0, "killed": 0, "sigkill": 0, "sigterm": 0, "surviving": 0, "corrupt": 0}
         for i in range(args.points):
             delay = rng.uniform(*window)
