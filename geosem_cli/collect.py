@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Optional
 
@@ -10,6 +9,7 @@ import typer
 from tqdm import tqdm
 
 from geosem_cli.errors import UserError, as_user_error, user_errors
+from geosem_cli.paths import check_output_file
 from geosem_common.schema import DEFAULT_RESOLUTION, SchemaError, validate
 from sim.collect import CollectConfig, collect
 from sim.tasks import SCENES, TASKS
@@ -21,11 +21,7 @@ def _check_output(out: Path, overwrite: bool, append: bool) -> str:
         raise UserError("--overwrite and --append exclude each other; choose one")
     if out.is_dir():
         raise UserError(f"--out {out} is a directory; expected a file path such as {out / 'dataset.hdf5'}")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise UserError(f"cannot write {out}: the directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise UserError(f"cannot write {out}: the directory {parent} is not writable")
+    check_output_file(out, "--out")
     if out.exists():
         if append:
             return "a"
@@ -80,13 +76,15 @@ def register(app: typer.Typer) -> None:
 
 
 def _run(config: CollectConfig):
-    bar = tqdm(total=config.episodes, unit="ep", desc=f"{config.task}/{config.scene}", dynamic_ncols=True)
-    state = {"kept": 0}
+    state = {"kept": 0, "bar": None}
 
     def progress(kept: int, failed: int) -> None:
-        bar.update(kept - state["kept"])
+        if state["bar"] is None:  # drawn from the first episode on: a refusal before it prints one line
+            state["bar"] = tqdm(total=config.episodes, unit="ep", desc=f"{config.task}/{config.scene}",
+                                dynamic_ncols=True)
+        state["bar"].update(kept - state["kept"])
         state["kept"] = kept
-        bar.set_postfix(failed=failed)
+        state["bar"].set_postfix(failed=failed)
 
     try:
         summary = collect(config, progress)
@@ -95,6 +93,7 @@ def _run(config: CollectConfig):
     except RuntimeError as e:
         raise UserError(str(e)) from None
     finally:
-        bar.close()
+        if state["bar"] is not None:
+            state["bar"].close()
     validate(summary.path)
     return summary

@@ -9,10 +9,12 @@ from pathlib import Path
 import typer
 
 from geosem_cli.errors import UserError, as_user_error, user_errors
+from geosem_cli.paths import check_output_file
 from geosem_common.policy import EXPERT, check_n_action_steps
 from geosem_common.schema import DEFAULT_RESOLUTION
-from sim.deploy import DeployLogger, run_deploy
+from sim.deploy import DeployLogger, limit_simulation_threads, run_deploy, split_cores
 from sim.policy_server import PolicyServer, PolicyServerError
+from sim.env import check_resolution
 from sim.seeds import episode_seed
 from sim.tasks import SCENES, check_scene, check_task
 
@@ -30,7 +32,7 @@ def deploy_command(
     resolution: int = typer.Option(None, "--resolution", help=f"Camera resolution (default: the checkpoint's, else {DEFAULT_RESOLUTION})."),
     realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="Keep the task's control rate (sleep between ticks)."),
     device: str = typer.Option("cpu", "--device", help="Torch device for the policy server."),
-    threads: int = typer.Option(None, "--threads", help="Torch threads of the policy server (default: torch's)."),
+    threads: int = typer.Option(None, "--threads", help="Torch threads of the policy server (default: the cores less one, which the simulation keeps)."),
 ) -> None:
     """Deploy a policy on the simulated robot and report its outcome, latency and loop jitter."""
     with user_errors():
@@ -48,41 +50,47 @@ def deploy_command(
         if max_steps is not None and max_steps < 1:
             raise UserError(f"--max-steps must be >= 1, got {max_steps}")
         if rrd is not None:
-            if rrd.suffix != ".rrd":
-                raise UserError(f"--rrd must name a .rrd file, got {rrd}")
-            if not rrd.parent.exists():
-                raise UserError(f"the folder of --rrd ({rrd.parent}) does not exist")
+            check_output_file(rrd, "--rrd", suffix=".rrd")
+        if resolution is not None:
+            with as_user_error():
+                check_resolution(resolution)
         episode = episode_seed(seed, 0, "eval")
 
-        logger = DeployLogger(str(rrd) if rrd is not None else None, spawn=spawn)
+        logger = None
         server = None
         try:
             if policy == EXPERT:
                 actor, label, res = EXPERT, EXPERT, resolution or DEFAULT_RESOLUTION
             else:
+                from model.checkpoint import summary
+                from model.device import check_device
                 from model.policy import WAMPolicy  # torch: only when a checkpoint is deployed
 
-                server = PolicyServer(functools.partial(WAMPolicy, checkpoint, device=device), threads=threads)
+                with as_user_error():
+                    check_device(device)
+                    s = summary(checkpoint)  # refused here, before a server process starts
+                    check_n_action_steps(n_action_steps, s.chunk_size)
+                if resolution is not None and resolution != s.resolution:
+                    raise UserError(f"--resolution {resolution} differs from the checkpoint's {s.resolution}")
+
+                policy_threads, sim_threads = split_cores(threads)
+                limit_simulation_threads(sim_threads)
+                server = PolicyServer(functools.partial(WAMPolicy, checkpoint, device=device), threads=policy_threads)
                 try:
                     with as_user_error():  # a bad checkpoint raises its own CheckpointError here
                         server.start()
                 except PolicyServerError as e:
                     raise UserError(str(e)) from None
-                actor = server.client()
-                label = checkpoint
-                with as_user_error():
-                    check_n_action_steps(n_action_steps, int(actor.info["chunk_size"]))
-                served = actor.info.get("resolution")
-                if resolution is not None and served is not None and int(served) != resolution:
-                    raise UserError(f"--resolution {resolution} differs from the checkpoint's {served}")
-                res = resolution or (int(served) if served is not None else DEFAULT_RESOLUTION)
+                actor, label, res = server.client(), checkpoint, s.resolution
                 typer.echo(f"policy server at {server.address[0]}:{server.address[1]} ({actor.info.get('class')})")
+            logger = DeployLogger(str(rrd) if rrd is not None else None, spawn=spawn)
             report = run_deploy(
                 task, scene, episode, actor, n_action_steps,
                 logger=logger, resolution=res, max_steps=max_steps, realtime=realtime, label=label,
             )
         finally:
-            logger.close()
+            if logger is not None:
+                logger.close()
             if server is not None:
                 server.stop()
         typer.echo(report.format())

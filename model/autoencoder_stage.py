@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from tqdm import tqdm
 
 from model import checkpoint as ckpt
@@ -148,7 +148,7 @@ def autoencoder_psnr(ae, store: D.FrameStore, frames: np.ndarray, device, max_fr
 def save_autoencoder(run_dir: Path, ae) -> None:
     """RUN_DIR/autoencoder.safetensors, written once stage 1 is complete (resume skips stage 1)."""
     tmp = run_dir / (AUTOENCODER_FILE + ".tmp")
-    save_file({k: v.contiguous().cpu() for k, v in ae.state_dict().items()}, str(tmp))
+    ckpt.save_tensors(ae.state_dict(), tmp)
     tmp.replace(run_dir / AUTOENCODER_FILE)
 
 
@@ -162,9 +162,9 @@ def load_autoencoder(run_dir: Path, model_cfg, device) -> ImageAutoencoder | Non
     return ae
 
 
-def reuse_autoencoder(source: Path, model_cfg, device) -> ImageAutoencoder:
-    """The frozen autoencoder (with its latent statistics) of another finished run, for a run of
-    `model_cfg`; refused in one sentence when it was trained for other images or another shape."""
+def check_reusable(source: Path, model_cfg) -> Path:
+    """The autoencoder file of `source`, or a one-sentence ConfigError when it is missing or was
+    trained for other images or another shape (read from its config; no weights loaded)."""
     source = Path(source)
     path = source / AUTOENCODER_FILE
     if not path.is_file():
@@ -175,6 +175,13 @@ def reuse_autoencoder(source: Path, model_cfg, device) -> ImageAutoencoder:
         if a != b:
             raise ConfigError(f"the autoencoder of {source} was trained with {name} {_show(a)}, "
                               f"but this run has {_show(b)}")
+    return path
+
+
+def reuse_autoencoder(source: Path, model_cfg, device) -> ImageAutoencoder:
+    """The frozen autoencoder (with its latent statistics) of another finished run, for a run of
+    `model_cfg`; refused in one sentence when it was trained for other images or another shape."""
+    path = check_reusable(source, model_cfg)
     ae = ImageAutoencoder(model_cfg.autoencoder).to(device)
     ae.load_state_dict(load_file(str(path), device=str(device)))
     return ae.eval().requires_grad_(False)

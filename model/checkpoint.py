@@ -12,7 +12,9 @@ replaced atomically afterwards, so an interrupted save never leaves a folder tha
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +22,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from geosem_common.schema import SchemaError
+from geosem_common.schema import ACTION_DIM, STATE_DIM, SchemaError
 from model.config import ModelConfig
 
 CONFIG = "config.json"
@@ -49,6 +51,19 @@ def _write_text_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def _file_mode() -> int:
+    """The mode open() gives a new file under this process's umask (0644 under the usual 022)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def save_tensors(tensors: dict, path: Path) -> None:
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(path))
+    # safetensors creates its files 0600; the weights are as readable as the JSON beside them
+    os.chmod(path, _file_mode())
+
+
 def _save_folder(folder: Path, config: dict, model_sd: dict, ae_sd: dict, stats: dict, extra=None) -> None:
     """Write a complete checkpoint folder atomically (temp folder + rename)."""
     folder = Path(folder)
@@ -58,8 +73,8 @@ def _save_folder(folder: Path, config: dict, model_sd: dict, ae_sd: dict, stats:
     tmp.mkdir(parents=True)
     (tmp / CONFIG).write_text(json.dumps(config, indent=2))
     (tmp / STATS).write_text(json.dumps(stats, indent=2))
-    save_file({k: v.detach().contiguous().cpu() for k, v in model_sd.items()}, str(tmp / MODEL))
-    save_file({k: v.detach().contiguous().cpu() for k, v in ae_sd.items()}, str(tmp / AUTOENCODER))
+    save_tensors(model_sd, tmp / MODEL)
+    save_tensors(ae_sd, tmp / AUTOENCODER)
     if extra is not None:
         torch.save(extra, tmp / TRAINING_STATE)
     if folder.exists():
@@ -100,6 +115,20 @@ def export(step_folder: Path, out: Path, drop_prefixes: tuple[str, ...]) -> Path
     return Path(out)
 
 
+def remove_partial_folders(run_dir: Path) -> list[Path]:
+    """Remove what saves interrupted by a kill left in a run folder (step_N.partial, export.partial,
+    half-written .tmp files); a resume calls it before it writes anything."""
+    run_dir = Path(run_dir)
+    found = [*run_dir.glob("checkpoints/*.partial"), *run_dir.glob("*.partial"),
+             *run_dir.glob("checkpoints/*.tmp"), *run_dir.glob("*.tmp")]
+    for p in found:
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    return found
+
+
 def last_step_folder(run_dir: Path) -> Path | None:
     """The folder `checkpoints/last` names, or None when the run has no checkpoint yet."""
     pointer = Path(run_dir) / "checkpoints" / LAST
@@ -116,6 +145,11 @@ def resolve(path: Path) -> Path:
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    if path.name.endswith(".partial"):
+        raise CheckpointError(f"{path} is a checkpoint whose save was cut short; give the run folder or a "
+                              "complete step folder")
+    if not path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a file; expected a run folder, a step folder or an export folder")
     if (path / MODEL).is_file() or ((path / CONFIG).is_file() and (path / STATS).is_file()):
         return path
     last = last_step_folder(path)
@@ -126,6 +160,61 @@ def resolve(path: Path) -> Path:
     raise CheckpointError(
         f"{path} is neither a run folder with checkpoints/last, a step folder nor an export folder"
     )
+
+
+def file_fingerprint(path: Path, full_hash_below: int = 512 << 20) -> str:
+    """Content hash for files under 512 MiB (every CPU preset), size + mtime above (the 5B preset's
+    weights would take a minute to hash on every call)."""
+    st = Path(path).stat()
+    if st.st_size <= full_hash_below:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+        return h.hexdigest()
+    return f"{st.st_size}:{st.st_mtime_ns}"
+
+
+def fingerprint(path: Path) -> str:
+    """What a checkpoint is, whatever path names it: a hash of its config, weights and statistics.
+
+    A run folder, its `last` step folder and that folder under another spelling give the same
+    fingerprint; the same path after more training gives another.
+    """
+    folder = resolve(path)
+    parts = [f"{name}={file_fingerprint(folder / name) if (folder / name).is_file() else 'missing'}"
+             for name in REQUIRED]
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()[:20]
+
+
+@dataclass(frozen=True)
+class Summary:
+    """What a caller checks before it loads a checkpoint's weights (read from its config.json)."""
+
+    folder: Path
+    fingerprint: str
+    resolution: int  # camera images it was trained on (square, pixels)
+    chunk_size: int
+    variant: str
+    preset: str
+    step: int | None  # None for an export
+
+
+def step_of(folder: Path) -> int | None:
+    name = Path(folder).name
+    digits = name[len("step_"):]
+    return int(digits) if name.startswith("step_") and digits.isdigit() else None
+
+
+def summary(path: Path) -> Summary:
+    """A checkpoint's fingerprint and the settings a harness must match, without its weights."""
+    folder = resolve(path)
+    config = read_config(folder)
+    cfg = model_config(config, folder)
+    check_layout(config, cfg.cameras, ACTION_DIM, STATE_DIM)
+    resolution = int(config.get("layout", {}).get("resolution", cfg.image_size)[0])
+    return Summary(folder, fingerprint(folder), resolution, int(cfg.chunk_size),
+                   str(config.get("variant", cfg.variant)), str(config.get("preset", cfg.preset)), step_of(folder))
 
 
 @dataclass

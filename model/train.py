@@ -30,7 +30,9 @@ from tqdm import tqdm
 from model import checkpoint as ckpt
 from model import data as D
 from model.config import DEFAULT_PRESET, DEFAULT_VARIANT
-from model.autoencoder_stage import AUTOENCODER_FILE, load_autoencoder, reuse_autoencoder, save_autoencoder
+from model.autoencoder_stage import (AUTOENCODER_FILE, check_reusable, load_autoencoder, reuse_autoencoder,
+                                     save_autoencoder)
+from model.device import check_device
 from model.distributed import Dist, all_finite, barrier, gather_rng, init_distributed, mean_over_ranks, wrap_ddp
 from model.ema import EMA
 from model.overrides import ConfigError
@@ -222,6 +224,9 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
 
     # -- resume: the newest complete step folder, its stats, the frozen autoencoder
     last, state, stats = _resume_point(run_dir) if resume else (None, None, None)
+    if resume and dist.main:
+        log.rewind(int(state["step"]) if state is not None else None, (run_dir / AUTOENCODER_FILE).is_file())
+        ckpt.remove_partial_folders(run_dir)
     ae = load_autoencoder(run_dir, config.model, device) if resume else None
     if ae is None and cfg.autoencoder_from is not None:
         ae = reuse_autoencoder(Path(cfg.autoencoder_from), config.model, device)
@@ -271,6 +276,13 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
     return summary
 
 
+def _check_device(device: str) -> None:
+    try:
+        check_device(device)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
 def looks_like_run(path: Path) -> bool:
     return (path / "config.json").is_file() or (path / "checkpoints").is_dir() or (path / "metrics.jsonl").is_file()
 
@@ -285,6 +297,7 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
     """
     out = Path(out)
     overrides = dict(overrides or {})
+    _check_device(overrides.get("train.device", "cpu"))  # before anything is created in `out`
     dist = init_distributed(overrides.get("train.device", "cpu"))
     if resume:
         config = resolve_for_resume(out, data_paths, variant, preset, file_config, overrides)
@@ -298,6 +311,9 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
             raise ConfigError("no dataset given: pass at least one .hdf5 file written by `geosem collect`")
         config = add_layout(resolve_run_config(data_paths, variant or DEFAULT_VARIANT, preset or DEFAULT_PRESET,
                                                file_config, overrides))
+        _check_device(config.train.device)  # also a device from --config
+        if config.train.autoencoder_from is not None:
+            check_reusable(Path(config.train.autoencoder_from), config.model)
         barrier(dist)  # every rank has checked the folder before rank 0 replaces it
         if overwrite and dist.main and out.exists():
             shutil.rmtree(out)

@@ -13,16 +13,20 @@ ideal schedule). Everything is logged to a rerun recording (`DeployLogger`).
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from geosem_common.lifetime import partial_path, remove_stale_partials
 from geosem_common.policy import reset_policy
 from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
 from sim.env import CONTROL_HZ, make_env
 from sim.loop import LoopHooks, run_loop
+from sim.policy_server import limit_threads
 from sim.visualize import log_action, log_cameras, log_class_table, log_observation
 
 # --------------------------------------------------------------------------------------------
@@ -57,8 +61,12 @@ class DeployLogger:
         self.rr = rr
         self.rec = rr.RecordingStream(application_id)
         sinks = []
+        self.rrd = Path(rrd) if rrd is not None else None
+        self._tmp = None
         if rrd is not None:
-            sinks.append(rr.FileSink(str(rrd)))
+            remove_stale_partials(self.rrd)  # what killed deployments to this path left behind
+            self._tmp = partial_path(self.rrd)  # renamed to rrd by close(): a killed run leaves no .rrd
+            sinks.append(rr.FileSink(str(self._tmp)))
         if spawn:
             rr.spawn(connect=False)  # start a viewer; a GrpcSink then streams to it
             sinks.append(rr.GrpcSink())
@@ -128,9 +136,45 @@ class DeployLogger:
             self.rec.log("plots/loop_period_ms", self.rr.Scalars(1e3 * period_s))
 
     def close(self) -> None:
+        """Flush and end the recording; the .rrd appears only now, complete (also after an
+        interrupted episode, whose steps so far it holds)."""
         if self.enabled:
             self.rec.flush()
             self.rec.disconnect()
+            self.enabled = False
+            if self._tmp is not None and self._tmp.exists():
+                os.replace(self._tmp, self.rrd)
+
+
+# --------------------------------------------------------------------------------------------
+# The cores
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its affinity mask, which a container or taskset narrows)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def split_cores(policy_threads: int | None = None, cores: int | None = None) -> tuple[int, int]:
+    """(policy server threads, simulation threads) that together fit the cores.
+
+    The simulation (MuJoCo, and Mesa's software rasterizer, which starts a thread per core by
+    default) gets one core, the policy the rest. Oversubscribed, both slow down badly: 1.9 s per
+    chunk measured with the defaults on a loaded 2-core machine, 86 ms with one policy thread.
+    A user's --threads is kept and the simulation gets what is left, at least one thread.
+    """
+    cores = available_cores() if cores is None else int(cores)
+    policy = policy_threads if policy_threads is not None else max(1, cores - 1)
+    return policy, max(1, cores - policy)
+
+
+def limit_simulation_threads(threads: int) -> None:
+    """Cap this process's rendering and OpenMP threads; call before the first environment is made."""
+    os.environ["LP_NUM_THREADS"] = str(threads)  # Mesa llvmpipe, read when EGL initializes
+    limit_threads(threads)
 
 
 # --------------------------------------------------------------------------------------------

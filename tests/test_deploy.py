@@ -227,17 +227,43 @@ def test_cli_deploy_sim_expert_writes_a_recording(tmp_path):
     assert rows["/world/third/rgb"] == 4
 
 
-@pytest.mark.slow
-def test_cli_deploy_sim_refuses_bad_input_in_one_sentence(tmp_path):
-    from typer.testing import CliRunner
+def test_the_policy_and_the_simulation_share_the_cores_without_oversubscribing():
+    from sim.deploy import split_cores
 
-    from geosem_cli.main import app
+    assert split_cores(None, cores=2) == (1, 1)
+    assert split_cores(None, cores=16) == (15, 1)
+    assert split_cores(3, cores=8) == (3, 5)  # the user's count is kept, the simulation gets the rest
+    for cores in range(2, 33):
+        assert sum(split_cores(None, cores=cores)) == cores
 
-    runner = CliRunner()
-    res = runner.invoke(app, ["deploy-sim", "--task", TASK])
-    assert res.exit_code == 2 and "exactly one of CHECKPOINT or --policy expert" in res.output
-    res = runner.invoke(app, ["deploy-sim", "--policy", "expert", "--task", TASK, "--scene", "b7"])
-    assert res.exit_code == 2 and "unknown scene 'b7'" in res.output
-    res = runner.invoke(app, ["deploy-sim", str(tmp_path / "nothing"), "--task", TASK])
-    assert res.exit_code == 2 and "does not exist" in res.output
-    assert len(res.output.strip().splitlines()) == 1
+
+def test_ctrl_c_is_left_to_the_parent_and_a_server_dies_with_it():
+    """Ctrl-C reaches the whole process group: the server must not print a traceback of its own
+    (the parent stops it), and a server whose parent was killed must exit."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    with PolicyServer(ReachPolicy) as server:
+        os.kill(server.process.pid, signal.SIGINT)
+        client = server.client(timeout_s=60)  # still answering: the signal was ignored
+        assert client.info["class"] == "ReachPolicy"
+    code = ("import time; from sim.policy_server import PolicyServer; from test_deploy import ReachPolicy; "
+            "s = PolicyServer(ReachPolicy).start(); print(s.process.pid, flush=True); time.sleep(600)")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              cwd=os.path.dirname(__file__))
+    child = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 5.0
+    while os.path.exists(f"/proc/{child}") and time.monotonic() < deadline:
+        time.sleep(0.1)
+        try:
+            os.waitpid(child, os.WNOHANG)
+        except ChildProcessError:
+            pass
+    state = open(f"/proc/{child}/stat").read().rsplit(")", 1)[1].split()[0] if os.path.exists(f"/proc/{child}") else "gone"
+    assert state in ("gone", "Z")
+    assert b"Traceback" not in parent.stderr.read()

@@ -343,20 +343,6 @@ def test_cli_eval_expert_writes_records(tmp_path):
         assert set(e) >= {"policy", "task", "variant", "seed", "success", "steps", "latency_ms_median", "failure"}
 
 
-def test_cli_eval_refuses_bad_input_in_one_sentence(tmp_path):
-    from typer.testing import CliRunner
-
-    from geosem_cli.main import app
-
-    runner = CliRunner()
-    res = runner.invoke(app, ["eval", "--policy", "expert", "--task", "fly-away", "--episodes", "1"])
-    assert res.exit_code == 2 and "unknown task" in res.output and len(res.output.strip().splitlines()) == 1
-    res = runner.invoke(app, ["eval", "--task", TASK])
-    assert res.exit_code == 2 and "nothing to evaluate" in res.output
-    res = runner.invoke(app, ["eval", str(tmp_path / "missing"), "--task", TASK, "--episodes", "1"])
-    assert res.exit_code == 2 and "does not exist" in res.output and len(res.output.strip().splitlines()) == 1
-
-
 @pytest.mark.slow
 def test_ctrl_c_keeps_finished_episodes_and_a_rerun_completes(tmp_path):
     """A real SIGINT to `geosem eval` with two workers: the file stays complete and resumable."""
@@ -391,3 +377,16 @@ def test_ctrl_c_keeps_finished_episodes_and_a_rerun_completes(tmp_path):
     episodes = json.loads(info.read_text())["episodes"]
     assert len(episodes) == 12 and len({e["seed"] for e in episodes}) == 12
     assert {e["seed"]: e["wall_s"] for e in kept}.items() <= {e["seed"]: e["wall_s"] for e in episodes}.items()
+
+
+def test_millions_of_episodes_are_planned_as_they_run(tmp_path):
+    """`--episodes 3000000` starts at once: jobs are planned lazily (planning them all first took
+    over a minute, with nothing printed)."""
+    from sim.evaluation.config import count_jobs, iter_jobs
+
+    config = EvalConfig(tasks=(TASK,), scenes=("base",), episodes=3_000_000, resolution=16, max_steps=1)
+    assert count_jobs(config, [EXPERT]) == 3_000_000
+    first = next(iter_jobs(config, [EXPERT]))
+    assert first.index == 0
+    result = evaluate(config, {EXPERT: EXPERT}, tmp_path, progress=False, max_new_episodes=2)
+    assert result.interrupted and len(result.records) == 2

@@ -10,9 +10,10 @@ import multiprocessing as mp
 import os
 import pickle
 import signal
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from geosem_common.lifetime import watch_parent
 from geosem_common.policy import EXPERT, is_expert
 from sim.env import CONTROL_HZ, make_env
 from sim.evaluation.config import EpisodeJob, EvalConfig
@@ -72,7 +73,9 @@ class EpisodeRunner:
 _RUNNER: EpisodeRunner | None = None
 
 
-def _worker_init(blob: bytes, threads: int) -> None:
+def _worker_init(blob: bytes, threads: int, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        watch_parent(parent_pid)  # a killed evaluation must not leave its workers running
     # Ctrl-C reaches the whole process group; the parent alone handles it and terminates us.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # Unpickling the factories may import torch: limit its threads first so that W workers
@@ -88,18 +91,18 @@ def _worker_run(job: EpisodeJob) -> EpisodeRecord:
     return _RUNNER.run(job)
 
 
-def run_pool(jobs: list[EpisodeJob], policies: dict, config: EvalConfig, video_dir: Path | None,
+def run_pool(jobs: Iterable[EpisodeJob], n_jobs: int, policies: dict, config: EvalConfig, video_dir: Path | None,
              finished: Callable[[EpisodeRecord], None]) -> None:
-    """Run jobs on min(config.workers, len(jobs)) spawned processes; finished(record) as each ends."""
+    """Run the n_jobs jobs on min(config.workers, n_jobs) spawned processes; finished(record) as each ends."""
     try:
         blob = pickle.dumps((policies, config, video_dir))
     except (pickle.PicklingError, AttributeError, TypeError) as e:
         raise ValueError(f"a policy factory cannot be sent to worker processes ({e}); use workers=1") from None
-    workers = min(config.workers, len(jobs))
+    workers = min(config.workers, n_jobs)
     threads = config.threads or max(1, (os.cpu_count() or 1) // workers)
     # spawn, not fork: MuJoCo's EGL context and torch's thread pools do not survive a fork.
     ctx = mp.get_context("spawn")
-    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(blob, threads))
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(blob, threads, os.getpid()))
     try:
         for record in pool.imap_unordered(_worker_run, jobs):
             finished(record)
