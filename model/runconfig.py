@@ -65,8 +65,9 @@ class TrainConfig:
     num_threads: int = 0  # torch intra-op threads per process; 0 keeps torch's choice
     device: str = "cpu"
     # torch.compile the training forward (inductor): the same math as eager to float rounding
-    # (tested), about 1.5x faster per step on the CPU; the first run of a config compiles for
-    # minutes, later ones reuse inductor's on-disk cache (the time is logged as "compile_s").
+    # (tested; inductor draws the flow noise from its own generator, so the draws differ), about
+    # 1.5x faster per step on the CPU; the first run of a config compiles for minutes, later ones
+    # reuse inductor's on-disk cache (the time is logged as "compile_s").
     compile: bool = False
     # bf16 autocast of the forward on a GPU ("bf16"); "none" keeps float32 (CPUs without bf16
     # matrix units gain nothing from it, but it runs there and stays close to float32, tested).
@@ -249,7 +250,9 @@ def resolve_for_resume(run_dir: Path, data_paths=(), variant: str | None = None,
         if value is not None and value != saved[name]:
             raise ConfigError(f"--resume with {name} {value!r}, but the run was trained with {saved[name]!r}")
     new = RunConfig.from_dict({**_apply(saved, file_config, overrides), "layout": saved.get("layout", {})})
-    diff = config_differences(saved, new.to_dict())
+    # a config written before a field existed holds that field's default (which keeps the old behaviour)
+    saved_full = RunConfig.from_dict({**saved, "layout": saved.get("layout", {})}).to_dict()
+    diff = config_differences(saved_full, new.to_dict())
     if diff:
         raise ConfigError(f"cannot resume with a different config: {', '.join(diff)} differ from {saved_path}")
     return new

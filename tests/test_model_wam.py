@@ -522,7 +522,9 @@ def test_the_compiled_forward_equals_eager(backend):
     model = randomize(GeoSemWAM(cfg))
     batch = make_batch(cfg)
     loss, grads = _loss_and_grads(model, batch)
-    c_loss, c_grads = _loss_and_grads(model, batch, torch.compile(model, backend=backend))
+    # inductor draws the flow noise and times from its own generator unless told to use eager's
+    with torch._inductor.config.patch(fallback_random=True):
+        c_loss, c_grads = _loss_and_grads(model, batch, torch.compile(model, backend=backend))
     assert c_loss == pytest.approx(loss, abs=1e-5)
     assert grads.keys() == c_grads.keys()
     for name in grads:

@@ -96,6 +96,18 @@ def test_resume_refuses_changes_naming_the_keys(tmp_path):
         resolve_for_resume(tmp_path, overrides={"lr": "x"})
 
 
+def test_resume_reads_a_config_written_before_a_field_existed(tmp_path):
+    saved = {**resolve().to_dict(), "layout": {"cameras": ["third", "wrist"], "resolution": [48, 48],
+                                               "action_dim": 10, "state_dim": 17, "control_hz": 10.0,
+                                               "schema_version": 1, "episodes": 4}}
+    del saved["train"]["amp"], saved["train"]["compile"]  # fields added after the run started
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    cfg = resolve_for_resume(tmp_path, overrides={"steps": 9000})
+    assert cfg.train.steps == 9000 and cfg.train.amp == "none" and cfg.train.compile is False
+    with pytest.raises(ConfigError, match="cannot resume with a different config: train.amp differ"):
+        resolve_for_resume(tmp_path, overrides={"amp": "bf16"})
+
+
 def test_one_registry_gives_each_preset_its_sizes_and_training_defaults():
     for name, preset in PRESETS.items():
         cfg = resolve(preset=name)
