@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sim.evaluation.stats import wilson_interval as wilson  # noqa: E402  the same interval as the eval table
+from model.config import DENSE_GATES, STATE_INPUTS  # noqa: E402  the choices the study flags offer
 from sim.tasks import SCENES  # noqa: E402  every scene is evaluated
 
 TASKS = ("easy-pick", "multi-pick", "multi-goal", "pick-pour")
@@ -105,7 +106,7 @@ class Study:
                     cmd += ["--steps", str(self.a.train_steps)]
                 if self.a.batch_size:
                     cmd += ["--batch-size", str(self.a.batch_size)]
-                cmd += self.a.overrides
+                cmd += self.a.overrides + model_choices(self.a, variant)
             self.run("train", cmd)
 
     def evaluate(self):
@@ -125,6 +126,26 @@ class Study:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(text)
         print(f"wrote {path}")
+
+
+def model_choices(a: argparse.Namespace, variant: str) -> list[str]:
+    """The config overrides of the study's model-choice flags for one variant: a lambda reaches
+    only the variants with that head (rgb and plain keep zero), the dense-head choices only the
+    variants with a dense head."""
+    out = []
+    geo, sem = variant in ("geo", "geosem"), variant in ("sem", "geosem")
+    if a.lambda_geo is not None and geo:
+        out.append(f"loss.geo={a.lambda_geo}")
+    if a.lambda_sem is not None and sem:
+        out.append(f"loss.sem={a.lambda_sem}")
+    if geo or sem:
+        if a.dense_taps is not None:
+            out.append(f"dense.taps=[{a.dense_taps}]")
+        if a.dense_gate is not None:
+            out.append(f"dense.gate={a.dense_gate}")
+    if a.state_input is not None:
+        out.append(f"state_input={a.state_input}")
+    return out
 
 
 # -- statistics -------------------------------------------------------------------------------
@@ -516,6 +537,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
                    help="model config override passed to `geosem train` (repeatable; replaces the default "
                         f"{' '.join(DEFAULT_OVERRIDES)})")
+    p.add_argument("--lambda-geo", type=float, default=None, help="depth-loss weight of geo and geosem")
+    p.add_argument("--lambda-sem", type=float, default=None, help="segmentation-loss weight of sem and geosem")
+    p.add_argument("--dense-taps", default=None, metavar="I,J,...",
+                   help="blocks the dense heads read (0-based, comma-separated; default: evenly spaced)")
+    p.add_argument("--dense-gate", default=None, choices=DENSE_GATES,
+                   help="noise gate on the dense losses (none, linear: weight 1 - s, threshold)")
+    p.add_argument("--state-input", default=None, choices=STATE_INPUTS,
+                   help="how the proprio state enters (context: appended to the instruction; token)")
     p.add_argument("--eval-episodes", type=int, default=8)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--data-seed", type=int, default=0)

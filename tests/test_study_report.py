@@ -116,3 +116,25 @@ def test_report_without_outputs_says_so(tmp_path, study_mod):
     text = study_mod.render_report(study_mod.Study(a))
     assert "not evaluated" in text and "Not run yet." in text
     assert "**met**" not in text
+
+
+def test_model_choice_flags_reach_only_the_variants_with_that_head(study_mod):
+    from model.overrides import parse_overrides
+    from model.runconfig import resolve_run_config
+
+    a = _parse(study_mod, ["--lambda-geo", "0.5", "--lambda-sem", "2", "--dense-taps", "0,1,1,3",
+                           "--dense-gate", "linear", "--state-input", "token"])
+    assert study_mod.model_choices(a, "geosem") == ["loss.geo=0.5", "loss.sem=2.0", "dense.taps=[0,1,1,3]",
+                                                    "dense.gate=linear", "state_input=token"]
+    assert study_mod.model_choices(a, "geo") == ["loss.geo=0.5", "dense.taps=[0,1,1,3]", "dense.gate=linear",
+                                                 "state_input=token"]
+    assert study_mod.model_choices(a, "rgb") == ["state_input=token"]  # no dense head: no lambda, no taps
+    assert study_mod.model_choices(_parse(study_mod, []), "geosem") == []  # unset flags keep the config's
+    for variant in ("geosem", "geo", "rgb"):  # every override is one `geosem train` accepts
+        cfg = resolve_run_config(["d.hdf5"], variant, "tiny",
+                                 overrides=parse_overrides(study_mod.model_choices(a, variant)))
+        assert cfg.model.state_input == "token"
+        assert cfg.model.loss.geo == (0.5 if variant != "rgb" else 0.0)
+        assert list(cfg.model.dense.taps) == ([0, 1, 1, 3] if variant != "rgb" else [])
+    with pytest.raises(SystemExit):
+        _parse(study_mod, ["--dense-gate", "sometimes"])
