@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 # The figure the throughput work started from: tiny geosem at 64 px, batch 32, 2 threads, 770 ms
 # per step (docs/results.md, Table D, of the study run before it).
+PRESETS_NOTE = "the preset's"
 BEFORE = {"samples_per_s": 41.6, "batch_size": 32, "source": "tiny geosem, 64 px, batch 32, 2 threads"}
 
 
@@ -50,7 +51,8 @@ def step_flops(wam, batch) -> float:
     return float(fc.get_total_flops())
 
 
-def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: int, profile: bool) -> dict:
+def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: int, profile: bool,
+                  overrides: dict) -> dict:
     from model.data import EpochSampler
     from model.distributed import Dist
     from model.ema import EMA
@@ -59,7 +61,7 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
     from model.wam import GeoSemWAM
     from model.wam_data import prepare_data, to_torch
 
-    cfg = resolve_run_config([data_path], variant, preset, None, {"train.ae_steps": 0, "train.batch_size": batch_size})
+    cfg = resolve_run_config([data_path], variant, preset, None, {"train.ae_steps": 0, "train.batch_size": batch_size, **overrides})
     cfg = add_layout(cfg)
     data, _, _ = prepare_data(cfg, [data_path], None, Dist(), progress=False)
     tc = cfg.train
@@ -108,13 +110,13 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
             "params": sum(p.numel() for p in wam.parameters())}
 
 
-def bench_autoencoder(data_path, preset: str, batch_size: int, steps: int = 5) -> float:
+def bench_autoencoder(data_path, preset: str, batch_size: int, overrides: dict, steps: int = 5) -> float:
     from model import data as D
     from model.autoencoder import ImageAutoencoder
     from model.autoencoder_stage import mosaic_to_tensor, random_crops
     from model.runconfig import add_layout, resolve_run_config
 
-    cfg = add_layout(resolve_run_config([data_path], "rgb", preset, None, {}))
+    cfg = add_layout(resolve_run_config([data_path], "rgb", preset, None, overrides))
     mc = cfg.model
     store = D.load_frames([data_path], image_size=mc.image_size, load_depth=False, load_seg=False)
     crop = cfg.train.ae_crop
@@ -143,7 +145,12 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-profile", action="store_true")
+    ap.add_argument("--image-size", type=int, default=64,
+                    help="per-camera model input (px), dense targets at half of it; 64 is the config the "
+                         "before-figure was taken at; 0 keeps the preset's")
     args = ap.parse_args()
+    size = args.image_size
+    overrides = {"image_size": size, "aux_size": [size // 2, 2 * (size // 2)]} if size else {}
     torch.set_num_threads(args.threads)
     data = args.data
     if data is None:
@@ -151,17 +158,18 @@ def main() -> None:
 
         from model.config import PRESETS
 
-        res = PRESETS[args.presets.split(",")[0]].model["image_size"][0]
+        res = size or PRESETS[args.presets.split(",")[0]].model["image_size"][0]
         data = write_synthetic(Path(tempfile.mkdtemp()) / "synth.hdf5", episodes=8, length=40, res=res)
     peak = matmul_peak_gflops()
+    print(f"model input {size or PRESETS_NOTE} px per camera, batch {args.batch_size}")
     print(f"threads {args.threads}; matmul peak (2048x2048 fp32) {peak:.0f} GFLOP/s; data {data}")
     print("(shared machine: other jobs may be running; compare figures from the same invocation)")
     results = {}
     for preset in args.presets.split(","):
-        ae_s = bench_autoencoder(data, preset, args.batch_size)
+        ae_s = bench_autoencoder(data, preset, args.batch_size, overrides)
         print(f"\n[{preset}] autoencoder stage: {1e3 * ae_s:.0f} ms/step at batch {args.batch_size} (crops)")
         for variant in args.variants.split(","):
-            r = bench_variant(data, preset, variant, args.steps, args.batch_size, not args.no_profile)
+            r = bench_variant(data, preset, variant, args.steps, args.batch_size, not args.no_profile, overrides)
             results[(preset, variant)] = r
             mfu = r["flops"] / r["step_s"] / (peak * 1e9)
             parts = ", ".join(f"{k} {1e3 * v:.0f}" for k, v in r["parts"].items())
@@ -173,7 +181,7 @@ def main() -> None:
             ratio = results[(preset, "geosem")]["step_s"] / results[(preset, "rgb")]["step_s"]
             cpu_ratio = results[(preset, "geosem")]["cpu_s"] / results[(preset, "rgb")]["cpu_s"]
             print(f"[{preset}] bar: step-time ratio geosem / rgb = {ratio:.2f} wall, {cpu_ratio:.2f} CPU (<= 1.3)")
-        if (preset, "geosem") in results and preset == "tiny" and args.batch_size == BEFORE["batch_size"]:
+        if (preset, "geosem") in results and preset == "tiny" and args.batch_size == BEFORE["batch_size"] and size == 64:
             sps = results[(preset, "geosem")]["samples_per_s"]
             print(f"[{preset}] bar: geosem {sps:.1f} samples/s = {sps / BEFORE['samples_per_s']:.2f}x the "
                   f"{BEFORE['samples_per_s']} before ({BEFORE['source']}; >= 3x)")
