@@ -12,19 +12,19 @@ import typer
 # Headless rendering by default (Mesa EGL); a user's own setting wins.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from geosem_cli import collect, dataset, deploy_sim, eval as eval_cmd, probe, train  # noqa: E402
+from geosem_cli import collect, dataset, deploy_sim, eval as eval_cmd, inspect_run, probe, train  # noqa: E402
 from geosem_cli.errors import OneLineErrors  # noqa: E402
 
 app = typer.Typer(
     name="geosem",
-    help="Geometry- and Semantic-aware World Action Models: collect, train, eval, probe, deploy-sim.",
+    help="Geometry- and Semantic-aware World Action Models: collect, train, inspect, eval, probe, deploy-sim.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
     cls=OneLineErrors,
 )
 
-for module in (collect, dataset, train, eval_cmd, probe, deploy_sim):
+for module in (collect, dataset, train, inspect_run, eval_cmd, probe, deploy_sim):
     module.register(app)
 
 

@@ -3,6 +3,7 @@
     geosem train data.hdf5 --variant geosem --preset tiny --out runs/geosem
     geosem train data.hdf5 --out runs/geosem lr=3e-4 depth=6 autoencoder.latent_channels=16
     geosem train --out runs/geosem --resume --steps 8000          # continue, extend the schedule
+    geosem train data.hdf5 --out runs/pc --grad-surgery pcgrad --grad-conflict-every 50
     torchrun --nproc-per-node 2 -m geosem_cli.main train data.hdf5 --out runs/ddp   # DDP (gloo)
 """
 
@@ -17,11 +18,12 @@ import typer
 from geosem_cli.errors import UserError, user_errors
 from geosem_cli.paths import check_output_dir
 # plain dataclasses and dicts (no torch), so that `--help` stays fast
-from model.config import DEFAULT_PRESET, DEFAULT_VARIANT, PRESETS, VARIANTS
+from model.config import DEFAULT_PRESET, DEFAULT_VARIANT, GRAD_SURGERIES, PRESETS, VARIANTS
 
 # The choices of --variant and --preset are the registries' keys.
 VariantName = Literal[tuple(VARIANTS)]
 PresetName = Literal[tuple(PRESETS)]
+SurgeryName = Literal[tuple(GRAD_SURGERIES)]
 
 
 def train_command(
@@ -41,6 +43,11 @@ def train_command(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete an existing run folder in --out first."),
     device: str = typer.Option(None, "--device", help="cpu or cuda."),
+    grad_conflict_every: int = typer.Option(
+        None, "--grad-conflict-every", metavar="N",
+        help="Every N steps, measure the objectives' gradient norms and cosines on the video expert (0: off)."),
+    grad_surgery: SurgeryName = typer.Option(
+        None, "--grad-surgery", help="How the objectives' gradients combine: none (their sum) or pcgrad."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
 ) -> None:
     """Train a World Action Model: the autoencoder stage, then the WAM, with checkpoints and an export."""
@@ -58,7 +65,8 @@ def train_command(
         try:
             overrides = parse_overrides(pairs)
             for name, value in (("steps", steps), ("ae_steps", ae_steps), ("batch_size", batch_size),
-                                ("seed", seed), ("device", device)):
+                                ("seed", seed), ("device", device), ("grad_conflict_every", grad_conflict_every),
+                                ("grad_surgery", grad_surgery)):
                 if value is not None:
                     overrides[f"train.{name}"] = value
             if autoencoder is not None:
@@ -106,6 +114,10 @@ def _summary_text(s) -> str:
         lines.append("  last losses: " + ", ".join(f"{k} {v:.4f}" for k, v in sorted(s.final_losses.items())))
     if s.validation:
         lines.append("  validation:  " + ", ".join(f"{k[4:]} {v:.4g}" for k, v in sorted(s.validation.items())))
+    if s.grad_conflict:
+        c = s.grad_conflict
+        lines.append(f"  gradient conflict: {c['measurements']} measurements took {c['seconds']:.1f} s, "
+                     f"{100 * c['fraction']:.1f} % of the training loop (`geosem inspect {s.run_dir}` plots them)")
     if s.checkpoint:
         lines.append(f"  checkpoint {s.checkpoint}")
     if s.export:

@@ -80,6 +80,11 @@ class LossWeights:
         """Whether future frames are needed (video loss or an auxiliary head is on)."""
         return self.rgb > 0 or self.geo > 0 or self.sem > 0
 
+    @property
+    def objectives(self) -> tuple[str, ...]:
+        """The terms that are on, action first (the order of model/gradconflict.py's records)."""
+        return tuple(k for k in ("act", "rgb", "geo", "sem") if getattr(self, k) > 0)
+
 
 # (lambda_rgb, lambda_geo, lambda_sem, lambda_act). rgb is the Fast-WAM baseline; plain is the
 # no-world-model baseline (Fast-WAM's "no video co-training" ablation).
@@ -120,6 +125,8 @@ class FlowConfig:
 
 
 DENSE_GATES = ("none", "linear", "threshold")
+# TrainConfig.grad_surgery: how the objectives' gradients combine (model/gradconflict.py).
+GRAD_SURGERIES = ("none", "pcgrad")
 STATE_INPUTS = ("context", "token")
 
 

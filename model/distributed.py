@@ -64,6 +64,14 @@ def average_gradients(module, dist: Dist) -> None:
             p.grad.div_(dist.world)
 
 
+def average_tensor(x: torch.Tensor, dist: Dist) -> torch.Tensor:
+    """x averaged over the ranks, in place (x itself in one process)."""
+    if dist.enabled:
+        tdist.all_reduce(x)
+        x.div_(dist.world)
+    return x
+
+
 def all_finite(loss: torch.Tensor, dist: Dist) -> bool:
     ok = torch.isfinite(loss.detach()).float().reshape(1)
     if dist.enabled:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from geosem_common import schema
 from model import data as D
-from model.config import PRESETS, ModelConfig, make_config
+from model.config import GRAD_SURGERIES, PRESETS, ModelConfig, make_config
 from model.overrides import ConfigError, check_section, leaves, set_path
 
 
@@ -75,6 +75,11 @@ class TrainConfig:
     # A finished run whose frozen stage-1 autoencoder and latent statistics this run reuses
     # instead of training its own (the paper's one frozen VAE for every variant); None trains one.
     autoencoder_from: str | None = None
+    # The objectives' gradients on the shared video expert (model/gradconflict.py): every N-th
+    # step, one extra backward per objective measures their norms and pairwise cosines (0: off;
+    # the study uses 50); "pcgrad" projects conflicting gradients every step (Yu et al. 2020).
+    grad_conflict_every: int = 0
+    grad_surgery: str = "none"
 
     def __post_init__(self):
         self.betas = tuple(float(b) for b in self.betas)
@@ -93,6 +98,10 @@ class TrainConfig:
             raise ValueError(f"ae_focus ({self.ae_focus}) centres crops on the foreground: it needs an ae_weight other than 'none'")
         if self.ae_steps < 0:
             raise ValueError(f"ae_steps ({self.ae_steps}) must be >= 0")
+        if self.grad_conflict_every < 0:
+            raise ValueError(f"grad_conflict_every ({self.grad_conflict_every}) must be >= 0 (0 turns the measurement off)")
+        if self.grad_surgery not in GRAD_SURGERIES:
+            raise ValueError(f"grad_surgery ({self.grad_surgery!r}) must be one of {', '.join(GRAD_SURGERIES)}")
         if not (self.lr > 0 and self.ae_lr > 0):
             raise ValueError(f"lr ({self.lr}) and ae_lr ({self.ae_lr}) must be > 0")
         if not 0.0 <= self.warmup_frac < 1.0:
@@ -175,6 +184,10 @@ class RunConfig:
             if unknown:
                 raise ValueError(f"train config has unknown fields {unknown}")
             train = TrainConfig(**d["train"])
+            objectives = model.loss.objectives
+            if train.grad_surgery != "none" and len(objectives) < 2:
+                raise ValueError(f"grad_surgery {train.grad_surgery!r} needs two or more objectives, but variant "
+                                 f"{d['variant']} trains {', '.join(objectives)} alone")
             layout = Layout(**d["layout"]) if d.get("layout") else None
             return cls(d["variant"], d["preset"], list(d["data"]), model, train, layout)
         except KeyError as e:
@@ -224,9 +237,11 @@ def resolve_run_config(data_paths, variant: str, preset: str, file_config: dict 
                                       overrides))
 
 
-# Config keys a resume may change: they extend or re-pace the run without changing what it learns.
+# Config keys a resume may change: they extend or re-pace the run without changing what it learns
+# (the gradient-conflict measurement never changes a parameter; the surgery does, so it stays).
 RESUMABLE_KEYS = {"train.steps", "train.log_every", "train.val_every", "train.ckpt_every",
-                  "train.keep_checkpoints", "train.num_threads", "train.device", "train.compile"}
+                  "train.keep_checkpoints", "train.num_threads", "train.device", "train.compile",
+                  "train.grad_conflict_every"}
 
 
 def config_differences(old: dict, new: dict, ignore=RESUMABLE_KEYS) -> list[str]:

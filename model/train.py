@@ -5,7 +5,8 @@
     stage 2  latents of every frame cached once (model/wam_data.py); the WAM trained on windows
              with the variant's loss weights; AdamW + warmup/cosine + grad clip + EMA; periodic
              validation (model/validation.py); checkpoints with a `last` pointer; resume; DDP
-             under torchrun (model/distributed.py)
+             under torchrun (model/distributed.py); optionally the objectives' gradient conflict
+             measured, and PCGrad (model/gradconflict.py)
 
     summary = run(run_dir, add_layout(resolve_run_config(...)))       # the library call
     summary = train(out, data_paths, variant=..., overrides=...)     # `geosem train`: folder rules too
@@ -35,6 +36,7 @@ from model.autoencoder_stage import (AUTOENCODER_FILE, check_reusable, load_auto
 from model.device import check_device
 from model.distributed import Dist, all_finite, barrier, gather_rng, init_distributed, mean_over_ranks, wrap_ddp
 from model.ema import EMA
+from model.gradconflict import GradConflict, make_grad_conflict
 from model.overrides import ConfigError
 from model.rng import seed_everything, set_rng_state
 from model.runconfig import RunConfig, TrainConfig, add_layout, resolve_for_resume, resolve_run_config
@@ -59,13 +61,18 @@ class TrainSummary:
     loss_curve: list = field(default_factory=list)  # (step, loss) of every optimizer step on rank 0
     config: RunConfig | None = None
     is_main: bool = True  # rank 0 (the only rank that writes and reports)
+    # the gradient-conflict measurement's cost: {"measurements", "seconds", "fraction"} ({} when off)
+    grad_conflict: dict = field(default_factory=dict)
 
 
-def forward_backward(model, opt, batch: dict, dist: Dist, amp: str = "none") -> dict | None:
+def forward_backward(model, opt, batch: dict, dist: Dist, amp: str = "none", conflict: GradConflict | None = None,
+                     step: int = 0) -> dict | None:
     """Losses and gradients of this rank's share of the global batch (DDP averages them).
 
     amp "bf16": the forward under bf16 autocast (the losses and the backward stay float32).
-    None, with no gradient computed, when the loss is non-finite on any rank.
+    conflict: the gradient-conflict work of step `step` takes over the backward (its record, on
+    a measured step, under the key "grad_conflict"). None, with no gradient computed, when the
+    loss is non-finite on any rank.
     """
     device = next(iter(batch.values())).device.type
     with torch.autocast(device, dtype=torch.bfloat16, enabled=amp == "bf16"):
@@ -74,7 +81,10 @@ def forward_backward(model, opt, batch: dict, dist: Dist, amp: str = "none") -> 
     if not all_finite(out["loss"], dist):
         return None
     opt.zero_grad(set_to_none=True)
-    out["loss"].backward()
+    if conflict is None:
+        out["loss"].backward()
+    else:
+        out["grad_conflict"] = conflict.backward(out, step)
     return out
 
 
@@ -100,6 +110,7 @@ class _Training:
     last_val: dict = field(default_factory=dict)
     samples: int = 0
     t_loop: float = 0.0
+    conflict: GradConflict | None = None
 
     def state_dict(self, rngs) -> dict:
         """training_state.pt: everything a resume needs to continue bit-identically."""
@@ -152,17 +163,21 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
     else:
         # different noise per rank; rank 0 of a DDP run draws what a single process draws
         torch.manual_seed(cfg.seed * 1000 + 1 + dist.rank)
-    model = wrap_ddp(wam, dist, cfg.device)
+    # PCGrad averages each objective's gradient over the ranks itself, so DDP's one all-reduce of
+    # the summed gradient must not run (every rank applies the same update, so the weights stay equal)
+    model = wrap_ddp(wam, dist, cfg.device) if cfg.grad_surgery == "none" else wam
     if cfg.compile:
         model = torch.compile(model)  # compiles on the first step (inductor; cached on disk)
     model.train()
-    return _Training(wam, model, opt, sched, ema, sampler, step)
+    return _Training(wam, model, opt, sched, ema, sampler, step,
+                     conflict=make_grad_conflict(wam, config.model.loss, cfg, dist))
 
 
-def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, device) -> float:
-    """One step on the next batch; returns the gradient norm before clipping."""
+def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, device) -> tuple[float, dict | None]:
+    """One step on the next batch; returns the gradient norm before clipping and, on a step the
+    gradient conflict is measured, its record."""
     batch = to_torch(data.batch(t.sampler.next()), device)
-    out = forward_backward(t.model, t.opt, batch, dist, cfg.amp)
+    out = forward_backward(t.model, t.opt, batch, dist, cfg.amp, t.conflict, t.step + 1)
     if out is None:
         where = f"the last good checkpoint is {t.folder}" if t.folder else "no checkpoint was written yet"
         raise NonFiniteLoss(f"the training loss became non-finite at step {t.step}; {where}")
@@ -174,7 +189,7 @@ def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, d
     t.samples += (cfg.batch_size // dist.world) * dist.world
     t.terms = loss_terms(out)
     t.curve.append((t.step, t.terms["loss"]))
-    return float(gnorm)
+    return float(gnorm), out.get("grad_conflict")
 
 
 def _log_step(t: _Training, gnorm: float, dist: Dist, log: MetricsLog, bar) -> None:
@@ -183,6 +198,22 @@ def _log_step(t: _Training, gnorm: float, dist: Dist, log: MetricsLog, bar) -> N
     bar.set_postfix({k: f"{t.terms[k]:.3f}" for k in ("loss",) + LOSS_KEYS if k in t.terms} | {"sps": f"{rate:.0f}"})
     log.write({"stage": "wam", "step": t.step, **t.terms, "grad_norm": gnorm,
                "lr": t.sched.get_last_lr()[0], "samples_per_s": rate})
+
+
+def _log_conflict(t: _Training, record: dict, log: MetricsLog) -> None:
+    """A gradient-conflict record, with the measurement's running cost: its seconds since this
+    process started the loop, and their share of the loop's time."""
+    cost = _conflict_summary(t)
+    log.write({**record, "total_s": cost["seconds"], "fraction": cost["fraction"]})
+
+
+def _conflict_summary(t: _Training) -> dict:
+    """The measurement's cost so far: measurements, seconds, and their share of the loop's time."""
+    if t.conflict is None or not t.conflict.measured:
+        return {}
+    loop_s = time.perf_counter() - t.t_loop
+    return {"measurements": t.conflict.measured, "seconds": t.conflict.seconds,
+            "fraction": t.conflict.seconds / max(loop_s, 1e-9)}
 
 
 def _validate_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, device, log: MetricsLog, bar) -> None:
@@ -245,11 +276,14 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
     if t.step == 0 and dist.main:
         # the untrained model's validation: the baseline every later record is compared with
         log.write({"stage": "wam", "split": "val", "step": 0, **validate(t.ema.model, data, cfg, device)})
+    if cfg.grad_conflict_every and t.conflict is None and dist.main:
+        bar.write(f"grad_conflict_every {cfg.grad_conflict_every}: variant {config.variant} has one objective "
+                  f"({', '.join(config.model.loss.objectives)}), so there is no gradient conflict to measure")
     barrier(dist)
     t.t_loop = time.perf_counter()
     first = t.step
     while t.step < end:
-        gnorm = _optimizer_step(t, data, cfg, dist, device)
+        gnorm, conflict = _optimizer_step(t, data, cfg, dist, device)
         if cfg.compile and t.step == first + 1:  # the first compiled step pays for the compilation
             compile_s = time.perf_counter() - t.t_loop
             bar.write(f"compiled the training step in {compile_s:.1f} s")
@@ -257,6 +291,8 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
                 log.write({"stage": "wam", "compile_s": compile_s})
             t.t_loop, t.samples = time.perf_counter(), 0  # samples/s of the compiled steps
         bar.update(1)
+        if conflict is not None:
+            _log_conflict(t, conflict, log)
         if t.step % cfg.log_every == 0 or t.step == end:
             _log_step(t, gnorm, dist, log, bar)
         if t.step % cfg.val_every == 0 or t.step == cfg.steps:
@@ -264,15 +300,18 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
         if t.step % cfg.ckpt_every == 0 or t.step == end:
             _save_step(t, run_dir, config, ae, data, cfg, dist)
     bar.close()
+    cost = _conflict_summary(t)  # `geosem train` prints it; the summary record holds it
 
     exported = None
     if export and t.step >= cfg.steps and dist.main and t.folder is not None:
         exported = ckpt.export(t.folder, run_dir / "export", TRAINING_ONLY_PREFIXES)
     wall = time.perf_counter() - t_start
     summary = TrainSummary(run_dir, t.step, ae_psnr, t.terms, t.last_val, t.samples_per_s(), wall, t.folder,
-                           exported, t.curve, config, dist.main)
+                           exported, t.curve, config, dist.main, cost)
     if dist.main:
-        log.write({"stage": "summary", "step": t.step, "wall_s": wall, "ae_psnr": ae_psnr, **t.terms, **t.last_val})
+        extra = {f"grad_conflict_{k}": v for k, v in cost.items()}
+        log.write({"stage": "summary", "step": t.step, "wall_s": wall, "ae_psnr": ae_psnr, **t.terms, **t.last_val,
+                   **extra})
     return summary
 
 

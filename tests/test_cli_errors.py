@@ -135,6 +135,21 @@ CASES = [
     ("train {data} --out r --autoencoder missing", "is not a folder"),
     ("train {data} --out r --autoencoder {dir}", "has no autoencoder.safetensors"),
     ("train {data} --out r --bogus", "No such option: --bogus"),
+    ("train {data} --out r --grad-surgery mgda", "Invalid value for '--grad-surgery'"),
+    ("train {data} --out r --grad-conflict-every -1", "grad_conflict_every (-1) must be >= 0"),
+    ("train {data} --out r --grad-conflict-every x", "Invalid value for '--grad-conflict-every'"),
+    ("train {data} --out r grad_surgery=mgda", "grad_surgery ('mgda') must be one of none, pcgrad"),
+    ("train {data} --out r --variant plain --grad-surgery pcgrad", "needs two or more objectives"),
+    # --- inspect ---
+    ("inspect", "Missing argument 'run'"),
+    ("inspect missing", "missing does not exist; expected a run folder"),
+    ("inspect {txt}", "is a file; expected a run folder"),
+    ("inspect {dir}", "is not a geosem run folder"),
+    ("inspect {run}", "has no gradient-conflict records"),
+    ("inspect {nogc}", "has no gradient-conflict records"),
+    ("inspect {gcrun} --out x.txt", "--out must name a .png file"),
+    ("inspect {gcrun} --out missing/x.png", "the directory missing does not exist"),
+    ("inspect {gcrun} --out " + UNWRITABLE + ".png", "does not take new files"),
     # --- eval ---
     ("eval --task easy-pick", "nothing to evaluate"),
     ("eval --policy bogus --task easy-pick", "--policy must be 'expert'"),
@@ -319,6 +334,15 @@ def workspace(tmp_path_factory):
         str(files["run"]): {"kind": "checkpoint", "path": run_path, "fingerprint": "0123456789abcdef0123"}})
     files["evold"] = _eval_info(ws / "evold", resolution=16, policies={
         str(files["run"]): {"kind": "checkpoint", "path": run_path}})
+    # run folders with metrics but no gradient-conflict record, and with one (geosem inspect)
+    for name, lines in (("nogc", [{"stage": "wam", "step": 1, "loss": 1.0}]),
+                        ("gcrun", [{"stage": "grad_conflict", "step": 1, "objectives": ["act", "rgb"],
+                                    "trunk": {"norm": {"act": 1.0, "rgb": 1.0}, "cos": {"act-rgb": -0.5}},
+                                    "blocks": [{"norm": {"act": 1.0, "rgb": 1.0}, "cos": {"act-rgb": -0.5}}]}])):
+        files[name] = ws / name
+        files[name].mkdir()
+        (files[name] / "config.json").write_text("{}")
+        (files[name] / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
     cwd = ws / "cwd"
     cwd.mkdir()
     return ws, cwd, {k: str(v) for k, v in files.items()}

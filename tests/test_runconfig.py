@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from geosem_cli import train as train_cli
 from geosem_cli.main import app
-from model.config import PRESETS, VARIANTS, make_config
+from model.config import GRAD_SURGERIES, PRESETS, VARIANTS, make_config
 from model.overrides import ConfigError, parse_overrides
 from model.runconfig import RunConfig, TrainConfig, resolve_for_resume, resolve_run_config
 
@@ -108,6 +108,29 @@ def test_resume_reads_a_config_written_before_a_field_existed(tmp_path):
         resolve_for_resume(tmp_path, overrides={"amp": "bf16"})
 
 
+def test_the_gradient_conflict_options_are_checked_and_only_the_measurement_may_change_on_resume(tmp_path):
+    cfg = resolve()
+    assert cfg.train.grad_conflict_every == 0 and cfg.train.grad_surgery == "none"  # both off by default
+    cfg = resolve(parse_overrides(["grad_conflict_every=50", "grad_surgery=pcgrad"]))
+    assert cfg.train.grad_conflict_every == 50 and cfg.train.grad_surgery == "pcgrad"
+    with pytest.raises(ConfigError, match=r"grad_conflict_every \(-1\) must be >= 0"):
+        resolve({"grad_conflict_every": -1})
+    with pytest.raises(ConfigError, match=r"grad_surgery \('mgda'\) must be one of none, pcgrad"):
+        resolve({"grad_surgery": "mgda"})
+    with pytest.raises(ConfigError, match="grad_surgery 'pcgrad' needs two or more objectives, but variant plain "
+                                          "trains act alone"):
+        resolve({"grad_surgery": "pcgrad"}, variant="plain")
+    assert resolve({"grad_conflict_every": 5}, variant="plain").train.grad_conflict_every == 5  # a no-op there
+    saved = {**resolve().to_dict(), "layout": {"cameras": ["third", "wrist"], "resolution": [48, 48],
+                                               "action_dim": 10, "state_dim": 17, "control_hz": 10.0,
+                                               "schema_version": 1, "episodes": 4}}
+    del saved["train"]["grad_conflict_every"], saved["train"]["grad_surgery"]  # a run from before the options
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    assert resolve_for_resume(tmp_path, overrides={"grad_conflict_every": 25}).train.grad_conflict_every == 25
+    with pytest.raises(ConfigError, match="cannot resume with a different config: train.grad_surgery differ"):
+        resolve_for_resume(tmp_path, overrides={"grad_surgery": "pcgrad"})
+
+
 def test_one_registry_gives_each_preset_its_sizes_and_training_defaults():
     for name, preset in PRESETS.items():
         cfg = resolve(preset=name)
@@ -121,6 +144,7 @@ def test_one_registry_gives_each_preset_its_sizes_and_training_defaults():
 def test_cli_choices_and_help_come_from_the_registries():
     assert typing.get_args(train_cli.PresetName) == tuple(PRESETS)
     assert typing.get_args(train_cli.VariantName) == tuple(VARIANTS)
+    assert typing.get_args(train_cli.SurgeryName) == GRAD_SURGERIES
     runner = CliRunner()
     text = " ".join(runner.invoke(app, ["train", "--help"], env={"COLUMNS": "200"}).output.split())
     assert "<" + "|".join(PRESETS) + ">" in text and "<" + "|".join(VARIANTS) + ">" in text

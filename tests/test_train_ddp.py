@@ -81,3 +81,104 @@ def test_two_gloo_processes_match_the_single_process_gradient(tmp_path):
     # and it is really the average: rank 0's own half differs from it
     assert any(not torch.allclose(halves[0][n], single[n], atol=1e-6) for n in single)
     assert np.array_equal(np.sort(starts), np.sort(np.concatenate([starts[0::2], starts[1::2]])))
+
+
+# --- the gradient-conflict measurement and PCGrad under DDP (model/gradconflict.py)
+
+
+def _perturb(wam):
+    """Every weight moved off its initialization, the same on every rank: at the zero-initialized
+    heads no gradient would reach the trunk from act or rgb, and there would be no conflict."""
+    g = torch.Generator().manual_seed(123)
+    with torch.no_grad():
+        for p in wam.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+
+
+def _conflict_worker(rank, world, port, cfg, path, out):
+    from model.gradconflict import GradConflict
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    dist = init_distributed("cpu")
+    data, wam, opt, sampler = _setup(cfg, path, dist)
+    _perturb(wam)
+    model = wrap_ddp(wam, dist, "cpu")
+    batch = to_torch(data.batch(sampler.next()), "cpu")
+    weights = {k: getattr(cfg.model.loss, k) for k in cfg.model.loss.objectives}
+    grads, result = {}, {}
+    for name in ("plain", "measured", "pcgrad"):
+        torch.manual_seed(SEED * 1000 + 1 + rank)  # the same noise for all three
+        conflict = None if name == "plain" else GradConflict(wam, weights, 1, "pcgrad" if name == "pcgrad" else "none",
+                                                             SEED, dist)
+        # as T.run: the DDP wrapper without surgery, the bare network with it
+        o = T.forward_backward(wam if name == "pcgrad" else model, opt, batch, dist, conflict=conflict, step=1)
+        result[name] = o.get("grad_conflict")
+        grads[name] = {n: p.grad.clone() for n, p in wam.named_parameters() if p.grad is not None}
+    if rank == 0:
+        torch.save({"grads": grads, "records": result}, out)
+    torch.distributed.destroy_process_group()
+
+
+def test_pcgrad_and_the_measurement_under_two_gloo_processes_equal_one_process(tmp_path):
+    from model.gradconflict import GradConflict, conflict_stats, objective_gradients, pcgrad, surgery_generator
+
+    torch.set_num_threads(1)
+    path = write_synthetic(tmp_path / "d.hdf5", episodes=5)
+    cfg = tiny_config(path, ae_steps=0)
+    out = tmp_path / "ddp_conflict.pt"
+    mp.start_processes(_conflict_worker, args=(2, _free_port(), cfg, path, out), nprocs=2, join=True,
+                       start_method="spawn")
+    ddp = torch.load(out)
+
+    # One process: each half with its rank's noise, each objective's gradient averaged over the halves
+    data, wam, opt, sampler = _setup(cfg, path, Dist())
+    _perturb(wam)
+    weights = {k: getattr(cfg.model.loss, k) for k in cfg.model.loss.objectives}
+    gc = GradConflict(wam, weights, 1, "pcgrad", SEED, Dist())
+    starts = sampler.next_global()
+    Gs, plain = [], []
+    for r in range(2):
+        torch.manual_seed(SEED * 1000 + 1 + r)
+        wam.zero_grad()
+        o = wam(to_torch(data.batch(starts[r::2]), "cpu"))
+        G, reached = objective_gradients(o, weights, gc.params, keep_graph=True)
+        o["loss"].backward()
+        Gs.append(G)
+        plain.append({n: p.grad.clone() for n, p in wam.named_parameters() if p.grad is not None})
+    G = (Gs[0] + Gs[1]) / 2
+
+    # the measurement leaves the step's gradient as it was, and its cosines are the global batch's
+    assert ddp["grads"]["measured"].keys() == ddp["grads"]["plain"].keys()
+    assert all(torch.equal(ddp["grads"]["measured"][n], ddp["grads"]["plain"][n]) for n in ddp["grads"]["plain"])
+    single = conflict_stats(G[:, gc.trunk_cols], gc.names, gc.block_sizes)
+    rec = ddp["records"]["measured"]
+    for pair, cos in single["trunk"]["cos"].items():
+        if cos is None:
+            assert rec["trunk"]["cos"][pair] is None
+        else:
+            assert abs(rec["trunk"]["cos"][pair] - cos) < 1e-4, pair
+    for k, norm in single["trunk"]["norm"].items():
+        assert abs(rec["trunk"]["norm"][k] - norm) <= 1e-4 * norm + 1e-9, k
+    # the plain gradient is the objectives' sum
+    for n, p in wam.named_parameters():
+        if n in plain[0]:
+            torch.testing.assert_close(ddp["grads"]["plain"][n], (plain[0][n] + plain[1][n]) / 2, rtol=1e-4, atol=1e-6)
+
+    # PCGrad of the averaged gradients, with the order of the same seeded generator
+    numel = torch.tensor([p.numel() for p in gc.params])
+    shared = (reached.sum(0) >= 2).repeat_interleave(numel)
+    expected = G.sum(0)
+    expected[shared], count = pcgrad(G[:, shared], surgery_generator(SEED, 1))
+    offsets = np.cumsum([0] + numel.tolist())
+    names = [n for n, p in wam.named_parameters() if p.requires_grad]
+    got = ddp["grads"]["pcgrad"]
+    assert set(got) == {n for n, r in zip(names, reached.any(0).tolist()) if r}
+    for i, n in enumerate(names):
+        if n in got:
+            torch.testing.assert_close(got[n].reshape(-1), expected[offsets[i]:offsets[i + 1]], rtol=1e-4, atol=1e-7,
+                                       msg=n)
+    # and the surgery did something on this batch: some projection happened, the update differs
+    assert int(count) == ddp["records"]["pcgrad"]["projections"] > 0
+    assert any(not torch.allclose(got[n], ddp["grads"]["plain"][n], atol=1e-7) for n in got)
