@@ -5,7 +5,9 @@
     python scripts/study.py --seeds 0,1 --eval-episodes 50   # the issue's full protocol (much longer)
 
 The defaults are the budget that fits this 2-core machine: rgb, geo, sem and geosem, one seed,
-50 demos per task at 64 px, 1000 WAM steps of 32 windows, 8 episodes per evaluation cell.
+50 demos per task at 64 px, 1000 WAM steps of 32 windows, 8 episodes per evaluation cell; the
+objectives' gradient conflict is measured every 50 steps (`geosem inspect RUN` plots it), and
+`--grad-surgery pcgrad` trains every variant with PCGrad.
 
 Stages, each skipped when its output is complete and resumed when it is not:
 1. collect: base-scene demos of easy-pick, multi-pick, multi-goal and pick-pour;
@@ -36,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sim.evaluation.stats import wilson_interval as wilson  # noqa: E402  the same interval as the eval table
-from model.config import DENSE_GATES, STATE_INPUTS  # noqa: E402  the choices the study flags offer
+from model.config import DENSE_GATES, GRAD_SURGERIES, STATE_INPUTS  # noqa: E402  the choices the study flags offer
 from sim.tasks import SCENES  # noqa: E402  every scene is evaluated
 
 TASKS = ("easy-pick", "multi-pick", "multi-goal", "pick-pour")
@@ -106,7 +108,7 @@ class Study:
                     cmd += ["--steps", str(self.a.train_steps)]
                 if self.a.batch_size:
                     cmd += ["--batch-size", str(self.a.batch_size)]
-                cmd += self.a.overrides + model_choices(self.a, variant)
+                cmd += self.a.overrides + model_choices(self.a, variant) + training_choices(self.a, variant)
             self.run("train", cmd)
 
     def evaluate(self):
@@ -149,6 +151,16 @@ def model_choices(a: argparse.Namespace, variant: str) -> list[str]:
 
 
 # -- statistics -------------------------------------------------------------------------------
+
+def training_choices(a: argparse.Namespace, variant: str) -> list[str]:
+    """The config overrides of the study's training flags for one variant: the gradient-conflict
+    measurement for every variant (plain, with one objective, logs that it has nothing to compare),
+    the surgery for every variant with two or more objectives (plain's would be refused)."""
+    out = [f"grad_conflict_every={a.grad_conflict_every}"]
+    if a.grad_surgery is not None and variant != "plain":
+        out.append(f"grad_surgery={a.grad_surgery}")
+    return out
+
 
 def newcombe_diff(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
     """p2 - p1 and its 95% interval by Newcombe's hybrid score method (from the Wilson intervals)."""
@@ -450,6 +462,9 @@ def study_command(a) -> str:
     if a.batch_size:
         parts.append(f"--batch-size {a.batch_size}")
     parts += [f"--set {shlex.quote(o)}" for o in a.overrides]
+    parts.append(f"--grad-conflict-every {a.grad_conflict_every}")
+    if a.grad_surgery is not None:
+        parts.append(f"--grad-surgery {a.grad_surgery}")
     parts += [f"--eval-episodes {a.eval_episodes}", f"--data-seed {a.data_seed}", f"--eval-seed {a.eval_seed}"]
     return " ".join(parts)
 
@@ -545,6 +560,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="noise gate on the dense losses (none, linear: weight 1 - s, threshold)")
     p.add_argument("--state-input", default=None, choices=STATE_INPUTS,
                    help="how the proprio state enters (context: appended to the instruction; token)")
+    p.add_argument("--grad-conflict-every", type=int, default=50, metavar="N",
+                   help="every N WAM steps, log the objectives' gradient norms and cosines (0: off)")
+    p.add_argument("--grad-surgery", default=None, choices=GRAD_SURGERIES,
+                   help="how the objectives' gradients combine in every variant with two or more (default: none)")
     p.add_argument("--eval-episodes", type=int, default=8)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--data-seed", type=int, default=0)

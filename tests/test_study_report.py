@@ -138,3 +138,21 @@ def test_model_choice_flags_reach_only_the_variants_with_that_head(study_mod):
         assert list(cfg.model.dense.taps) == ([0, 1, 1, 3] if variant != "rgb" else [])
     with pytest.raises(SystemExit):
         _parse(study_mod, ["--dense-gate", "sometimes"])
+
+
+def test_the_gradient_conflict_flags_reach_every_variant_that_has_something_to_compare(study_mod):
+    from model.overrides import parse_overrides
+    from model.runconfig import resolve_run_config
+
+    assert study_mod.training_choices(_parse(study_mod, []), "geosem") == ["grad_conflict_every=50"]  # the default
+    a = _parse(study_mod, ["--grad-surgery", "pcgrad", "--grad-conflict-every", "10"])
+    assert study_mod.training_choices(a, "rgb") == ["grad_conflict_every=10", "grad_surgery=pcgrad"]
+    assert study_mod.training_choices(a, "plain") == ["grad_conflict_every=10"]  # one objective: no surgery
+    for variant in study_mod.MODEL_VARIANTS:  # every override is one `geosem train` accepts
+        cfg = resolve_run_config(["d.hdf5"], variant, "tiny",
+                                 overrides=parse_overrides(study_mod.training_choices(a, variant)))
+        assert cfg.train.grad_conflict_every == 10
+        assert cfg.train.grad_surgery == ("none" if variant == "plain" else "pcgrad")
+    assert "--grad-conflict-every 10 --grad-surgery pcgrad" in study_mod.study_command(a)
+    with pytest.raises(SystemExit):
+        _parse(study_mod, ["--grad-surgery", "mgda"])
