@@ -12,7 +12,6 @@ import json
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
 
 from geosem_common import schema
 from model import probe as P
