@@ -82,6 +82,22 @@ def time_interleaved(fns: dict, obs, iters: int, warmup: int) -> dict[str, dict[
     return out
 
 
+def print_profile(fn, obs, calls: int = 20, top: int = 12) -> None:
+    """Self CPU time per operator over `calls` calls, and calls per chunk (the small-op count)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(calls):
+            fn(obs)
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events)
+    print(f"profile of the geosem cached path, {calls} calls: {total / calls / 1e3:.2f} ms self CPU per chunk")
+    print(f"{'operator':<36}{'share':>7}{'calls/chunk':>13}{'ms/chunk':>10}")
+    for e in events[:top]:
+        print(f"{e.key[:35]:<36}{100 * e.self_cpu_time_total / total:>6.1f}%{e.count / calls:>13.0f}"
+              f"{e.self_cpu_time_total / calls / 1e3:>10.2f}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="tiny", choices=sorted(PRESETS))
@@ -90,6 +106,8 @@ def main():
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--steps", type=int, default=None, help="Euler steps (default: the config's)")
     ap.add_argument("--imagine-iters", type=int, default=10)
+    ap.add_argument("--profile", action="store_true",
+                    help="also print the operators of the geosem cached path (torch.profiler, 20 calls)")
     args = ap.parse_args()
     from test_data_pipeline import write_synthetic
 
@@ -115,6 +133,8 @@ def main():
     print(f"bar: geosem cached median {g:.2f} ms <= {BAR_MS:.0f} ms: {verdict}")
     print(f"geosem / rgb median: {g / r:.3f} wall, {gc / rc:.3f} cpu time (bar 1.00 +- 0.03)")
     print(f"imagine / cached median: {statistics.median(res['imagine']['wall']) / g:.2f}")
+    if args.profile:
+        print_profile(policies["geosem"].act, obs)
     print(f"load average at the end: {' '.join(f'{x:.1f}' for x in os.getloadavg())} (figures are pessimistic when > cores)")
 
 
