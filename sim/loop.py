@@ -70,6 +70,7 @@ class LoopResult:
     message: str | None  # the failure in one sentence, e.g. "step limit (120) reached"
     limit: int
     reason: Reason | None = None  # None on success; what went wrong in the scene (sim.outcome)
+    close_offset: float | None = None  # TCP to the nearest target at the first close (m; sim.outcome)
     act_s: list = field(default_factory=list)  # per policy call, measured around act()
     env_s: float = 0.0  # inside reset and step (physics, IK, rendering)
 
@@ -158,6 +159,7 @@ def run_loop(
             result.failure, result.message = Failure.STEP_LIMIT, f"{Failure.STEP_LIMIT} ({limit}) reached"
         elif not result.success:
             result.failure, result.message = Failure.NO_SUCCESS, str(Failure.NO_SUCCESS)
+    result.close_offset = watch.close_offset
     if result.failure is not None:
         result.reason = classify(env, watch, diverged=result.failure in (Failure.DIVERGED, Failure.NON_FINITE_ACTIONS))
     return result

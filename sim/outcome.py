@@ -12,6 +12,11 @@ table, whether the policy ever commanded the gripper closed) and, when the episo
     too few balls  (pick-pour) the cup was lifted and poured, but too few balls reached the bowl
     timeout        the step limit came with no grasp tried, or with the object still in the hand
     diverged       the simulation or the policy's actions became non-finite
+
+It also keeps where the first grasp was tried: the horizontal distance from the TCP to the
+nearest object the task needs taken, at the first step the gripper was commanded closed
+(`close_offset`, metres). A missed grasp that closed 1 cm off calls for precision; one 15 cm off
+means the policy does not know where the object is.
 """
 
 from __future__ import annotations
@@ -43,16 +48,23 @@ class EpisodeWatch:
 
     movable: list[int]  # objects a gripper can take (not bowls, not balls)
     rest_z: dict[int, float]
+    targets: list[int] = field(default_factory=list)  # the objects the task needs taken
     lifted: set[int] = field(default_factory=set)  # ever above rest + LIFT_HEIGHT
     closed: bool = False  # the policy commanded the gripper closed at least once
+    close_offset: float | None = None  # TCP to the nearest target, horizontally, at the first close (m)
 
     @classmethod
     def start(cls, env) -> EpisodeWatch:
         objects = env.episode.layout.objects
         movable = [i for i, o in enumerate(objects) if o.kind not in ("bowl", "ball")]
-        return cls(movable, {i: float(env.object_pos(i)[2]) for i in movable})
+        ep = env.episode
+        targets = [ep.cup] if ep.cup is not None else [g.obj for g in ep.goals]
+        return cls(movable, {i: float(env.object_pos(i)[2]) for i in movable}, targets)
 
     def update(self, env, action: np.ndarray) -> None:
+        if action[9] >= GRIP_CLOSED and not self.closed and self.targets:
+            tcp = env.tcp_pose()[0]
+            self.close_offset = min(float(np.linalg.norm((tcp - env.object_pos(i))[:2])) for i in self.targets)
         self.closed |= bool(action[9] >= GRIP_CLOSED)
         for i in self.movable:
             if i not in self.lifted and env.object_pos(i)[2] > self.rest_z[i] + LIFT_HEIGHT:

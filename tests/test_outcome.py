@@ -51,6 +51,7 @@ def test_a_disabled_gripper_is_a_missed_grasp():
     env._simulate = fingers_stay_open
     result = run(env, script_pick_place)
     assert not result.success and result.reason == Reason.MISSED_GRASP
+    assert result.close_offset < 0.01  # the expert closed right at the object
 
 
 def test_the_wrong_object_is_named():
@@ -65,6 +66,7 @@ def test_the_wrong_object_is_named():
 
     result = run(env, other_object)
     assert not result.success and result.reason == Reason.WRONG_OBJECT
+    assert result.close_offset > 0.03  # it closed at another object, away from the named one
 
 
 def test_standing_still_times_out():
@@ -109,3 +111,32 @@ def test_reasons_reach_the_records_and_the_table(tmp_path):
 
     records = json.loads((tmp_path / "eval_info.json").read_text())["episodes"]
     assert [r["reason"] for r in records] == ["timeout", "timeout"]
+
+
+def test_a_grasp_closed_away_from_the_object_shows_its_distance(tmp_path):
+    import json
+
+    from sim.evaluation.config import EvalConfig
+    from sim.evaluation.evaluate import evaluate
+
+    class ClosesWhereItIs:
+        def reset(self):
+            pass
+
+        def act(self, obs):
+            a = np.zeros((1, 10), np.float32)
+            a[0, :3], a[0, 3:9], a[0, 9] = obs["ee_pos"], obs["ee_rot6d"], 1.0
+            return a
+
+    cfg = EvalConfig(tasks=("easy-pick",), episodes=2, max_steps=3, resolution=16)
+    result = evaluate(cfg, {"closes": ClosesWhereItIs}, tmp_path, progress=False)
+    assert all(r.reason == "missed grasp" for r in result.records)
+    records = json.loads((tmp_path / "eval_info.json").read_text())["episodes"]
+    env = small_env("easy-pick")
+    for r in records:  # the TCP did not move: its distance to the object at the start
+        env.reset(r["seed"])
+        tcp, obj = env.tcp_pose()[0], env.object_pos(env.episode.goals[0].obj)
+        assert r["close_offset_m"] > 0.05
+        assert abs(r["close_offset_m"] - float(np.linalg.norm((tcp - obj)[:2]))) < 0.01
+    median = float(np.median([r["close_offset_m"] for r in records]))
+    assert f"missed grasps closed a median {100 * median:.1f} cm from the object" in result.table

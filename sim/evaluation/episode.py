@@ -31,6 +31,8 @@ class EpisodeRecord:
     steps: int
     failure: str | None  # None on success; the failure in one sentence otherwise (starts with its Failure)
     reason: str | None = None  # None on success; what went wrong in the scene (a sim.outcome.Reason)
+    # horizontal TCP-to-target distance at the first close command (m); None if it never closed
+    close_offset_m: float | None = None
     instruction: str = ""
     inferences: int = 0
     latency_ms_mean: float | None = None  # per policy call, measured around act()
@@ -108,6 +110,7 @@ def run_episode(
         steps=result.steps,
         failure=result.message,
         reason=result.reason.value if result.reason is not None else None,
+        close_offset_m=result.close_offset,
         instruction=str(getattr(env, "instruction", "")),
         inferences=len(lat_ms),
         latency_ms_mean=float(np.mean(lat_ms)) if lat_ms else None,

@@ -40,6 +40,7 @@ class Cell:
     latencies: list = field(default_factory=list)
     failures: dict = field(default_factory=dict)
     reasons: dict = field(default_factory=dict)
+    missed_offsets: list = field(default_factory=list)  # close_offset_m of the missed grasps
 
     def add(self, r: EpisodeRecord) -> None:
         self.n += 1
@@ -52,6 +53,8 @@ class Cell:
             self.failures[kind.value] = self.failures.get(kind.value, 0) + 1
         if r.reason is not None:
             self.reasons[r.reason] = self.reasons.get(r.reason, 0) + 1
+        if r.reason == "missed grasp" and r.close_offset_m is not None:
+            self.missed_offsets.append(r.close_offset_m)
 
     def as_dict(self) -> dict:
         lo, hi = wilson_interval(self.successes, self.n)
@@ -64,6 +67,8 @@ class Cell:
             "latency_ms_median": float(statistics.median(self.latencies)) if self.latencies else None,
             "failures": dict(sorted(self.failures.items())),
             "reasons": dict(sorted(self.reasons.items(), key=lambda kv: (-kv[1], kv[0]))),
+            "missed_grasp_offset_m_median": (float(statistics.median(self.missed_offsets))
+                                             if self.missed_offsets else None),
         }
 
 

@@ -46,5 +46,9 @@ def failure_lines(summary: dict, labels: Iterable[str]) -> list[str]:
         avg = summary.get(label, {}).get("average") or {}
         reasons = avg.get("reasons") or {}
         if reasons:
-            out.append(f"failed {label}: " + ", ".join(f"{k} {v}" for k, v in reasons.items()))
+            line = f"failed {label}: " + ", ".join(f"{k} {v}" for k, v in reasons.items())
+            offset = avg.get("missed_grasp_offset_m_median")
+            if offset is not None:
+                line += f" (missed grasps closed a median {100 * offset:.1f} cm from the object)"
+            out.append(line)
     return out
