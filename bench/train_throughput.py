@@ -26,7 +26,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 # The figure the throughput work started from: tiny geosem at 64 px, batch 32, 2 threads, 770 ms
 # per step (docs/results.md, Table D, of the study run before it).
-PRESETS_NOTE = "the preset's"
 BEFORE = {"samples_per_s": 41.6, "batch_size": 32, "source": "tiny geosem, 64 px, batch 32, 2 threads"}
 
 
@@ -161,7 +160,8 @@ def main() -> None:
         res = size or PRESETS[args.presets.split(",")[0]].model["image_size"][0]
         data = write_synthetic(Path(tempfile.mkdtemp()) / "synth.hdf5", episodes=8, length=40, res=res)
     peak = matmul_peak_gflops()
-    print(f"model input {size or PRESETS_NOTE} px per camera, batch {args.batch_size}")
+    input_px = size or "the preset's"
+    print(f"model input {input_px} px per camera, batch {args.batch_size}")
     print(f"threads {args.threads}; matmul peak (2048x2048 fp32) {peak:.0f} GFLOP/s; data {data}")
     print("(shared machine: other jobs may be running; compare figures from the same invocation)")
     results = {}

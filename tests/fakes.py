@@ -11,7 +11,8 @@ import numpy as np
 
 from geosem_common import schema
 
-# A network a few hundred times smaller than `tiny` (as in test_train_loop.py).
+# A network a few hundred times smaller than `tiny`: 32 px cameras, 8 tokens per frame (the
+# tests' one tiny model).
 TINY_MODEL = {
     "image_size": [32, 32], "aux_size": [16, 32], "depth": 2, "video_dim": 32, "video_ffn": 64,
     "action_dim_model": 32, "action_ffn": 64, "heads": 2, "head_dim": 16, "chunk_size": 8,

@@ -8,6 +8,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from fakes import TINY_MODEL
+from test_data_pipeline import write_synthetic
 
 from geosem_common import schema
 from model import checkpoint as ckpt
@@ -16,18 +18,9 @@ from model.distributed import Dist
 from model.runconfig import RunConfig, add_layout, resolve_run_config
 from model.wam import GeoSemWAM
 from model.wam_data import prepare_data, to_torch
-from test_data_pipeline import write_synthetic
 
 torch.set_num_threads(1)
 
-# A network a few hundred times smaller than `tiny`: 32 px cameras, 8 tokens per frame.
-TINY_MODEL = {
-    "image_size": [32, 32], "aux_size": [16, 32], "depth": 2, "video_dim": 32, "video_ffn": 64,
-    "action_dim_model": 32, "action_ffn": 64, "heads": 2, "head_dim": 16, "chunk_size": 8,
-    "future_frames": 2, "frame_stride": 4,
-    "autoencoder": {"latent_channels": 4, "downsample": 8, "widths": [8, 8, 8]},
-    "dense": {"features": 8, "reassemble_channels": [4, 4]},
-}
 TINY_TRAIN = {"steps": 12, "ae_steps": 10, "batch_size": 8, "ae_batch_size": 8, "log_every": 1, "val_every": 1000,
               "ckpt_every": 6, "val_windows": 16, "lr": 1e-3, "ae_lr": 2e-3, "num_threads": 1}
 
