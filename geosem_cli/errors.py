@@ -13,7 +13,7 @@ try:  # typer >= 0.20 carries its own copy of click
 except ImportError:  # pragma: no cover - older typer runs on click itself
     from click import exceptions as click_errors
 
-from geosem_common.lifetime import sigterm_as_interrupt
+from geosem_common.lifetime import interrupt_handled, sigterm_as_interrupt
 from geosem_common.schema import SchemaError
 
 
@@ -35,6 +35,7 @@ def user_errors():
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
+        interrupt_handled()
         typer.echo("interrupted", err=True)
         raise typer.Exit(130) from None
 

@@ -1,7 +1,8 @@
 """How long the processes of a command live, and what a killed one leaves behind.
 
     with sigterm_as_interrupt():          # `kill PID` unwinds like Ctrl-C: finally blocks run
-        ...
+        for ...:
+            raise_if_interrupted()        # once per iteration of a long loop (see below)
     watch_parent(parent_pid)              # in a worker: exit as soon as the parent is gone
     tmp = partial_path(out)               # .out.partial-<pid>, renamed into place when complete
     remove_stale_partials(out)            # partial files of writers that no longer run
@@ -10,6 +11,11 @@ A worker blocked on its task queue never notices that its parent was killed (it 
 copy of the queue's write end, so it never reads end-of-file), and a writer killed with SIGKILL
 runs no cleanup. The first is handled by each worker watching its parent, the second by the next
 writer of the same output, which removes the partial files of processes that are gone.
+
+A signal handler runs wherever the main thread happens to be. When that is a weakref callback or
+a `__del__` (h5py and torch run many), Python prints and drops the KeyboardInterrupt it raises,
+and the command would carry on as if never told to stop. So the handler also records the signal,
+and long loops call raise_if_interrupted(), which raises it again if it was lost.
 """
 
 from __future__ import annotations
@@ -28,8 +34,24 @@ from pathlib import Path
 PARENT_POLL_S = 0.25
 
 
+_pending = threading.Event()  # a SIGTERM whose KeyboardInterrupt no handler has caught yet
+
+
 def _raise_interrupt(signum, frame):
+    _pending.set()
     raise KeyboardInterrupt
+
+
+def raise_if_interrupted() -> None:
+    """Raise KeyboardInterrupt if a SIGTERM came and its interrupt was lost on the way."""
+    if _pending.is_set():
+        _pending.clear()
+        raise KeyboardInterrupt
+
+
+def interrupt_handled() -> None:
+    """Call where a KeyboardInterrupt is caught and acted on: it is no longer pending."""
+    _pending.clear()
 
 
 @contextlib.contextmanager
@@ -46,6 +68,7 @@ def sigterm_as_interrupt():
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+        _pending.clear()
 
 
 def _watch(parent_pid: int, period_s: float) -> None:

@@ -28,6 +28,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from geosem_common.lifetime import raise_if_interrupted
 from model import checkpoint as ckpt
 from model import data as D
 from model.config import DEFAULT_PRESET, DEFAULT_VARIANT
@@ -283,6 +284,7 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
     t.t_loop = time.perf_counter()
     first = t.step
     while t.step < end:
+        raise_if_interrupted()
         gnorm, conflict = _optimizer_step(t, data, cfg, dist, device)
         if cfg.compile and t.step == first + 1:  # the first compiled step pays for the compilation
             compile_s = time.perf_counter() - t.t_loop

@@ -8,16 +8,16 @@ same command gives bit-identical data. Failed expert episodes are discarded and 
 from __future__ import annotations
 
 import multiprocessing as mp
+import multiprocessing.connection as mp_connection
 import os
+import pickle
 import signal
 import time
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from geosem_common.lifetime import watch_parent
+from geosem_common.lifetime import raise_if_interrupted, watch_parent
 from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
 from sim.env import check_resolution, make_env
 from sim.recording import DatasetWriter, EpisodeRecord, record_episode
@@ -69,7 +69,7 @@ class CollectSummary:
         return self.steps / max(self.seconds, 1e-9)
 
 
-# --- worker side ---------------------------------------------------------------------------------
+# --- one episode, in a worker or in this process -------------------------------------------------
 _ENV = None
 
 
@@ -87,6 +87,111 @@ def _run_episode(index: int, base_seed: int) -> EpisodeRecord:
     return record_episode(_ENV, episode_seed(base_seed, index, "train"), index, base_seed)
 
 
+# --- worker processes ----------------------------------------------------------------------------
+def _serve(conn, task: str, scene: str, resolution: int, base_seed: int, parent_pid: int) -> None:
+    """A worker: run each episode index received on `conn` and send back (index, record) or
+    (index, exception); None or a closed pipe ends it."""
+    try:
+        _init_worker(task, scene, resolution, parent_pid)
+    except Exception as e:  # noqa: BLE001 - reported by the parent as the collection's error
+        conn.send((None, _picklable(e)))
+        return
+    while True:
+        try:
+            index = conn.recv()
+        except (EOFError, OSError):
+            return
+        if index is None:
+            return
+        try:
+            result = _run_episode(index, base_seed)
+        except Exception as e:  # noqa: BLE001
+            result = _picklable(e)
+        conn.send((index, result))
+
+
+def _picklable(e: Exception) -> Exception:
+    try:
+        pickle.dumps(e)
+        return e
+    except Exception:  # noqa: BLE001
+        return RuntimeError(f"{type(e).__name__}: {e}")
+
+
+POLL_S = 0.25  # how often the waiting parent looks for a lost interrupt (s)
+
+
+class _Workers:
+    """Spawned worker processes, one pipe each, read by the calling thread alone.
+
+    Not a ProcessPoolExecutor: its reader thread, when a worker is stopped halfway through sending
+    a result, blocks forever on the half-sent message, and the interpreter waits for that thread at
+    exit, so an interrupted collection would never end. Here nothing but the caller reads, and
+    stopping closes the pipes.
+    """
+
+    def __init__(self, n: int, cfg: "CollectConfig"):
+        ctx = mp.get_context("spawn")  # MuJoCo's EGL context does not survive a fork
+        self.procs, self.conns, self.queued = [], [], []
+        try:
+            for _ in range(n):
+                conn, child = ctx.Pipe()
+                proc = ctx.Process(target=_serve, daemon=True, name="geosem-collect-worker",
+                                   args=(child, cfg.task, cfg.scene, cfg.resolution, cfg.seed, os.getpid()))
+                proc.start()
+                child.close()
+                self.procs.append(proc)
+                self.conns.append(conn)
+                self.queued.append(0)
+        except BaseException:
+            self.stop()
+            raise
+
+    def submit(self, index: int) -> None:
+        """Queue episode `index` on the worker with the fewest queued episodes."""
+        w = min(range(len(self.conns)), key=self.queued.__getitem__)
+        self.conns[w].send(index)
+        self.queued[w] += 1
+
+    def receive(self) -> list[tuple[int, EpisodeRecord]]:
+        """Block until at least one worker answers; its (index, record) pairs."""
+        by_conn = {c: w for w, c in enumerate(self.conns)}
+        by_sentinel = {p.sentinel: w for w, p in enumerate(self.procs)}
+        out = []
+        ready_list = []
+        while not ready_list:
+            raise_if_interrupted()
+            ready_list = mp_connection.wait(list(by_conn) + list(by_sentinel), timeout=POLL_S)
+        for ready in ready_list:
+            if ready in by_conn:
+                w = by_conn[ready]
+                try:
+                    index, result = ready.recv()
+                except (EOFError, OSError):
+                    raise RuntimeError("a collection worker process died; nothing was written") from None
+                if isinstance(result, Exception):
+                    raise result
+                self.queued[w] -= 1
+                out.append((index, result))
+            elif not self.conns[by_sentinel[ready]].poll():  # dead, and nothing left to read
+                raise RuntimeError("a collection worker process died; nothing was written")
+        return out
+
+    def stop(self) -> None:
+        """End the workers now: the episodes still running are not needed (enough were kept, or
+        the collection was interrupted), and waiting for them would keep the command alive."""
+        for proc in self.procs:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in self.procs:
+            proc.join(5.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(1.0)
+        for conn in self.conns:
+            conn.close()
+
+
 # --- main side -----------------------------------------------------------------------------------
 def _records(cfg: CollectConfig, start: int):
     """Yield (index, record) in index order from `start`, running ahead by a few episodes."""
@@ -100,39 +205,20 @@ def _records(cfg: CollectConfig, start: int):
         finally:
             _ENV.close()
         return
-    pool = ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                               initargs=(cfg.task, cfg.scene, cfg.resolution, os.getpid()))
-    pending = {}
-    next_submit = start
+    workers = _Workers(cfg.workers, cfg)
+    done: dict[int, EpisodeRecord] = {}
     try:
-        index = start
+        index = next_submit = start
         while True:
-            while len(pending) < 2 * cfg.workers:
-                pending[next_submit] = pool.submit(_run_episode, next_submit, cfg.seed)
+            while next_submit < index + 2 * cfg.workers:
+                workers.submit(next_submit)
                 next_submit += 1
-            try:
-                rec = pending.pop(index).result()
-            except BrokenProcessPool:
-                raise RuntimeError("a collection worker process died; nothing was written") from None
-            yield index, rec
+            while index not in done:
+                done.update(workers.receive())
+            yield index, done.pop(index)
             index += 1
     finally:
-        _stop(pool, pending)
-
-
-def _stop(pool: ProcessPoolExecutor, pending: dict) -> None:
-    """End the workers now: the episodes still running are not needed (enough were kept, or the
-    collection was interrupted), and waiting for them would keep an interrupted command alive."""
-    for f in pending.values():
-        f.cancel()
-    # The executor has no public way to stop running tasks before Python 3.14's terminate_workers().
-    processes = list(getattr(pool, "_processes", {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for p in processes:
-        if p.is_alive():
-            p.terminate()
-    for p in processes:
-        p.join(5.0)
+        workers.stop()
 
 
 def collect(cfg: CollectConfig, progress: Callable[[int, int], None] | None = None) -> CollectSummary:
@@ -148,6 +234,7 @@ def collect(cfg: CollectConfig, progress: Callable[[int, int], None] | None = No
         records = _records(cfg, start)
         try:
             for index, rec in records:
+                raise_if_interrupted()
                 if rec.success:
                     writer.add(rec)
                     kept += 1

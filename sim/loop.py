@@ -19,6 +19,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from geosem_common.lifetime import raise_if_interrupted
 from geosem_common.policy import actions_to_execute, is_expert, reset_policy
 from geosem_common.schema import ACTION_DIM, STATE_KEYS
 from sim.env import SimulationDiverged
@@ -123,6 +124,7 @@ def run_loop(
     queue: list[np.ndarray] = []
     done = False
     while not done and result.steps < limit:
+        raise_if_interrupted()
         step = result.steps
         hooks.tick(step)
         if not queue:

@@ -1,5 +1,9 @@
 """`geosem collect` and the collection library: determinism, safe files, clear errors."""
 
+import multiprocessing as mp
+import os
+import signal
+
 import h5py
 import numpy as np
 import pytest
@@ -27,6 +31,20 @@ def test_same_command_gives_identical_data_with_one_or_two_workers(tmp_path):
     assert da.keys() == db.keys() and len(da) > 20
     for key in da:
         np.testing.assert_array_equal(da[key], db[key], err_msg=key)
+
+
+@pytest.mark.slow
+def test_a_worker_that_dies_ends_the_collection_with_one_sentence_and_no_file(tmp_path):
+    out = tmp_path / "x.hdf5"
+
+    def kill_a_worker(kept, failed):
+        if kept == 1:
+            os.kill(mp.active_children()[0].pid, signal.SIGKILL)
+
+    with pytest.raises(RuntimeError, match="a collection worker process died; nothing was written"):
+        collect(CollectConfig("easy-pick", 6, out, workers=2, resolution=24), progress=kill_a_worker)
+    assert not mp.active_children()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
 @pytest.mark.slow

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from geosem_common.lifetime import interrupt_handled
 from geosem_common.policy import PolicyFactory
 from sim.evaluation.config import EvalConfig, count_jobs, iter_jobs
 from sim.evaluation.episode import EpisodeRecord
@@ -83,6 +84,7 @@ def evaluate(
         else:
             run_pool(jobs, n_jobs, policies, config, video_dir, finished)
     except KeyboardInterrupt:
+        interrupt_handled()
         interrupted = True
     finally:
         bar.close()

@@ -1,0 +1,58 @@
+"""SIGTERM handled like Ctrl-C, even when Python drops the interrupt it raises."""
+
+from __future__ import annotations
+
+import os
+import signal
+import weakref
+
+import pytest
+
+from geosem_common.lifetime import interrupt_handled, raise_if_interrupted, sigterm_as_interrupt
+
+
+class _Thing:
+    pass
+
+
+def _lose_a_sigterm() -> None:
+    """Send SIGTERM from inside a weakref callback: its handler runs there, and Python prints and
+    drops the KeyboardInterrupt it raises (as when the signal lands in h5py's or torch's)."""
+    def callback(_):
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(10_000):  # the handler runs at one of these bytecodes, inside the callback
+            pass
+
+    thing = _Thing()
+    ref = weakref.ref(thing, callback)
+    del thing  # runs the callback now
+    assert ref() is None
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_sigterm_whose_interrupt_was_dropped_is_raised_by_the_next_check():
+    with sigterm_as_interrupt():
+        _lose_a_sigterm()
+        with pytest.raises(KeyboardInterrupt):
+            raise_if_interrupted()
+        raise_if_interrupted()  # raised once only
+
+
+def test_an_interrupt_that_arrived_is_not_raised_twice():
+    with sigterm_as_interrupt():
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(10_000):
+                pass
+        interrupt_handled()
+        raise_if_interrupted()
+
+
+def test_nothing_is_pending_after_the_block():
+    with pytest.raises(KeyboardInterrupt):
+        with sigterm_as_interrupt():
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(10_000):
+                pass
+    raise_if_interrupted()
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
