@@ -35,7 +35,8 @@ def chunk_errors(model, data, starts: np.ndarray, batch: int = 64) -> tuple[np.n
     for i in range(0, len(starts), batch):
         b = to_torch(data.batch(starts[i : i + batch]), "cpu")
         noise = torch.randn(b["actions"].shape, generator=gen)
-        pred = model.predict_actions(b["latents"][:, 0], b["state"], b["text"], b["text_mask"], noise=noise)
+        pred = model.predict_actions(b["latents"][:, 0], b["state"], b["text"], b["text_mask"], noise=noise,
+                                     pixels=b.get("pixels"))
         pred = data.stats.unnormalize_actions(pred.float().numpy())
         true = data.stats.unnormalize_actions(b["actions"].numpy())
         m = b["action_mask"].numpy().astype(np.float64)  # (B, H)

@@ -194,6 +194,10 @@ class ModelConfig:
     # cross-attention in every block. "token": one more token of the video expert's current-frame
     # group, which both experts see through the shared self-attention.
     state_input: str = "context"
+    # A pixel pathway into the current frame's tokens (model/pixel_encoder.py; ours, not the
+    # paper's): one width per stride-2 stage of a small conv encoder per camera, trained by the
+    # WAM's losses; () = off, the current frame enters only as the frozen latent (the paper).
+    pixel_widths: tuple[int, ...] = ()
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -222,6 +226,14 @@ class ModelConfig:
             self.flow = FlowConfig(**self.flow)
         if isinstance(self.loss, dict):
             self.loss = LossWeights(**self.loss)
+        self.pixel_widths = tuple(int(c) for c in self.pixel_widths)
+        if self.pixel_widths:
+            total, n = self.autoencoder.downsample * self.patch_size, len(self.pixel_widths)
+            if 2**n != total or min(self.pixel_widths) < 1:
+                raise ValueError(
+                    f"pixel_widths {self.pixel_widths} must be positive, one per stride-2 stage from the "
+                    f"image to its token grid ({total.bit_length() - 1} for downsample x patch_size = {total})"
+                )
         if self.state_input not in STATE_INPUTS:
             raise ValueError(f"state_input ({self.state_input!r}) must be one of {', '.join(STATE_INPUTS)}")
         if not self.cameras:

@@ -340,8 +340,10 @@ def assemble_batch(
     text: TextTable,
     with_depth: bool,
     with_seg: bool,
+    with_pixels: bool = False,
 ) -> dict[str, np.ndarray]:
-    """The batch of docs/architecture.md for windows starting at `starts`, as numpy arrays."""
+    """The batch of docs/architecture.md for windows starting at `starts`, as numpy arrays;
+    with_pixels adds the current frame's mosaic (the pixel pathway's input)."""
     w = window_index(store, starts, spec)
     cur = np.asarray(starts, np.int64)[:, None]  # (B, 1)
     frames = np.concatenate([cur, w["frames"]], axis=1)  # (B, 1+K)
@@ -359,6 +361,8 @@ def assemble_batch(
         batch["depth"] = store.depth[w["frames"]]  # (B, K, Ho, Wo)
     if with_seg:
         batch["seg"] = store.seg[w["frames"]].astype(np.int64)  # (B, K, Ho, Wo)
+    if with_pixels:  # as the autoencoder's input: (B, 3, H, nW) float in [0, 1]
+        batch["pixels"] = store.rgb[cur[:, 0]].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
     return batch
 
 

@@ -194,14 +194,14 @@ class DenseHeads(nn.Module):
 
 
 @torch.no_grad()
-def dense_predictions(model, latent0, future, state, text, text_mask) -> dict[str, torch.Tensor]:
+def dense_predictions(model, latent0, future, state, text, text_mask, pixels=None) -> dict[str, torch.Tensor]:
     """A GeoSemWAM's heads on given future latents, in the dataset's units:
     {"depth": (B, K, Ho, Wo) m, "seg": (B, K, Ho, Wo) class ids}.
 
     The future latents enter clean (noise level 0, the end point of denoising): validation feeds
     the demonstration's, the policy its imagined ones. Empty when the model has no dense heads.
     """
-    pred = model.predict_dense(latent0, future, state, text, text_mask)
+    pred = model.predict_dense(latent0, future, state, text, text_mask, pixels=pixels)
     out = {}
     if "depth" in pred:
         out["depth"] = denormalize_depth(pred["depth"])  # (B, K, Ho, Wo) m

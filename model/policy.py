@@ -93,7 +93,8 @@ class WAMPolicy:
         if self._plan is None:
             self._plan = self.model.sampling_plan(self.steps, inputs["latent0"].dtype, self.device)
         pred = self.model.predict_actions(
-            inputs["latent0"], inputs["state"], noise=noise, context=inputs["context"], plan=self._plan
+            inputs["latent0"], inputs["state"], noise=noise, context=inputs["context"], plan=self._plan,
+            pixels=inputs["pixels"],
         )  # (1, H, A) normalized
         chunk = self.stats.unnormalize_actions(pred[0].float().cpu().numpy())  # (H, A)
         self._last_inputs, self._last_aux = inputs, None
@@ -102,20 +103,21 @@ class WAMPolicy:
 
     # -- pieces --------------------------------------------------------------------------------
     def encode_observation(self, observation: dict) -> dict[str, torch.Tensor]:
-        """Observation -> the network's inputs: latent0 (1, C, h, w), state (1, S), text, text_mask
-        and the instruction's cross-attention context (GeoSemWAM.instruction_context)."""
+        """Observation -> the network's inputs: latent0 (1, C, h, w), state (1, S), text, text_mask,
+        the instruction's cross-attention context (GeoSemWAM.instruction_context) and pixels
+        (1, 3, H, nW), the mosaic, for a model with a pixel pathway (else None)."""
         missing = [k for k in schema.STATE_KEYS if k not in observation]
         if missing or "instruction" not in observation:
             raise KeyError(f"observation lacks {missing + ([] if 'instruction' in observation else ['instruction'])}")
-        img = observation_mosaic(observation, size=self.model_cfg.image_size, cameras=self.cameras)  # (1, 3, H, nW)
-        latent0 = self.autoencoder.encode_normalized(img.to(self.device))  # (1, C, h, w)
+        img = observation_mosaic(observation, size=self.model_cfg.image_size, cameras=self.cameras).to(self.device)
+        latent0 = self.autoencoder.encode_normalized(img)  # (1, C, h, w); img (1, 3, H, nW)
         state = self.stats.normalize_state(schema.state_vector(observation))[None]  # (1, S)
         instruction = str(observation["instruction"])
         text, mask = self.instruction_states(instruction)
         if instruction not in self._contexts:
             self._contexts[instruction] = self.model.instruction_context(text, mask)
         return {"latent0": latent0, "state": torch.from_numpy(state).to(self.device), "text": text, "text_mask": mask,
-                "context": self._contexts[instruction]}
+                "context": self._contexts[instruction], "pixels": img if self.model.pixel_encoder is not None else None}
 
     def instruction_states(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, L, Dt), (1, L) token states of an instruction, encoded once and cached."""
@@ -140,8 +142,8 @@ class WAMPolicy:
         if self.model.video_head is None:
             return None
         args = (inputs["latent0"], inputs["state"], inputs["text"], inputs["text_mask"])
-        future = self.model.imagine(*args, steps=self.steps)["latents"]  # (1, K, C, h, w)
-        out = dense_predictions(self.model, args[0], future, *args[1:])
+        future = self.model.imagine(*args, steps=self.steps, pixels=inputs["pixels"])["latents"]  # (1, K, C, h, w)
+        out = dense_predictions(self.model, args[0], future, *args[1:], pixels=inputs["pixels"])
         return {k: v[0].cpu().numpy() for k, v in out.items()}
 
 

@@ -46,7 +46,8 @@ def validate(model, data: WAMData, cfg, device) -> dict:
             out = model(b)
             for k, v in loss_terms(out).items():
                 sums[k] = sums.get(k, 0.0) + v * len(s)
-            pred = model.predict_actions(b["latents"][:, 0], b["state"], b["text"], b["text_mask"])  # (B, H, A)
+            pred = model.predict_actions(b["latents"][:, 0], b["state"], b["text"], b["text_mask"],
+                                         pixels=b.get("pixels"))  # (B, H, A)
             pred = data.stats.unnormalize_actions(pred.float().cpu().numpy())
             true = data.stats.unnormalize_actions(b["actions"].cpu().numpy())
             m = b["action_mask"].cpu().numpy()  # (B, H)
@@ -56,7 +57,7 @@ def validate(model, data: WAMData, cfg, device) -> dict:
             grip_acc += ((pred[..., 9] > 0.5) == (true[..., 9] > 0.5))[m].sum()
             n_act += int(m.sum())
             heads = dense_predictions(model, b["latents"][:, 0], b["latents"][:, 1:], b["state"], b["text"],
-                                      b["text_mask"])
+                                      b["text_mask"], pixels=b.get("pixels"))
             fm = b["frame_mask"].cpu().numpy()  # (B, K)
             if "depth" in heads and "depth" in b:
                 dp, dt = heads["depth"].float().cpu().numpy()[fm], b["depth"].cpu().numpy()[fm]  # (n, Ho, Wo)

@@ -31,6 +31,7 @@ from .config import ModelConfig
 from .dpt import DenseHeads
 from .layers import batch_mean, masked_mean, patchify, rope_1d, rope_3d, rope_rotations, unpatchify
 from .mot import FinalLayer, MoTBlock, Part, TextProjection, TimeEmbedding
+from .pixel_encoder import PixelEncoder
 
 TRAINING_ONLY_PREFIXES = ("dense.",)
 
@@ -43,6 +44,8 @@ class GeoSemWAM(nn.Module):
         Dv, Da = cfg.video_dim, cfg.action_dim_model
         # Inputs. The patch embedding is a linear map of p x p latent patches (Wan: Conv3d (1, 2, 2)).
         self.patch_embed = nn.Linear(C * p * p, Dv)
+        # Optionally a trained pixel pathway added to the current frame's tokens (ours).
+        self.pixel_encoder = PixelEncoder(cfg) if cfg.pixel_widths else None
         # The state as a context token at the text width (reference code: its proprio encoder) or
         # as a current-frame token at the video width (ModelConfig.state_input).
         self.state_embed = nn.Linear(cfg.state_dim, cfg.text_dim if cfg.state_input == "context" else Dv)
@@ -156,13 +159,20 @@ class GeoSemWAM(nn.Module):
         """Every block's cross-attention keys and values of both experts."""
         return [{"video": blk.video.context_kv(ctx_v), "action": blk.action.context_kv(ctx_a)} for blk in self.blocks]
 
-    def _video_parts(self, video_latents, state, s_video) -> list[Part]:
-        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state)] + [FUT] if F > 1."""
+    def _video_parts(self, video_latents, state, s_video, pixels=None) -> list[Part]:
+        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state)] + [FUT] if F > 1.
+
+        pixels (B, 3, H, n*W) in [0, 1]: the current frame's mosaic, for the pixel pathway.
+        """
         cfg = self.config
         B, Fr = video_latents.shape[:2]
         N = cfg.tokens_per_frame
         x = self.patch_embed(patchify(video_latents, cfg.patch_size))  # (B, F*N, Dv)
         cur, ang = x[:, :N], self.rope_video[:N]  # (B, N, Dv), (N, hd/2)
+        if self.pixel_encoder is not None:
+            if pixels is None:
+                raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
+            cur = cur + self.pixel_encoder(pixels.to(x.dtype))  # (B, N, Dv)
         if cfg.state_input == "token":
             cur = torch.cat([cur, self.state_embed(state)[:, None]], dim=1)  # (B, N + 1, Dv)
             ang = torch.cat([ang, self.rope_state])  # (N + 1, hd/2)
@@ -188,7 +198,7 @@ class GeoSemWAM(nn.Module):
             raise ValueError(f"action chunk length {H} exceeds the model's chunk_size {self.config.chunk_size}")
 
     # Joint pass (training, imagine) ---------------------------------------------------------
-    def _joint(self, video_latents, s_video, actions_noisy, s_action, state, text, text_mask, taps=()):
+    def _joint(self, video_latents, s_video, actions_noisy, s_action, state, text, text_mask, taps=(), pixels=None):
         """Full MoT pass. video_latents (B, 1+K, C, h, w) with frame 0 clean.
 
         Returns (video out (B, K*N, Dv) future tokens or None, action out (B, H, Da), action time
@@ -196,7 +206,7 @@ class GeoSemWAM(nn.Module):
         """
         Fr = video_latents.shape[1]
         ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state)
-        video = self._video_parts(video_latents, state, s_video)
+        video = self._video_parts(video_latents, state, s_video, pixels)
         action, emb_a = self._action_part(actions_noisy, s_action)
         tapped = {}
         for i, (blk, ckv) in enumerate(zip(self.blocks, self._context_kv(ctx_v, ctx_a))):
@@ -210,10 +220,12 @@ class GeoSemWAM(nn.Module):
             emb_v, _ = self.video_time(s_video[:, None])  # (B, 1, Dv)
         return (video[1].x if Fr > 1 else None), action.x, emb_a, emb_v, tapped
 
-    def joint_velocity(self, latent0, future_noisy, s_video, actions_noisy, s_action, state, text, text_mask):
+    def joint_velocity(self, latent0, future_noisy, s_video, actions_noisy, s_action, state, text, text_mask,
+                       pixels=None):
         """Velocities of the full joint forward: (video (B, K, C, h, w) or None, actions (B, H, A))."""
         video = torch.cat([latent0[:, None], future_noisy], dim=1)  # (B, 1+K, C, h, w)
-        xv, xa, emb_a, emb_v, _ = self._joint(video, s_video, actions_noisy, s_action, state, text, text_mask)
+        xv, xa, emb_a, emb_v, _ = self._joint(video, s_video, actions_noisy, s_action, state, text, text_mask,
+                                              pixels=pixels)
         v_act = self.action_head(xa, emb_a)  # (B, H, A)
         v_vid = None
         if self.video_head is not None:
@@ -233,7 +245,8 @@ class GeoSemWAM(nn.Module):
 
         batch: latents (B, 1+K, C, h, w) normalized AE latents (frame 0 = current);
         frame_mask (B, K) bool; actions (B, H, A) in [-1, 1]; action_mask (B, H) bool;
-        state (B, S) in [-1, 1]; text (B, L, Dt), text_mask (B, L) bool;
+        state (B, S) in [-1, 1]; text (B, L, Dt), text_mask (B, L) bool; pixels (B, 3, H, n*W)
+        in [0, 1], the current frame (pixel pathway only);
         depth (B, K, Ho, Wo) metres (geo on); seg (B, K, Ho, Wo) long (sem on).
         Returns {"rgb", "geo", "sem", "act", "loss"}; terms switched off are 0 and not computed.
         """
@@ -261,7 +274,7 @@ class GeoSemWAM(nn.Module):
             s_v, video = None, lat[:, :1]
         taps = cfg.dense_taps if self.dense is not None else ()
         xv, xa, emb_a, emb_v, tapped = self._joint(
-            video, s_v, a_noisy, s_a, batch["state"], batch["text"], batch["text_mask"], taps
+            video, s_v, a_noisy, s_a, batch["state"], batch["text"], batch["text_mask"], taps, batch.get("pixels")
         )
         # Action flow loss: MSE per step, padded steps masked, bell weight per sample.
         err_a = (self.action_head(xa, emb_a) - flow.velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
@@ -332,7 +345,7 @@ class GeoSemWAM(nn.Module):
         }
 
     @torch.no_grad()
-    def prefill(self, latent0, state, text=None, text_mask=None, collect=(), context=None):
+    def prefill(self, latent0, state, text=None, text_mask=None, collect=(), context=None, pixels=None):
         """Run the video expert once over CUR (frame 0, and the state token with state_input "token").
 
         context: `instruction_context(text, text_mask)`, computed here when not given.
@@ -342,7 +355,7 @@ class GeoSemWAM(nn.Module):
         context = context if context is not None else self.instruction_context(text, text_mask)
         context = self._with_state(context, state)
         tmask = context["text_mask"]
-        (cur,) = self._video_parts(latent0[:, None], state, None)
+        (cur,) = self._video_parts(latent0[:, None], state, None, pixels)
         kvs, outputs = [], {}
         for i, (blk, ckv) in enumerate(zip(self.blocks, context["kv"])):
             (cur.x,), _, kv = blk([cur], None, ckv, tmask)  # CUR attends to CUR only
@@ -366,7 +379,7 @@ class GeoSemWAM(nn.Module):
 
     @torch.inference_mode()
     def predict_actions(self, latent0, state, text=None, text_mask=None, noise=None, steps=None,
-                        context=None, plan=None) -> torch.Tensor:
+                        context=None, plan=None, pixels=None) -> torch.Tensor:
         """The deployable path: (B, C, h, w) current latent -> (B, H, A) normalized action chunk.
 
         Euler from s = 1 to 0 on the shifted schedule (flow.sample_schedule), as flow.euler_sample.
@@ -374,7 +387,7 @@ class GeoSemWAM(nn.Module):
         asks often (the policy); computed here when not given.
         """
         cfg = self.config
-        cache, _ = self.prefill(latent0, state, text, text_mask, context=context)
+        cache, _ = self.prefill(latent0, state, text, text_mask, context=context, pixels=pixels)
         B, dev, dt = latent0.shape[0], latent0.device, latent0.dtype
         x = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=dev, dtype=dt)
         self._check_chunk(x.shape[1])
@@ -389,7 +402,7 @@ class GeoSemWAM(nn.Module):
         return x
 
     @torch.inference_mode()
-    def imagine(self, latent0, state, text, text_mask, noise=None, video_noise=None, steps=None) -> dict:
+    def imagine(self, latent0, state, text, text_mask, noise=None, video_noise=None, steps=None, pixels=None) -> dict:
         """Joint denoising of the K future latents and the actions (the reference's slower 'joint'
         mode). Returns {"actions": (B, H, A), "latents": (B, K, C, h, w) normalized}."""
         cfg = self.config
@@ -404,13 +417,13 @@ class GeoSemWAM(nn.Module):
         levels = flow.sample_schedule(steps, cfg.flow.sample_shift, device=latent0.device, dtype=latent0.dtype)
         for i in range(steps):
             s = levels[i].expand(B)
-            v_vid, v_act = self.joint_velocity(latent0, z, s, a, s, state, text, text_mask)
+            v_vid, v_act = self.joint_velocity(latent0, z, s, a, s, state, text, text_mask, pixels)
             ds = levels[i + 1] - levels[i]
             z, a = z + ds * v_vid, a + ds * v_act
         return {"actions": a, "latents": z}
 
     @torch.no_grad()
-    def predict_dense(self, latent0, future, state, text, text_mask, s_video=None) -> dict[str, torch.Tensor]:
+    def predict_dense(self, latent0, future, state, text, text_mask, s_video=None, pixels=None) -> dict[str, torch.Tensor]:
         """The dense heads on given future latents (B, K, C, h, w), at noise level s_video (B,)
         (default 0: clean, the end point of denoising). Returns {"depth": (B, K, Ho, Wo) normalized
         depth in [0, 1], "seg": (B, K, classes, Ho, Wo) logits} for the heads that exist; {} if none.
@@ -422,11 +435,11 @@ class GeoSemWAM(nn.Module):
         s = s_video if s_video is not None else future.new_zeros(B)
         video = torch.cat([latent0[:, None], future], dim=1)  # (B, 1+K, C, h, w)
         actions = future.new_zeros(B, cfg.chunk_size, cfg.action_dim)
-        *_, tapped = self._joint(video, s, actions, future.new_ones(B), state, text, text_mask, cfg.dense_taps)
+        *_, tapped = self._joint(video, s, actions, future.new_ones(B), state, text, text_mask, cfg.dense_taps, pixels)
         return self.dense([tapped[t] for t in cfg.dense_taps], K)
 
     @torch.no_grad()
-    def video_tokens(self, latent0, state, text, text_mask, layers) -> dict[int, torch.Tensor]:
+    def video_tokens(self, latent0, state, text, text_mask, layers, pixels=None) -> dict[int, torch.Tensor]:
         """Current-frame video tokens after each requested block: {layer: (B, N, Dv)}, N = gh*gw
         row-major over `token_grid` (state token excluded). No noise, no future frames."""
         layers = sorted({int(i) for i in layers})
@@ -434,5 +447,5 @@ class GeoSemWAM(nn.Module):
         if bad:
             raise ValueError(f"layers {bad} are not block indices in [0, {self.config.depth})")
         N = self.config.tokens_per_frame
-        _, outputs = self.prefill(latent0, state, text, text_mask, collect=layers)
+        _, outputs = self.prefill(latent0, state, text, text_mask, collect=layers, pixels=pixels)
         return {i: outputs[i][:, :N] for i in layers}

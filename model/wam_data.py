@@ -39,6 +39,7 @@ class WAMData:
     with_seg: bool
     latent_mean: np.ndarray  # (C,)
     latent_std: np.ndarray  # (C,)
+    with_pixels: bool = False  # the model has a pixel pathway: batches carry the current frame
 
     def stats_dict(self) -> dict:
         """stats.json: normalization of actions, state and latents, and the split."""
@@ -54,7 +55,7 @@ class WAMData:
 
     def batch(self, starts) -> dict[str, np.ndarray]:
         return D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
-                                self.with_depth, self.with_seg)
+                                self.with_depth, self.with_seg, self.with_pixels)
 
     def val_starts(self, n: int) -> np.ndarray:
         """A fixed, evenly spaced set of held-out window starts (the same at every validation)."""
@@ -151,5 +152,5 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
     text = encode_text(store.instructions)
     spec = D.WindowSpec(model_cfg.chunk_size, model_cfg.future_frames, model_cfg.frame_stride)
     data = WAMData(store, spec, norm, latents, text, train_eps, val_eps, need_depth, need_seg,
-                   lat_mean, lat_std)
+                   lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths))
     return data, ae, ae_psnr

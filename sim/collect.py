@@ -118,6 +118,7 @@ def _picklable(e: Exception) -> Exception:
         return RuntimeError(f"{type(e).__name__}: {e}")
 
 
+DIED = "a collection worker process died; nothing was written"
 POLL_S = 0.25  # how often the waiting parent looks for a lost interrupt (s)
 
 
@@ -150,7 +151,10 @@ class _Workers:
     def submit(self, index: int) -> None:
         """Queue episode `index` on the worker with the fewest queued episodes."""
         w = min(range(len(self.conns)), key=self.queued.__getitem__)
-        self.conns[w].send(index)
+        try:
+            self.conns[w].send(index)
+        except OSError:  # its process is gone
+            raise RuntimeError(DIED) from None
         self.queued[w] += 1
 
     def receive(self) -> list[tuple[int, EpisodeRecord]]:
@@ -168,13 +172,13 @@ class _Workers:
                 try:
                     index, result = ready.recv()
                 except (EOFError, OSError):
-                    raise RuntimeError("a collection worker process died; nothing was written") from None
+                    raise RuntimeError(DIED) from None
                 if isinstance(result, Exception):
                     raise result
                 self.queued[w] -= 1
                 out.append((index, result))
             elif not self.conns[by_sentinel[ready]].poll():  # dead, and nothing left to read
-                raise RuntimeError("a collection worker process died; nothing was written")
+                raise RuntimeError(DIED)
         return out
 
     def stop(self) -> None:

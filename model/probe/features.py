@@ -118,7 +118,8 @@ class TokenExtractor:
                 latent0 = torch.cat([x["latent0"] for x in inputs])  # (B, C, h, w)
                 state = torch.cat([x["state"] for x in inputs])  # (B, S)
                 text, mask = _pad_text([x["text"] for x in inputs], [x["text_mask"] for x in inputs])
-                out = policy.model.video_tokens(latent0, state, text, mask, layers)  # {layer: (B, N, D)}
+                pixels = torch.cat([x["pixels"] for x in inputs]) if inputs[0]["pixels"] is not None else None
+                out = policy.model.video_tokens(latent0, state, text, mask, layers, pixels)  # {layer: (B, N, D)}
                 for layer in layers:
                     chunks[layer].append(out[layer].float().cpu().numpy())
                 if progress is not None:

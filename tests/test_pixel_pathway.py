@@ -1,0 +1,117 @@
+"""The pixel pathway (ModelConfig.pixel_widths): a no-op at initialisation, per-camera and
+per-token, required when on, and carried from training to the deployed policy."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from fakes import TINY_MODEL
+from model import train as T
+from model.config import make_config
+from model.distributed import Dist
+from model.policy import WAMPolicy
+from model.runconfig import RunConfig
+from model.wam import GeoSemWAM
+from model.wam_data import prepare_data, to_torch
+from test_train_loop import tiny_config
+
+torch.set_num_threads(1)
+
+WIDTHS = (8, 8, 8, 8)  # 32 px camera -> its 2 x 2 token grid: four stride-2 stages
+
+
+def config(**kw):
+    base = {k: v for k, v in TINY_MODEL.items() if k != "autoencoder"}
+    return make_config("tiny", "geosem", autoencoder=dict(TINY_MODEL["autoencoder"]), **{**base, **kw})
+
+
+def inputs(cfg, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    C, (h, w) = cfg.autoencoder.latent_channels, cfg.latent_size
+    H, W = cfg.mosaic_size
+    return {
+        "latent0": torch.randn(B, C, h, w, generator=g),
+        "state": torch.rand(B, cfg.state_dim, generator=g) * 2 - 1,
+        "text": torch.randn(B, 3, cfg.text_dim, generator=g),
+        "text_mask": torch.ones(B, 3, dtype=torch.bool),
+        "noise": torch.randn(B, cfg.chunk_size, cfg.action_dim, generator=g),
+        "pixels": torch.rand(B, 3, H, W, generator=g),
+    }
+
+
+def predict(model, x, pixels):
+    return model.predict_actions(x["latent0"], x["state"], x["text"], x["text_mask"], noise=x["noise"], pixels=pixels)
+
+
+def test_a_new_pathway_leaves_the_model_unchanged():
+    torch.manual_seed(0)
+    plain = GeoSemWAM(config())
+    with_pixels = GeoSemWAM(config(pixel_widths=WIDTHS))
+    missing, unexpected = with_pixels.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("pixel_encoder.") for k in missing)
+    for p in plain.parameters():  # a trained-looking model, so that the check is not of zeros
+        p.data.add_(torch.randn_like(p) * 0.05)
+    with_pixels.load_state_dict(plain.state_dict(), strict=False)
+    x = inputs(plain.config)
+    torch.testing.assert_close(predict(with_pixels, x, x["pixels"]), predict(plain, x, None), rtol=0, atol=0)
+
+
+def test_each_camera_reaches_its_own_tokens_only():
+    torch.manual_seed(0)
+    model = GeoSemWAM(config(pixel_widths=WIDTHS))
+    for p in model.parameters():  # past the zero-initialised gates and heads
+        p.data.add_(torch.randn_like(p) * 0.05)
+    x = inputs(model.config)
+    W = model.config.image_size[1]
+    changed = x["pixels"].clone()
+    changed[:, :, :, W:] = torch.rand_like(changed[:, :, :, W:])  # the second camera's half of the mosaic
+    a, b = model.pixel_encoder(x["pixels"]), model.pixel_encoder(changed)  # (B, N, Dv)
+    gh, gw = model.token_grid
+    diff = (a - b).abs().amax(-1).reshape(-1, gh, gw)  # (B, gh, gw)
+    cols = model.camera_columns
+    assert diff[:, :, cols["third"]].max() == 0
+    assert diff[:, :, cols["wrist"]].min() > 0
+    # and the actions follow the pixels
+    assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
+
+
+def test_a_model_with_the_pathway_refuses_to_run_without_pixels():
+    model = GeoSemWAM(config(pixel_widths=WIDTHS))
+    x = inputs(model.config)
+    with pytest.raises(ValueError, match="pixel pathway"):
+        predict(model, x, None)
+
+
+def test_pixel_widths_must_reach_the_token_grid():
+    with pytest.raises(ValueError, match="pixel_widths"):
+        config(pixel_widths=(8, 8, 8))
+
+
+def test_training_reaches_the_pathway_and_the_policy_feeds_it_the_training_pixels(tiny_dataset, tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = tiny_config(tiny_dataset, steps=4, ckpt_every=4, ae_steps=4)
+    cfg.model = type(cfg.model).from_dict({**cfg.model.to_dict(), "pixel_widths": WIDTHS})
+    T.run(run_dir, cfg, progress=False)
+    policy = WAMPolicy(run_dir)
+    proj = policy.model.pixel_encoder.encoders[0].proj.weight
+    assert proj.abs().max() > 0  # the zero-initialised projection was trained
+
+    saved = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+    data, _, _ = prepare_data(saved, [tiny_dataset], run_dir, Dist(), stats=None, ae=policy.autoencoder,
+                              progress=False, reuse_stats=True)
+    import h5py
+
+    with h5py.File(tiny_dataset) as f:
+        g = f["data"]["demo_1"]
+        obs = {k: g["obs"][k][5] for k in g["obs"]}
+        obs["instruction"] = str(g.attrs["instruction"])
+    frame = int(data.store.episode_start[1]) + 5
+    batch = to_torch(data.batch(np.array([frame])), "cpu")
+    live = policy.encode_observation(obs)["pixels"]
+    # the training mosaic is kept as uint8: rounding is the only difference
+    np.testing.assert_allclose(live.numpy(), batch["pixels"].numpy(), atol=1.01 / 255)
+    assert policy.act(obs).shape == (policy.chunk_size, 10)
