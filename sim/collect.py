@@ -107,7 +107,10 @@ def _serve(conn, task: str, scene: str, resolution: int, base_seed: int, parent_
             result = _run_episode(index, base_seed)
         except Exception as e:  # noqa: BLE001
             result = _picklable(e)
-        conn.send((index, result))
+        try:
+            conn.send((index, result))
+        except OSError:  # the parent closed its end (stopped us, or died): nothing to report to
+            return
 
 
 def _picklable(e: Exception) -> Exception:
