@@ -194,10 +194,12 @@ class ModelConfig:
     # cross-attention in every block. "token": one more token of the video expert's current-frame
     # group, which both experts see through the shared self-attention.
     state_input: str = "context"
-    # A pixel pathway into the current frame's tokens (model/pixel_encoder.py; ours, not the
-    # paper's): one width per stride-2 stage of a small conv encoder per camera, trained by the
-    # WAM's losses; () = off, the current frame enters only as the frozen latent (the paper).
+    # A pixel pathway (model/pixel_encoder.py; ours, not the paper's): per camera, a small conv
+    # encoder (one width per stride-2 stage) and `pixel_keypoints` spatial-softmax keypoints,
+    # one context token per camera, trained by the WAM's losses; () = off, the current frame
+    # enters only as the frozen latent (the paper).
     pixel_widths: tuple[int, ...] = ()
+    pixel_keypoints: int = 32
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -227,13 +229,11 @@ class ModelConfig:
         if isinstance(self.loss, dict):
             self.loss = LossWeights(**self.loss)
         self.pixel_widths = tuple(int(c) for c in self.pixel_widths)
-        if self.pixel_widths:
-            total, n = self.autoencoder.downsample * self.patch_size, len(self.pixel_widths)
-            if 2**n != total or min(self.pixel_widths) < 1:
-                raise ValueError(
-                    f"pixel_widths {self.pixel_widths} must be positive, one per stride-2 stage from the "
-                    f"image to its token grid ({total.bit_length() - 1} for downsample x patch_size = {total})"
-                )
+        if self.pixel_widths and (min(self.pixel_widths) < 1 or 2 ** len(self.pixel_widths) > min(self.image_size)):
+            raise ValueError(f"pixel_widths {self.pixel_widths} must be positive, at most one stride-2 stage "
+                             f"per factor 2 of image_size {self.image_size}")
+        if self.pixel_keypoints < 1:
+            raise ValueError(f"pixel_keypoints ({self.pixel_keypoints}) must be positive")
         if self.state_input not in STATE_INPUTS:
             raise ValueError(f"state_input ({self.state_input!r}) must be one of {', '.join(STATE_INPUTS)}")
         if not self.cameras:

@@ -1,20 +1,18 @@
-"""A pixel pathway into the current-frame tokens, trained by the WAM's losses (ours, not the paper's).
+"""A pixel pathway trained by the WAM's losses: keypoint tokens of the current frame (ours, not the paper's).
 
     enc = PixelEncoder(cfg)                  # cfg.pixel_widths non-empty
-    feats = enc(pixels)                      # (B, 3, H, n*W) in [0, 1] -> (B, gh*gw, Dv)
-    cur_tokens = patch_embed(latent0) + feats
+    tokens = enc(pixels)                     # (B, 3, H, n*W) in [0, 1] -> (B, n, Dt)
 
-The paper's video expert sees the current frame only through the frozen VAE latent. At our scale
-that latent keeps small objects poorly (docs/first-runs.md), and a policy has to read their
-position from it. This pathway gives the current frame's tokens a second input: a small
-convolutional encoder per camera, trained end to end (the image encoders of diffusion_policy and
-robomimic work so), with one output vector per video token of that camera, added to the token's
-patch embedding. Future frames stay latents (they are what the video loss predicts).
-
-Each camera's encoder is a stack of stride-2 3x3 convolutions (GroupNorm, GELU), one per factor 2
-between the camera image and its token grid, over the RGB image plus two coordinate channels
-(CoordConv: position is what it must report). Its output projection starts at zero, so a new
-model's tokens are exactly the latent's.
+The paper's experts see the current frame only through the frozen VAE latent, as RoPE-positioned
+tokens whose values carry no position of their own. At our scale that latent keeps small objects
+poorly, and the policies learnt on it memorise the training layouts instead of reading where the
+object is (docs/first-runs.md). This pathway hands the experts the positions directly: per
+camera, a small convolutional encoder (stride-2 3x3 convolutions with GroupNorm and GELU, over
+RGB plus two coordinate channels), a 1x1 convolution to K keypoint maps, and a spatial softmax
+that turns each map into its expected image coordinates (x, y) in [-1, 1] (Levine et al. 2016;
+robomimic's image encoders end so). The 2K coordinates become one context token per camera at the
+text width, read by both experts' cross-attention in every block, like the state token.
+Everything is trained end to end by the WAM's losses.
 """
 
 from __future__ import annotations
@@ -29,39 +27,58 @@ def _groups(channels: int) -> int:
     return next(g for g in (8, 4, 2, 1) if channels % g == 0)
 
 
-class CameraEncoder(nn.Module):
-    """(B, 3, H, W) in [0, 1] -> (B, Dv, H / 2^n, W / 2^n), n = len(widths)."""
+def _coords(h: int, w: int, like: torch.Tensor) -> torch.Tensor:
+    """(2, h, w): the (y, x) coordinate of every pixel centre in [-1, 1]."""
+    ys = torch.linspace(-1.0, 1.0, h, device=like.device, dtype=like.dtype)
+    xs = torch.linspace(-1.0, 1.0, w, device=like.device, dtype=like.dtype)
+    return torch.stack(torch.meshgrid(ys, xs, indexing="ij"))
 
-    def __init__(self, widths: tuple[int, ...], out_dim: int):
+
+class SpatialSoftmax(nn.Module):
+    """(B, K, h, w) maps -> (B, K, 2) expected (x, y) under each map's softmax; learnt temperature."""
+
+    def __init__(self):
+        super().__init__()
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        B, K, h, w = maps.shape
+        attn = (maps.flatten(2) / self.log_temperature.exp()).softmax(-1)  # (B, K, h*w)
+        yx = _coords(h, w, maps).flatten(1)  # (2, h*w)
+        expected = attn @ yx.T  # (B, K, 2) as (y, x)
+        return expected.flip(-1)  # (x, y)
+
+
+class CameraEncoder(nn.Module):
+    """(B, 3, H, W) in [0, 1] -> (B, 2K) keypoint coordinates of one camera."""
+
+    def __init__(self, widths: tuple[int, ...], keypoints: int):
         super().__init__()
         layers, c_in = [], 3 + 2  # RGB + (y, x) coordinates
         for c in widths:
             layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(_groups(c), c), nn.GELU()]
             c_in = c
         self.features = nn.Sequential(*layers)
-        self.proj = nn.Conv2d(c_in, out_dim, 1)
-        nn.init.zeros_(self.proj.weight)
-        nn.init.zeros_(self.proj.bias)
+        self.keypoints = nn.Conv2d(c_in, keypoints, 1)
+        self.softmax = SpatialSoftmax()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, _, H, W = x.shape
-        ys = torch.linspace(-1.0, 1.0, H, device=x.device, dtype=x.dtype)
-        xs = torch.linspace(-1.0, 1.0, W, device=x.device, dtype=x.dtype)
-        coords = torch.stack(torch.meshgrid(ys, xs, indexing="ij"))  # (2, H, W)
-        x = torch.cat([x * 2.0 - 1.0, coords.expand(B, -1, -1, -1)], dim=1)  # (B, 5, H, W)
-        return self.proj(self.features(x))
+        x = torch.cat([x * 2.0 - 1.0, _coords(H, W, x).expand(B, -1, -1, -1)], dim=1)  # (B, 5, H, W)
+        return self.softmax(self.keypoints(self.features(x))).flatten(1)  # (B, 2K)
 
 
 class PixelEncoder(nn.Module):
-    """One CameraEncoder per camera of the mosaic; their grids side by side, tokens row-major."""
+    """One CameraEncoder per camera of the mosaic, each giving one context token."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cameras = len(cfg.cameras)
-        self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, cfg.video_dim) for _ in cfg.cameras)
+        k = cfg.pixel_keypoints
+        self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k) for _ in cfg.cameras)
+        self.proj = nn.ModuleList(nn.Linear(2 * k, cfg.text_dim) for _ in cfg.cameras)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
-        """pixels (B, 3, H, n*W) -> (B, gh*gw, Dv), in patchify's token order (row-major)."""
+        """pixels (B, 3, H, n*W) -> (B, n, Dt), one token per camera in mosaic order."""
         views = pixels.chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
-        grid = torch.cat([enc(v) for enc, v in zip(self.encoders, views)], dim=-1)  # (B, Dv, gh, gw)
-        return grid.flatten(2).transpose(1, 2)  # (B, gh*gw, Dv)
+        return torch.stack([p(enc(v)) for enc, p, v in zip(self.encoders, self.proj, views)], dim=1)

@@ -44,7 +44,7 @@ class GeoSemWAM(nn.Module):
         Dv, Da = cfg.video_dim, cfg.action_dim_model
         # Inputs. The patch embedding is a linear map of p x p latent patches (Wan: Conv3d (1, 2, 2)).
         self.patch_embed = nn.Linear(C * p * p, Dv)
-        # Optionally a trained pixel pathway added to the current frame's tokens (ours).
+        # Optionally a trained pixel pathway: keypoint context tokens of the current frame (ours).
         self.pixel_encoder = PixelEncoder(cfg) if cfg.pixel_widths else None
         # The state as a context token at the text width (reference code: its proprio encoder) or
         # as a current-frame token at the video width (ModelConfig.state_input).
@@ -146,33 +146,40 @@ class GeoSemWAM(nn.Module):
         )
 
     # Token construction ---------------------------------------------------------------------
-    def _text_contexts(self, text, text_mask, state=None):
-        """Text states projected to each expert, and the key-padding mask (B, 1, 1, L) of the
-        cross-attention (always passed: deciding to drop it would need a host sync). With the
-        state as context, its token is appended to the text first, as the reference code does."""
+    def _observation_context(self, state, pixels) -> torch.Tensor | None:
+        """The observation's own context tokens (B, n, Dt), read after the instruction's: the state
+        (state_input "context", as the reference code) and the pixel pathway's keypoint tokens."""
+        tokens = []
         if self.config.state_input == "context":
-            text = torch.cat([text, self.state_embed(state)[:, None]], dim=1)  # (B, L + 1, Dt)
-            text_mask = torch.cat([text_mask.bool(), text_mask.new_ones(text_mask.shape[0], 1, dtype=torch.bool)], 1)
+            tokens.append(self.state_embed(state)[:, None])  # (B, 1, Dt)
+        if self.pixel_encoder is not None:
+            if pixels is None:
+                raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
+            tokens.append(self.pixel_encoder(pixels.to(state.dtype)))  # (B, n_cameras, Dt)
+        return torch.cat(tokens, dim=1) if tokens else None
+
+    def _text_contexts(self, text, text_mask, state=None, pixels=None):
+        """Text states projected to each expert, and the key-padding mask (B, 1, 1, L) of the
+        cross-attention (always passed: deciding to drop it would need a host sync). The
+        observation's context tokens (state, pixels) are appended to the text first."""
+        obs = self._observation_context(state, pixels)
+        if obs is not None:
+            text = torch.cat([text, obs.to(text.dtype)], dim=1)  # (B, L + n, Dt)
+            ones = text_mask.new_ones(text_mask.shape[0], obs.shape[1], dtype=torch.bool)
+            text_mask = torch.cat([text_mask.bool(), ones], 1)
         return self.video_text(text), self.action_text(text), text_mask[:, None, None, :].bool()
 
     def _context_kv(self, ctx_v, ctx_a) -> list[dict]:
         """Every block's cross-attention keys and values of both experts."""
         return [{"video": blk.video.context_kv(ctx_v), "action": blk.action.context_kv(ctx_a)} for blk in self.blocks]
 
-    def _video_parts(self, video_latents, state, s_video, pixels=None) -> list[Part]:
-        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state)] + [FUT] if F > 1.
-
-        pixels (B, 3, H, n*W) in [0, 1]: the current frame's mosaic, for the pixel pathway.
-        """
+    def _video_parts(self, video_latents, state, s_video) -> list[Part]:
+        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state)] + [FUT] if F > 1."""
         cfg = self.config
         B, Fr = video_latents.shape[:2]
         N = cfg.tokens_per_frame
         x = self.patch_embed(patchify(video_latents, cfg.patch_size))  # (B, F*N, Dv)
         cur, ang = x[:, :N], self.rope_video[:N]  # (B, N, Dv), (N, hd/2)
-        if self.pixel_encoder is not None:
-            if pixels is None:
-                raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
-            cur = cur + self.pixel_encoder(pixels.to(x.dtype))  # (B, N, Dv)
         if cfg.state_input == "token":
             cur = torch.cat([cur, self.state_embed(state)[:, None]], dim=1)  # (B, N + 1, Dv)
             ang = torch.cat([ang, self.rope_state])  # (N + 1, hd/2)
@@ -205,8 +212,8 @@ class GeoSemWAM(nn.Module):
         emb, video time emb of FUT, {tap: (B, K*N, Dv)}).
         """
         Fr = video_latents.shape[1]
-        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state)
-        video = self._video_parts(video_latents, state, s_video, pixels)
+        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixels)
+        video = self._video_parts(video_latents, state, s_video)
         action, emb_a = self._action_part(actions_noisy, s_action)
         tapped = {}
         for i, (blk, ckv) in enumerate(zip(self.blocks, self._context_kv(ctx_v, ctx_a))):
@@ -311,21 +318,22 @@ class GeoSemWAM(nn.Module):
         mask = None if bool(text_mask.all()) else text_mask[:, None, None, :].bool()
         return {"kv": kv, "text_mask": mask}
 
-    def _with_state(self, context: dict, state) -> dict:
-        """The instruction context completed with this observation's state token (state_input
-        "context"): the projections and K/V are per token, so the instruction's stay cached."""
-        if self.config.state_input != "context":
+    def _with_observation(self, context: dict, state, pixels=None) -> dict:
+        """The instruction context completed with this observation's context tokens (state,
+        pixels): the projections and K/V are per token, so the instruction's stay cached."""
+        obs = self._observation_context(state, pixels)
+        if obs is None:
             return context
-        st = self.state_embed(state)[:, None]  # (B, 1, Dt)
-        sv, sa = self.video_text(st), self.action_text(st)  # (B, 1, Dv), (B, 1, Da)
+        n = obs.shape[1]
+        sv, sa = self.video_text(obs), self.action_text(obs)  # (B, n, Dv), (B, n, Da)
 
         def cat(a, b):
-            return torch.cat([a[0], b[0]], dim=2), torch.cat([a[1], b[1]], dim=2)  # (B, nh, L + 1, hd)
+            return torch.cat([a[0], b[0]], dim=2), torch.cat([a[1], b[1]], dim=2)  # (B, nh, L + n, hd)
 
         kv = [{"video": cat(c["video"], blk.video.context_kv(sv)), "action": cat(c["action"], blk.action.context_kv(sa))}
               for blk, c in zip(self.blocks, context["kv"])]
         m = context["text_mask"]
-        return {"kv": kv, "text_mask": None if m is None else torch.cat([m, m.new_ones(*m.shape[:-1], 1)], dim=-1)}
+        return {"kv": kv, "text_mask": None if m is None else torch.cat([m, m.new_ones(*m.shape[:-1], n)], dim=-1)}
 
     @torch.no_grad()
     def sampling_plan(self, steps: int | None = None, dtype=torch.float32, device=None) -> dict:
@@ -353,9 +361,9 @@ class GeoSemWAM(nn.Module):
         action cross-attention (k, v), "text_mask"}; outputs = {layer: (B, N+1, Dv)} for `collect`.
         """
         context = context if context is not None else self.instruction_context(text, text_mask)
-        context = self._with_state(context, state)
+        context = self._with_observation(context, state, pixels)
         tmask = context["text_mask"]
-        (cur,) = self._video_parts(latent0[:, None], state, None, pixels)
+        (cur,) = self._video_parts(latent0[:, None], state, None)
         kvs, outputs = [], {}
         for i, (blk, ckv) in enumerate(zip(self.blocks, context["kv"])):
             (cur.x,), _, kv = blk([cur], None, ckv, tmask)  # CUR attends to CUR only

@@ -1,5 +1,6 @@
-"""The pixel pathway (ModelConfig.pixel_widths): a no-op at initialisation, per-camera and
-per-token, required when on, and carried from training to the deployed policy."""
+"""The pixel pathway (ModelConfig.pixel_widths): keypoints where the image has them, one token
+per camera, the cached path equal to the joint pass, required when on, and carried from training
+to the deployed policy."""
 
 from __future__ import annotations
 
@@ -15,13 +16,14 @@ from model.config import make_config
 from model.distributed import Dist
 from model.policy import WAMPolicy
 from model.runconfig import RunConfig
+from model.pixel_encoder import SpatialSoftmax
 from model.wam import GeoSemWAM
 from model.wam_data import prepare_data, to_torch
 from test_train_loop import tiny_config
 
 torch.set_num_threads(1)
 
-WIDTHS = (8, 8, 8, 8)  # 32 px camera -> its 2 x 2 token grid: four stride-2 stages
+WIDTHS = (8, 8)  # 32 px camera -> 8 x 8 keypoint maps
 
 
 def config(**kw):
@@ -47,20 +49,15 @@ def predict(model, x, pixels):
     return model.predict_actions(x["latent0"], x["state"], x["text"], x["text_mask"], noise=x["noise"], pixels=pixels)
 
 
-def test_a_new_pathway_leaves_the_model_unchanged():
-    torch.manual_seed(0)
-    plain = GeoSemWAM(config())
-    with_pixels = GeoSemWAM(config(pixel_widths=WIDTHS))
-    missing, unexpected = with_pixels.load_state_dict(plain.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith("pixel_encoder.") for k in missing)
-    for p in plain.parameters():  # a trained-looking model, so that the check is not of zeros
-        p.data.add_(torch.randn_like(p) * 0.05)
-    with_pixels.load_state_dict(plain.state_dict(), strict=False)
-    x = inputs(plain.config)
-    torch.testing.assert_close(predict(with_pixels, x, x["pixels"]), predict(plain, x, None), rtol=0, atol=0)
+def test_the_spatial_softmax_finds_a_peak_where_it_is():
+    maps = torch.full((1, 2, 9, 17), -30.0)
+    maps[0, 0, 0, 16] = 30.0  # top right
+    maps[0, 1, 4, 8] = 30.0  # centre
+    xy = SpatialSoftmax()(maps)  # (1, 2, 2) as (x, y)
+    torch.testing.assert_close(xy, torch.tensor([[[1.0, -1.0], [0.0, 0.0]]]), atol=1e-5, rtol=0)
 
 
-def test_each_camera_reaches_its_own_tokens_only():
+def test_each_camera_gives_its_own_token_and_the_actions_follow_the_pixels():
     torch.manual_seed(0)
     model = GeoSemWAM(config(pixel_widths=WIDTHS))
     for p in model.parameters():  # past the zero-initialised gates and heads
@@ -69,14 +66,26 @@ def test_each_camera_reaches_its_own_tokens_only():
     W = model.config.image_size[1]
     changed = x["pixels"].clone()
     changed[:, :, :, W:] = torch.rand_like(changed[:, :, :, W:])  # the second camera's half of the mosaic
-    a, b = model.pixel_encoder(x["pixels"]), model.pixel_encoder(changed)  # (B, N, Dv)
-    gh, gw = model.token_grid
-    diff = (a - b).abs().amax(-1).reshape(-1, gh, gw)  # (B, gh, gw)
-    cols = model.camera_columns
-    assert diff[:, :, cols["third"]].max() == 0
-    assert diff[:, :, cols["wrist"]].min() > 0
-    # and the actions follow the pixels
+    a, b = model.pixel_encoder(x["pixels"]), model.pixel_encoder(changed)  # (B, 2, Dt)
+    assert a.shape == (2, 2, model.config.text_dim)
+    assert torch.equal(a[:, 0], b[:, 0]) and (a[:, 1] - b[:, 1]).abs().amax(-1).min() > 0
     assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
+
+
+def test_the_cached_path_equals_the_joint_pass_with_pixels():
+    """prefill's cached context (instruction K/V + the observation's tokens) is the joint pass's."""
+    torch.manual_seed(0)
+    model = GeoSemWAM(config(pixel_widths=WIDTHS)).double()
+    for p in model.parameters():
+        p.data.add_(torch.randn_like(p) * 0.05)
+    x = {k: (v.double() if v.is_floating_point() else v) for k, v in inputs(model.config).items()}
+    s = torch.full((2,), 0.4, dtype=torch.float64)
+    cache, _ = model.prefill(x["latent0"], x["state"], x["text"], x["text_mask"], pixels=x["pixels"])
+    cached = model.action_velocity(x["noise"], s, cache)
+    video = x["latent0"][:, None]
+    _, xa, emb, _, _ = model._joint(video, None, x["noise"], s, x["state"], x["text"], x["text_mask"],
+                                    pixels=x["pixels"])
+    torch.testing.assert_close(cached, model.action_head(xa, emb), atol=1e-10, rtol=0)
 
 
 def test_a_model_with_the_pathway_refuses_to_run_without_pixels():
@@ -86,9 +95,9 @@ def test_a_model_with_the_pathway_refuses_to_run_without_pixels():
         predict(model, x, None)
 
 
-def test_pixel_widths_must_reach_the_token_grid():
+def test_pixel_widths_must_fit_the_image():
     with pytest.raises(ValueError, match="pixel_widths"):
-        config(pixel_widths=(8, 8, 8))
+        config(pixel_widths=(8,) * 6)  # 2^6 > 32 px
 
 
 def test_training_reaches_the_pathway_and_the_policy_feeds_it_the_training_pixels(tiny_dataset, tmp_path):
@@ -97,8 +106,6 @@ def test_training_reaches_the_pathway_and_the_policy_feeds_it_the_training_pixel
     cfg.model = type(cfg.model).from_dict({**cfg.model.to_dict(), "pixel_widths": WIDTHS})
     T.run(run_dir, cfg, progress=False)
     policy = WAMPolicy(run_dir)
-    proj = policy.model.pixel_encoder.encoders[0].proj.weight
-    assert proj.abs().max() > 0  # the zero-initialised projection was trained
 
     saved = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
     data, _, _ = prepare_data(saved, [tiny_dataset], run_dir, Dist(), stats=None, ae=policy.autoencoder,
