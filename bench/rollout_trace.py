@@ -1,0 +1,90 @@
+"""Where a policy goes against where the expert goes, layout by layout: TCP positions side by side.
+
+    python bench/rollout_trace.py RUN --eval-info EVAL/eval_info.json   # the first evaluation seeds
+    python bench/rollout_trace.py RUN --data DEMOS.hdf5                 # training layouts instead
+
+For each seed: the target object and every object's position, then every `--every` steps the
+expert's TCP (scripted, privileged) and the policy's TCP and gripper command, and whether each
+succeeded. A policy that tracks the expert on training layouts but heads the same way on new
+ones has memorised the layouts rather than learnt to find the object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from geosem_common.policy import default_n_action_steps  # noqa: E402
+from model.policy import WAMPolicy  # noqa: E402
+from sim.env import make_env  # noqa: E402
+
+
+def rollout(env, seed: int, act, limit: int, n_exec: int | None) -> tuple[list, bool]:
+    """[(tcp (3,), gripper command)] per step and success, for an actor returning chunks or actions."""
+    obs = env.reset(seed)
+    trace, done = [], False
+    while len(trace) < limit and not done:
+        out = np.asarray(act(obs))
+        chunk = out[: (n_exec or len(out))] if out.ndim == 2 else out[None]
+        for a in chunk:
+            trace.append((env.tcp_pose()[0].copy(), float(a[9])))
+            obs, done, _ = env.step(a)
+            if done or len(trace) >= limit:
+                break
+    return trace, bool(env.success())
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("run")
+    ap.add_argument("--eval-info", help="eval_info.json: trace its first seeds")
+    ap.add_argument("--data", help="a dataset: trace its first demos' seeds (training layouts)")
+    ap.add_argument("--task", default="easy-pick")
+    ap.add_argument("--scene", default="base")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--every", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=60, help="steps shown (the rollout runs to the step limit)")
+    ap.add_argument("--limit", type=int, default=120)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(2)
+    if args.eval_info:
+        seeds = [int(r["seed"]) for r in json.loads(Path(args.eval_info).read_text())["episodes"][: args.seeds]]
+    elif args.data:
+        import h5py
+
+        with h5py.File(args.data) as f:
+            seeds = [int(f["data"][f"demo_{i}"].attrs["seed"]) for i in range(args.seeds)]
+    else:
+        raise SystemExit("error: give --eval-info or --data")
+    policy = WAMPolicy(args.run, seed=0)
+    n_exec = default_n_action_steps(policy.chunk_size)
+    env = make_env(args.task, args.scene, policy.resolution)
+    for seed in seeds:
+        env.reset(seed)
+        objects = [(o.kind, np.round(env.object_pos(i), 3).tolist()) for i, o in enumerate(env.episode.layout.objects)]
+        print(f"seed {seed}: {env.episode.instruction!r}; objects {objects}")
+        expert = env.expert()
+        expert.reset()
+        e_trace, e_ok = rollout(env, seed, expert.act, args.limit, None)
+        policy.reset(seed)
+        p_trace, p_ok = rollout(env, seed, policy.act, args.limit, n_exec)
+        print(f"  expert {'succeeded' if e_ok else 'failed'} in {len(e_trace)} steps; "
+              f"policy {'succeeded' if p_ok else 'failed'} in {len(p_trace)} steps")
+        for t in range(0, min(args.steps, len(p_trace)), args.every):
+            e = e_trace[min(t, len(e_trace) - 1)]
+            p = p_trace[t]
+            print(f"  t={t:3d}  expert tcp {np.round(e[0], 3)} grip {e[1]:.0f}  |  policy tcp {np.round(p[0], 3)} "
+                  f"grip {p[1]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
