@@ -78,7 +78,9 @@ class PixelEncoder(nn.Module):
         self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k) for _ in cfg.cameras)
         self.proj = nn.ModuleList(nn.Linear(2 * k, cfg.text_dim) for _ in cfg.cameras)
 
-    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+    def forward(self, pixels: torch.Tensor | None, dtype=None) -> torch.Tensor:
         """pixels (B, 3, H, n*W) -> (B, n, Dt), one token per camera in mosaic order."""
-        views = pixels.chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
+        if pixels is None:
+            raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
+        views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
         return torch.stack([p(enc(v)) for enc, p, v in zip(self.encoders, self.proj, views)], dim=1)

@@ -11,8 +11,9 @@ Joint token sequence (video expert stream first, then the action expert stream):
       CUR, t = 0 (clean)      FUT, t = s_video             ACT, t = s_action
 
 The robot state reaches both experts as one more token of the cross-attention context, after
-the instruction's tokens (ModelConfig.state_input "context", the reference code's path). With
-state_input "token" it is one more token of the video expert's CUR group instead:
+the instruction's tokens (ModelConfig.state_input "context", the reference code's path; the pixel
+pathway's keypoint tokens follow it: model/context.py). With state_input "token" it is one more
+token of the video expert's CUR group instead:
 every group attends to CUR, so both experts see it, and CUR never attends outside itself, so
 it does not break the K/V cache; its 3D RoPE position is (t = -1, 0, 0), just before frame 0.
 
@@ -28,6 +29,7 @@ import torch.nn as nn
 
 from . import flow
 from .config import ModelConfig
+from .context import ContextMixin
 from .dpt import DenseHeads
 from .layers import batch_mean, masked_mean, patchify, rope_1d, rope_3d, rope_rotations, unpatchify
 from .mot import FinalLayer, MoTBlock, Part, TextProjection, TimeEmbedding
@@ -36,7 +38,7 @@ from .pixel_encoder import PixelEncoder
 TRAINING_ONLY_PREFIXES = ("dense.",)
 
 
-class GeoSemWAM(nn.Module):
+class GeoSemWAM(ContextMixin, nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
         cfg = self.config = config
@@ -146,33 +148,6 @@ class GeoSemWAM(nn.Module):
         )
 
     # Token construction ---------------------------------------------------------------------
-    def _observation_context(self, state, pixels) -> torch.Tensor | None:
-        """The observation's own context tokens (B, n, Dt), read after the instruction's: the state
-        (state_input "context", as the reference code) and the pixel pathway's keypoint tokens."""
-        tokens = []
-        if self.config.state_input == "context":
-            tokens.append(self.state_embed(state)[:, None])  # (B, 1, Dt)
-        if self.pixel_encoder is not None:
-            if pixels is None:
-                raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
-            tokens.append(self.pixel_encoder(pixels.to(state.dtype)))  # (B, n_cameras, Dt)
-        return torch.cat(tokens, dim=1) if tokens else None
-
-    def _text_contexts(self, text, text_mask, state=None, pixels=None):
-        """Text states projected to each expert, and the key-padding mask (B, 1, 1, L) of the
-        cross-attention (always passed: deciding to drop it would need a host sync). The
-        observation's context tokens (state, pixels) are appended to the text first."""
-        obs = self._observation_context(state, pixels)
-        if obs is not None:
-            text = torch.cat([text, obs.to(text.dtype)], dim=1)  # (B, L + n, Dt)
-            ones = text_mask.new_ones(text_mask.shape[0], obs.shape[1], dtype=torch.bool)
-            text_mask = torch.cat([text_mask.bool(), ones], 1)
-        return self.video_text(text), self.action_text(text), text_mask[:, None, None, :].bool()
-
-    def _context_kv(self, ctx_v, ctx_a) -> list[dict]:
-        """Every block's cross-attention keys and values of both experts."""
-        return [{"video": blk.video.context_kv(ctx_v), "action": blk.action.context_kv(ctx_a)} for blk in self.blocks]
-
     def _video_parts(self, video_latents, state, s_video) -> list[Part]:
         """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state)] + [FUT] if F > 1."""
         cfg = self.config
@@ -227,12 +202,10 @@ class GeoSemWAM(nn.Module):
             emb_v, _ = self.video_time(s_video[:, None])  # (B, 1, Dv)
         return (video[1].x if Fr > 1 else None), action.x, emb_a, emb_v, tapped
 
-    def joint_velocity(self, latent0, future_noisy, s_video, actions_noisy, s_action, state, text, text_mask,
-                       pixels=None):
+    def joint_velocity(self, latent0, future_noisy, s_video, actions_noisy, s_action, state, text, text_mask, pixels=None):
         """Velocities of the full joint forward: (video (B, K, C, h, w) or None, actions (B, H, A))."""
         video = torch.cat([latent0[:, None], future_noisy], dim=1)  # (B, 1+K, C, h, w)
-        xv, xa, emb_a, emb_v, _ = self._joint(video, s_video, actions_noisy, s_action, state, text, text_mask,
-                                              pixels=pixels)
+        xv, xa, emb_a, emb_v, _ = self._joint(video, s_video, actions_noisy, s_action, state, text, text_mask, (), pixels)
         v_act = self.action_head(xa, emb_a)  # (B, H, A)
         v_vid = None
         if self.video_head is not None:
@@ -307,34 +280,6 @@ class GeoSemWAM(nn.Module):
         return flow.bell_weight(s, shift) if self.config.flow.bell_weight else None
 
     # Inference ------------------------------------------------------------------------------
-    @torch.no_grad()
-    def instruction_context(self, text, text_mask) -> dict:
-        """What the deployable path computes from the instruction alone, once per instruction:
-        both experts' per-block cross-attention keys and values of the instruction tokens and
-        their key-padding mask (B, 1, 1, L)."""
-        kv = self._context_kv(self.video_text(text), self.action_text(text))
-        # Nothing padded (one instruction): no key-padding mask at all, which halves the cost
-        # of the small cross-attentions (measured); the check is once per instruction.
-        mask = None if bool(text_mask.all()) else text_mask[:, None, None, :].bool()
-        return {"kv": kv, "text_mask": mask}
-
-    def _with_observation(self, context: dict, state, pixels=None) -> dict:
-        """The instruction context completed with this observation's context tokens (state,
-        pixels): the projections and K/V are per token, so the instruction's stay cached."""
-        obs = self._observation_context(state, pixels)
-        if obs is None:
-            return context
-        n = obs.shape[1]
-        sv, sa = self.video_text(obs), self.action_text(obs)  # (B, n, Dv), (B, n, Da)
-
-        def cat(a, b):
-            return torch.cat([a[0], b[0]], dim=2), torch.cat([a[1], b[1]], dim=2)  # (B, nh, L + n, hd)
-
-        kv = [{"video": cat(c["video"], blk.video.context_kv(sv)), "action": cat(c["action"], blk.action.context_kv(sa))}
-              for blk, c in zip(self.blocks, context["kv"])]
-        m = context["text_mask"]
-        return {"kv": kv, "text_mask": None if m is None else torch.cat([m, m.new_ones(*m.shape[:-1], n)], dim=-1)}
-
     @torch.no_grad()
     def sampling_plan(self, steps: int | None = None, dtype=torch.float32, device=None) -> dict:
         """What the Euler loop of `predict_actions` needs that depends on the schedule alone:

@@ -1,0 +1,72 @@
+"""The cross-attention context of both experts: the instruction's tokens, then the observation's.
+
+    ctx_v, ctx_a, mask = model._text_contexts(text, text_mask, state, pixels)   # the joint pass
+    context = model.instruction_context(text, text_mask)    # once per instruction (deployable path)
+    context = model._with_observation(context, state, pixels)                   # once per observation
+
+After the instruction's MiniLM token states come the observation's own tokens: the robot state
+(ModelConfig.state_input "context", the reference code's path) and, with the pixel pathway
+(ModelConfig.pixel_widths, ours), one keypoint token per camera. Every block's cross-attention
+of both experts reads them. K/V are per token, so the instruction's stay cached while the
+observation's are computed per call.
+
+A mixin of GeoSemWAM (it uses the model's state_embed, pixel_encoder, video_text, action_text
+and blocks), so that parameter names stay those of the model.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+class ContextMixin:
+    def _observation_context(self, state, pixels) -> torch.Tensor | None:
+        """The observation's own context tokens (B, n, Dt), read after the instruction's: the state
+        (state_input "context", as the reference code) and the pixel pathway's keypoint tokens."""
+        tokens = []
+        if self.config.state_input == "context":
+            tokens.append(self.state_embed(state)[:, None])  # (B, 1, Dt)
+        if self.pixel_encoder is not None:
+            tokens.append(self.pixel_encoder(pixels, state.dtype))  # (B, n_cameras, Dt)
+        return torch.cat(tokens, dim=1) if tokens else None
+
+    def _text_contexts(self, text, text_mask, state=None, pixels=None):
+        """Text states projected to each expert, and the key-padding mask (B, 1, 1, L) of the
+        cross-attention (always passed: deciding to drop it would need a host sync). The
+        observation's context tokens (state, pixels) are appended to the text first."""
+        obs = self._observation_context(state, pixels)
+        if obs is not None:
+            text = torch.cat([text, obs.to(text.dtype)], dim=1)  # (B, L + n, Dt)
+            text_mask = torch.cat([text_mask.bool(), text_mask.new_ones(obs.shape[:2], dtype=torch.bool)], 1)
+        return self.video_text(text), self.action_text(text), text_mask[:, None, None, :].bool()
+
+    def _context_kv(self, ctx_v, ctx_a) -> list[dict]:
+        """Every block's cross-attention keys and values of both experts."""
+        return [{"video": blk.video.context_kv(ctx_v), "action": blk.action.context_kv(ctx_a)} for blk in self.blocks]
+
+    @torch.no_grad()
+    def instruction_context(self, text, text_mask) -> dict:
+        """What the deployable path computes from the instruction alone, once per instruction:
+        both experts' per-block cross-attention keys and values of the instruction tokens and
+        their key-padding mask (B, 1, 1, L)."""
+        kv = self._context_kv(self.video_text(text), self.action_text(text))
+        # Nothing padded (one instruction): no key-padding mask at all, which halves the cost
+        # of the small cross-attentions (measured); the check is once per instruction.
+        mask = None if bool(text_mask.all()) else text_mask[:, None, None, :].bool()
+        return {"kv": kv, "text_mask": mask}
+
+    def _with_observation(self, context: dict, state, pixels=None) -> dict:
+        """The instruction context completed with this observation's context tokens (state,
+        pixels): the projections and K/V are per token, so the instruction's stay cached."""
+        obs = self._observation_context(state, pixels)
+        if obs is None:
+            return context
+        sv, sa = self.video_text(obs), self.action_text(obs)  # (B, n, Dv), (B, n, Da)
+
+        def cat(a, b):
+            return torch.cat([a[0], b[0]], dim=2), torch.cat([a[1], b[1]], dim=2)  # (B, nh, L + n, hd)
+
+        kv = [{"video": cat(c["video"], blk.video.context_kv(sv)), "action": cat(c["action"], blk.action.context_kv(sa))}
+              for blk, c in zip(self.blocks, context["kv"])]
+        m = context["text_mask"]
+        return {"kv": kv, "text_mask": None if m is None else torch.cat([m, m.new_ones(*m.shape[:-1], obs.shape[1])], -1)}
