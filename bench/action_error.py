@@ -1,12 +1,14 @@
 """Open-loop action error of a trained run, by chunk step, on its training and its held-out demos.
 
-    python bench/action_error.py RUN [--windows 256] [--seed 0]
+    python bench/action_error.py RUN [--windows 256] [--seed 0] [--first-frames]
 
 Where a policy's chunk goes wrong tells which lever to pull: a large error at chunk step 0 (which
 the current state nearly fixes) means the state is not read; an error growing with the step on
 held-out demos only means the image does not tell the model where the object is (it memorised
 the training demos). Prints mean position error (cm) per step, train and held-out, and the
-gripper accuracy; one forward per window, with the sampler's fixed noise.
+gripper accuracy; one forward per window, with the sampler's fixed noise. --first-frames takes
+each demo's first frame only: the chunk from the home pose, where the reach is decided (an
+even spread of windows sits mostly in slow phases, where any guess stays near the pose).
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ def main(argv=None) -> None:
     p.add_argument("run", type=Path, help="a run folder (its newest checkpoint) or a checkpoint folder")
     p.add_argument("--windows", type=int, default=256, help="windows per split, evenly spaced")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--first-frames", action="store_true", help="only each demo's first frame (up to --windows)")
     a = p.parse_args(argv)
     torch.manual_seed(a.seed)
     c = ckpt.load(a.run)
@@ -63,7 +66,7 @@ def main(argv=None) -> None:
     data, _, _ = prepare_data(config, config.data, None, Dist(), c.stats, ae, progress=False, reuse_stats=True)
     rows = {}
     for split, eps in (("train", data.train_eps), ("held-out", data.val_eps)):
-        frames = data.store.frames_of(eps)
+        frames = data.store.episode_start[eps] if a.first_frames else data.store.frames_of(eps)
         starts = frames[np.linspace(0, len(frames) - 1, min(a.windows, len(frames))).astype(np.int64)]
         rows[split] = chunk_errors(model, data, starts)
     H = len(rows["train"][0])

@@ -127,7 +127,7 @@ class FlowConfig:
 DENSE_GATES = ("none", "linear", "threshold")
 # TrainConfig.grad_surgery: how the objectives' gradients combine (model/gradconflict.py).
 GRAD_SURGERIES = ("none", "pcgrad")
-STATE_INPUTS = ("context", "token")
+STATE_INPUTS = ("context", "token", "none")
 
 
 @dataclass
@@ -192,7 +192,8 @@ class ModelConfig:
     # How the robot state reaches the experts. "context" (the reference code's path): projected to
     # the text width and appended to the instruction tokens, so both experts read it through their
     # cross-attention in every block. "token": one more token of the video expert's current-frame
-    # group, which both experts see through the shared self-attention.
+    # group, which both experts see through the shared self-attention. "none": the state is not
+    # an input (ours: a policy cannot then infer where the arm is heading from its own pose).
     state_input: str = "context"
     # A pixel pathway (model/pixel_encoder.py; ours, not the paper's): per camera, a small conv
     # encoder (one width per stride-2 stage) and `pixel_keypoints` spatial-softmax keypoints,

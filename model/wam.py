@@ -50,7 +50,8 @@ class GeoSemWAM(ContextMixin, nn.Module):
         self.pixel_encoder = PixelEncoder(cfg) if cfg.pixel_widths else None
         # The state as a context token at the text width (reference code: its proprio encoder) or
         # as a current-frame token at the video width (ModelConfig.state_input).
-        self.state_embed = nn.Linear(cfg.state_dim, cfg.text_dim if cfg.state_input == "context" else Dv)
+        self.state_embed = (nn.Linear(cfg.state_dim, cfg.text_dim if cfg.state_input == "context" else Dv)
+                            if cfg.state_input != "none" else nn.Identity())
         self.action_embed = nn.Linear(cfg.action_dim, Da)
         # Per-expert conditioning.
         self.video_time = TimeEmbedding(cfg.time_freq_dim, Dv)

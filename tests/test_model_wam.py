@@ -405,6 +405,20 @@ def test_state_reaches_both_experts_through_cross_attention():
     torch.testing.assert_close(model.action_velocity(noise, s, cache), v, atol=1e-10, rtol=0)
 
 
+def test_without_the_state_input_the_state_changes_nothing():
+    cfg = small_cfg("geosem", state_input="none")
+    model = randomize(GeoSemWAM(cfg).double()).eval()
+    b = {k: (v.double() if v.is_floating_point() else v) for k, v in make_batch(cfg).items()}
+    lat0, st, tx, tm = inputs(b)
+    noise = torch.randn(3, cfg.chunk_size, cfg.action_dim, dtype=torch.float64)
+    a1 = model.predict_actions(lat0, st, tx, tm, noise=noise, steps=2)
+    assert torch.equal(a1, model.predict_actions(lat0, -st, tx, tm, noise=noise, steps=2))
+    assert not any("state_embed" in n for n, _ in model.named_parameters())
+    loss = GeoSemWAM(cfg)(make_batch(cfg))["loss"]  # and it trains
+    loss.backward()
+    assert torch.isfinite(loss)
+
+
 def test_the_state_token_path_is_the_earlier_model():
     """state_input="token" computes what the model computed before the option existed: outputs
     of the earlier code on the same seeded model and inputs, in float64 (tests/data)."""
