@@ -23,24 +23,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from geosem_common.policy import default_n_action_steps  # noqa: E402
+from geosem_common.policy import EXPERT  # noqa: E402
 from model.policy import WAMPolicy  # noqa: E402
 from sim.env import make_env  # noqa: E402
+from sim.loop import LoopHooks, run_loop  # noqa: E402
 
 
-def rollout(env, seed: int, act, limit: int, n_exec: int | None) -> tuple[list, bool]:
-    """[(tcp (3,), gripper command)] per step and success, for an actor returning chunks or actions."""
-    obs = env.reset(seed)
-    trace, done = [], False
-    while len(trace) < limit and not done:
-        out = np.asarray(act(obs))
-        chunk = out[: (n_exec or len(out))] if out.ndim == 2 else out[None]
-        for a in chunk:
-            trace.append((env.tcp_pose()[0].copy(), float(a[9])))
-            obs, done, _ = env.step(a)
-            if done or len(trace) >= limit:
-                break
-    return trace, bool(env.success())
+class _TcpTrace(LoopHooks):
+    """(TCP position (3,), gripper command) before every action of the episode."""
+
+    def __init__(self, env):
+        self.env, self.steps = env, []
+
+    def applying(self, step, obs, action):
+        self.steps.append((self.env.tcp_pose()[0].copy(), float(action[9])))
+
+
+def rollout(env, seed: int, policy, limit: int) -> tuple[list, bool]:
+    """One episode through the evaluation's own loop: the TCP trace and whether it succeeded."""
+    trace = _TcpTrace(env)
+    result = run_loop(env, seed, policy, max_steps=limit, hooks=trace)
+    return trace.steps, result.success
 
 
 def main(argv=None) -> None:
@@ -66,17 +69,13 @@ def main(argv=None) -> None:
     else:
         raise SystemExit("error: give --eval-info or --data")
     policy = WAMPolicy(args.run, seed=0)
-    n_exec = default_n_action_steps(policy.chunk_size)
     env = make_env(args.task, args.scene, policy.resolution)
     for seed in seeds:
         env.reset(seed)
         objects = [(o.kind, np.round(env.object_pos(i), 3).tolist()) for i, o in enumerate(env.episode.layout.objects)]
         print(f"seed {seed}: {env.episode.instruction!r}; objects {objects}")
-        expert = env.expert()
-        expert.reset()
-        e_trace, e_ok = rollout(env, seed, expert.act, args.limit, None)
-        policy.reset(seed)
-        p_trace, p_ok = rollout(env, seed, policy.act, args.limit, n_exec)
+        e_trace, e_ok = rollout(env, seed, EXPERT, args.limit)
+        p_trace, p_ok = rollout(env, seed, policy, args.limit)
         print(f"  expert {'succeeded' if e_ok else 'failed'} in {len(e_trace)} steps; "
               f"policy {'succeeded' if p_ok else 'failed'} in {len(p_trace)} steps")
         for t in range(0, min(args.steps, len(p_trace)), args.every):

@@ -51,7 +51,7 @@ class GeoSemWAM(ContextMixin, nn.Module):
         # The state as a context token at the text width (reference code: its proprio encoder) or
         # as a current-frame token at the video width (ModelConfig.state_input).
         self.state_embed = (nn.Linear(cfg.state_dim, cfg.text_dim if cfg.state_input == "context" else Dv)
-                            if cfg.state_input != "none" else nn.Identity())
+                            if cfg.state_input != "none" else None)
         self.action_embed = nn.Linear(cfg.action_dim, Da)
         # Per-expert conditioning.
         self.video_time = TimeEmbedding(cfg.time_freq_dim, Dv)
@@ -93,7 +93,8 @@ class GeoSemWAM(ContextMixin, nn.Module):
                     nn.init.zeros_(m.bias)
 
         for mod in (self.patch_embed, self.state_embed, self.action_embed, self.video_text, self.action_text, self.blocks):
-            mod.apply(_basic)
+            if mod is not None:
+                mod.apply(_basic)
         # Timestep MLPs: N(0, 0.02) as in DiT.
         for te in (self.video_time, self.action_time):
             for m in te.mlp:
