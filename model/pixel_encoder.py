@@ -42,7 +42,7 @@ class SpatialSoftmax(nn.Module):
         self.log_temperature = nn.Parameter(torch.zeros(()))
 
     def forward(self, maps: torch.Tensor) -> torch.Tensor:
-        B, K, h, w = maps.shape
+        h, w = maps.shape[-2:]
         attn = (maps.flatten(2) / self.log_temperature.exp()).softmax(-1)  # (B, K, h*w)
         yx = _coords(h, w, maps).flatten(1)  # (2, h*w)
         expected = attn @ yx.T  # (B, K, 2) as (y, x)
