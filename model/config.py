@@ -128,6 +128,7 @@ DENSE_GATES = ("none", "linear", "threshold")
 # TrainConfig.grad_surgery: how the objectives' gradients combine (model/gradconflict.py).
 GRAD_SURGERIES = ("none", "pcgrad")
 STATE_INPUTS = ("context", "token", "none")
+PIXEL_TOKENS = ("keypoints", "grid")
 
 
 @dataclass
@@ -201,6 +202,10 @@ class ModelConfig:
     # enters only as the frozen latent (the paper).
     pixel_widths: tuple[int, ...] = ()
     pixel_keypoints: int = 32
+    # "keypoints": one token per camera of 2 x pixel_keypoints coordinates; "grid": one token per
+    # cell of the conv feature map, with a learnt cell embedding (model/pixel_encoder.py).
+    pixel_tokens: str = "keypoints"
+    pixel_shift: int = 0  # random-shift augmentation of the pathway's input in training, pixels
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -233,6 +238,10 @@ class ModelConfig:
         if self.pixel_widths and (min(self.pixel_widths) < 1 or 2 ** len(self.pixel_widths) > min(self.image_size)):
             raise ValueError(f"pixel_widths {self.pixel_widths} must be positive, at most one stride-2 stage "
                              f"per factor 2 of image_size {self.image_size}")
+        if self.pixel_tokens not in PIXEL_TOKENS:
+            raise ValueError(f"pixel_tokens ({self.pixel_tokens!r}) must be one of {', '.join(PIXEL_TOKENS)}")
+        if self.pixel_shift < 0:
+            raise ValueError(f"pixel_shift ({self.pixel_shift}) must be >= 0")
         if self.pixel_keypoints < 1:
             raise ValueError(f"pixel_keypoints ({self.pixel_keypoints}) must be positive")
         if self.state_input not in STATE_INPUTS:

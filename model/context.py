@@ -6,7 +6,7 @@
 
 After the instruction's MiniLM token states come the observation's own tokens: the robot state
 (ModelConfig.state_input "context", the reference code's path) and, with the pixel pathway
-(ModelConfig.pixel_widths, ours), one keypoint token per camera. Every block's cross-attention
+(ModelConfig.pixel_widths, ours), its tokens per camera. Every block's cross-attention
 of both experts reads them. K/V are per token, so the instruction's stay cached while the
 observation's are computed per call.
 

@@ -1,7 +1,7 @@
-"""A pixel pathway trained by the WAM's losses: keypoint tokens of the current frame (ours, not the paper's).
+"""A pixel pathway trained by the WAM's losses: tokens of the current frame (ours, not the paper's).
 
     enc = PixelEncoder(cfg)                  # cfg.pixel_widths non-empty
-    tokens = enc(pixels)                     # (B, 3, H, n*W) in [0, 1] -> (B, n, Dt)
+    tokens = enc(pixels)                     # (B, 3, H, n*W) in [0, 1] -> (B, n * tokens_per_camera, Dt)
 
 The paper's experts see the current frame only through the frozen VAE latent, as RoPE-positioned
 tokens whose values carry no position of their own. At our scale that latent keeps small objects
@@ -13,12 +13,20 @@ that turns each map into its expected image coordinates (x, y) in [-1, 1] (Levin
 robomimic's image encoders end so). The 2K coordinates become one context token per camera at the
 text width, read by both experts' cross-attention in every block, like the state token.
 Everything is trained end to end by the WAM's losses.
+
+`pixel_tokens="grid"` keeps the conv feature map instead: every cell of the (H / 2^n, W / 2^n)
+grid becomes one context token (a linear map to the text width plus a learnt embedding of the
+cell, so the value itself says where in the image it is), the input of the image policies that
+succeed on this simulator (per-camera conv encoders to 8x8 tokens, `simulation-facts`).
+`pixel_shift` > 0 shifts each camera's image by up to that many pixels in training (replicate
+padding, a random integer offset per sample and camera; DrQ's augmentation), never in eval.
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from .config import ModelConfig
 
@@ -68,19 +76,67 @@ class CameraEncoder(nn.Module):
         return self.softmax(self.keypoints(self.features(x))).flatten(1)  # (B, 2K)
 
 
+class GridCameraEncoder(nn.Module):
+    """(B, 3, H, W) in [0, 1] -> (B, h*w, Dt): one token per cell of the conv feature map, each
+    with a learnt embedding of its cell."""
+
+    def __init__(self, widths: tuple[int, ...], image_size: tuple[int, int], dim: int):
+        super().__init__()
+        layers, c_in = [], 3 + 2
+        for c in widths:
+            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(_groups(c), c), nn.GELU()]
+            c_in = c
+        self.features = nn.Sequential(*layers)
+        self.proj = nn.Linear(c_in, dim)
+        h, w = image_size
+        for _ in widths:  # a stride-2, padding-1, 3x3 convolution gives ceil(n / 2)
+            h, w = (h + 1) // 2, (w + 1) // 2
+        cells = h * w
+        self.cell_embed = nn.Parameter(torch.randn(cells, dim) * 0.02)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, _, H, W = x.shape
+        x = torch.cat([x * 2.0 - 1.0, _coords(H, W, x).expand(B, -1, -1, -1)], dim=1)  # (B, 5, H, W)
+        f = self.features(x).flatten(2).transpose(1, 2)  # (B, h*w, C)
+        return self.proj(f) + self.cell_embed.to(f.dtype)
+
+
+def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
+    """(B, C, H, W) -> the same images shifted by a random integer offset in [-pad, pad] per sample
+    and axis, edges replicated (DrQ). Draws from torch's global generator."""
+    B, _, H, W = x.shape
+    padded = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    offset = torch.randint(0, 2 * pad + 1, (B, 2), device=x.device)  # (dx, dy) into the padded image
+    ys = torch.arange(H, device=x.device)[None, :] + offset[:, 1:2]  # (B, H)
+    xs = torch.arange(W, device=x.device)[None, :] + offset[:, 0:1]  # (B, W)
+    rows = padded.gather(2, ys[:, None, :, None].expand(B, x.shape[1], H, padded.shape[-1]))
+    return rows.gather(3, xs[:, None, None, :].expand(B, x.shape[1], H, W))
+
+
 class PixelEncoder(nn.Module):
-    """One CameraEncoder per camera of the mosaic, each giving one context token."""
+    """One encoder per camera of the mosaic: one keypoint token each, or a grid of tokens each."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cameras = len(cfg.cameras)
-        k = cfg.pixel_keypoints
-        self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k) for _ in cfg.cameras)
-        self.proj = nn.ModuleList(nn.Linear(2 * k, cfg.text_dim) for _ in cfg.cameras)
+        self.shift = cfg.pixel_shift
+        self.grid = cfg.pixel_tokens == "grid"
+        if self.grid:
+            self.encoders = nn.ModuleList(GridCameraEncoder(cfg.pixel_widths, cfg.image_size, cfg.text_dim)
+                                          for _ in cfg.cameras)
+            self.proj = None
+        else:
+            k = cfg.pixel_keypoints
+            self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k) for _ in cfg.cameras)
+            self.proj = nn.ModuleList(nn.Linear(2 * k, cfg.text_dim) for _ in cfg.cameras)
 
     def forward(self, pixels: torch.Tensor | None, dtype=None) -> torch.Tensor:
-        """pixels (B, 3, H, n*W) -> (B, n, Dt), one token per camera in mosaic order."""
+        """pixels (B, 3, H, n*W) -> (B, n * T, Dt), T tokens per camera in mosaic order."""
         if pixels is None:
             raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
         views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
+        if self.training and self.shift > 0:
+            views = [random_shift(v, self.shift) for v in views]
+        if self.grid:
+            return torch.cat([enc(v) for enc, v in zip(self.encoders, views)], dim=1)
         return torch.stack([p(enc(v)) for enc, p, v in zip(self.encoders, self.proj, views)], dim=1)

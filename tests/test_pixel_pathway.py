@@ -16,7 +16,7 @@ from model.config import make_config
 from model.distributed import Dist
 from model.policy import WAMPolicy
 from model.runconfig import RunConfig
-from model.pixel_encoder import SpatialSoftmax
+from model.pixel_encoder import SpatialSoftmax, random_shift
 from model.wam import GeoSemWAM
 from model.wam_data import prepare_data, to_torch
 from test_train_loop import tiny_config
@@ -86,6 +86,64 @@ def test_the_cached_path_equals_the_joint_pass_with_pixels():
     _, xa, emb, _, _ = model._joint(video, None, x["noise"], s, x["state"], x["text"], x["text_mask"],
                                     pixels=x["pixels"])
     torch.testing.assert_close(cached, model.action_head(xa, emb), atol=1e-10, rtol=0)
+
+
+def test_grid_tokens_are_one_per_cell_and_each_camera_reaches_only_its_own():
+    torch.manual_seed(0)
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_tokens="grid"))
+    cfg = model.config
+    x = inputs(cfg)
+    cells = (cfg.image_size[0] // 4) * (cfg.image_size[1] // 4)
+    tokens = model.pixel_encoder(x["pixels"])
+    assert tokens.shape == (2, 2 * cells, cfg.text_dim)
+    for p in model.parameters():
+        p.data.add_(torch.randn_like(p) * 0.05)
+    changed = x["pixels"].clone()
+    changed[:, :, :, cfg.image_size[1]:] = torch.rand_like(changed[:, :, :, cfg.image_size[1]:])
+    assert torch.equal(model.pixel_encoder(changed)[:, :cells], model.pixel_encoder(x["pixels"])[:, :cells])
+    assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
+
+
+def test_the_cached_path_equals_the_joint_pass_with_grid_tokens():
+    torch.manual_seed(0)
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_tokens="grid")).double()
+    for p in model.parameters():
+        p.data.add_(torch.randn_like(p) * 0.05)
+    model.eval()
+    x = {k: (v.double() if v.is_floating_point() else v) for k, v in inputs(model.config).items()}
+    s = torch.full((2,), 0.4, dtype=torch.float64)
+    cache, _ = model.prefill(x["latent0"], x["state"], x["text"], x["text_mask"], pixels=x["pixels"])
+    _, xa, emb, _, _ = model._joint(x["latent0"][:, None], None, x["noise"], s, x["state"], x["text"],
+                                    x["text_mask"], pixels=x["pixels"])
+    torch.testing.assert_close(model.action_velocity(x["noise"], s, cache), model.action_head(xa, emb),
+                               atol=1e-10, rtol=0)
+
+
+def test_random_shift_moves_whole_images_by_at_most_pad_and_only_in_training():
+    torch.manual_seed(0)
+    x = torch.rand(64, 3, 12, 12)
+    y = random_shift(x, 2)
+    inner = x[:, :, 2:-2, 2:-2]
+    seen = set()
+    for i in range(len(x)):  # the interior of each image reappears whole at one offset in [-2, 2]
+        hits = [(dy, dx) for dy in range(-2, 3) for dx in range(-2, 3)
+                if torch.equal(y[i, :, 2 - dy:10 - dy, 2 - dx:10 - dx], inner[i])]
+        assert len(hits) == 1
+        seen.add(hits[0])
+    assert len(seen) > 10  # the offsets differ between samples
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_tokens="grid", pixel_shift=2))
+    pixels = inputs(model.config)["pixels"]
+    model.eval()
+    assert torch.equal(model.pixel_encoder(pixels), model.pixel_encoder(pixels))
+    model.train()
+    assert not torch.equal(model.pixel_encoder(pixels), model.pixel_encoder(pixels))
+
+
+def test_pixel_tokens_and_shift_are_checked():
+    with pytest.raises(ValueError, match="pixel_tokens"):
+        config(pixel_widths=WIDTHS, pixel_tokens="patches")
+    with pytest.raises(ValueError, match="pixel_shift"):
+        config(pixel_widths=WIDTHS, pixel_shift=-1)
 
 
 def test_a_model_with_the_pathway_refuses_to_run_without_pixels():
