@@ -114,7 +114,12 @@ class FlowConfig:
     action_shift: float = 5.0
     sample_steps: int = 10  # Euler steps at inference (reference: 10, no guidance)
     sample_shift: float = 5.0  # the inference schedule uses the same shift (reference scheduler)
-    bell_weight: bool = True  # the reference's per-sample bell-curve loss weight
+    bell_weight: bool = True  # the reference's per-sample bell-curve loss weight, on the video loss
+    # The same weight on the action loss (the reference applies it to both). Off by default (ours):
+    # it is zero at s = 1 and small near it, where the chunk can only come from the observation,
+    # and the sampler's first steps, which set where the chunk goes, run there. With it on, the
+    # tiny policies learn the reach from the state alone and ignore the images (docs/first-runs.md).
+    action_bell_weight: bool = False
 
     def __post_init__(self):
         for name in ("video_shift", "action_shift", "sample_shift"):
@@ -315,6 +320,9 @@ class ModelConfig:
     def from_dict(cls, d: dict) -> "ModelConfig":
         d = dict(d)
         d.setdefault("state_input", "token")  # configs written before the option had only this path
+        if isinstance(d.get("flow"), dict) and "action_bell_weight" not in d["flow"]:
+            # configs written before the option weighed the action loss as the video loss
+            d["flow"] = {**d["flow"], "action_bell_weight": d["flow"].get("bell_weight", True)}
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:

@@ -258,10 +258,10 @@ class GeoSemWAM(ContextMixin, nn.Module):
         xv, xa, emb_a, emb_v, tapped = self._joint(
             video, s_v, a_noisy, s_a, batch["state"], batch["text"], batch["text_mask"], taps, batch.get("pixels")
         )
-        # Action flow loss: MSE per step, padded steps masked, bell weight per sample.
+        # Action flow loss: MSE per step, padded steps masked, optionally the bell weight per sample.
         err_a = (self.action_head(xa, emb_a) - flow.velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
         per, valid = masked_mean(err_a, batch.get("action_mask"))
-        out["act"] = batch_mean(per, valid, self._weight(s_a, cfg.flow.action_shift))
+        out["act"] = batch_mean(per, valid, self._weight(s_a, cfg.flow.action_shift, cfg.flow.action_bell_weight))
         frame_mask = batch.get("frame_mask")
         if frame_mask is not None:
             frame_mask = frame_mask[:, :K]
@@ -271,15 +271,16 @@ class GeoSemWAM(ContextMixin, nn.Module):
             )  # (B, K, C, h, w)
             err_v = (v - flow.velocity_target(z_fut, eps_v)).pow(2).flatten(2).mean(-1)  # (B, K)
             per, valid = masked_mean(err_v, frame_mask)
-            out["rgb"] = batch_mean(per, valid, self._weight(s_v, cfg.flow.video_shift))
+            out["rgb"] = batch_mean(per, valid, self._weight(s_v, cfg.flow.video_shift, cfg.flow.bell_weight))
         if self.dense is not None:
             gate = cfg.dense.gate_weight(s_v)  # (B,) or None: which noise levels the heads learn from
             out.update(self.dense.losses([tapped[t] for t in taps], K, batch, frame_mask, gate))
         out["loss"] = w.rgb * out["rgb"] + w.geo * out["geo"] + w.sem * out["sem"] + w.act * out["act"]
         return out
 
-    def _weight(self, s, shift):
-        return flow.bell_weight(s, shift) if self.config.flow.bell_weight else None
+    @staticmethod
+    def _weight(s, shift, on: bool):
+        return flow.bell_weight(s, shift) if on else None
 
     # Inference ------------------------------------------------------------------------------
     @torch.no_grad()

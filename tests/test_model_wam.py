@@ -430,7 +430,7 @@ def test_the_state_token_path_is_the_earlier_model():
     torch.set_default_dtype(torch.float64)
     try:
         torch.manual_seed(0)
-        cfg = small_cfg("geosem", state_input="token")
+        cfg = small_cfg("geosem", state_input="token", flow={"action_bell_weight": True})
         model = randomize(GeoSemWAM(cfg)).eval()
         b = make_batch(cfg)
         noise = torch.randn(3, cfg.chunk_size, cfg.action_dim, generator=torch.Generator().manual_seed(1))
@@ -455,6 +455,9 @@ def test_configs_without_the_option_load_as_the_token_path():
     d = small_cfg("rgb").to_dict()
     d.pop("state_input")
     assert ModelConfig.from_dict(d).state_input == "token"
+    for bell in (True, False):  # and their action loss weighed as their video loss
+        d["flow"] = {k: v for k, v in d["flow"].items() if k != "action_bell_weight"} | {"bell_weight": bell}
+        assert ModelConfig.from_dict(d).flow.action_bell_weight is bell
 
 
 # The dense losses' noise gate --------------------------------------------------------------------
@@ -560,3 +563,30 @@ def test_bf16_autocast_runs_and_stays_close_to_float32():
     assert half["loss"].dtype == torch.float32
     for k in ("rgb", "geo", "sem", "act", "loss"):
         assert float(half[k]) == pytest.approx(float(full[k]), rel=0.05), k
+
+
+def test_the_bell_weight_reaches_each_loss_only_where_it_is_on(monkeypatch):
+    """flow.bell_weight weighs the video loss, flow.action_bell_weight the action loss; off, a
+    sample's loss counts as much at s = 1 (where only the observation can tell the chunk) as anywhere."""
+    from model import flow
+
+    seen = []
+    real = flow.bell_weight
+
+    def spy(s, shift, grid=1000):
+        seen.append(s.clone())
+        return real(s, shift, grid)
+
+    monkeypatch.setattr(flow, "bell_weight", spy)
+    terms = {}
+    for video_on, action_on in ((True, False), (False, True), (False, False)):
+        cfg = small_cfg("rgb", flow={"bell_weight": video_on, "action_bell_weight": action_on})
+        torch.manual_seed(0)
+        model = randomize(GeoSemWAM(cfg))
+        seen.clear()
+        terms[video_on, action_on] = {k: float(v) for k, v in model(make_batch(cfg)).items()}
+        assert len(seen) == int(video_on) + int(action_on)
+    off = terms[False, False]
+    assert terms[True, False]["act"] == off["act"] and terms[True, False]["rgb"] != off["rgb"]
+    assert terms[False, True]["rgb"] == off["rgb"] and terms[False, True]["act"] != off["act"]
+    assert not small_cfg().flow.action_bell_weight and small_cfg().flow.bell_weight  # the defaults
