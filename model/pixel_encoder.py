@@ -57,23 +57,32 @@ class SpatialSoftmax(nn.Module):
         return expected.flip(-1)  # (x, y)
 
 
+def conv_features(widths: tuple[int, ...]) -> nn.Sequential:
+    """Stride-2 3x3 convolutions with GroupNorm and GELU over RGB + (y, x) coordinates (5 channels)."""
+    layers, c_in = [], 3 + 2
+    for c in widths:
+        layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(_groups(c), c), nn.GELU()]
+        c_in = c
+    return nn.Sequential(*layers)
+
+
+def with_coords(x: torch.Tensor) -> torch.Tensor:
+    """(B, 3, H, W) in [0, 1] -> (B, 5, H, W): RGB in [-1, 1] and the pixel coordinates."""
+    B, _, H, W = x.shape
+    return torch.cat([x * 2.0 - 1.0, _coords(H, W, x).expand(B, -1, -1, -1)], dim=1)
+
+
 class CameraEncoder(nn.Module):
     """(B, 3, H, W) in [0, 1] -> (B, 2K) keypoint coordinates of one camera."""
 
     def __init__(self, widths: tuple[int, ...], keypoints: int):
         super().__init__()
-        layers, c_in = [], 3 + 2  # RGB + (y, x) coordinates
-        for c in widths:
-            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(_groups(c), c), nn.GELU()]
-            c_in = c
-        self.features = nn.Sequential(*layers)
-        self.keypoints = nn.Conv2d(c_in, keypoints, 1)
+        self.features = conv_features(widths)
+        self.keypoints = nn.Conv2d(widths[-1], keypoints, 1)
         self.softmax = SpatialSoftmax()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, _, H, W = x.shape
-        x = torch.cat([x * 2.0 - 1.0, _coords(H, W, x).expand(B, -1, -1, -1)], dim=1)  # (B, 5, H, W)
-        return self.softmax(self.keypoints(self.features(x))).flatten(1)  # (B, 2K)
+        return self.softmax(self.keypoints(self.features(with_coords(x)))).flatten(1)  # (B, 2K)
 
 
 class GridCameraEncoder(nn.Module):
@@ -82,22 +91,15 @@ class GridCameraEncoder(nn.Module):
 
     def __init__(self, widths: tuple[int, ...], image_size: tuple[int, int], dim: int):
         super().__init__()
-        layers, c_in = [], 3 + 2
-        for c in widths:
-            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(_groups(c), c), nn.GELU()]
-            c_in = c
-        self.features = nn.Sequential(*layers)
-        self.proj = nn.Linear(c_in, dim)
+        self.features = conv_features(widths)
+        self.proj = nn.Linear(widths[-1], dim)
         h, w = image_size
         for _ in widths:  # a stride-2, padding-1, 3x3 convolution gives ceil(n / 2)
             h, w = (h + 1) // 2, (w + 1) // 2
-        cells = h * w
-        self.cell_embed = nn.Parameter(torch.randn(cells, dim) * 0.02)
+        self.cell_embed = nn.Parameter(torch.randn(h * w, dim) * 0.02)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, _, H, W = x.shape
-        x = torch.cat([x * 2.0 - 1.0, _coords(H, W, x).expand(B, -1, -1, -1)], dim=1)  # (B, 5, H, W)
-        f = self.features(x).flatten(2).transpose(1, 2)  # (B, h*w, C)
+        f = self.features(with_coords(x)).flatten(2).transpose(1, 2)  # (B, h*w, C)
         return self.proj(f) + self.cell_embed.to(f.dtype)
 
 

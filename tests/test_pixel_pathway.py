@@ -72,10 +72,11 @@ def test_each_camera_gives_its_own_token_and_the_actions_follow_the_pixels():
     assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
 
 
-def test_the_cached_path_equals_the_joint_pass_with_pixels():
+@pytest.mark.parametrize("tokens", ["keypoints", "grid"])
+def test_the_cached_path_equals_the_joint_pass_with_pixels(tokens):
     """prefill's cached context (instruction K/V + the observation's tokens) is the joint pass's."""
     torch.manual_seed(0)
-    model = GeoSemWAM(config(pixel_widths=WIDTHS)).double()
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_tokens=tokens)).double()
     for p in model.parameters():
         p.data.add_(torch.randn_like(p) * 0.05)
     x = {k: (v.double() if v.is_floating_point() else v) for k, v in inputs(model.config).items()}
@@ -102,21 +103,6 @@ def test_grid_tokens_are_one_per_cell_and_each_camera_reaches_only_its_own():
     changed[:, :, :, cfg.image_size[1]:] = torch.rand_like(changed[:, :, :, cfg.image_size[1]:])
     assert torch.equal(model.pixel_encoder(changed)[:, :cells], model.pixel_encoder(x["pixels"])[:, :cells])
     assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
-
-
-def test_the_cached_path_equals_the_joint_pass_with_grid_tokens():
-    torch.manual_seed(0)
-    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_tokens="grid")).double()
-    for p in model.parameters():
-        p.data.add_(torch.randn_like(p) * 0.05)
-    model.eval()
-    x = {k: (v.double() if v.is_floating_point() else v) for k, v in inputs(model.config).items()}
-    s = torch.full((2,), 0.4, dtype=torch.float64)
-    cache, _ = model.prefill(x["latent0"], x["state"], x["text"], x["text_mask"], pixels=x["pixels"])
-    _, xa, emb, _, _ = model._joint(x["latent0"][:, None], None, x["noise"], s, x["state"], x["text"],
-                                    x["text_mask"], pixels=x["pixels"])
-    torch.testing.assert_close(model.action_velocity(x["noise"], s, cache), model.action_head(xa, emb),
-                               atol=1e-10, rtol=0)
 
 
 def test_random_shift_moves_whole_images_by_at_most_pad_and_only_in_training():
