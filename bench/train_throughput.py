@@ -147,9 +147,14 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, default=64,
                     help="per-camera model input (px), dense targets at half of it; 64 is the config the "
                          "before-figure was taken at; 0 keeps the preset's")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config override as `geosem train` takes it, e.g. pixel_widths=[32,64,64]; repeatable")
     args = ap.parse_args()
     size = args.image_size
     overrides = {"image_size": size, "aux_size": [size // 2, 2 * (size // 2)]} if size else {}
+    from model.overrides import parse_overrides
+
+    overrides.update(parse_overrides(args.set))
     torch.set_num_threads(args.threads)
     data = args.data
     if data is None:

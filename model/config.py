@@ -134,6 +134,7 @@ DENSE_GATES = ("none", "linear", "threshold")
 GRAD_SURGERIES = ("none", "pcgrad")
 STATE_INPUTS = ("context", "token", "none")
 PIXEL_TOKENS = ("keypoints", "grid")
+PIXEL_INPUTS = ("context", "token")
 
 
 @dataclass
@@ -211,6 +212,11 @@ class ModelConfig:
     # cell of the conv feature map, with a learnt cell embedding (model/pixel_encoder.py).
     pixel_tokens: str = "keypoints"
     pixel_shift: int = 0  # random-shift augmentation of the pathway's input in training, pixels
+    # Where the pathway's tokens enter. "context": after the instruction and the state in both
+    # experts' cross-attention, at the text width. "token": more tokens of the video expert's
+    # current-frame group at the video width, so image and action tokens meet in the shared
+    # self-attention of every block (as in the image policies that succeed here).
+    pixel_input: str = "context"
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -245,6 +251,8 @@ class ModelConfig:
                              f"per factor 2 of image_size {self.image_size}")
         if self.pixel_tokens not in PIXEL_TOKENS:
             raise ValueError(f"pixel_tokens ({self.pixel_tokens!r}) must be one of {', '.join(PIXEL_TOKENS)}")
+        if self.pixel_input not in PIXEL_INPUTS:
+            raise ValueError(f"pixel_input ({self.pixel_input!r}) must be one of {', '.join(PIXEL_INPUTS)}")
         if self.pixel_shift < 0:
             raise ValueError(f"pixel_shift ({self.pixel_shift}) must be >= 0")
         if self.pixel_keypoints < 1:
@@ -295,6 +303,23 @@ class ModelConfig:
         """(gh, gw) video tokens per frame; columns split evenly among the cameras."""
         h, w = self.latent_size
         return (h // self.patch_size, w // self.patch_size)
+
+    @property
+    def pixel_grid(self) -> tuple[int, int]:
+        """(h, w) cells of one camera's pixel-pathway feature map: each stride-2, padding-1 3x3
+        convolution gives ceil(n / 2)."""
+        h, w = self.image_size
+        for _ in self.pixel_widths:
+            h, w = (h + 1) // 2, (w + 1) // 2
+        return h, w
+
+    @property
+    def pixel_tokens_per_frame(self) -> int:
+        """The pathway's tokens per observation, all cameras together (0 without the pathway)."""
+        if not self.pixel_widths:
+            return 0
+        per = self.pixel_grid[0] * self.pixel_grid[1] if self.pixel_tokens == "grid" else 1
+        return per * len(self.cameras)
 
     @property
     def tokens_per_frame(self) -> int:

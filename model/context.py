@@ -6,7 +6,7 @@
 
 After the instruction's MiniLM token states come the observation's own tokens: the robot state
 (ModelConfig.state_input "context", the reference code's path) and, with the pixel pathway
-(ModelConfig.pixel_widths, ours), its tokens per camera. Every block's cross-attention
+(ModelConfig.pixel_widths, ours; pixel_input "context"), its tokens per camera. Every block's cross-attention
 of both experts reads them. K/V are per token, so the instruction's stay cached while the
 observation's are computed per call.
 
@@ -26,7 +26,7 @@ class ContextMixin:
         tokens = []
         if self.config.state_input == "context":
             tokens.append(self.state_embed(state)[:, None])  # (B, 1, Dt)
-        if self.pixel_encoder is not None:
+        if self.pixel_encoder is not None and self.config.pixel_input == "context":
             tokens.append(self.pixel_encoder(pixels, state.dtype))  # (B, n_cameras, Dt)
         return torch.cat(tokens, dim=1) if tokens else None
 

@@ -1,7 +1,7 @@
 """A pixel pathway trained by the WAM's losses: tokens of the current frame (ours, not the paper's).
 
     enc = PixelEncoder(cfg)                  # cfg.pixel_widths non-empty
-    tokens = enc(pixels)                     # (B, 3, H, n*W) in [0, 1] -> (B, n * tokens_per_camera, Dt)
+    tokens = enc(pixels)                     # (B, 3, H, n*W) in [0, 1] -> (B, n * tokens_per_camera, D)
 
 The paper's experts see the current frame only through the frozen VAE latent, as RoPE-positioned
 tokens whose values carry no position of their own. At our scale that latent keeps small objects
@@ -20,6 +20,9 @@ cell, so the value itself says where in the image it is), the input of the image
 succeed on this simulator (per-camera conv encoders to 8x8 tokens, `simulation-facts`).
 `pixel_shift` > 0 shifts each camera's image by up to that many pixels in training (replicate
 padding, a random integer offset per sample and camera; DrQ's augmentation), never in eval.
+`pixel_input="token"` sends the tokens, at the video width, into the video expert's current-frame
+group instead of the cross-attention context (model/wam.py), so that the action tokens attend to
+them in every block's shared self-attention and the video expert's weights process them.
 """
 
 from __future__ import annotations
@@ -89,14 +92,11 @@ class GridCameraEncoder(nn.Module):
     """(B, 3, H, W) in [0, 1] -> (B, h*w, Dt): one token per cell of the conv feature map, each
     with a learnt embedding of its cell."""
 
-    def __init__(self, widths: tuple[int, ...], image_size: tuple[int, int], dim: int):
+    def __init__(self, widths: tuple[int, ...], grid: tuple[int, int], dim: int):
         super().__init__()
         self.features = conv_features(widths)
         self.proj = nn.Linear(widths[-1], dim)
-        h, w = image_size
-        for _ in widths:  # a stride-2, padding-1, 3x3 convolution gives ceil(n / 2)
-            h, w = (h + 1) // 2, (w + 1) // 2
-        self.cell_embed = nn.Parameter(torch.randn(h * w, dim) * 0.02)
+        self.cell_embed = nn.Parameter(torch.randn(grid[0] * grid[1], dim) * 0.02)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         f = self.features(with_coords(x)).flatten(2).transpose(1, 2)  # (B, h*w, C)
@@ -123,17 +123,19 @@ class PixelEncoder(nn.Module):
         self.cameras = len(cfg.cameras)
         self.shift = cfg.pixel_shift
         self.grid = cfg.pixel_tokens == "grid"
+        dim = cfg.text_dim if cfg.pixel_input == "context" else cfg.video_dim
         if self.grid:
-            self.encoders = nn.ModuleList(GridCameraEncoder(cfg.pixel_widths, cfg.image_size, cfg.text_dim)
+            self.encoders = nn.ModuleList(GridCameraEncoder(cfg.pixel_widths, cfg.pixel_grid, dim)
                                           for _ in cfg.cameras)
             self.proj = None
         else:
             k = cfg.pixel_keypoints
             self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k) for _ in cfg.cameras)
-            self.proj = nn.ModuleList(nn.Linear(2 * k, cfg.text_dim) for _ in cfg.cameras)
+            self.proj = nn.ModuleList(nn.Linear(2 * k, dim) for _ in cfg.cameras)
 
     def forward(self, pixels: torch.Tensor | None, dtype=None) -> torch.Tensor:
-        """pixels (B, 3, H, n*W) -> (B, n * T, Dt), T tokens per camera in mosaic order."""
+        """pixels (B, 3, H, n*W) -> (B, n * T, D), T tokens per camera in mosaic order; D is the
+        text width (pixel_input "context") or the video width ("token")."""
         if pixels is None:
             raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
         views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)

@@ -16,6 +16,8 @@ pathway's keypoint tokens follow it: model/context.py). With state_input "token"
 token of the video expert's CUR group instead:
 every group attends to CUR, so both experts see it, and CUR never attends outside itself, so
 it does not break the K/V cache; its 3D RoPE position is (t = -1, 0, 0), just before frame 0.
+The pixel pathway's tokens join CUR the same way with pixel_input "token" (after the state
+token, at frame 0 and the centre of their image cell).
 
 The deployable path is: video expert once over CUR (prefill, per-layer K/V cached), then H action
 tokens alone for `sample_steps` Euler steps. Dense heads (`dense.*`) are training only and not
@@ -76,6 +78,10 @@ class GeoSemWAM(ContextMixin, nn.Module):
         t, i, j = torch.meshgrid(torch.arange(frames), torch.arange(gh), torch.arange(gw), indexing="ij")
         video_pos = torch.stack([t, i, j], -1).reshape(-1, 3)  # (F*gh*gw, 3) frame-major like patchify
         state_pos = torch.tensor([[-1, 0, 0]])
+        # Pixel-pathway tokens in CUR (pixel_input "token"): frame 0, at the centre of their cell
+        # in video-token units, so each lies where the latent tokens of the same image region do.
+        self.register_buffer("rope_pixels", rope_3d(self._pixel_positions(), cfg.head_dim, cfg.rope_theta),
+                             persistent=False)
         # Angles (not rotation tables) as buffers so that .double() / .to() convert them; the
         # rotations are built once per forward. Non-persistent: derived from the config.
         self.register_buffer("rope_video", rope_3d(video_pos, cfg.head_dim, cfg.rope_theta), persistent=False)
@@ -83,6 +89,19 @@ class GeoSemWAM(ContextMixin, nn.Module):
         self.register_buffer(
             "rope_action", rope_1d(torch.arange(cfg.chunk_size), cfg.head_dim, cfg.rope_theta), persistent=False
         )
+
+    def _pixel_positions(self) -> torch.Tensor:
+        """(n_pixel_tokens, 3) float (t, h, w) positions of the pathway's tokens in mosaic order."""
+        cfg = self.config
+        if not cfg.pixel_widths:
+            return torch.zeros(0, 3)
+        gh, gw = cfg.token_grid
+        per = gw / len(cfg.cameras)  # token columns per camera
+        ph, pw = cfg.pixel_grid if cfg.pixel_tokens == "grid" else (1, 1)
+        i, j = torch.meshgrid(torch.arange(ph, dtype=torch.float64), torch.arange(pw, dtype=torch.float64), indexing="ij")
+        rows = ((i + 0.5) * gh / ph - 0.5).flatten()
+        cols = ((j + 0.5) * per / pw - 0.5).flatten()
+        return torch.cat([torch.stack([torch.zeros_like(rows), rows, cols + c * per], -1) for c in range(len(cfg.cameras))])
 
     def initialize_weights(self):
         # Linear layers: Xavier uniform, zero bias (DiT / Wan init).
@@ -150,8 +169,9 @@ class GeoSemWAM(ContextMixin, nn.Module):
         )
 
     # Token construction ---------------------------------------------------------------------
-    def _video_parts(self, video_latents, state, s_video) -> list[Part]:
-        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state)] + [FUT] if F > 1."""
+    def _video_parts(self, video_latents, state, s_video, pixels=None) -> list[Part]:
+        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state + pixel
+        tokens, each when it is an input there)] + [FUT] if F > 1."""
         cfg = self.config
         B, Fr = video_latents.shape[:2]
         N = cfg.tokens_per_frame
@@ -160,6 +180,9 @@ class GeoSemWAM(ContextMixin, nn.Module):
         if cfg.state_input == "token":
             cur = torch.cat([cur, self.state_embed(state)[:, None]], dim=1)  # (B, N + 1, Dv)
             ang = torch.cat([ang, self.rope_state])  # (N + 1, hd/2)
+        if self.pixel_encoder is not None and cfg.pixel_input == "token":
+            cur = torch.cat([cur, self.pixel_encoder(pixels, x.dtype)], dim=1)  # (B, N (+1) + P, Dv)
+            ang = torch.cat([ang, self.rope_pixels])
         zero = torch.zeros(B, 1, device=x.device, dtype=x.dtype)
         if Fr == 1:
             _, mod = self.video_time(zero)  # (B, 1, 6, Dv)
@@ -190,7 +213,7 @@ class GeoSemWAM(ContextMixin, nn.Module):
         """
         Fr = video_latents.shape[1]
         ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixels)
-        video = self._video_parts(video_latents, state, s_video)
+        video = self._video_parts(video_latents, state, s_video, pixels)
         action, emb_a = self._action_part(actions_noisy, s_action)
         tapped = {}
         for i, (blk, ckv) in enumerate(zip(self.blocks, self._context_kv(ctx_v, ctx_a))):
@@ -311,7 +334,7 @@ class GeoSemWAM(ContextMixin, nn.Module):
         context = context if context is not None else self.instruction_context(text, text_mask)
         context = self._with_observation(context, state, pixels)
         tmask = context["text_mask"]
-        (cur,) = self._video_parts(latent0[:, None], state, None)
+        (cur,) = self._video_parts(latent0[:, None], state, None, pixels)
         kvs, outputs = [], {}
         for i, (blk, ckv) in enumerate(zip(self.blocks, context["kv"])):
             (cur.x,), _, kv = blk([cur], None, ckv, tmask)  # CUR attends to CUR only

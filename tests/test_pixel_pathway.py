@@ -73,10 +73,12 @@ def test_each_camera_gives_its_own_token_and_the_actions_follow_the_pixels():
 
 
 @pytest.mark.parametrize("tokens", ["keypoints", "grid"])
-def test_the_cached_path_equals_the_joint_pass_with_pixels(tokens):
-    """prefill's cached context (instruction K/V + the observation's tokens) is the joint pass's."""
+@pytest.mark.parametrize("where", ["context", "token"])
+def test_the_cached_path_equals_the_joint_pass_with_pixels(tokens, where):
+    """prefill's cache (the context K/V with the observation's tokens, or CUR's self-attention
+    K/V with the pixel tokens in it) gives the joint pass's action velocity."""
     torch.manual_seed(0)
-    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_tokens=tokens)).double()
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_tokens=tokens, pixel_input=where)).double()
     for p in model.parameters():
         p.data.add_(torch.randn_like(p) * 0.05)
     x = {k: (v.double() if v.is_floating_point() else v) for k, v in inputs(model.config).items()}
@@ -105,6 +107,42 @@ def test_grid_tokens_are_one_per_cell_and_each_camera_reaches_only_its_own():
     assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
 
 
+@pytest.mark.parametrize("tokens", ["keypoints", "grid"])
+def test_token_input_puts_the_pixel_tokens_in_the_current_frame_group_not_the_context(tokens):
+    torch.manual_seed(0)
+    cfg = config(pixel_widths=WIDTHS, pixel_tokens=tokens, pixel_input="token")
+    model = GeoSemWAM(cfg)
+    for p in model.parameters():
+        p.data.add_(torch.randn_like(p) * 0.05)
+    x = inputs(cfg)
+    P = cfg.pixel_tokens_per_frame
+    assert P == (2 * (cfg.image_size[0] // 4) * (cfg.image_size[1] // 4) if tokens == "grid" else 2)
+    assert model.pixel_encoder(x["pixels"]).shape == (2, P, cfg.video_dim)
+    (cur,) = model._video_parts(x["latent0"][:, None], x["state"], None, x["pixels"])
+    assert cur.x.shape[1] == cfg.tokens_per_frame + P and cur.rope.shape[0] == cfg.tokens_per_frame + P
+    _, _, mask = model._text_contexts(x["text"], x["text_mask"], x["state"], x["pixels"])
+    assert mask.shape[-1] == x["text"].shape[1] + 1  # the instruction and the state only
+    # Each camera's tokens sit inside its own columns of the token grid, at frame 0.
+    pos = model._pixel_positions()
+    per = cfg.token_grid[1] / len(cfg.cameras)
+    for c in range(len(cfg.cameras)):
+        block = pos[c * P // 2:(c + 1) * P // 2]
+        assert (block[:, 0] == 0).all() and (block[:, 2] >= c * per - 0.5).all() and (block[:, 2] <= (c + 1) * per - 0.5).all()
+        assert (block[:, 1] >= -0.5).all() and (block[:, 1] <= cfg.token_grid[0] - 0.5).all()
+    changed = x["pixels"].clone()
+    changed[:, :, :, cfg.image_size[1]:] = torch.rand_like(changed[:, :, :, cfg.image_size[1]:])
+    assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
+    # The full training objective runs with future frames beside them.
+    B, (h, w), K = 2, cfg.latent_size, cfg.future_frames
+    batch = {"latents": torch.randn(B, 1 + K, cfg.autoencoder.latent_channels, h, w),
+             "actions": torch.rand(B, cfg.chunk_size, cfg.action_dim) * 2 - 1, "state": x["state"],
+             "text": x["text"], "text_mask": x["text_mask"], "pixels": x["pixels"],
+             "depth": torch.rand(B, K, *cfg.aux_size), "seg": torch.randint(0, cfg.num_classes, (B, K, *cfg.aux_size))}
+    out = model(batch)
+    out["loss"].backward()
+    assert torch.isfinite(out["loss"]) and model.pixel_encoder.encoders[0].features[0].weight.grad.abs().sum() > 0
+
+
 def test_random_shift_moves_whole_images_by_at_most_pad_and_only_in_training():
     torch.manual_seed(0)
     x = torch.rand(64, 3, 12, 12)
@@ -130,6 +168,8 @@ def test_pixel_tokens_and_shift_are_checked():
         config(pixel_widths=WIDTHS, pixel_tokens="patches")
     with pytest.raises(ValueError, match="pixel_shift"):
         config(pixel_widths=WIDTHS, pixel_shift=-1)
+    with pytest.raises(ValueError, match="pixel_input"):
+        config(pixel_widths=WIDTHS, pixel_input="cross")
 
 
 def test_a_model_with_the_pathway_refuses_to_run_without_pixels():
