@@ -202,6 +202,9 @@ class ModelConfig:
     # group, which both experts see through the shared self-attention. "none": the state is not
     # an input (ours: a policy cannot then infer where the arm is heading from its own pose).
     state_input: str = "context"
+    # Probability, per training sample, that the state's embedding is replaced by a learnt null
+    # embedding (ours): the state then cannot stand in for the images (model/layers.py).
+    state_dropout: float = 0.0
     # A pixel pathway (model/pixel_encoder.py; ours, not the paper's): per camera, a small conv
     # encoder (one width per stride-2 stage) and `pixel_keypoints` spatial-softmax keypoints,
     # one context token per camera, trained by the WAM's losses; () = off, the current frame
@@ -251,6 +254,10 @@ class ModelConfig:
                              f"per factor 2 of image_size {self.image_size}")
         if self.pixel_tokens not in PIXEL_TOKENS:
             raise ValueError(f"pixel_tokens ({self.pixel_tokens!r}) must be one of {', '.join(PIXEL_TOKENS)}")
+        if not 0.0 <= self.state_dropout < 1.0:
+            raise ValueError(f"state_dropout ({self.state_dropout}) must be in [0, 1)")
+        if self.state_dropout > 0 and self.state_input == "none":
+            raise ValueError("state_dropout needs a state input (state_input is 'none')")
         if self.pixel_input not in PIXEL_INPUTS:
             raise ValueError(f"pixel_input ({self.pixel_input!r}) must be one of {', '.join(PIXEL_INPUTS)}")
         if self.pixel_shift < 0:

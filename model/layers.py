@@ -24,6 +24,25 @@ class RMSNorm(nn.Module):
         return F.rms_norm(x, (x.shape[-1],), self.weight, self.eps)
 
 
+class StateEmbedding(nn.Linear):
+    """The robot state's linear embedding; in training, each sample's embedding is replaced by a
+    learnt null embedding with probability `dropout` (ours), so that the policy must read where
+    the target is from the images rather than continue the trajectory its own pose implies.
+    Parameter names stay those of nn.Linear; `null` exists only when dropout > 0."""
+
+    def __init__(self, state_dim: int, dim: int, dropout: float = 0.0):
+        super().__init__(state_dim, dim)
+        self.dropout = dropout
+        self.null = nn.Parameter(torch.zeros(dim)) if dropout > 0 else None
+
+    def forward(self, state):
+        y = super().forward(state)  # (B, D)
+        if self.training and self.dropout > 0:
+            drop = torch.rand(y.shape[0], 1, device=y.device) < self.dropout  # (B, 1)
+            y = torch.where(drop, self.null.to(y.dtype), y)
+        return y
+
+
 def modulate(x, shift, scale):
     return x * (1 + scale) + shift
 

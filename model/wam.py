@@ -33,7 +33,7 @@ from . import flow
 from .config import ModelConfig
 from .context import ContextMixin
 from .dpt import DenseHeads
-from .layers import batch_mean, masked_mean, patchify, rope_1d, rope_3d, rope_rotations, unpatchify
+from .layers import StateEmbedding, batch_mean, masked_mean, patchify, rope_1d, rope_3d, rope_rotations, unpatchify
 from .mot import FinalLayer, MoTBlock, Part, TextProjection, TimeEmbedding
 from .pixel_encoder import PixelEncoder
 
@@ -52,7 +52,8 @@ class GeoSemWAM(ContextMixin, nn.Module):
         self.pixel_encoder = PixelEncoder(cfg) if cfg.pixel_widths else None
         # The state as a context token at the text width (reference code: its proprio encoder) or
         # as a current-frame token at the video width (ModelConfig.state_input).
-        self.state_embed = (nn.Linear(cfg.state_dim, cfg.text_dim if cfg.state_input == "context" else Dv)
+        self.state_embed = (StateEmbedding(cfg.state_dim, cfg.text_dim if cfg.state_input == "context" else Dv,
+                                           cfg.state_dropout)
                             if cfg.state_input != "none" else None)
         self.action_embed = nn.Linear(cfg.action_dim, Da)
         # Per-expert conditioning.

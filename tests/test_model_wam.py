@@ -590,3 +590,32 @@ def test_the_bell_weight_reaches_each_loss_only_where_it_is_on(monkeypatch):
     assert terms[True, False]["act"] == off["act"] and terms[True, False]["rgb"] != off["rgb"]
     assert terms[False, True]["rgb"] == off["rgb"] and terms[False, True]["act"] != off["act"]
     assert not small_cfg().flow.action_bell_weight and small_cfg().flow.bell_weight  # the defaults
+
+
+@pytest.mark.parametrize("where", ["context", "token"])
+def test_state_dropout_swaps_in_the_null_embedding_in_training_only(where):
+    torch.manual_seed(0)
+    cfg = small_cfg("plain", state_input=where, state_dropout=0.5)
+    model = GeoSemWAM(cfg)
+    embed = model.state_embed
+    with torch.no_grad():
+        embed.null.normal_()
+    state = torch.rand(400, cfg.state_dim) * 2 - 1
+    embed.train()
+    y = embed(state)
+    dropped = (y == embed.null).all(-1)
+    assert 0.4 < dropped.float().mean() < 0.6  # about half, each sample on its own
+    kept = ~dropped
+    torch.testing.assert_close(y[kept], torch.nn.functional.linear(state[kept], embed.weight, embed.bias))
+    embed.eval()
+    torch.testing.assert_close(embed(state), torch.nn.functional.linear(state, embed.weight, embed.bias))
+    # Without dropout the module is the plain linear map, with no extra parameter.
+    plain = GeoSemWAM(small_cfg("plain", state_input=where)).state_embed
+    assert plain.null is None and sorted(n for n, _ in plain.named_parameters()) == ["bias", "weight"]
+
+
+def test_state_dropout_is_checked():
+    with pytest.raises(ValueError, match="state_dropout"):
+        small_cfg(state_dropout=1.0)
+    with pytest.raises(ValueError, match="state_dropout"):
+        small_cfg(state_input="none", state_dropout=0.3)
