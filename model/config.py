@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEFAULT_RESOLUTION, STATE_DIM
 
-from .presets import DEFAULT_PRESET, PRESETS, Preset  # noqa: F401  (the registry, re-exported here)
+from .presets import DEFAULT_PRESET, PRESETS
 
 
 def _pair(v) -> tuple[int, int]:
@@ -323,12 +323,16 @@ class ModelConfig:
         return h, w
 
     @property
+    def pixel_cells(self) -> tuple[int, int]:
+        """(h, w) pathway tokens of one camera: its feature-map grid, or (1, 1) for keypoints."""
+        return self.pixel_grid if self.pixel_tokens == "grid" else (1, 1)
+
+    @property
     def pixel_tokens_per_frame(self) -> int:
         """The pathway's tokens per observation, all cameras together (0 without the pathway)."""
         if not self.pixel_widths:
             return 0
-        per = self.pixel_grid[0] * self.pixel_grid[1] if self.pixel_tokens == "grid" else 1
-        return per * len(self.cameras)
+        return self.pixel_cells[0] * self.pixel_cells[1] * len(self.cameras)
 
     @property
     def tokens_per_frame(self) -> int:

@@ -98,7 +98,7 @@ class GeoSemWAM(ContextMixin, nn.Module):
             return torch.zeros(0, 3)
         gh, gw = cfg.token_grid
         per = gw / len(cfg.cameras)  # token columns per camera
-        ph, pw = cfg.pixel_grid if cfg.pixel_tokens == "grid" else (1, 1)
+        ph, pw = cfg.pixel_cells
         i, j = torch.meshgrid(torch.arange(ph, dtype=torch.float64), torch.arange(pw, dtype=torch.float64), indexing="ij")
         rows = ((i + 0.5) * gh / ph - 0.5).flatten()
         cols = ((j + 0.5) * per / pw - 0.5).flatten()

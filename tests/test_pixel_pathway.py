@@ -19,6 +19,7 @@ from model.runconfig import RunConfig
 from model.pixel_encoder import SpatialSoftmax, random_shift
 from model.wam import GeoSemWAM
 from model.wam_data import prepare_data, to_torch
+from test_model_wam import make_batch
 from test_train_loop import tiny_config
 
 torch.set_num_threads(1)
@@ -133,12 +134,7 @@ def test_token_input_puts_the_pixel_tokens_in_the_current_frame_group_not_the_co
     changed[:, :, :, cfg.image_size[1]:] = torch.rand_like(changed[:, :, :, cfg.image_size[1]:])
     assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
     # The full training objective runs with future frames beside them.
-    B, (h, w), K = 2, cfg.latent_size, cfg.future_frames
-    batch = {"latents": torch.randn(B, 1 + K, cfg.autoencoder.latent_channels, h, w),
-             "actions": torch.rand(B, cfg.chunk_size, cfg.action_dim) * 2 - 1, "state": x["state"],
-             "text": x["text"], "text_mask": x["text_mask"], "pixels": x["pixels"],
-             "depth": torch.rand(B, K, *cfg.aux_size), "seg": torch.randint(0, cfg.num_classes, (B, K, *cfg.aux_size))}
-    out = model(batch)
+    out = model({**make_batch(cfg, B=2), "pixels": x["pixels"]})
     out["loss"].backward()
     assert torch.isfinite(out["loss"]) and model.pixel_encoder.encoders[0].features[0].weight.grad.abs().sum() > 0
 
