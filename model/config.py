@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEFAULT_RESOLUTION, STATE_DIM
+from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEFAULT_RESOLUTION, STATE_DIM, STATE_DIMS, STATE_KEYS
 
 from .presets import DEFAULT_PRESET, PRESETS
 
@@ -207,6 +207,10 @@ class ModelConfig:
     # Probability, per training sample, that the state's embedding is replaced by a learnt null
     # embedding (ours): the state then cannot stand in for the images (model/layers.py).
     state_dropout: float = 0.0
+    # The parts of the state the model reads (ours; schema.STATE_KEYS order is the default, all
+    # of it). E.g. ("gripper_opening",): whether the gripper is closed, the phase of the task,
+    # without the arm pose from which the policy could continue its trajectory blind.
+    state_keys: tuple[str, ...] = STATE_KEYS
     # A pixel pathway (model/pixel_encoder.py; ours, not the paper's): per camera, a small conv
     # encoder (one width per stride-2 stage) and `pixel_keypoints` spatial-softmax keypoints,
     # one context token per camera, trained by the WAM's losses; () = off, the current frame
@@ -260,6 +264,13 @@ class ModelConfig:
             raise ValueError(f"state_dropout ({self.state_dropout}) must be in [0, 1)")
         if self.state_dropout > 0 and self.state_input == "none":
             raise ValueError("state_dropout needs a state input (state_input is 'none')")
+        self.state_keys = tuple(self.state_keys)
+        unknown = [k for k in self.state_keys if k not in STATE_KEYS]
+        if unknown or not self.state_keys or len(set(self.state_keys)) != len(self.state_keys):
+            raise ValueError(f"state_keys {list(self.state_keys)} must name distinct parts of the state: "
+                             f"{', '.join(STATE_KEYS)}")
+        if self.state_keys != STATE_KEYS and self.state_input == "none":
+            raise ValueError("state_keys needs a state input (state_input is 'none')")
         if self.pixel_input not in PIXEL_INPUTS:
             raise ValueError(f"pixel_input ({self.pixel_input!r}) must be one of {', '.join(PIXEL_INPUTS)}")
         if self.pixel_shift < 0:
@@ -312,6 +323,12 @@ class ModelConfig:
         """(gh, gw) video tokens per frame; columns split evenly among the cameras."""
         h, w = self.latent_size
         return (h // self.patch_size, w // self.patch_size)
+
+    @property
+    def state_columns(self) -> tuple[int, ...]:
+        """Indices of `state_keys` in the state vector (schema.state_vector's layout)."""
+        start = dict(zip(STATE_KEYS, [sum(STATE_DIMS[k] for k in STATE_KEYS[:i]) for i in range(len(STATE_KEYS))]))
+        return tuple(c for k in self.state_keys for c in range(start[k], start[k] + STATE_DIMS[k]))
 
     @property
     def pixel_grid(self) -> tuple[int, int]:

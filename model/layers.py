@@ -28,14 +28,18 @@ class StateEmbedding(nn.Linear):
     """The robot state's linear embedding; in training, each sample's embedding is replaced by a
     learnt null embedding with probability `dropout` (ours), so that the policy must read where
     the target is from the images rather than continue the trajectory its own pose implies.
-    Parameter names stay those of nn.Linear; `null` exists only when dropout > 0."""
+    `columns`: the state's entries it reads (None: all). Parameter names stay those of
+    nn.Linear; `null` exists only when dropout > 0."""
 
-    def __init__(self, state_dim: int, dim: int, dropout: float = 0.0):
-        super().__init__(state_dim, dim)
+    def __init__(self, state_dim: int, dim: int, dropout: float = 0.0, columns=None):
+        super().__init__(state_dim if columns is None else len(columns), dim)
         self.dropout = dropout
         self.null = nn.Parameter(torch.zeros(dim)) if dropout > 0 else None
+        self.register_buffer("columns", None if columns is None else torch.tensor(columns), persistent=False)
 
     def forward(self, state):
+        if self.columns is not None:
+            state = state.index_select(-1, self.columns)
         y = super().forward(state)  # (B, D)
         if self.training and self.dropout > 0:
             drop = torch.rand(y.shape[0], 1, device=y.device) < self.dropout  # (B, 1)

@@ -619,3 +619,34 @@ def test_state_dropout_is_checked():
         small_cfg(state_dropout=1.0)
     with pytest.raises(ValueError, match="state_dropout"):
         small_cfg(state_input="none", state_dropout=0.3)
+
+
+@pytest.mark.parametrize("where", ["context", "token"])
+def test_state_keys_restrict_what_the_model_reads(where):
+    cfg = small_cfg("plain", state_input=where, state_keys=("gripper_opening",))
+    assert cfg.state_columns == (7,)  # joint_pos (7) comes first in the state vector
+    model = randomize(GeoSemWAM(cfg).double()).eval()
+    assert model.state_embed.weight.shape[1] == 1
+    b = {k: (v.double() if v.is_floating_point() else v) for k, v in make_batch(cfg).items()}
+    lat0, st, tx, tm = inputs(b)
+    noise = torch.randn(3, cfg.chunk_size, cfg.action_dim, dtype=torch.float64)
+    a = model.predict_actions(lat0, st, tx, tm, noise=noise, steps=2)
+    other = st.clone()
+    other[:, :7] = -other[:, :7]  # another arm pose, the same gripper
+    other[:, 8:] = 0.3
+    assert torch.equal(a, model.predict_actions(lat0, other, tx, tm, noise=noise, steps=2))
+    other[:, 7] = -other[:, 7]  # the gripper read is the one that matters
+    assert (a - model.predict_actions(lat0, other, tx, tm, noise=noise, steps=2)).abs().max() > 1e-3
+    # all keys (the default) is the full linear map, as in checkpoints written before the option
+    full = GeoSemWAM(small_cfg("plain", state_input=where)).state_embed
+    assert full.columns is None and full.weight.shape[1] == cfg.state_dim
+
+
+def test_state_keys_are_checked():
+    assert small_cfg().state_columns == tuple(range(small_cfg().state_dim))
+    assert small_cfg(state_keys=["ee_pos", "gripper_opening"]).state_columns == (8, 9, 10, 7)
+    for bad in (("elbow",), (), ("ee_pos", "ee_pos")):
+        with pytest.raises(ValueError, match="state_keys"):
+            small_cfg(state_keys=bad)
+    with pytest.raises(ValueError, match="state_keys"):
+        small_cfg(state_input="none", state_keys=("gripper_opening",))
