@@ -2,11 +2,13 @@
 
     python bench/rollout_trace.py RUN --eval-info EVAL/eval_info.json   # the first evaluation seeds
     python bench/rollout_trace.py RUN --data DEMOS.hdf5                 # training layouts instead
+    python bench/rollout_trace.py RUN --data DEMOS.hdf5 --seeds 10 --steps 0   # only the successes
 
 For each seed: the target object and every object's position, then every `--every` steps the
 expert's TCP (scripted, privileged) and the policy's TCP and gripper command, and whether each
 succeeded. A policy that tracks the expert on training layouts but heads the same way on new
-ones has memorised the layouts rather than learnt to find the object.
+ones has memorised the layouts rather than learnt to find the object; one that fails on its own
+training layouts (held-out demos are skipped) is not precise enough even where it has seen the answer.
 """
 
 from __future__ import annotations
@@ -64,12 +66,17 @@ def main(argv=None) -> None:
     elif args.data:
         import h5py
 
+        policy = WAMPolicy(args.run, seed=0)
+        held_out = _held_out(Path(policy.folder), Path(args.data).name)
         with h5py.File(args.data) as f:
-            seeds = [int(f["data"][f"demo_{i}"].attrs["seed"]) for i in range(args.seeds)]
+            names = sorted(f["data"], key=lambda n: int(n.rsplit("_", 1)[1]))
+            seeds = [int(f["data"][n].attrs["seed"]) for n in names if n not in held_out][: args.seeds]
     else:
         raise SystemExit("error: give --eval-info or --data")
-    policy = WAMPolicy(args.run, seed=0)
+    if not args.data:
+        policy = WAMPolicy(args.run, seed=0)
     env = make_env(args.task, args.scene, policy.resolution)
+    succeeded = 0
     for seed in seeds:
         env.reset(seed)
         objects = [(o.kind, np.round(env.object_pos(i), 3).tolist()) for i, o in enumerate(env.episode.layout.objects)]
@@ -78,11 +85,23 @@ def main(argv=None) -> None:
         p_trace, p_ok = rollout(env, seed, policy, args.limit)
         print(f"  expert {'succeeded' if e_ok else 'failed'} in {len(e_trace)} steps; "
               f"policy {'succeeded' if p_ok else 'failed'} in {len(p_trace)} steps")
+        succeeded += p_ok
         for t in range(0, min(args.steps, len(p_trace)), args.every):
             e = e_trace[min(t, len(e_trace) - 1)]
             p = p_trace[t]
             print(f"  t={t:3d}  expert tcp {np.round(e[0], 3)} grip {e[1]:.0f}  |  policy tcp {np.round(p[0], 3)} "
                   f"grip {p[1]:.2f}")
+    where = "training layouts" if args.data else "evaluation seeds"
+    print(f"policy succeeded on {succeeded}/{len(seeds)} {where}")
+
+
+def _held_out(checkpoint: Path, data_name: str) -> set[str]:
+    """The demos of `data_name` the run held out for validation (its stats.json split)."""
+    stats = checkpoint / "stats.json"
+    if not stats.exists():
+        return set()
+    split = json.loads(stats.read_text()).get("split", {}).get("val", [])
+    return {s.split(":", 1)[1] for s in split if s.split(":", 1)[0] == data_name}
 
 
 if __name__ == "__main__":
