@@ -60,21 +60,19 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=60, help="steps shown (the rollout runs to the step limit)")
     ap.add_argument("--limit", type=int, default=120)
     args = ap.parse_args(argv)
+    if not (args.eval_info or args.data):
+        raise SystemExit("error: give --eval-info or --data")
     torch.set_num_threads(2)
+    policy = WAMPolicy(args.run, seed=0)
     if args.eval_info:
         seeds = [int(r["seed"]) for r in json.loads(Path(args.eval_info).read_text())["episodes"][: args.seeds]]
-    elif args.data:
+    else:
         import h5py
 
-        policy = WAMPolicy(args.run, seed=0)
         held_out = _held_out(Path(policy.folder), Path(args.data).name)
         with h5py.File(args.data) as f:
             names = sorted(f["data"], key=lambda n: int(n.rsplit("_", 1)[1]))
             seeds = [int(f["data"][n].attrs["seed"]) for n in names if n not in held_out][: args.seeds]
-    else:
-        raise SystemExit("error: give --eval-info or --data")
-    if not args.data:
-        policy = WAMPolicy(args.run, seed=0)
     env = make_env(args.task, args.scene, policy.resolution)
     succeeded = 0
     for seed in seeds:
