@@ -327,8 +327,11 @@ class ModelConfig:
     @property
     def state_columns(self) -> tuple[int, ...]:
         """Indices of `state_keys` in the state vector (schema.state_vector's layout)."""
-        start = dict(zip(STATE_KEYS, [sum(STATE_DIMS[k] for k in STATE_KEYS[:i]) for i in range(len(STATE_KEYS))]))
-        return tuple(c for k in self.state_keys for c in range(start[k], start[k] + STATE_DIMS[k]))
+        spans, start = {}, 0
+        for k in STATE_KEYS:
+            spans[k] = range(start, start + STATE_DIMS[k])
+            start += STATE_DIMS[k]
+        return tuple(c for k in self.state_keys for c in spans[k])
 
     @property
     def pixel_grid(self) -> tuple[int, int]:

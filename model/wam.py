@@ -52,7 +52,8 @@ class GeoSemWAM(ContextMixin, nn.Module):
         self.pixel_encoder = PixelEncoder(cfg) if cfg.pixel_widths else None
         # The state as a context token at the text width (reference code: its proprio encoder) or
         # as a current-frame token at the video width (ModelConfig.state_input).
-        columns = cfg.state_columns if len(cfg.state_columns) < cfg.state_dim else None
+        columns = cfg.state_columns
+        columns = None if columns == tuple(range(cfg.state_dim)) else columns  # None: the whole state, as before the option
         self.state_embed = (StateEmbedding(cfg.state_dim, cfg.text_dim if cfg.state_input == "context" else Dv,
                                            cfg.state_dropout, columns)
                             if cfg.state_input != "none" else None)

@@ -650,3 +650,6 @@ def test_state_keys_are_checked():
             small_cfg(state_keys=bad)
     with pytest.raises(ValueError, match="state_keys"):
         small_cfg(state_input="none", state_keys=("gripper_opening",))
+    # every key in another order is read in that order, not taken for the default
+    reordered = small_cfg("plain", state_keys=("ee_rot6d", "ee_pos", "gripper_opening", "joint_pos"))
+    assert GeoSemWAM(reordered).state_embed.columns.tolist() == list(reordered.state_columns)
