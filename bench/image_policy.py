@@ -37,6 +37,7 @@ from geosem_common.policy import Prebuilt  # noqa: E402
 from model.data import compute_stats, load_frames  # noqa: E402
 from model.ema import EMA  # noqa: E402
 from model.layers import timestep_features  # noqa: E402
+from model.pixel_encoder import random_shift  # noqa: E402
 from model.preprocess import observation_mosaic  # noqa: E402
 
 
@@ -113,16 +114,10 @@ def windows(store, episodes, chunk: int):
 
 
 def shift(images: torch.Tensor, pad: int, n_cameras: int) -> torch.Tensor:
-    """Random integer shift per sample and camera, replicated edges (DrQ)."""
+    """Each camera of the mosaic shifted on its own (model.pixel_encoder.random_shift, DrQ)."""
     if pad <= 0:
         return images
-    out = []
-    for v in images.chunk(n_cameras, dim=-1):
-        b, _, h, w = v.shape
-        p = F.pad(v, (pad,) * 4, mode="replicate")
-        dx, dy = torch.randint(0, 2 * pad + 1, (2, b))
-        out.append(torch.stack([p[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(b)]))
-    return torch.cat(out, -1)
+    return torch.cat([random_shift(v, pad) for v in images.chunk(n_cameras, dim=-1)], -1)
 
 
 class ImagePolicy:
