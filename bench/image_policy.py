@@ -17,7 +17,6 @@ loop is `geosem eval`'s: the same seeds, step limit and failure reasons (eval_in
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -33,6 +32,7 @@ import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from geosem_common import schema  # noqa: E402
 from geosem_common.policy import Prebuilt  # noqa: E402
 from model.data import compute_stats, load_frames  # noqa: E402
 from model.ema import EMA  # noqa: E402
@@ -131,7 +131,6 @@ class ImagePolicy:
         self.gen.manual_seed(int(seed))
 
     def act(self, obs):
-        from geosem_common import schema
         img = observation_mosaic(obs, self.image_hw, self.cameras)
         state = None
         if self.use_state:
@@ -266,7 +265,7 @@ def main(argv=None):
         label = f"image-policy-{step}" + (f"-n{args.n_action_steps}" if args.n_action_steps else "")
         res = evaluate(cfg, {label: Prebuilt(policy)}, out / "eval")
         print(res.table)
-        print(json.dumps({k: v for k, v in res.summary.items()}, default=str)[:2000])
+        print(f"episodes and failure reasons: {res.path}")
 
 
 if __name__ == "__main__":
