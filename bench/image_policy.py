@@ -211,7 +211,7 @@ def main(argv=None):
 
     rng = np.random.default_rng([args.seed, step])
     bar = tqdm(total=args.steps, initial=step, desc="train", dynamic_ncols=True)
-    t0, losses = time.time(), []
+    t0, step0, losses = time.time(), step, []
     while step < args.steps:
         net.train()
         rows = rng.integers(0, len(starts), args.batch_size)
@@ -233,7 +233,7 @@ def main(argv=None):
         bar.update(1)
         if step % 500 == 0 or step == args.steps:
             msg = (f"step {step} loss {np.mean(losses):.4f} val pos err {val_error():.2f} cm "
-                   f"{step * args.batch_size / max(time.time() - t0, 1e-9):.0f} samples/s (this session)")
+                   f"{(step - step0) * args.batch_size / max(time.time() - t0, 1e-9):.0f} samples/s (this session)")
             tqdm.write(msg)
             losses = []
             tmp = ckpt.with_suffix(".tmp")
