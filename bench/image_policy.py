@@ -34,7 +34,8 @@ from tqdm import tqdm  # noqa: E402
 
 from geosem_common import schema  # noqa: E402
 from geosem_common.policy import Prebuilt  # noqa: E402
-from model.data import compute_stats, load_frames  # noqa: E402
+from model import flow  # noqa: E402
+from model.data import WindowSpec, compute_stats, load_frames, window_index  # noqa: E402
 from model.ema import EMA  # noqa: E402
 from model.layers import timestep_features  # noqa: E402
 from model.pixel_encoder import random_shift  # noqa: E402
@@ -94,23 +95,15 @@ class ImageFlowPolicyNet(nn.Module):
     def sample(self, images, steps: int = 10, state=None, generator=None) -> torch.Tensor:
         """Euler from noise (t = 1) to data (t = 0) -> normalized chunk (B, H, A)."""
         tokens = self.image_tokens(images)
-        b = images.shape[0]
-        a = torch.randn(b, self.chunk, self.action_dim, generator=generator)
-        for i in range(steps):
-            t = torch.full((b,), 1 - i / steps)
-            a = a - self.forward(tokens, a, t, state) / steps
-        return a
+        noise = torch.randn(images.shape[0], self.chunk, self.action_dim, generator=generator)
+        return flow.euler_sample(lambda a, t: self.forward(tokens, a, t, state), noise, steps, shift=1.0)
 
 
 def windows(store, episodes, chunk: int):
-    """Start frames and their (chunk,) action indices, clamped at the episode's end (padding by the last action)."""
-    starts, idx = [], []
-    for e in episodes:
-        s, n = int(store.episode_start[e]), int(store.episode_length[e])
-        for t in range(n):
-            starts.append(s + t)
-            idx.append(s + np.minimum(np.arange(t, t + chunk), n - 1))
-    return np.asarray(starts), np.stack(idx)
+    """Start frames of every window of the episodes and their (chunk,) action indices, clamped at
+    the episode's end (padding by the last action)."""
+    starts = store.frames_of(episodes)
+    return starts, window_index(store, starts, WindowSpec(chunk, 1, 1))["act"]
 
 
 def shift(images: torch.Tensor, pad: int, n_cameras: int) -> torch.Tensor:
@@ -217,11 +210,10 @@ def main(argv=None):
         rows = rng.integers(0, len(starts), args.batch_size)
         img, a, s = batch(starts, idx, rows)
         img = shift(img, args.shift, len(store.cameras))
-        t = torch.rand(len(rows))
+        t = flow.sample_levels(len(rows), shift=1.0)
         noise = torch.randn_like(a)
-        x = (1 - t[:, None, None]) * a + t[:, None, None] * noise
-        v = net(net.image_tokens(img), x, t, s if args.state else None)
-        loss = F.mse_loss(v, noise - a)
+        v = net(net.image_tokens(img), flow.interpolate(a, noise, t), t, s if args.state else None)
+        loss = F.mse_loss(v, flow.velocity_target(a, noise))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
@@ -242,11 +234,11 @@ def main(argv=None):
             os.replace(tmp, ckpt)
     bar.close()
 
+    policy = ImagePolicy(ema.model, stats, hw, store.cameras, args.state)
     if args.train_layouts:
         import h5py
         from sim.env import make_env
         from sim.loop import run_loop
-        policy = ImagePolicy(ema.model, stats, hw, store.cameras, args.state)
         with h5py.File(args.data, "r") as f:
             seeds = [int(f["data"][n.split(":")[1]].attrs["seed"]) for n in store.episode_names[: args.train_layouts]]
         env, ok = make_env(args.task, "base", resolution=hw[0]), 0
@@ -259,7 +251,6 @@ def main(argv=None):
     if args.eval:
         from sim.evaluation.config import EvalConfig
         from sim.evaluation.evaluate import evaluate
-        policy = ImagePolicy(ema.model, stats, hw, store.cameras, args.state)
         cfg = EvalConfig(tasks=(args.task,), scenes=("base",), episodes=args.eval, workers=1,
                          resolution=hw[0], n_action_steps=args.n_action_steps)
         label = f"image-policy-{step}" + (f"-n{args.n_action_steps}" if args.n_action_steps else "")
