@@ -10,7 +10,8 @@ evaluation. If this policy succeeds on a dataset and the WAM does not, the gap i
 if it fails too, it is in the data, the task or the action convention.
 
 Training data are the first `--demos` demos of the file; the next `--val` are held out for the
-open-loop error printed at each log line (position error of the sampled chunk, cm). The closed
+open-loop error printed at each log line (position error of the sampled chunk, cm), over an even
+spread of their windows and over their first frames alone (the reach from the home pose). The closed
 loop is `geosem eval`'s: the same seeds, step limit and failure reasons (eval_info.json in RUN/eval).
 """
 
@@ -195,12 +196,16 @@ def main(argv=None):
         img = rgb[st[rows]].permute(0, 3, 1, 2).float() / 255
         return img, acts[ix[rows]], state[st[rows]]
 
-    def val_error() -> float:
-        rows = np.linspace(0, len(vstarts) - 1, min(256, len(vstarts))).astype(int)
+    def val_error(rows) -> float:
         img, a, s = batch(vstarts, vidx, rows)
         pred = ema.model.sample(img, 10, s if args.state else None, torch.Generator().manual_seed(0))
         err = ((pred - a) * half)[..., :3].norm(dim=-1)
         return float(err.mean()) * 100
+
+    # an even spread of held-out windows, and each held-out demo's first frame: the chunk from the
+    # home pose, where the reach is decided (an even spread sits mostly in slow phases)
+    spread = np.linspace(0, len(vstarts) - 1, min(256, len(vstarts))).astype(int)
+    firsts = np.searchsorted(vstarts, store.episode_start[val_eps])
 
     rng = np.random.default_rng([args.seed, step])
     bar = tqdm(total=args.steps, initial=step, desc="train", dynamic_ncols=True)
@@ -224,7 +229,8 @@ def main(argv=None):
         losses.append(loss.item())
         bar.update(1)
         if step % 500 == 0 or step == args.steps:
-            msg = (f"step {step} loss {np.mean(losses):.4f} val pos err {val_error():.2f} cm "
+            msg = (f"step {step} loss {np.mean(losses):.4f} val pos err {val_error(spread):.2f} cm "
+                   f"(first frames {val_error(firsts):.2f} cm) "
                    f"{(step - step0) * args.batch_size / max(time.time() - t0, 1e-9):.0f} samples/s (this session)")
             tqdm.write(msg)
             losses = []
@@ -253,8 +259,9 @@ def main(argv=None):
         from sim.evaluation.evaluate import evaluate
         cfg = EvalConfig(tasks=(args.task,), scenes=("base",), episodes=args.eval, workers=1,
                          resolution=hw[0], n_action_steps=args.n_action_steps)
-        label = f"image-policy-{step}" + (f"-n{args.n_action_steps}" if args.n_action_steps else "")
-        res = evaluate(cfg, {label: Prebuilt(policy)}, out / "eval")
+        label = f"image-policy-{step}"
+        suffix = f"-n{args.n_action_steps}" if args.n_action_steps else ""
+        res = evaluate(cfg, {label + suffix: Prebuilt(policy)}, out / f"eval{suffix}")
         print(res.table)
         print(f"episodes and failure reasons: {res.path}")
 

@@ -1,13 +1,16 @@
 """Inference latency per action chunk, observation in, chunk out: rgb vs geosem, and imagine mode.
 
-    python bench/inference_latency.py [--preset tiny] [--threads 1] [--iters 100] [--steps 10]
+    python bench/inference_latency.py [--preset tiny] [--threads 1] [--iters 100] [--steps 10] [--no-compile]
 
 Each timed call is `WAMPolicy.act` on a checkpoint of the preset (trained for one step on
 synthetic data, so its weights are real tensors of the right shapes: latency does not depend on
 their values): camera mosaic, autoencoder encode and latent normalization, the instruction's
 cached cross-attention context, video prefill, Euler steps on the action tokens, unnormalize.
 "imagine" denoises the future video with the actions (the reference's slower joint mode) from
-the same encoded observation. Calls alternate between the policies, so that load on a shared
+the same encoded observation. "geosem compiled" is the same policy built with compile=True (the
+encoder and the sampling loop as inductor graphs): its compile time is printed (minutes the first
+time on a machine, seconds once inductor's disk cache holds the graphs) and its chunk is checked
+against eager's from the same noise. Calls alternate between the policies, so that load on a shared
 machine hits all alike; the figures are pessimistic when the load average exceeds the cores.
 
 Bars: median <= 15 ms per chunk on the cached path at the preset's resolution on one thread;
@@ -29,7 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from geosem_common.schema import CAMERAS  # noqa: E402
+from geosem_common.schema import ACTION_DIM, CAMERAS  # noqa: E402
 from model import train as T  # noqa: E402
 from model.config import PRESETS  # noqa: E402
 from model.policy import WAMPolicy  # noqa: E402
@@ -106,6 +109,8 @@ def main():
     ap.add_argument("--warmup", type=int, default=10)
     ap.add_argument("--steps", type=int, default=None, help="Euler steps (default: the config's)")
     ap.add_argument("--imagine-iters", type=int, default=10)
+    ap.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
+                    help="also time the compiled policy (WAMPolicy(compile=True))")
     ap.add_argument("--profile", action="store_true",
                     help="also print the operators of the geosem cached path (torch.profiler, 20 calls)")
     args = ap.parse_args()
@@ -117,6 +122,10 @@ def main():
     torch.set_num_threads(args.threads)
     policies = {v: WAMPolicy(checkpoint(work, data, args.preset, v), steps=args.steps) for v in ("rgb", "geosem")}
     obs = fake_observation(resolution, np.random.default_rng(0))
+    if args.compile:
+        policies["compiled"] = WAMPolicy(policies["geosem"].path, steps=args.steps, compile=True)
+        noise = torch.randn(1, policies["geosem"].chunk_size, ACTION_DIM)
+        diff = np.abs(policies["compiled"].predict_chunk(obs, noise) - policies["geosem"].predict_chunk(obs, noise)).max()
     res = time_interleaved({v: p.act for v, p in policies.items()}, obs, args.iters, args.warmup)
     res.update(time_interleaved({"imagine": imagine_runner(policies["geosem"], args.steps)}, obs,
                                 args.imagine_iters, 1))
@@ -124,13 +133,20 @@ def main():
     print(f"preset {args.preset}, {args.threads} thread(s), {cfg.flow.sample_steps if args.steps is None else args.steps} "
           f"Euler steps, cameras {resolution} px, {cfg.tokens_per_frame} tokens/frame, chunk {cfg.chunk_size}")
     print(f"{'mode':<18}{'median ms':>10}{'p95 ms':>9}{'cpu median ms':>15}")
-    for name, label in (("rgb", "rgb cached"), ("geosem", "geosem cached"), ("imagine", "geosem imagine")):
+    rows = [("rgb", "rgb cached"), ("geosem", "geosem cached"), ("compiled", "geosem compiled"), ("imagine", "geosem imagine")]
+    for name, label in rows:
+        if name not in res:
+            continue
         med, p95 = statistics.median(res[name]["wall"]), float(np.percentile(res[name]["wall"], 95))
         print(f"{label:<18}{med:>10.2f}{p95:>9.2f}{statistics.median(res[name]['cpu']):>15.2f}")
     g, r = statistics.median(res["geosem"]["wall"]), statistics.median(res["rgb"]["wall"])
     gc, rc = statistics.median(res["geosem"]["cpu"]), statistics.median(res["rgb"]["cpu"])
-    verdict = "met" if g <= BAR_MS else "NOT met"
-    print(f"bar: geosem cached median {g:.2f} ms <= {BAR_MS:.0f} ms: {verdict}")
+    best, path = (statistics.median(res["compiled"]["wall"]), "compiled") if args.compile else (g, "cached")
+    verdict = "met" if best <= BAR_MS else "NOT met"
+    print(f"bar: geosem {path} median {best:.2f} ms <= {BAR_MS:.0f} ms: {verdict}")
+    if args.compile:
+        print(f"compiled / eager median: {best / g:.3f}; compile time {policies['compiled'].compile_s:.1f} s; "
+              f"compiled chunk vs eager, same noise: max |difference| {diff:.1e} (schema action units)")
     print(f"geosem / rgb median: {g / r:.3f} wall, {gc / rc:.3f} cpu time (bar 1.00 +- 0.03)")
     print(f"imagine / cached median: {statistics.median(res['imagine']['wall']) / g:.2f}")
     if args.profile:

@@ -69,6 +69,7 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
     opt = make_optimizer(wam, tc)
     ema = EMA(wam, tc.ema_decay)
     sampler = EpochSampler(data.store.frames_of(data.train_eps), batch_size, 0)
+    fwd, first_s = (torch.compile(wam) if tc.compile else wam), 0.0  # train.compile, as model/train.py
     parts = {"batch": [], "forward": [], "backward": [], "optimizer": []}
     cpu = []
     for i in range(steps + 2):
@@ -76,7 +77,7 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
         t0 = time.perf_counter()
         batch = to_torch(data.batch(sampler.next()), "cpu")
         t1 = time.perf_counter()
-        loss = wam(batch)["loss"]
+        loss = fwd(batch)["loss"]
         t2 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -85,6 +86,8 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
         opt.step()
         ema.update(wam)
         t4 = time.perf_counter()
+        if i == 0:
+            first_s = t4 - t0  # with train.compile: the compilation (inductor; cached on disk)
         if i >= 2:  # the first steps pay for allocations
             cpu.append(time.process_time() - c0)
             for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
@@ -105,7 +108,7 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
         events = sorted(p.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
         total = sum(e.self_cpu_time_total for e in events)
         top = [(e.key, e.self_cpu_time_total / total) for e in events[:8]]
-    return {"cpu_s": float(np.median(cpu)), "step_s": step_s, "parts": med, "samples_per_s": batch_size / step_s, "flops": flops, "top": top,
+    return {"cpu_s": float(np.median(cpu)), "step_s": step_s, "first_s": first_s, "compiled": tc.compile, "parts": med, "samples_per_s": batch_size / step_s, "flops": flops, "top": top,
             "params": sum(p.numel() for p in wam.parameters())}
 
 
@@ -180,6 +183,8 @@ def main() -> None:
             parts = ", ".join(f"{k} {1e3 * v:.0f}" for k, v in r["parts"].items())
             print(f"[{preset} {variant}] {r['params'] / 1e6:.2f}M params  {r['samples_per_s']:.0f} samples/s  "
                   f"{1e3 * r['step_s']:.0f} ms/step wall ({parts} ms), {1e3 * r['cpu_s']:.0f} ms CPU  {r['flops'] / 1e9:.1f} GFLOP/step  MFU {100 * mfu:.1f}%")
+            if r["compiled"]:
+                print(f"      compiled (train.compile): the first step, compilation included, took {r['first_s']:.1f} s")
             for name, frac in r["top"]:
                 print(f"      {100 * frac:5.1f}%  {name}")
         if (preset, "rgb") in results and (preset, "geosem") in results:

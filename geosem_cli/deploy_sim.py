@@ -33,6 +33,7 @@ def deploy_command(
     realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="Keep the task's control rate (sleep between ticks)."),
     device: str = typer.Option("cpu", "--device", help="Torch device for the policy server."),
     threads: int = typer.Option(None, "--threads", help="Torch threads of the policy server (default: the cores less one, which the simulation keeps)."),
+    compile: bool = typer.Option(False, "--compile", help="Serve the policy through torch.compile (same actions, lower latency; the server compiles before the episode starts)."),
 ) -> None:
     """Deploy a policy on the simulated robot and report its outcome, latency and loop jitter."""
     with user_errors():
@@ -75,7 +76,8 @@ def deploy_command(
 
                 policy_threads, sim_threads = split_cores(threads)
                 limit_simulation_threads(sim_threads)
-                server = PolicyServer(functools.partial(WAMPolicy, checkpoint, device=device), threads=policy_threads)
+                server = PolicyServer(functools.partial(WAMPolicy, checkpoint, device=device, compile=compile),
+                                      threads=policy_threads, start_timeout_s=1800.0 if compile else 300.0)
                 try:
                     with as_user_error():  # a bad checkpoint raises its own CheckpointError here
                         server.start()

@@ -48,7 +48,7 @@ def inspect_checkpoints(paths: list[str], device: str) -> tuple[dict, list[str]]
     return found, notes
 
 
-def load_policies(summaries: dict, device: str, workers: int) -> dict:
+def load_policies(summaries: dict, device: str, workers: int, compile: bool = False) -> dict:
     """Load every checkpoint once here (workers build their own copy from a picklable factory;
     in-process, the loaded one is reused). Returns label -> factory."""
     from model.policy import WAMPolicy  # torch: only when there are checkpoints to load
@@ -56,8 +56,11 @@ def load_policies(summaries: dict, device: str, workers: int) -> dict:
     factories = {}
     for path in summaries:
         with as_user_error():
-            loaded = WAMPolicy(path, device=device)
-        factories[path] = Prebuilt(loaded) if workers <= 1 else functools.partial(WAMPolicy, path, device=device)
+            loaded = WAMPolicy(path, device=device, compile=compile and workers <= 1)
+        if loaded.compile_s is not None:
+            typer.echo(f"{path}: compiled the inference graphs in {loaded.compile_s:.1f} s")
+        factories[path] = (Prebuilt(loaded) if workers <= 1
+                           else functools.partial(WAMPolicy, path, device=device, compile=compile))
     return factories
 
 
@@ -85,6 +88,7 @@ def eval_command(
     threads: int = typer.Option(None, "--threads", help="Torch threads per process (default: the cores shared among workers)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
     rerun: bool = typer.Option(False, "--rerun", help="Evaluate again a checkpoint whose content changed since --out recorded it."),
+    compile: bool = typer.Option(False, "--compile", help="Run inference through torch.compile (same actions, faster; compiles once per process, minutes the first time)."),
 ) -> None:
     """Evaluate policies in closed loop and print a success table with 95% intervals."""
     with user_errors():
@@ -139,7 +143,7 @@ def eval_command(
             # loaded machine fewer threads than cores is much faster (oversubscribed OpenMP spins).
             torch.set_num_threads(threads)
         factories: dict[str, object] = {EXPERT: EXPERT} if policy == EXPERT else {}
-        factories.update(load_policies(summaries, device, workers))
+        factories.update(load_policies(summaries, device, workers, compile))
 
         try:
             result = evaluate(config, factories, out, policy_info=info, progress=progress, rerun=rerun)

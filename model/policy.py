@@ -6,11 +6,18 @@
     full = policy.predict_chunk(observation)    # (H, ACTION_DIM), the whole predicted chunk
     policy.last_latency_s                       # seconds inside the last act / predict_chunk
     policy.last_aux                             # {"depth": (K, Ho, Wo) m, "seg": (K, Ho, Wo)} or None
+    WAMPolicy("runs/geosem", compile=True)      # the same numbers through torch.compile (inductor)
 
 One call: mosaic the cameras (model.preprocess, as in training), encode with the frozen
 autoencoder and normalize the latent, normalize the state, look up the cached instruction
 states, run GeoSemWAM.predict_actions (video expert once with K/V cache, then Euler steps on
 the action tokens), unnormalize to the schema's action convention.
+
+compile=True runs the encoder and the sampling loop (GeoSemWAM.sample_actions) as inductor graphs
+(about 2x faster on the CPU, the same numbers within float rounding). They are compiled at construction
+on a blank observation (`compile_s` holds the seconds it took; inductor caches the code on disk,
+so a later process with the same model shapes takes a fraction of it); the instruction length is
+a symbolic dimension, so a new instruction does not compile again.
 
 The auxiliary heads' future depth / segmentation are not on this path; `last_aux` computes them
 for the last observation when it is read (deploy-sim shows them), and only when the checkpoint
@@ -35,7 +42,8 @@ from model.text import TextEncoder
 from model.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
 
 class WAMPolicy:
-    def __init__(self, path, device: str = "cpu", steps: int | None = None, seed: int | None = None):
+    def __init__(self, path, device: str = "cpu", steps: int | None = None, seed: int | None = None,
+                 compile: bool = False):
         self.path = str(path)
         self.device = torch.device(device)
         loaded = ckpt.load(Path(path), map_location="cpu")
@@ -67,6 +75,10 @@ class WAMPolicy:
         self._last_inputs: dict | None = None
         self._last_aux: dict | None = None
         self.last_latency_s: float | None = None
+        self._encode, self._sample = self.autoencoder.encode_normalized, self.model.sample_actions
+        self.compile_s: float | None = None  # seconds the construction spent compiling (compile=True)
+        if compile:
+            self._compile()
 
     # -- the protocol ------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
@@ -88,14 +100,13 @@ class WAMPolicy:
         """
         t0 = time.perf_counter()
         inputs = self.encode_observation(observation)
-        if noise is None and self._gen is not None:
+        if noise is None:  # seeded, or (generator None) torch's global RNG
             noise = torch.randn((1, self.chunk_size, schema.ACTION_DIM), generator=self._gen, device=self.device)
         if self._plan is None:
             self._plan = self.model.sampling_plan(self.steps, inputs["latent0"].dtype, self.device)
-        pred = self.model.predict_actions(
-            inputs["latent0"], inputs["state"], noise=noise, context=inputs["context"], plan=self._plan,
-            pixels=inputs["pixels"],
-        )  # (1, H, A) normalized
+        with torch.inference_mode():
+            pred = self._sample(inputs["latent0"], inputs["state"], noise, inputs["context"], self._plan,
+                                inputs["pixels"])  # (1, H, A) normalized
         chunk = self.stats.unnormalize_actions(pred[0].float().cpu().numpy())  # (H, A)
         self._last_inputs, self._last_aux = inputs, None
         self.last_latency_s = time.perf_counter() - t0
@@ -110,7 +121,8 @@ class WAMPolicy:
         if missing or "instruction" not in observation:
             raise KeyError(f"observation lacks {missing + ([] if 'instruction' in observation else ['instruction'])}")
         img = observation_mosaic(observation, size=self.model_cfg.image_size, cameras=self.cameras).to(self.device)
-        latent0 = self.autoencoder.encode_normalized(img)  # (1, C, h, w); img (1, 3, H, nW)
+        with torch.inference_mode():
+            latent0 = self._encode(img)  # (1, C, h, w); img (1, 3, H, nW)
         state = self.stats.normalize_state(schema.state_vector(observation))[None]  # (1, S)
         instruction = str(observation["instruction"])
         text, mask = self.instruction_states(instruction)
@@ -125,6 +137,27 @@ class WAMPolicy:
             states, mask = self._text_encoder([instruction])
             self._text[instruction] = (states.to(self.device), mask.to(self.device))
         return self._text[instruction]
+
+    def _compile(self) -> None:
+        """Compile the encoder and the sampling loop, then run them once on a blank observation
+        (compile_s), so that the first real chunk is as fast as the others."""
+        # On the CPU, a C++ wrapper calls the kernels instead of Python: 2.1x eager against 1.8x
+        # with the Python one (tiny, 96 px, 1 thread; docs/model.md), for a longer first compile.
+        options = {"cpp_wrapper": True} if self.device.type == "cpu" else {}
+        self._encode = torch.compile(self.autoencoder.encode_normalized, dynamic=False, options=options)
+        self._sample = torch.compile(self.model.sample_actions, dynamic=False, options=options)
+        h, w = self.model_cfg.image_size
+        blank = {f"{c}_rgb": np.zeros((h, w, 3), np.uint8) for c in self.cameras}
+        blank.update({k: np.zeros(schema.STATE_DIMS[k], np.float32) for k in schema.STATE_KEYS}, instruction=_BLANK_INSTRUCTION)
+        t0 = time.perf_counter()
+        inputs = self.encode_observation(blank)
+        for kv in inputs["context"]["kv"]:  # the instruction's length varies: one graph for all
+            for k, v in kv.values():
+                torch._dynamo.mark_dynamic(k, 2), torch._dynamo.mark_dynamic(v, 2)
+        self.predict_chunk(blank, noise=torch.zeros(1, self.chunk_size, schema.ACTION_DIM, device=self.device))
+        self.compile_s = time.perf_counter() - t0
+        self._contexts.pop(_BLANK_INSTRUCTION, None), self._text.pop(_BLANK_INSTRUCTION, None)
+        self._last_inputs, self.last_latency_s = None, None
 
     @property
     def last_aux(self) -> dict | None:
@@ -148,6 +181,7 @@ class WAMPolicy:
 
 
 # --------------------------------------------------------------------------------------------
+_BLANK_INSTRUCTION = "pick up the cube"  # compiles the graph (any instruction of >= 2 tokens would do)
 
 
 def _build_model(cfg, state_dict: dict, folder: Path):

@@ -369,13 +369,20 @@ class GeoSemWAM(ContextMixin, nn.Module):
         asks often (the policy); computed here when not given.
         """
         cfg = self.config
-        cache, _ = self.prefill(latent0, state, text, text_mask, context=context, pixels=pixels)
+        context = context if context is not None else self.instruction_context(text, text_mask)
         B, dev, dt = latent0.shape[0], latent0.device, latent0.dtype
         x = noise if noise is not None else torch.randn(B, cfg.chunk_size, cfg.action_dim, device=dev, dtype=dt)
-        self._check_chunk(x.shape[1])
         if plan is None or (steps is not None and plan["steps"] != steps):
             plan = self.sampling_plan(steps, dt, dev)
-        levels, rot = plan["levels"], plan["rope"][: x.shape[1]]
+        return self.sample_actions(latent0, state, x, context, plan, pixels)
+
+    def sample_actions(self, latent0, state, noise, context: dict, plan: dict, pixels=None) -> torch.Tensor:
+        """`predict_actions` with every input given (the initial noise, the instruction context,
+        the sampling plan): no random draw and no host sync, so one call is one graph that
+        torch.compile captures whole (WAMPolicy(compile=True)). Call it without autograd."""
+        self._check_chunk(noise.shape[1])
+        cache, _ = self.prefill(latent0, state, context=context, pixels=pixels)
+        levels, rot, x = plan["levels"], plan["rope"][: noise.shape[1]], noise
         for i in range(plan["steps"]):
             h = self.action_embed(x)  # (B, H, Da)
             for j, blk in enumerate(self.blocks):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
@@ -59,7 +60,9 @@ def test_trains_resumes_and_refuses_too_few_demos(tiny_dataset, tmp_path, capsys
     IP.main(args + ["--steps", "3"])
     second = torch.load(out / "policy.pt", weights_only=False)
     assert second["step"] == 3
-    assert "step 2/3" in capsys.readouterr().out  # resumed, not restarted
+    log = capsys.readouterr().out
+    assert "step 2/3" in log  # resumed, not restarted
+    assert re.search(r"step 3 loss [\d.]+ val pos err [\d.]+ cm \(first frames [\d.]+ cm\)", log)
     with pytest.raises(SystemExit, match="has 4 demos"):
         IP.main([str(tiny_dataset), "--out", str(tmp_path / "other"), "--demos", "4", "--val", "1"])
     assert not (tmp_path / "other").exists()
