@@ -84,8 +84,8 @@ def test_predicted_chunk_is_the_unnormalized_model_output_for_the_same_noise(tra
 
 @pytest.mark.slow
 def test_the_compiled_policy_gives_eager_chunks_for_every_instruction_length(trained):
-    # inductor compiles the tiny run's graphs once (about a minute), with the instruction's
-    # length symbolic: instructions of other lengths reuse them
+    # inductor compiles the tiny run's graphs once (about two minutes on a fresh cache), with the
+    # instruction's length symbolic: instructions of other lengths reuse them
     run_dir, data = trained
     torch._dynamo.reset()
     torch._dynamo.utils.counters.clear()
@@ -96,8 +96,8 @@ def test_the_compiled_policy_gives_eager_chunks_for_every_instruction_length(tra
         obs["instruction"] = instruction
         noise = torch.randn(1, 8, schema.ACTION_DIM)
         np.testing.assert_allclose(compiled.predict_chunk(obs, noise), eager.predict_chunk(obs, noise), atol=1e-5)
-    frames = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    assert frames == 2  # the encoder and the sampling loop, each compiled once
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    assert graphs == 2  # the encoder and the sampling loop, each compiled once
 
 
 def test_aux_predictions_only_when_the_checkpoint_has_heads(trained):
