@@ -1,14 +1,22 @@
-"""Does a run's frozen stage-1 latent keep where the object is? A small CNN regresses the grasp
-position from pre-grasp frames, once from the latent and once from the raw pixels.
+"""Does a run's frozen stage-1 latent keep where the object is? Can a small CNN find the object
+in the pixels at all? A probe regresses the grasp position from frames of the demos.
 
-    python bench/object_position_probe.py RUN DATA.hdf5 [--seconds 120] [--held-out 0.1]
+    python bench/object_position_probe.py DATA.hdf5 --run RUN [--seconds 120] [--held-out 0.1]
+    python bench/object_position_probe.py DATA.hdf5 --net keypoints --first-frames [--shift 2] [--demos 200]
 
 The target of each frame is the demo's TCP xy at its first close command (where the expert
-grasps, i.e. the object), for every other frame before that close. The split is by episode, so
-held-out frames show layouts the probe never saw. Each probe trains for the same wall time. The
-printed medians compare the two inputs: if the latent is far worse than the pixels, stage 1
-loses the object; if both are far worse on held-out layouts than on training ones, the number
-of distinct layouts limits localisation.
+grasps, i.e. the object), for every other frame before that close, or (`--first-frames`) for
+each demo's first frame only: the home pose, where the images alone say where the object is.
+The split is by episode, so held-out frames show layouts the probe never saw. Each probe trains
+for the same wall time. With `--run`, the frozen latent is probed beside the pixels: if it is
+far worse, stage 1 loses the object. If both are far worse on held-out layouts than on training
+ones, the number of distinct layouts limits localisation.
+
+`--net pool` (default): stride-2 convolutions, average pooling and an MLP. `--net keypoints`:
+the pixel pathway's form (model/pixel_encoder.py: per camera, stride-2 3x3 convolutions with
+GroupNorm and GELU over RGB and coordinates, 32 spatial-softmax keypoints), an MLP on the
+keypoints of both cameras: what `pixel_waypoints` trains. `--shift N`: random shifts of up to N
+pixels per sample and camera in training (the pathway's `pixel_shift`).
 """
 
 from __future__ import annotations
@@ -27,19 +35,23 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model.autoencoder_stage import load_autoencoder  # noqa: E402
+from model.pixel_encoder import CameraEncoder, random_shift  # noqa: E402
 from model.runconfig import RunConfig  # noqa: E402
 
 
-def pre_grasp_frames(path: Path) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-    """(N, 3, H, 2W) float mosaics (third | wrist), (N, 2) grasp xy, (N,) episode index."""
+def pre_grasp_frames(path: Path, first_only: bool = False, demos: int | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """(N, 3, H, 2W) float mosaics (third | wrist), (N, 2) grasp xy, (N,) episode index: every
+    other frame before the first close, or each demo's first frame; the first `demos` demos."""
     images, targets, episodes = [], [], []
     with h5py.File(path, "r") as f:
-        names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[1]))
+        names = sorted(f["data"].keys(), key=lambda n: int(n.split("_")[1]))[:demos]
         for e, name in enumerate(names):
             g = f["data"][name]
             actions = g["actions"][:]
             t = int(np.argmax(actions[:, 9] >= 0.5))
-            mosaic = np.concatenate([g["obs/third_rgb"][:t:2], g["obs/wrist_rgb"][:t:2]], axis=2)
+            frames = slice(0, 1) if first_only else slice(0, t, 2)
+            mosaic = np.concatenate([g["obs/third_rgb"][frames], g["obs/wrist_rgb"][frames]], axis=2)
             images.append(mosaic)
             targets += [actions[t, :2]] * len(mosaic)
             episodes += [e] * len(mosaic)
@@ -58,14 +70,35 @@ def probe_net(channels: int, downsample: bool) -> nn.Sequential:
                          nn.Linear(128, 2))
 
 
-def fit(x: torch.Tensor, y: torch.Tensor, train: torch.Tensor, seconds: float, downsample: bool) -> tuple[nn.Module, int]:
-    net = probe_net(x.shape[1], downsample)
-    opt = torch.optim.AdamW(net.parameters(), 2e-3)
+class KeypointProbe(nn.Module):
+    """The pixel pathway's per-camera keypoint encoders (model/pixel_encoder.py), an MLP on the
+    keypoints of both cameras; `shift` > 0 shifts each camera's image in training."""
+
+    def __init__(self, cameras: int = 2, widths=(32, 64, 64), keypoints: int = 32, shift: int = 0):
+        super().__init__()
+        self.cameras, self.shift = cameras, shift
+        self.encoders = nn.ModuleList(CameraEncoder(tuple(widths), keypoints) for _ in range(cameras))
+        self.head = nn.Sequential(nn.Linear(cameras * 2 * keypoints, 128), nn.GELU(), nn.Linear(128, 2))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        views = x.chunk(self.cameras, dim=-1)
+        if self.training and self.shift > 0:
+            views = [random_shift(v, self.shift) for v in views]
+        return self.head(torch.cat([enc(v) for enc, v in zip(self.encoders, views)], dim=1))
+
+
+def fit(x: torch.Tensor, y: torch.Tensor, train: torch.Tensor, seconds: float, downsample: bool,
+        keypoints: bool = False, shift: int = 0) -> tuple[nn.Module, int]:
+    net = KeypointProbe(shift=shift) if keypoints else probe_net(x.shape[1], downsample)
+    opt = torch.optim.AdamW(net.parameters(), 1e-3 if keypoints else 2e-3)
     xs, ys = x[train], y[train]
     t0, steps = time.perf_counter(), 0
     while time.perf_counter() - t0 < seconds:
         idx = torch.randint(0, len(xs), (64,))
-        loss = ((net(xs[idx]) - ys[idx]) ** 2).mean()
+        inp = xs[idx]
+        if shift and not keypoints:
+            inp = torch.cat([random_shift(v, shift) for v in inp.chunk(2, dim=-1)], dim=-1)
+        loss = ((net(inp) - ys[idx]) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -75,40 +108,50 @@ def fit(x: torch.Tensor, y: torch.Tensor, train: torch.Tensor, seconds: float, d
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run", type=Path, help="a run folder with a finished stage 1 (autoencoder.safetensors)")
-    p.add_argument("data", type=Path, help="a dataset of pick demos at the run's resolution")
+    p.add_argument("data", type=Path, help="a dataset of pick demos (at the run's resolution with --run)")
+    p.add_argument("--run", type=Path, help="also probe this run's frozen stage-1 latent (autoencoder.safetensors)")
     p.add_argument("--seconds", type=float, default=120.0, help="training time of each probe")
     p.add_argument("--held-out", type=float, default=0.1, help="share of episodes held out")
+    p.add_argument("--net", choices=("pool", "keypoints"), default="pool", help="the pixel probe's network")
+    p.add_argument("--first-frames", action="store_true", help="each demo's first frame only (the home pose)")
+    p.add_argument("--shift", type=int, default=0, help="random shifts of up to N pixels in training")
+    p.add_argument("--demos", type=int, help="the first N demos of the file (default: all)")
     p.add_argument("--threads", type=int, default=2)
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    config = RunConfig.from_dict(json.loads((a.run / "config.json").read_text()))
-    ae = load_autoencoder(a.run, config.model, "cpu")
-    if ae is None:
-        sys.exit(f"error: {a.run} has no finished stage 1 (autoencoder.safetensors)")
-    x, y, ep = pre_grasp_frames(a.data)
-    if tuple(x.shape[-2:]) != (config.model.image_size[0], 2 * config.model.image_size[1]):
-        sys.exit(f"error: {a.data} is at {x.shape[-2]} px; the run's stage 1 was trained at {config.model.image_size[0]}")
-    with torch.no_grad():
-        z = torch.cat([ae.eval().encode(x[i:i + 256]) for i in range(0, len(x), 256)])
-    z = (z - z.mean((0, 2, 3), keepdim=True)) / z.std((0, 2, 3), keepdim=True)
+    x, y, ep = pre_grasp_frames(a.data, a.first_frames, a.demos)
+    probes = []
+    if a.run is not None:
+        config = RunConfig.from_dict(json.loads((a.run / "config.json").read_text()))
+        ae = load_autoencoder(a.run, config.model, "cpu")
+        if ae is None:
+            sys.exit(f"error: {a.run} has no finished stage 1 (autoencoder.safetensors)")
+        if tuple(x.shape[-2:]) != (config.model.image_size[0], 2 * config.model.image_size[1]):
+            sys.exit(f"error: {a.data} is at {x.shape[-2]} px; the run's stage 1 was trained at {config.model.image_size[0]}")
+        with torch.no_grad():
+            z = torch.cat([ae.eval().encode(x[i:i + 256]) for i in range(0, len(x), 256)])
+        z = (z - z.mean((0, 2, 3), keepdim=True)) / z.std((0, 2, 3), keepdim=True)
+        probes.append(("frozen latent", z, False, False))
+    probes.append((f"pixels ({a.net}{f', shift {a.shift}' if a.shift else ''})", x, True, a.net == "keypoints"))
     n_eps = int(ep.max()) + 1
     cut = n_eps - max(1, round(a.held_out * n_eps))
     train, test = torch.from_numpy(ep < cut), torch.from_numpy(ep >= cut)
     mean, std = y[train].mean(0), y[train].std(0)
     target = (y - mean) / std
-    print(f"{len(x)} pre-grasp frames of {n_eps} demos ({cut} train, {n_eps - cut} held out); "
-          f"pixels {tuple(x.shape[1:])}, latent {tuple(z.shape[1:])}; {a.seconds:.0f} s per probe")
+    kind = "first frames" if a.first_frames else "pre-grasp frames"
+    print(f"{len(x)} {kind} of {n_eps} demos ({cut} train, {n_eps - cut} held out); "
+          f"pixels {tuple(x.shape[1:])}; {a.seconds:.0f} s per probe")
     baseline = 100 * (y[test] - mean).norm(dim=1)
     print(f"{'predicting the mean':<16} held-out median {baseline.median():.1f} cm")
-    for name, inp, down in (("frozen latent", z, False), ("pixels", x, True)):
-        net, steps = fit(inp, target, train, a.seconds, down)
+    for name, inp, down, keypoints in probes:
+        shift = a.shift if inp is x else 0
+        net, steps = fit(inp, target, train, a.seconds, down, keypoints, shift)
         with torch.no_grad():
             err = {s: 100 * (net(inp[m][:2000]) * std + mean - y[m][:2000]).norm(dim=1) for s, m in
                    (("train", train), ("held-out", test))}
-        print(f"{name:<16} {steps} steps: grasp xy error, train median {err['train'].median():.1f} cm, "
-              f"held-out median {err['held-out'].median():.1f} cm (mean {err['held-out'].mean():.1f})")
+        print(f"{name:<16} {steps} steps: grasp xy error, train median {err['train'].median():.2f} cm, "
+              f"held-out median {err['held-out'].median():.2f} cm (mean {err['held-out'].mean():.2f})")
 
 
 if __name__ == "__main__":

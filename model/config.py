@@ -226,6 +226,16 @@ class ModelConfig:
     # current-frame group at the video width, so image and action tokens meet in the shared
     # self-attention of every block (as in the image policies that succeed here).
     pixel_input: str = "context"
+    # Weight of the pathway's waypoint loss (model/waypoints.py; ours): a training-only head on the
+    # keypoints regresses the episode's next grasp and release positions, read from the demo's own
+    # actions. 0 = off. Needs the keypoint pathway.
+    pixel_waypoints: float = 0.0
+    # Whether only the waypoint loss trains the pathway's convolutions and keypoints (ours): the
+    # experts read the keypoints without passing the action and video gradients back into them.
+    pixel_detach: bool = False
+    # Whether the waypoint head's prediction is also an input (ours): one more context token, a
+    # linear map of the six predicted coordinates; the head then belongs to the deployed model.
+    pixel_waypoint_input: bool = False
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -275,6 +285,15 @@ class ModelConfig:
             raise ValueError(f"pixel_input ({self.pixel_input!r}) must be one of {', '.join(PIXEL_INPUTS)}")
         if self.pixel_shift < 0:
             raise ValueError(f"pixel_shift ({self.pixel_shift}) must be >= 0")
+        self.pixel_waypoints = float(self.pixel_waypoints)
+        if self.pixel_waypoints < 0:
+            raise ValueError(f"pixel_waypoints ({self.pixel_waypoints}) must be >= 0")
+        if self.pixel_waypoints > 0 and (not self.pixel_widths or self.pixel_tokens != "keypoints"):
+            raise ValueError("pixel_waypoints needs the keypoint pixel pathway (pixel_widths set, pixel_tokens 'keypoints')")
+        if self.pixel_detach and self.pixel_waypoints <= 0:
+            raise ValueError("pixel_detach needs pixel_waypoints > 0: nothing else would train the pathway")
+        if self.pixel_waypoint_input and (self.pixel_waypoints <= 0 or self.pixel_input != "context"):
+            raise ValueError("pixel_waypoint_input needs pixel_waypoints > 0 and pixel_input 'context'")
         if self.pixel_keypoints < 1:
             raise ValueError(f"pixel_keypoints ({self.pixel_keypoints}) must be positive")
         if self.state_input not in STATE_INPUTS:

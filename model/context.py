@@ -20,21 +20,23 @@ import torch
 
 
 class ContextMixin:
-    def _observation_context(self, state, pixels) -> torch.Tensor | None:
+    def _observation_context(self, state, pixels, pixel_tokens=None) -> torch.Tensor | None:
         """The observation's own context tokens (B, n, Dt), read after the instruction's: the state
-        (state_input "context", as the reference code) and the pixel pathway's keypoint tokens."""
+        (state_input "context", as the reference code) and the pixel pathway's keypoint tokens
+        (`pixel_tokens` when the caller has computed them from `pixels` already)."""
         tokens = []
         if self.config.state_input == "context":
             tokens.append(self.state_embed(state)[:, None])  # (B, 1, Dt)
         if self.pixel_encoder is not None and self.config.pixel_input == "context":
-            tokens.append(self.pixel_encoder(pixels, state.dtype))  # (B, n_cameras, Dt)
+            tokens.append(self.pixel_encoder(pixels, state.dtype) if pixel_tokens is None
+                          else pixel_tokens.to(state.dtype))  # (B, n_cameras, Dt)
         return torch.cat(tokens, dim=1) if tokens else None
 
-    def _text_contexts(self, text, text_mask, state=None, pixels=None):
+    def _text_contexts(self, text, text_mask, state=None, pixels=None, pixel_tokens=None):
         """Text states projected to each expert, and the key-padding mask (B, 1, 1, L) of the
         cross-attention (always passed: deciding to drop it would need a host sync). The
         observation's context tokens (state, pixels) are appended to the text first."""
-        obs = self._observation_context(state, pixels)
+        obs = self._observation_context(state, pixels, pixel_tokens)
         if obs is not None:
             text = torch.cat([text, obs.to(text.dtype)], dim=1)  # (B, L + n, Dt)
             text_mask = torch.cat([text_mask.bool(), text_mask.new_ones(obs.shape[:2], dtype=torch.bool)], 1)

@@ -223,8 +223,12 @@ class NormStats:
         half = np.where(half < CONSTANT_SPAN / 2, 1.0, half).astype(np.float32)
         return ((hi + lo) / 2).astype(np.float32), half
 
+    def action_center_half(self) -> tuple[np.ndarray, np.ndarray]:
+        """(A,) centre and half-range of the action normalization."""
+        return self._center_half(self.action_min, self.action_max)
+
     def normalize_actions(self, a):
-        c, h = self._center_half(self.action_min, self.action_max)
+        c, h = self.action_center_half()
         return ((a - c) / h).astype(np.float32)
 
     def unnormalize_actions(self, a):
@@ -341,9 +345,12 @@ def assemble_batch(
     with_depth: bool,
     with_seg: bool,
     with_pixels: bool = False,
+    waypoints: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """The batch of docs/architecture.md for windows starting at `starts`, as numpy arrays;
-    with_pixels adds the current frame's mosaic (the pixel pathway's input)."""
+    with_pixels adds the current frame's mosaic (the pixel pathway's input), `waypoints` (the
+    per-frame positions (N, 6) and whether each is ahead (N, 2), model/waypoints.py) the current
+    frame's rows."""
     w = window_index(store, starts, spec)
     cur = np.asarray(starts, np.int64)[:, None]  # (B, 1)
     frames = np.concatenate([cur, w["frames"]], axis=1)  # (B, 1+K)
@@ -363,6 +370,8 @@ def assemble_batch(
         batch["seg"] = store.seg[w["frames"]].astype(np.int64)  # (B, K, Ho, Wo)
     if with_pixels:  # as the autoencoder's input: (B, 3, H, nW) float in [0, 1]
         batch["pixels"] = store.rgb[cur[:, 0]].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
+    if waypoints is not None:
+        batch["waypoints"], batch["waypoints_ahead"] = waypoints[0][cur[:, 0]], waypoints[1][cur[:, 0]]  # (B, 6), (B, 2)
     return batch
 
 

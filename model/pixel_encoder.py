@@ -32,6 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig
+from .waypoints import WaypointHead
 
 
 def _groups(channels: int) -> int:
@@ -123,6 +124,7 @@ class PixelEncoder(nn.Module):
         self.cameras = len(cfg.cameras)
         self.shift = cfg.pixel_shift
         self.grid = cfg.pixel_tokens == "grid"
+        self.detach = cfg.pixel_detach  # the tokens carry no gradient back into the keypoints
         dim = cfg.text_dim if cfg.pixel_input == "context" else cfg.video_dim
         if self.grid:
             self.encoders = nn.ModuleList(GridCameraEncoder(cfg.pixel_widths, cfg.pixel_grid, dim)
@@ -132,15 +134,30 @@ class PixelEncoder(nn.Module):
             k = cfg.pixel_keypoints
             self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k) for _ in cfg.cameras)
             self.proj = nn.ModuleList(nn.Linear(2 * k, dim) for _ in cfg.cameras)
+        # pixel_waypoint_input: the waypoint head's prediction as one more token (model/waypoints.py)
+        self.waypoint_head = WaypointHead(len(cfg.cameras) * 2 * cfg.pixel_keypoints) if cfg.pixel_waypoint_input else None
+        self.waypoint_proj = nn.Linear(6, dim) if cfg.pixel_waypoint_input else None
 
     def forward(self, pixels: torch.Tensor | None, dtype=None) -> torch.Tensor:
         """pixels (B, 3, H, n*W) -> (B, n * T, D), T tokens per camera in mosaic order; D is the
         text width (pixel_input "context") or the video width ("token")."""
+        return self.encode(pixels, dtype)[0]
+
+    def encode(self, pixels: torch.Tensor | None, dtype=None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(the tokens of `forward`, the keypoint coordinates (B, n * 2K) of every camera, or None
+        for grid tokens): the waypoint head (model/waypoints.py) reads the latter. With
+        pixel_waypoint_input the tokens end with one more, the head's prediction."""
         if pixels is None:
             raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
         views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
         if self.training and self.shift > 0:
             views = [random_shift(v, self.shift) for v in views]
         if self.grid:
-            return torch.cat([enc(v) for enc, v in zip(self.encoders, views)], dim=1)
-        return torch.stack([p(enc(v)) for enc, p, v in zip(self.encoders, self.proj, views)], dim=1)
+            return torch.cat([enc(v) for enc, v in zip(self.encoders, views)], dim=1), None
+        points = [enc(v) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
+        read = [k.detach() for k in points] if self.detach else points
+        tokens, keypoints = torch.stack([p(k) for p, k in zip(self.proj, read)], dim=1), torch.cat(points, dim=1)
+        if self.waypoint_head is not None:
+            way = self.waypoint_head(keypoints.detach() if self.detach else keypoints)  # (B, 6)
+            tokens = torch.cat([tokens, self.waypoint_proj(way.detach() if self.detach else way)[:, None]], dim=1)
+        return tokens, keypoints

@@ -187,7 +187,7 @@ _BLANK_INSTRUCTION = "pick up the cube"  # compiles the graph (any instruction o
 def _build_model(cfg, state_dict: dict, folder: Path):
     """The network with exactly the checkpoint's tensors; an export (no heads) loads fine."""
     model = GeoSemWAM(cfg)
-    has_aux = any(k.startswith(TRAINING_ONLY_PREFIXES) for k in state_dict)
+    has_aux = any(k.startswith("dense.") for k in state_dict)  # the dense heads (not the waypoint head)
     result = model.load_state_dict(state_dict, strict=False)
     missing = [k for k in result.missing_keys if not k.startswith(TRAINING_ONLY_PREFIXES)]
     if missing or result.unexpected_keys:

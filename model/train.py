@@ -196,7 +196,7 @@ def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, d
 def _log_step(t: _Training, gnorm: float, dist: Dist, log: MetricsLog, bar) -> None:
     t.terms = mean_over_ranks(t.terms, dist)
     rate = t.samples_per_s()
-    bar.set_postfix({k: f"{t.terms[k]:.3f}" for k in ("loss",) + LOSS_KEYS if k in t.terms} | {"sps": f"{rate:.0f}"})
+    bar.set_postfix({k: f"{t.terms[k]:.3f}" for k in ("loss",) + LOSS_KEYS + ("way",) if k in t.terms} | {"sps": f"{rate:.0f}"})
     log.write({"stage": "wam", "step": t.step, **t.terms, "grad_norm": gnorm,
                "lr": t.sched.get_last_lr()[0], "samples_per_s": rate})
 

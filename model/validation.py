@@ -36,6 +36,7 @@ def validate(model, data: WAMData, cfg, device) -> dict:
     pos_err, rot_err, grip_err, grip_acc, n_act = 0.0, 0.0, 0.0, 0.0, 0
     seg_hits = seg_total = 0
     absrel_sum = absrel_n = 0.0
+    grasp_err, place_err = [], []
     n_cls = len(schema.CLASS_NAMES)
     inter, union = np.zeros(n_cls), np.zeros(n_cls)
     with torch.random.fork_rng(devices=[]):
@@ -56,6 +57,10 @@ def validate(model, data: WAMData, cfg, device) -> dict:
             grip_err += np.abs(pred[..., 9] - true[..., 9])[m].sum()
             grip_acc += ((pred[..., 9] > 0.5) == (true[..., 9] > 0.5))[m].sum()
             n_act += int(m.sum())
+            if model.waypoints() is not None:
+                g, p = _waypoint_errors(model, b, data)
+                grasp_err.append(g)
+                place_err.append(p)
             heads = dense_predictions(model, b["latents"][:, 0], b["latents"][:, 1:], b["state"], b["text"],
                                       b["text_mask"], pixels=b.get("pixels"))
             fm = b["frame_mask"].cpu().numpy()  # (B, K)
@@ -79,6 +84,10 @@ def validate(model, data: WAMData, cfg, device) -> dict:
         "val_action_gripper_err": float(grip_err / max(n_act, 1)),
         "val_action_gripper_acc": float(grip_acc / max(n_act, 1)),
     })
+    if grasp_err:
+        for name, errs in (("grasp", np.concatenate(grasp_err)), ("place", np.concatenate(place_err))):
+            if len(errs):
+                metrics[f"val_waypoint_{name}_err_m"] = float(np.median(errs))
     if absrel_n:
         metrics["val_depth_absrel"] = float(absrel_sum / absrel_n)
     if seg_total:
@@ -86,3 +95,14 @@ def validate(model, data: WAMData, cfg, device) -> dict:
         metrics["val_seg_pixel_acc"] = float(seg_hits / seg_total)
         metrics["val_seg_miou"] = float((inter[present] / union[present]).mean())
     return metrics
+
+
+def _waypoint_errors(model, b: dict, data: WAMData) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (m) of the waypoint head's grasp and place positions from the demo's, over the
+    windows where each is still ahead."""
+    _, keypoints = model.pixel_encoder.encode(b["pixels"])
+    pred, true = model.waypoints()(keypoints).float().cpu().numpy(), b["waypoints"].cpu().numpy()
+    half = data.stats.action_center_half()[1][:3]
+    dist = np.linalg.norm((pred - true).reshape(-1, 2, 3) * half, axis=-1)  # (B, 2), normalized -> metres
+    ahead = b["waypoints_ahead"].cpu().numpy()
+    return dist[ahead[:, 0], 0], dist[ahead[:, 1], 1]

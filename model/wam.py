@@ -13,15 +13,14 @@ Joint token sequence (video expert stream first, then the action expert stream):
 The robot state reaches both experts as one more token of the cross-attention context, after
 the instruction's tokens (ModelConfig.state_input "context", the reference code's path; the pixel
 pathway's keypoint tokens follow it: model/context.py). With state_input "token" it is one more
-token of the video expert's CUR group instead:
-every group attends to CUR, so both experts see it, and CUR never attends outside itself, so
-it does not break the K/V cache; its 3D RoPE position is (t = -1, 0, 0), just before frame 0.
-The pixel pathway's tokens join CUR the same way with pixel_input "token" (after the state
-token, at frame 0 and the centre of their image cell).
+token of the video expert's CUR group instead: every group attends to CUR, so both experts see
+it, and CUR never attends outside itself, so it does not break the K/V cache; its 3D RoPE
+position is (t = -1, 0, 0), just before frame 0. The pixel pathway's tokens join CUR the same
+way with pixel_input "token" (after the state token, at frame 0 and the centre of their cell).
 
 The deployable path is: video expert once over CUR (prefill, per-layer K/V cached), then H action
-tokens alone for `sample_steps` Euler steps. Dense heads (`dense.*`) are training only and not
-in `inference_state_dict()`.
+tokens alone for `sample_steps` Euler steps. Dense heads (`dense.*`) and the waypoint head
+(`waypoint_head.*`) are training only and not in `inference_state_dict()`.
 """
 
 from __future__ import annotations
@@ -36,8 +35,9 @@ from .dpt import DenseHeads
 from .layers import StateEmbedding, batch_mean, masked_mean, patchify, rope_1d, rope_3d, rope_rotations, unpatchify
 from .mot import FinalLayer, MoTBlock, Part, TextProjection, TimeEmbedding
 from .pixel_encoder import PixelEncoder
+from .waypoints import WaypointHead
 
-TRAINING_ONLY_PREFIXES = ("dense.",)
+TRAINING_ONLY_PREFIXES = ("dense.", "waypoint_head.")
 
 
 class GeoSemWAM(ContextMixin, nn.Module):
@@ -70,6 +70,10 @@ class GeoSemWAM(ContextMixin, nn.Module):
         self.video_head = FinalLayer(Dv, C * p * p) if cfg.loss.rgb > 0 else None
         geo, sem = cfg.loss.geo > 0, cfg.loss.sem > 0
         self.dense = DenseHeads(cfg, geometry=geo, semantic=sem) if (geo or sem) else None
+        # The pathway's waypoint head (model/waypoints.py; ours): training only like the dense heads,
+        # unless its prediction is an input (pixel_waypoint_input: the pathway holds it).
+        training_head = cfg.pixel_waypoints and not cfg.pixel_waypoint_input
+        self.waypoint_head = WaypointHead(len(cfg.cameras) * 2 * cfg.pixel_keypoints) if training_head else None
         self._build_positions()
         self.initialize_weights()
 
@@ -151,12 +155,11 @@ class GeoSemWAM(ContextMixin, nn.Module):
     @property
     def camera_columns(self) -> dict[str, slice]:
         """Token-grid columns of each camera (cameras side by side in the mosaic)."""
-        gw, n = self.config.token_grid[1], len(self.config.cameras)
-        per = gw // n
+        per = self.config.token_grid[1] // len(self.config.cameras)
         return {c: slice(i * per, (i + 1) * per) for i, c in enumerate(self.config.cameras)}
 
     def inference_state_dict(self) -> dict[str, torch.Tensor]:
-        """The tensors of the deployable model: everything but the training-only dense heads."""
+        """The tensors of the deployable model: everything but the training-only heads."""
         return {k: v for k, v in self.state_dict().items() if not k.startswith(TRAINING_ONLY_PREFIXES)}
 
     def load_inference_state_dict(self, state: dict[str, torch.Tensor]) -> None:
@@ -172,9 +175,9 @@ class GeoSemWAM(ContextMixin, nn.Module):
         )
 
     # Token construction ---------------------------------------------------------------------
-    def _video_parts(self, video_latents, state, s_video, pixels=None) -> list[Part]:
-        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state + pixel
-        tokens, each when it is an input there)] + [FUT] if F > 1."""
+    def _video_parts(self, video_latents, state, s_video, pixels=None, pixel_tokens=None) -> list[Part]:
+        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state + pixel tokens,
+        each when it is an input there; `pixel_tokens` when computed already)] + [FUT] if F > 1."""
         cfg = self.config
         B, Fr = video_latents.shape[:2]
         N = cfg.tokens_per_frame
@@ -184,7 +187,8 @@ class GeoSemWAM(ContextMixin, nn.Module):
             cur = torch.cat([cur, self.state_embed(state)[:, None]], dim=1)  # (B, N + 1, Dv)
             ang = torch.cat([ang, self.rope_state])  # (N + 1, hd/2)
         if self.pixel_encoder is not None and cfg.pixel_input == "token":
-            cur = torch.cat([cur, self.pixel_encoder(pixels, x.dtype)], dim=1)  # (B, N (+1) + P, Dv)
+            tokens = self.pixel_encoder(pixels, x.dtype) if pixel_tokens is None else pixel_tokens.to(x.dtype)
+            cur = torch.cat([cur, tokens], dim=1)  # (B, N (+1) + P, Dv)
             ang = torch.cat([ang, self.rope_pixels])
         zero = torch.zeros(B, 1, device=x.device, dtype=x.dtype)
         if Fr == 1:
@@ -208,15 +212,19 @@ class GeoSemWAM(ContextMixin, nn.Module):
             raise ValueError(f"action chunk length {H} exceeds the model's chunk_size {self.config.chunk_size}")
 
     # Joint pass (training, imagine) ---------------------------------------------------------
-    def _joint(self, video_latents, s_video, actions_noisy, s_action, state, text, text_mask, taps=(), pixels=None):
-        """Full MoT pass. video_latents (B, 1+K, C, h, w) with frame 0 clean.
+    def _joint(self, video_latents, s_video, actions_noisy, s_action, state, text, text_mask, taps=(), pixels=None,
+               pixel_tokens=None):
+        """Full MoT pass. video_latents (B, 1+K, C, h, w) with frame 0 clean. `pixel_tokens`: the
+        pathway's output for `pixels`, when the caller has it already (the waypoint loss).
 
         Returns (video out (B, K*N, Dv) future tokens or None, action out (B, H, Da), action time
         emb, video time emb of FUT, {tap: (B, K*N, Dv)}).
         """
         Fr = video_latents.shape[1]
-        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixels)
-        video = self._video_parts(video_latents, state, s_video, pixels)
+        if self.pixel_encoder is not None and pixel_tokens is None:
+            pixel_tokens = self.pixel_encoder(pixels)
+        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixels, pixel_tokens)
+        video = self._video_parts(video_latents, state, s_video, pixels, pixel_tokens)
         action, emb_a = self._action_part(actions_noisy, s_action)
         tapped = {}
         for i, (blk, ckv) in enumerate(zip(self.blocks, self._context_kv(ctx_v, ctx_a))):
@@ -238,13 +246,8 @@ class GeoSemWAM(ContextMixin, nn.Module):
         v_vid = None
         if self.video_head is not None:
             cfg = self.config
-            v_vid = unpatchify(
-                self.video_head(xv, emb_v),
-                future_noisy.shape[1],
-                cfg.autoencoder.latent_channels,
-                cfg.token_grid,
-                cfg.patch_size,
-            )
+            v_vid = unpatchify(self.video_head(xv, emb_v), future_noisy.shape[1], cfg.autoencoder.latent_channels,
+                               cfg.token_grid, cfg.patch_size)
         return v_vid, v_act
 
     # Training objective ---------------------------------------------------------------------
@@ -281,9 +284,10 @@ class GeoSemWAM(ContextMixin, nn.Module):
             # plain: no future frame enters the network, so no video or dense loss can exist.
             s_v, video = None, lat[:, :1]
         taps = cfg.dense_taps if self.dense is not None else ()
-        xv, xa, emb_a, emb_v, tapped = self._joint(
-            video, s_v, a_noisy, s_a, batch["state"], batch["text"], batch["text_mask"], taps, batch.get("pixels")
-        )
+        # The pathway runs once: its tokens feed the experts, its keypoints the waypoint head.
+        pixel_tokens, keypoints = self.pixel_encoder.encode(batch.get("pixels")) if self.pixel_encoder is not None else (None, None)
+        xv, xa, emb_a, emb_v, tapped = self._joint(video, s_v, a_noisy, s_a, batch["state"], batch["text"],
+                                                   batch["text_mask"], taps, batch.get("pixels"), pixel_tokens)
         # Action flow loss: MSE per step, padded steps masked, optionally the bell weight per sample.
         err_a = (self.action_head(xa, emb_a) - flow.velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
         per, valid = masked_mean(err_a, batch.get("action_mask"))
@@ -302,7 +306,13 @@ class GeoSemWAM(ContextMixin, nn.Module):
             gate = cfg.dense.gate_weight(s_v)  # (B,) or None: which noise levels the heads learn from
             out.update(self.dense.losses([tapped[t] for t in taps], K, batch, frame_mask, gate))
         out["loss"] = w.rgb * out["rgb"] + w.geo * out["geo"] + w.sem * out["sem"] + w.act * out["act"]
+        if cfg.pixel_waypoints:
+            out["way"] = self.waypoints().loss(keypoints, batch["waypoints"], batch["waypoints_ahead"])
+            out["loss"] = out["loss"] + cfg.pixel_waypoints * out["way"]
         return out
+
+    def waypoints(self) -> nn.Module | None:  # the waypoint head, wherever it is (or None)
+        return self.waypoint_head if self.waypoint_head is not None else getattr(self.pixel_encoder, "waypoint_head", None)
 
     @staticmethod
     def _weight(s, shift, on: bool):

@@ -22,6 +22,7 @@ from model.rng import seed_everything
 from model.runconfig import RunConfig
 from model.runlog import MetricsLog
 from model.text import TextEncoder
+from model.waypoints import normalize_waypoints, waypoint_targets
 
 
 @dataclass
@@ -40,6 +41,9 @@ class WAMData:
     latent_mean: np.ndarray  # (C,)
     latent_std: np.ndarray  # (C,)
     with_pixels: bool = False  # the model has a pixel pathway: batches carry the current frame
+    # ((N, 6) normalized grasp and place positions, (N, 2) whether each is ahead) per frame
+    # (model/waypoints.py), or None
+    waypoints: tuple[np.ndarray, np.ndarray] | None = None
 
     def stats_dict(self) -> dict:
         """stats.json: normalization of actions, state and latents, and the split."""
@@ -55,7 +59,7 @@ class WAMData:
 
     def batch(self, starts) -> dict[str, np.ndarray]:
         return D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
-                                self.with_depth, self.with_seg, self.with_pixels)
+                                self.with_depth, self.with_seg, self.with_pixels, self.waypoints)
 
     def val_starts(self, n: int) -> np.ndarray:
         """A fixed, evenly spaced set of held-out window starts (the same at every validation)."""
@@ -151,6 +155,10 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
         latents, lat_mean, lat_std = _latents(ae, store, train_eps, device, run_dir, stats, dist)
     text = encode_text(store.instructions)
     spec = D.WindowSpec(model_cfg.chunk_size, model_cfg.future_frames, model_cfg.frame_stride)
+    waypoints = None
+    if model_cfg.pixel_waypoints > 0:
+        points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length)
+        waypoints = (normalize_waypoints(points, *norm.action_center_half()), ahead)
     data = WAMData(store, spec, norm, latents, text, train_eps, val_eps, need_depth, need_seg,
-                   lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths))
+                   lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths), waypoints=waypoints)
     return data, ae, ae_psnr

@@ -1,0 +1,82 @@
+"""Waypoint supervision of the pixel pathway (ours, not the paper's): a training-only head.
+
+    points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length)  # (N, 6) m, (N, 2)
+    head = WaypointHead(in_dim)                           # cfg.pixel_waypoints > 0
+    loss = head.loss(keypoints, batch["waypoints"], batch["waypoints_ahead"])  # PixelEncoder.encode's keypoints
+
+Why. The action loss teaches the pathway where the object is only through the few windows whose
+chunk heads for it from a pose that does not already say so (the reach from the home pose is
+1-2% of the windows), and the policies trained on it reach for where objects usually are
+(docs/first-runs.md). The same conv encoder and spatial softmax, regressing where the gripper
+will close from the first frame alone, localise the object to about 0.6 cm on held-out layouts
+after a few minutes of CPU. So the pathway's keypoints are also asked, at every window, for the
+episode's next two waypoints: the TCP position of the next gripper close (the grasp) and of the
+release that follows (the place), read from the demonstration's own actions, each for as long
+as it lies ahead. No simulator label
+is involved: every variant has its actions, so `rgb` and `plain` can use it as much as `geosem`.
+
+Like the dense heads of the paper, the head exists in training only: the deployed policy does
+not compute it (its parameters are under TRAINING_ONLY_PREFIXES, model/wam.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+# The gripper command (action dim 9, schema convention: 0 open, 1 closed) counts as closed at or above this.
+GRIPPER_CLOSED = 0.5
+GRIPPER_DIM = 9
+
+
+def waypoint_targets(actions: np.ndarray, episode_start: np.ndarray, episode_length: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame t: (N, 6) float32 the commanded TCP positions (m, base frame) at the start of the
+    first closed-gripper phase that has not ended by t (the grasp) and at its end (the release;
+    the episode's last action when the gripper never reopens), and (N, 2) bool whether each is
+    still ahead of t. Once the gripper holds the object its grasp point lies in the past and the
+    image no longer shows it; after the last release neither is ahead: those entries are masked
+    (their positions are the last phase's, or the episode's last action)."""
+    out = np.empty((len(actions), 6), np.float32)
+    ahead = np.zeros((len(actions), 2), bool)
+    for start, length in zip(np.asarray(episode_start), np.asarray(episode_length)):
+        a = actions[start : start + length]
+        closed = a[:, GRIPPER_DIM] >= GRIPPER_CLOSED
+        edges = np.diff(closed.astype(np.int8), prepend=0, append=0)
+        closes, opens = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # phase k: [closes[k], opens[k])
+        points = np.tile(a[-1, :3], (length, 2))
+        mask = np.zeros((length, 2), bool)
+        t = np.arange(length)
+        # Walk the phases backwards so that the earliest unfinished phase wins for each frame.
+        for c, o in zip(closes[::-1], opens[::-1]):
+            before_end = t < o
+            points[before_end] = np.concatenate([a[c, :3], a[min(o, length - 1), :3]])
+            mask[before_end] = np.stack([t[before_end] <= c, np.ones(before_end.sum(), bool)], axis=1)
+        out[start : start + length], ahead[start : start + length] = points, mask
+    return out, ahead
+
+
+def normalize_waypoints(points: np.ndarray, action_center: np.ndarray, action_half: np.ndarray) -> np.ndarray:
+    """(..., 6) metres -> the action normalization's [-1, 1] of the position dims, twice."""
+    c, h = np.tile(action_center[:3], 2), np.tile(action_half[:3], 2)
+    return ((points - c) / h).astype(np.float32)
+
+
+class WaypointHead(nn.Module):
+    """(B, n_cameras * 2K) keypoint coordinates -> (B, 6) normalized grasp and place positions."""
+
+    def __init__(self, in_dim: int, hidden: int = 256):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+                                 nn.Linear(hidden, 6))
+
+    def forward(self, keypoints: torch.Tensor) -> torch.Tensor:
+        return self.net(keypoints)
+
+    def loss(self, keypoints: torch.Tensor, target: torch.Tensor, ahead: torch.Tensor) -> torch.Tensor:
+        """Squared error per coordinate, averaged over the waypoints still ahead (`ahead` (B, 2));
+        0 for a batch with none."""
+        err = (self.forward(keypoints).float() - target.float()).pow(2).view(-1, 2, 3).mean(-1)  # (B, 2)
+        w = ahead.to(err.dtype)
+        return (err * w).sum() / w.sum().clamp_min(1.0)

@@ -1,0 +1,178 @@
+"""The pathway's waypoint head (ModelConfig.pixel_waypoints): targets read from the demo's own
+actions, a loss that reaches the pathway, a head the deployed policy never holds, and training
+with it off unchanged."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from model import train as T
+from model.policy import WAMPolicy
+from model.runconfig import RunConfig
+from model.waypoints import normalize_waypoints, waypoint_targets
+from model.wam import GeoSemWAM
+from test_model_wam import make_batch
+from test_pixel_pathway import WIDTHS, config, inputs
+from test_train_loop import tiny_config, wam_records
+
+torch.set_num_threads(1)
+
+
+def _episode(grip: list[float], start: float = 0.0) -> np.ndarray:
+    """Actions whose TCP x is start + t (so each waypoint's x names its frame) and gripper `grip`."""
+    a = np.zeros((len(grip), 10), np.float32)
+    a[:, 0] = start + np.arange(len(grip))
+    a[:, 1] = 10.0 * a[:, 0]
+    a[:, 9] = grip
+    return a
+
+
+def test_each_frame_gets_the_next_unfinished_grasp_and_its_release():
+    # two pick-and-place phases: closed over frames 2-3 and 6-7, open again at 4 and 8
+    a = _episode([0, 0, 1, 1, 0, 0, 1, 1, 0, 0])
+    # a second episode that grasps at frame 1 and never releases
+    b = _episode([0, 1, 1, 1], start=100.0)
+    points, ahead = waypoint_targets(np.concatenate([a, b]), np.array([0, 10]), np.array([10, 4]))
+    grasp_x, place_x = points[:, 0], points[:, 3]
+    np.testing.assert_array_equal(grasp_x[:10], [2, 2, 2, 2, 6, 6, 6, 6, 9, 9])  # after the last release: the end
+    np.testing.assert_array_equal(place_x[:10], [4, 4, 4, 4, 8, 8, 8, 8, 9, 9])
+    np.testing.assert_array_equal(grasp_x[10:], [101, 101, 101, 101])
+    np.testing.assert_array_equal(place_x[10:], [103, 103, 103, 103])  # the episode's last action
+    # a grasp point is supervised up to its close, a release up to its opening, nothing after the last
+    np.testing.assert_array_equal(ahead[:10, 0], [1, 1, 1, 0, 1, 1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(ahead[:10, 1], [1, 1, 1, 1, 1, 1, 1, 1, 0, 0])
+    np.testing.assert_array_equal(ahead[10:, 0], [1, 1, 0, 0])
+    np.testing.assert_array_equal(ahead[10:, 1], [1, 1, 1, 1])
+    np.testing.assert_array_equal(points[:, 1], 10.0 * points[:, 0])  # y comes from the same frame
+    n = normalize_waypoints(points, np.full(10, 1.0, np.float32), np.full(10, 2.0, np.float32))
+    np.testing.assert_allclose(n[:, 0], (points[:, 0] - 1.0) / 2.0)
+
+
+def test_the_waypoint_loss_trains_the_pathway_and_is_needed_only_with_keypoints():
+    torch.manual_seed(0)
+    cfg = config(pixel_widths=WIDTHS, pixel_waypoints=0.5)
+    model = GeoSemWAM(cfg)
+    x = inputs(cfg)
+    ahead = torch.tensor([[True, True], [False, True]])
+    batch = {**make_batch(cfg, B=2), "pixels": x["pixels"], "waypoints": torch.rand(2, 6) * 2 - 1,
+             "waypoints_ahead": ahead}
+    out = model(batch)
+    assert out["way"] > 0
+    # the loss averages the waypoints still ahead: what lies behind changes nothing
+    moved = {**batch, "waypoints": batch["waypoints"].clone()}
+    moved["waypoints"][1, :3] += 5.0  # sample 1's grasp is behind it
+    torch.manual_seed(0)
+    model_b = GeoSemWAM(cfg)
+    torch.testing.assert_close(model_b.waypoint_head.loss(model_b.pixel_encoder.encode(x["pixels"])[1],
+                                                          moved["waypoints"], ahead),
+                               model_b.waypoint_head.loss(model_b.pixel_encoder.encode(x["pixels"])[1],
+                                                          batch["waypoints"], ahead))
+    plain = out["loss"] - 0.5 * out["way"]
+    torch.testing.assert_close(plain, cfg.loss.rgb * out["rgb"] + cfg.loss.geo * out["geo"] + cfg.loss.sem * out["sem"]
+                               + cfg.loss.act * out["act"])
+    out["way"].backward()
+    assert model.pixel_encoder.encoders[0].features[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="keypoint pixel pathway"):
+        config(pixel_waypoints=1.0)
+    with pytest.raises(ValueError, match="keypoint pixel pathway"):
+        config(pixel_widths=WIDTHS, pixel_tokens="grid", pixel_waypoints=1.0)
+
+
+def test_the_head_learns_the_waypoints_of_a_fixed_batch():
+    torch.manual_seed(0)
+    cfg = config(pixel_widths=WIDTHS, pixel_waypoints=1.0)
+    model = GeoSemWAM(cfg)
+    pixels = inputs(cfg, B=8)["pixels"]
+    target = torch.rand(8, 6) * 2 - 1
+    params = list(model.pixel_encoder.parameters()) + list(model.waypoint_head.parameters())
+    opt = torch.optim.Adam(params, 3e-3)
+    first = None
+    for _ in range(150):
+        loss = model.waypoint_head.loss(model.pixel_encoder.encode(pixels)[1], target, torch.ones(8, 2, dtype=torch.bool))
+        first = first if first is not None else loss.item()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.05 * first
+
+
+def _observation(path) -> dict:
+    import h5py
+
+    with h5py.File(path) as f:
+        g = f["data"]["demo_0"]
+        obs = {k: g["obs"][k][3] for k in g["obs"]}
+        obs["instruction"] = str(g.attrs["instruction"])
+    return obs
+
+
+def test_a_run_with_waypoints_logs_them_and_deploys_without_the_head(tiny_dataset, tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = tiny_config(tiny_dataset, steps=4, ckpt_every=4, ae_steps=4)
+    cfg.model = type(cfg.model).from_dict({**cfg.model.to_dict(), "pixel_widths": WIDTHS, "pixel_waypoints": 1.0})
+    T.run(run_dir, cfg, progress=False)
+    wam = wam_records(run_dir)
+    assert wam and all(r["way"] > 0 for r in wam)
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert any("val_waypoint_grasp_err_m" in r for r in rows)
+    from safetensors.torch import load_file
+
+    exported = load_file(run_dir / "export" / "model.safetensors")
+    assert not any(k.startswith("waypoint_head.") for k in exported)  # the deployed model has no head
+    policy = WAMPolicy(run_dir / "export")
+    assert policy.act(_observation(tiny_dataset)).shape == (policy.chunk_size, 10)
+    saved = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+    assert saved.model.pixel_waypoints == 1.0
+    assert policy.model.waypoint_head is not None  # built from the config, unused at inference
+    assert not any(k.startswith("waypoint_head.") for k in policy.model.inference_state_dict())
+    assert any(k.startswith("waypoint_head.") for k in policy.model.state_dict())
+
+
+def test_with_pixel_detach_only_the_waypoint_loss_trains_the_keypoints():
+    torch.manual_seed(0)
+    cfg = config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True)
+    model = GeoSemWAM(cfg)
+    for p in model.parameters():  # past the zero-initialised gates and heads
+        p.data.add_(torch.randn_like(p) * 0.05)
+    x = inputs(cfg)
+    batch = {**make_batch(cfg, B=2), "pixels": x["pixels"], "waypoints": torch.rand(2, 6) * 2 - 1,
+             "waypoints_ahead": torch.ones(2, 2, dtype=torch.bool)}
+    out = model(batch)
+    conv, proj = model.pixel_encoder.encoders[0].features[0].weight, model.pixel_encoder.proj[0].weight
+    out["act"].backward(retain_graph=True)
+    assert conv.grad is None or conv.grad.abs().sum() == 0  # the action loss stops at the keypoints
+    assert proj.grad.abs().sum() > 0  # and still trains how the experts read them
+    model.zero_grad()
+    out["way"].backward()
+    assert conv.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="pixel_detach"):
+        config(pixel_widths=WIDTHS, pixel_detach=True)
+
+
+def test_the_predicted_waypoints_as_an_input_are_deployed_and_cached_like_the_other_tokens():
+    torch.manual_seed(0)
+    cfg = config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True, pixel_waypoint_input=True)
+    model = GeoSemWAM(cfg)
+    for p in model.parameters():
+        p.data.add_(torch.randn_like(p) * 0.05)
+    assert model.waypoint_head is None and model.waypoints() is model.pixel_encoder.waypoint_head
+    assert any(k.startswith("pixel_encoder.waypoint_head.") for k in model.inference_state_dict())
+    x = inputs(cfg)
+    tokens, keypoints = model.pixel_encoder.encode(x["pixels"])
+    assert tokens.shape == (2, len(cfg.cameras) + 1, cfg.text_dim)  # one per camera, then the waypoints
+    torch.testing.assert_close(tokens[:, -1], model.pixel_encoder.waypoint_proj(model.waypoints()(keypoints)))
+    # the cached path (prefill) reads the same tokens as the joint pass
+    s = torch.full((2,), 0.7)
+    video = x["latent0"][:, None]
+    _, xa, emb, _, _ = model._joint(video, None, x["noise"], s, x["state"], x["text"], x["text_mask"], pixels=x["pixels"])
+    joint = model.action_head(xa, emb)
+    cache, _ = model.prefill(x["latent0"], x["state"], x["text"], x["text_mask"], pixels=x["pixels"])
+    torch.testing.assert_close(model.action_velocity(x["noise"], s, cache), joint, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="pixel_waypoint_input"):
+        config(pixel_widths=WIDTHS, pixel_waypoint_input=True)
+    with pytest.raises(ValueError, match="pixel_waypoint_input"):
+        config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_input="token", pixel_waypoint_input=True)
