@@ -132,6 +132,9 @@ def test_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(dat
         def predict_dense(self, *a, **k):
             return self.inner.predict_dense(*a, **k)
 
+        def waypoints(self):
+            return self.inner.waypoints()
+
     monkeypatch.setattr(T, "GeoSemWAM", Poisoned)
     run_dir = tmp_path / "nan"
     with pytest.raises(T.NonFiniteLoss, match=r"non-finite at step 4; the last good checkpoint is .*step_0000004"):
