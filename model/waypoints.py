@@ -1,4 +1,4 @@
-"""Waypoint supervision of the pixel pathway (ours, not the paper's): a training-only head.
+"""Waypoint supervision of the pixel pathway (ours, not the paper's).
 
     points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length)  # (N, 6) m, (N, 2)
     head = WaypointHead(in_dim)                           # cfg.pixel_waypoints > 0
@@ -7,16 +7,17 @@
 Why. The action loss teaches the pathway where the object is only through the few windows whose
 chunk heads for it from a pose that does not already say so (the reach from the home pose is
 1-2% of the windows), and the policies trained on it reach for where objects usually are
-(docs/first-runs.md). The same conv encoder and spatial softmax, regressing where the gripper
-will close from the first frame alone, localise the object to about 0.6 cm on held-out layouts
-after a few minutes of CPU. So the pathway's keypoints are also asked, at every window, for the
-episode's next two waypoints: the TCP position of the next gripper close (the grasp) and of the
-release that follows (the place), read from the demonstration's own actions, each for as long
-as it lies ahead. No simulator label
-is involved: every variant has its actions, so `rgb` and `plain` can use it as much as `geosem`.
+(docs/first-runs.md). The same conv encoder and spatial softmax, regressing the grasp point
+directly, localise the object to about 2 cm on held-out layouts within minutes of CPU
+(`bench/object_position_probe.py --net keypoints --shift 2`). So the pathway's keypoints are
+also asked, at every window, for the episode's next two waypoints: the TCP position of the next
+gripper close (the grasp) and of the release that follows (the place), read from the
+demonstration's own actions, each for as long as it lies ahead. No simulator label is involved:
+every variant has its actions, so `rgb` and `plain` can use it as much as `geosem`.
 
-Like the dense heads of the paper, the head exists in training only: the deployed policy does
-not compute it (its parameters are under TRAINING_ONLY_PREFIXES, model/wam.py).
+Like the dense heads of the paper, the head is training only (`GeoSemWAM.waypoint_head`, under
+TRAINING_ONLY_PREFIXES in model/wam.py), unless `pixel_waypoint_input` makes its prediction an
+input: it then lives in the pathway (`pixel_encoder.waypoint_head`) and is deployed.
 """
 
 from __future__ import annotations
