@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 
 from . import flow
+from .waypoints import shift_positions
 
 
 class AnalysisMixin:
@@ -38,6 +39,8 @@ class AnalysisMixin:
             v_vid, v_act = self.joint_velocity(latent0, z, s, a, s, state, text, text_mask, pixels)
             ds = levels[i + 1] - levels[i]
             z, a = z + ds * v_vid, a + ds * v_act
+        if cfg.pixel_relative:  # the denoised positions are offsets from the predicted waypoint
+            a = shift_positions(a, self._reference(state, self.pixel_encoder.encode(pixels, state.dtype)[1]), 1.0)
         return {"actions": a, "latents": z}
 
     @torch.no_grad()

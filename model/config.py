@@ -236,6 +236,11 @@ class ModelConfig:
     # Whether the waypoint head's prediction is also an input (ours): one more context token, a
     # linear map of the six predicted coordinates; the head then belongs to the deployed model.
     pixel_waypoint_input: bool = False
+    # Whether the action chunk's positions are relative to the predicted waypoint (ours): the
+    # grasp point while the gripper is open, the place point while it is closed (model/waypoints.py).
+    # The experts then denoise offsets from the point the head localised, and the prediction adds
+    # it back. Needs pixel_waypoint_input.
+    pixel_relative: bool = False
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -294,6 +299,8 @@ class ModelConfig:
             raise ValueError("pixel_detach needs pixel_waypoints > 0: nothing else would train the pathway")
         if self.pixel_waypoint_input and (self.pixel_waypoints <= 0 or self.pixel_input != "context"):
             raise ValueError("pixel_waypoint_input needs pixel_waypoints > 0 and pixel_input 'context'")
+        if self.pixel_relative and not self.pixel_waypoint_input:
+            raise ValueError("pixel_relative needs pixel_waypoint_input (the deployed waypoint head)")
         if self.pixel_keypoints < 1:
             raise ValueError(f"pixel_keypoints ({self.pixel_keypoints}) must be positive")
         if self.state_input not in STATE_INPUTS:
@@ -351,6 +358,11 @@ class ModelConfig:
             spans[k] = range(start, start + STATE_DIMS[k])
             start += STATE_DIMS[k]
         return tuple(c for k in self.state_keys for c in spans[k])
+
+    @property
+    def gripper_column(self) -> int:
+        """Index of gripper_opening in the state vector (pixel_relative reads it)."""
+        return [k for k in STATE_KEYS for _ in range(STATE_DIMS[k])].index("gripper_opening")
 
     @property
     def pixel_grid(self) -> tuple[int, int]:

@@ -57,10 +57,10 @@ class ContextMixin:
         mask = None if bool(text_mask.all()) else text_mask[:, None, None, :].bool()
         return {"kv": kv, "text_mask": mask}
 
-    def _with_observation(self, context: dict, state, pixels=None) -> dict:
+    def _with_observation(self, context: dict, state, pixels=None, pixel_tokens=None) -> dict:
         """The instruction context completed with this observation's context tokens (state,
         pixels): the projections and K/V are per token, so the instruction's stay cached."""
-        obs = self._observation_context(state, pixels)
+        obs = self._observation_context(state, pixels, pixel_tokens)
         if obs is None:
             return context
         sv, sa = self.video_text(obs), self.action_text(obs)  # (B, n, Dv), (B, n, Da)

@@ -36,7 +36,7 @@ from .dpt import DenseHeads
 from .layers import StateEmbedding, batch_mean, masked_mean, patchify, rope_1d, rope_3d, rope_rotations, unpatchify
 from .mot import FinalLayer, MoTBlock, Part, TextProjection, TimeEmbedding
 from .pixel_encoder import PixelEncoder
-from .waypoints import WaypointHead
+from .waypoints import WaypointHead, action_reference, shift_positions
 
 TRAINING_ONLY_PREFIXES = ("dense.", "waypoint_head.")
 
@@ -270,6 +270,11 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         dev = lat.device
         zero = lat.new_zeros(())
         out = {"rgb": zero, "geo": zero, "sem": zero}
+        # The pathway runs once: its tokens feed the experts, its keypoints the waypoint head.
+        pixel_tokens, keypoints = self.pixel_encoder.encode(batch.get("pixels")) if self.pixel_encoder is not None else (None, None)
+        reference = self._reference(batch["state"], keypoints)
+        if reference is not None:  # pixel_relative: the experts learn offsets from the predicted waypoint
+            actions = shift_positions(actions, reference, -1.0)
         # Actions: one shifted-uniform level per sample, independent of the video level (the reference design).
         s_a = flow.sample_levels(B, cfg.flow.action_shift, device=dev)
         eps_a = torch.randn_like(actions)
@@ -285,8 +290,6 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             # plain: no future frame enters the network, so no video or dense loss can exist.
             s_v, video = None, lat[:, :1]
         taps = cfg.dense_taps if self.dense is not None else ()
-        # The pathway runs once: its tokens feed the experts, its keypoints the waypoint head.
-        pixel_tokens, keypoints = self.pixel_encoder.encode(batch.get("pixels")) if self.pixel_encoder is not None else (None, None)
         xv, xa, emb_a, emb_v, tapped = self._joint(video, s_v, a_noisy, s_a, batch["state"], batch["text"],
                                                    batch["text_mask"], taps, batch.get("pixels"), pixel_tokens)
         # Action flow loss: MSE per step, padded steps masked, optionally the bell weight per sample.
@@ -314,6 +317,13 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
 
     def waypoints(self) -> nn.Module | None:  # the waypoint head, wherever it is (or None)
         return self.waypoint_head if self.waypoint_head is not None else getattr(self.pixel_encoder, "waypoint_head", None)
+
+    def _reference(self, state, keypoints) -> torch.Tensor | None:
+        """pixel_relative: (B, 3) the predicted waypoint the chunk's positions are relative to
+        (model/waypoints.py), without gradient; else None."""
+        if not self.config.pixel_relative:
+            return None
+        return action_reference(self.waypoints()(keypoints).detach(), state[:, self.config.gripper_column])
 
     @staticmethod
     def _weight(s, shift, on: bool):
@@ -343,12 +353,14 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
 
         context: `instruction_context(text, text_mask)`, computed here when not given.
         Returns (cache, outputs): cache = {"kv": per-layer (k, v) (B, nh, N+1, hd), "ctx": per-layer
-        action cross-attention (k, v), "text_mask"}; outputs = {layer: (B, N+1, Dv)} for `collect`.
+        action cross-attention (k, v), "text_mask", "reference" (pixel_relative's (B, 3), else None)};
+        outputs = {layer: (B, N+1, Dv)} for `collect`.
         """
         context = context if context is not None else self.instruction_context(text, text_mask)
-        context = self._with_observation(context, state, pixels)
+        tokens, keypoints = self.pixel_encoder.encode(pixels, state.dtype) if self.pixel_encoder is not None else (None, None)
+        context = self._with_observation(context, state, pixels, tokens)
         tmask = context["text_mask"]
-        (cur,) = self._video_parts(latent0[:, None], state, None, pixels)
+        (cur,) = self._video_parts(latent0[:, None], state, None, pixels, tokens)
         kvs, outputs = [], {}
         for i, (blk, ckv) in enumerate(zip(self.blocks, context["kv"])):
             (cur.x,), _, kv = blk([cur], None, ckv, tmask)  # CUR attends to CUR only
@@ -357,7 +369,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
                 outputs[i] = cur.x
         ctx = [ckv["action"] for ckv in context["kv"]]
         rot = rope_rotations(self.rope_action, latent0.dtype)
-        return {"kv": kvs, "ctx": ctx, "text_mask": tmask, "rope": rot}, outputs
+        return {"kv": kvs, "ctx": ctx, "text_mask": tmask, "rope": rot, "reference": self._reference(state, keypoints)}, outputs
 
     def action_velocity(self, actions_noisy, s_action, cache, time=None) -> torch.Tensor:
         """Action-expert velocity (B, H, A) against a prefill cache; s_action (B,), or `time` =
@@ -399,4 +411,4 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             for j, blk in enumerate(self.blocks):
                 h = blk.action.cached_step(h, plan["mods"][j][i], rot, cache["kv"][j], cache["ctx"][j], cache["text_mask"])
             x = x + (levels[i + 1] - levels[i]) * self.action_head(h, plan["emb"][i])
-        return x
+        return x if cache["reference"] is None else shift_positions(x, cache["reference"], 1.0)

@@ -18,6 +18,12 @@ every variant has its actions, so `rgb` and `plain` can use it as much as `geose
 Like the dense heads of the paper, the head is training only (`GeoSemWAM.waypoint_head`, under
 TRAINING_ONLY_PREFIXES in model/wam.py), unless `pixel_waypoint_input` makes its prediction an
 input: it then lives in the pathway (`pixel_encoder.waypoint_head`) and is deployed.
+
+`pixel_relative` goes one step further: the action chunk's positions become offsets from the
+predicted waypoint (`action_reference`: the grasp point while the gripper is open, the place
+point once it has closed), so the experts denoise where to go relative to the point the head
+localised, rather than carry its absolute coordinates through the flow. The prediction adds the
+point back (`shift_positions`); the reference never carries gradient into the head.
 """
 
 from __future__ import annotations
@@ -62,6 +68,23 @@ def normalize_waypoints(points: np.ndarray, action_center: np.ndarray, action_ha
     """(..., 6) metres -> the action normalization's [-1, 1] of the position dims, twice."""
     c, h = np.tile(action_center[:3], 2), np.tile(action_half[:3], 2)
     return ((points - c) / h).astype(np.float32)
+
+
+# Under pixel_relative, a normalized gripper opening (min/max over the training data: -1 the
+# narrowest seen, +1 fully open) below this counts as closed: the place point is then the reference.
+OPEN_LEVEL = 0.8
+
+
+def action_reference(way: torch.Tensor, gripper: torch.Tensor) -> torch.Tensor:
+    """(B, 6) normalized grasp and place predictions, (B,) normalized gripper opening -> (B, 3):
+    the grasp point while the gripper is open, the place point while it is closed."""
+    return torch.where((gripper < OPEN_LEVEL)[:, None], way[:, 3:], way[:, :3])
+
+
+def shift_positions(actions: torch.Tensor, reference: torch.Tensor, sign: float) -> torch.Tensor:
+    """(B, H, A) normalized actions with sign * reference (B, 3) added to the position dims."""
+    pos = actions[..., :3] + sign * reference[:, None].to(actions.dtype)
+    return torch.cat([pos, actions[..., 3:]], dim=-1)
 
 
 class WaypointHead(nn.Module):

@@ -13,10 +13,10 @@ import torch
 from model import train as T
 from model.policy import WAMPolicy
 from model.runconfig import RunConfig
-from model.waypoints import normalize_waypoints, waypoint_targets
+from model.waypoints import action_reference, normalize_waypoints, waypoint_targets
 from model.wam import GeoSemWAM
-from test_model_wam import make_batch
-from test_pixel_pathway import WIDTHS, config, inputs
+from test_model_wam import make_batch, randomize
+from test_pixel_pathway import WIDTHS, config, inputs, predict
 from test_train_loop import tiny_config, wam_records
 
 torch.set_num_threads(1)
@@ -176,3 +176,41 @@ def test_the_predicted_waypoints_as_an_input_are_deployed_and_cached_like_the_ot
         config(pixel_widths=WIDTHS, pixel_waypoint_input=True)
     with pytest.raises(ValueError, match="pixel_waypoint_input"):
         config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_input="token", pixel_waypoint_input=True)
+
+
+def test_relative_actions_are_offsets_from_the_predicted_waypoint_of_the_phase():
+    way = torch.arange(12.0).view(2, 6)
+    # the grasp point while the gripper is open, the place point once it has closed
+    assert action_reference(way, torch.tensor([1.0, -1.0])).tolist() == [[0, 1, 2], [9, 10, 11]]
+    kw = dict(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True, pixel_waypoint_input=True)
+    cfg = config(**kw, pixel_relative=True)
+    torch.manual_seed(0)
+    rel = randomize(GeoSemWAM(cfg), scale=0.05).eval()  # eval: no pixel shift, the pathway is deterministic
+    absolute = GeoSemWAM(config(**kw)).eval()
+    absolute.load_state_dict(rel.state_dict())  # the option adds no parameter
+    x = inputs(cfg)
+    x["state"][:, cfg.gripper_column] = torch.tensor([1.0, -1.0])  # one open, one closed
+    ref = action_reference(rel.waypoints()(rel.pixel_encoder.encode(x["pixels"])[1]), x["state"][:, cfg.gripper_column])
+    # deployed: the same network's chunk with the reference added to the positions, nothing else
+    a, r = predict(absolute, x, x["pixels"]), predict(rel, x, x["pixels"])
+    torch.testing.assert_close(r[..., :3], a[..., :3] + ref[:, None], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(r[..., 3:], a[..., 3:])
+    ia = absolute.imagine(x["latent0"], x["state"], x["text"], x["text_mask"], x["noise"], pixels=x["pixels"], steps=2)
+    ir = rel.imagine(x["latent0"], x["state"], x["text"], x["text_mask"], x["noise"], pixels=x["pixels"], steps=2)
+    torch.testing.assert_close(ir["actions"][..., :3], ia["actions"][..., :3] + ref[:, None], atol=1e-5, rtol=1e-5)
+    # trained: its loss on a chunk is the absolute model's on the chunk less the reference
+    b = {**make_batch(cfg, B=2), "state": x["state"], "pixels": x["pixels"],
+         "waypoints": torch.zeros(2, 6), "waypoints_ahead": torch.ones(2, 2, dtype=torch.bool)}
+    shifted = b["actions"].clone()
+    shifted[..., :3] -= ref[:, None].detach()
+    torch.manual_seed(1)
+    out = rel(b)
+    torch.manual_seed(1)
+    expected = absolute({**b, "actions": shifted})
+    for k in ("act", "rgb", "way"):
+        torch.testing.assert_close(out[k], expected[k], atol=1e-6, rtol=1e-5)
+    # the reference carries no gradient: the action loss leaves the head alone
+    out["act"].backward()
+    assert all(p.grad is None for p in rel.waypoints().parameters())
+    with pytest.raises(ValueError, match="pixel_relative"):
+        config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_relative=True)
