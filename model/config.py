@@ -67,6 +67,12 @@ class LossWeights:
     geo: float = 1.0
     sem: float = 1.0
     act: float = 1.0
+    # The fraction of each batch whose future frames enter the network (ours; 1 = all, as the
+    # paper). The video and dense losses average over those samples, the action loss over all:
+    # action tokens never attend to future frames, so the action loss of the others is exactly
+    # the same without them, and each step costs the video expert's future frames for only part
+    # of the batch.
+    future_fraction: float = 1.0
 
     def __post_init__(self):
         for name in ("rgb", "geo", "sem", "act"):
@@ -74,6 +80,9 @@ class LossWeights:
             if v < 0:
                 raise ValueError(f"loss weight lambda_{name} ({v}) must be >= 0")
             setattr(self, name, v)
+        self.future_fraction = float(self.future_fraction)
+        if not 0.0 < self.future_fraction <= 1.0:
+            raise ValueError(f"loss.future_fraction ({self.future_fraction}) must be in (0, 1]")
         if self.act == 0:
             raise ValueError("loss weight lambda_act (0.0) must be > 0: the model is a policy")
 

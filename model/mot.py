@@ -197,7 +197,8 @@ class MoTBlock(nn.Module):
     def forward(self, video: list[Part], action: Part | None, ctx_kv: dict, text_mask: torch.Tensor | None):
         """One layer of the joint pass (or of the prefill, with action None).
 
-        video: the video expert's parts, CUR first, then FUT if any; action: the ACT part or None.
+        video: the video expert's parts, CUR first, then FUT if any (for the first b <= B samples of
+        the batch: it then attends to theirs); action: the ACT part or None.
         ctx_kv: {"video": (k, v), "action": (k, v)} this block's cross-attention keys and values.
         CUR attends to itself; every other part attends to CUR and to itself (module docstring).
         Returns (new x of each video part, new action x or None, CUR's (k, v) for a cache).
@@ -210,10 +211,14 @@ class MoTBlock(nn.Module):
         kc, vc = qkv[0][1], qkv[0][2]  # CUR: the keys every part sees
         new = []
         for i, ((e, p, ckv), m, (q, k, v)) in enumerate(zip(parts, mods, qkv)):
+            b, kp, vp, tm = p.x.shape[0], kc, vc, text_mask
+            if b < kc.shape[0]:  # FUT of the batch's first b samples only (LossConfig.future_fraction)
+                kp, vp, ckv = kc[:b], vc[:b], (ckv[0][:b], ckv[1][:b])
+                tm = None if text_mask is None else text_mask[:b]
             if i > 0:
-                k, v = torch.cat([kc, k], dim=2), torch.cat([vc, v], dim=2)  # (B, nh, n_cur + n, hd)
-            o = F.scaled_dot_product_attention(q, k, v)  # (B, nh, n, hd)
-            new.append(e.finish(p.x, o, m, ckv, text_mask))
+                k, v = torch.cat([kp, k], dim=2), torch.cat([vp, v], dim=2)  # (b, nh, n_cur + n, hd)
+            o = F.scaled_dot_product_attention(q, k, v)  # (b, nh, n, hd)
+            new.append(e.finish(p.x, o, m, ckv, tm))
         xv = new[: len(video)]
         xa = new[-1] if action is not None else None
         return xv, xa, (kc, vc)

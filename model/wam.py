@@ -195,9 +195,14 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         if Fr == 1:
             _, mod = self.video_time(zero)  # (B, 1, 6, Dv)
             return [Part(cur, mod, rope_rotations(ang, x.dtype))]
-        _, mod = self.video_time(torch.cat([zero, s_video[:, None]], dim=1))  # (B, 2, 6, Dv): CUR clean, FUT noisy
-        fut = Part(x[:, N:], mod[:, 1:], rope_rotations(self.rope_video[N : Fr * N], x.dtype))  # (B, K*N, Dv)
-        return [Part(cur, mod[:, :1], rope_rotations(ang, x.dtype)), fut]
+        b = s_video.shape[0]  # FUT of the first b samples (LossConfig.future_fraction)
+        if b == B:
+            _, mod = self.video_time(torch.cat([zero, s_video[:, None]], dim=1))  # (B, 2, 6, Dv): CUR clean, FUT noisy
+            mod_cur, mod_fut = mod[:, :1], mod[:, 1:]
+        else:
+            mod_cur, mod_fut = self.video_time(zero)[1], self.video_time(s_video[:, None])[1]
+        fut = Part(x[:b, N:], mod_fut, rope_rotations(self.rope_video[N : Fr * N], x.dtype))  # (b, K*N, Dv)
+        return [Part(cur, mod_cur, rope_rotations(ang, x.dtype)), fut]
 
     def _action_part(self, actions_noisy, s_action, rot=None, time=None) -> tuple[Part, torch.Tensor]:
         H = actions_noisy.shape[1]
@@ -282,10 +287,13 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         if w.uses_future:
             if K < 1 or K > cfg.future_frames:
                 raise ValueError(f"batch has {K} future frames; this model needs 1..{cfg.future_frames}")
-            s_v = flow.sample_levels(B, cfg.flow.video_shift, device=dev)
-            z_fut = lat[:, 1:]
+            b = B if w.future_fraction == 1 else max(1, round(w.future_fraction * B))  # the samples with FUT
+            s_v = flow.sample_levels(b, cfg.flow.video_shift, device=dev)
+            z_fut = lat[:b, 1:]
             eps_v = torch.randn_like(z_fut)
-            video = torch.cat([lat[:, :1], flow.interpolate(z_fut, eps_v, s_v)], dim=1)  # frame 0 stays clean
+            fut = flow.interpolate(z_fut, eps_v, s_v)
+            fut = fut if b == B else torch.cat([fut, lat[b:, 1:]])  # the others' future: ignored (_video_parts)
+            video = torch.cat([lat[:, :1], fut], dim=1)  # frame 0 stays clean
         else:
             # plain: no future frame enters the network, so no video or dense loss can exist.
             s_v, video = None, lat[:, :1]
@@ -297,8 +305,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         per, valid = masked_mean(err_a, batch.get("action_mask"))
         out["act"] = batch_mean(per, valid, self._weight(s_a, cfg.flow.action_shift, cfg.flow.action_bell_weight))
         frame_mask = batch.get("frame_mask")
-        if frame_mask is not None:
-            frame_mask = frame_mask[:, :K]
+        if frame_mask is not None and s_v is not None:
+            frame_mask = frame_mask[: s_v.shape[0], :K]
         if self.video_head is not None:
             v = unpatchify(
                 self.video_head(xv, emb_v), K, cfg.autoencoder.latent_channels, cfg.token_grid, cfg.patch_size
@@ -308,7 +316,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             out["rgb"] = batch_mean(per, valid, self._weight(s_v, cfg.flow.video_shift, cfg.flow.bell_weight))
         if self.dense is not None:
             gate = cfg.dense.gate_weight(s_v)  # (B,) or None: which noise levels the heads learn from
-            out.update(self.dense.losses([tapped[t] for t in taps], K, batch, frame_mask, gate))
+            dense_batch = {k: batch[k][: s_v.shape[0]] for k in ("depth", "seg") if k in batch}
+            out.update(self.dense.losses([tapped[t] for t in taps], K, dense_batch, frame_mask, gate))
         out["loss"] = w.rgb * out["rgb"] + w.geo * out["geo"] + w.sem * out["sem"] + w.act * out["act"]
         if cfg.pixel_waypoints:
             out["way"] = self.waypoints().loss(keypoints, batch["waypoints"], batch["waypoints_ahead"])

@@ -653,3 +653,32 @@ def test_state_keys_are_checked():
     # every key in another order is read in that order, not taken for the default
     reordered = small_cfg("plain", state_keys=("ee_rot6d", "ee_pos", "gripper_opening", "joint_pos"))
     assert GeoSemWAM(reordered).state_embed.columns.tolist() == list(reordered.state_columns)
+
+
+def test_a_future_fraction_leaves_the_action_loss_and_supervises_the_future_of_the_first_samples():
+    full = randomize(GeoSemWAM(small_cfg()))
+    part = GeoSemWAM(small_cfg(loss=dict(future_fraction=0.5)))
+    part.load_state_dict(full.state_dict())
+    b = make_batch(cfg := part.config, B=4)
+
+    def losses(model, batch):
+        torch.manual_seed(3)
+        return model(batch)
+
+    ref, out = losses(full, b), losses(part, b)
+    torch.testing.assert_close(out["act"], ref["act"])  # actions never attend to the future frames
+    assert all(out[k] > 0 for k in ("rgb", "geo", "sem"))
+    # the future-frame losses read samples 0-1 only: the others' future may change freely, sample 0's not
+    later = {**b, "latents": b["latents"].clone(), "depth": b["depth"].clone(), "seg": b["seg"].clone()}
+    later["latents"][2:, 1:] += 1.0
+    later["depth"][2:] += 1.0
+    later["seg"][2:] = (later["seg"][2:] + 1) % cfg.num_classes
+    first = {**later, "latents": later["latents"].clone(), "depth": later["depth"].clone()}
+    first["latents"][:1, 1:] += 1.0
+    first["depth"][:1] += 1.0
+    same, moved = losses(part, later), losses(part, first)
+    for k in ("rgb", "geo", "sem", "act"):
+        torch.testing.assert_close(same[k], out[k])
+    assert moved["rgb"] != out["rgb"] and moved["geo"] != out["geo"]
+    with pytest.raises(ValueError, match="future_fraction"):
+        small_cfg(loss=dict(future_fraction=0.0))
