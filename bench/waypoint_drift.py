@@ -1,0 +1,92 @@
+"""Where the deployed waypoint head points during a rollout, against where the object is.
+
+    python bench/waypoint_drift.py RUN --eval-info EVAL/eval_info.json --seeds 20
+
+For a run whose waypoint head is deployed (`pixel_waypoint_input`), replays the first evaluation
+seeds of `eval_info.json` through the evaluation's own loop and prints, per episode, the
+horizontal distances from the target object of: the head's grasp point on the first frame, the
+head's grasp point at the first gripper close, and the TCP at that close; then their medians over
+the successes and the failures. A head that is right on the first frame but drifts as the arm
+approaches (the gripper hides the object from the third camera; the wrist view alone does not
+say where it is in the world) shows as a small first number and a large second one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from model.policy import WAMPolicy  # noqa: E402
+from model.waypoints import GRIPPER_CLOSED  # noqa: E402
+from sim.env import make_env  # noqa: E402
+from sim.loop import LoopHooks, run_loop  # noqa: E402
+
+
+class _HeadAtClose(LoopHooks):
+    """The head's grasp point (metres) on the first frame and at the first close, and the TCP then."""
+
+    def __init__(self, env, policy: WAMPolicy):
+        self.env, self.policy = env, policy
+        self.first = self.at_close = self.tcp = None
+
+    def _grasp_point(self, obs) -> np.ndarray:
+        inputs = self.policy.encode_observation(obs)
+        with torch.inference_mode():
+            _, keypoints = self.policy.model.pixel_encoder.encode(inputs["pixels"])
+            way = self.policy.model.waypoints()(keypoints)[0].float().cpu().numpy()
+        centre, half = self.policy.stats.action_center_half()
+        return way[:3] * half[:3] + centre[:3]
+
+    def applying(self, step, obs, action):
+        if self.first is None:
+            self.first = self._grasp_point(obs)
+        if action[9] >= GRIPPER_CLOSED and self.at_close is None:
+            self.at_close, self.tcp = self._grasp_point(obs), self.env.tcp_pose()[0].copy()
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("run")
+    ap.add_argument("--eval-info", required=True, help="eval_info.json: replay its first seeds")
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--limit", type=int, default=120)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    policy = WAMPolicy(args.run, seed=0)
+    if policy.model.pixel_encoder is None or getattr(policy.model.pixel_encoder, "waypoint_head", None) is None:
+        raise SystemExit(f"error: {args.run} deploys no waypoint head (train it with pixel_waypoint_input=true)")
+    episodes = json.loads(Path(args.eval_info).read_text())["episodes"][: args.seeds]
+    env = make_env(episodes[0]["task"], episodes[0]["variant"], policy.resolution)
+    rows = []
+    for r in episodes:
+        env.reset(r["seed"])
+        target = env.object_pos(env.episode.goals[0].obj).copy()
+        hook = _HeadAtClose(env, policy)
+        ok = run_loop(env, r["seed"], policy, max_steps=args.limit, hooks=hook).success
+        if hook.at_close is None:
+            print(f"seed {r['seed']}: {'succeeded' if ok else 'failed'}, the gripper never closed")
+            continue
+        d = [float(np.linalg.norm((p - target)[:2])) for p in (hook.first, hook.at_close, hook.tcp)]
+        rows.append((ok, *d))
+        print(f"seed {r['seed']}: {'succeeded' if ok else 'failed   '}  head on the first frame {d[0] * 100:4.1f} cm, "
+              f"head at the close {d[1] * 100:4.1f} cm, TCP at the close {d[2] * 100:4.1f} cm from the object")
+    table = np.array(rows, dtype=float).reshape(-1, 4)
+    for ok, name in ((1.0, "successes"), (0.0, "failures")):
+        sel = table[table[:, 0] == ok]
+        if len(sel):
+            first, close, tcp = np.median(sel[:, 1:], axis=0) * 100
+            print(f"{name} ({len(sel)}), medians: head on the first frame {first:.1f} cm, at the close {close:.1f} cm, "
+                  f"TCP at the close {tcp:.1f} cm")
+
+
+if __name__ == "__main__":
+    main()
