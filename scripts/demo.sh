@@ -1,31 +1,37 @@
 #!/usr/bin/env bash
 # The main job on the built-in default, resumable stage by stage:
-#   collect 50 easy-pick demos -> train the tiny geosem preset -> evaluate in closed loop -> probe.
+#   collect 200 easy-pick demos at 64 px -> train tiny geosem (stage 1, then 4000 steps with the
+#   waypoint-relative pixel pathway; docs/first-runs.md) -> probe -> evaluate in closed loop,
+#   printing the success table last.
 # Each stage is skipped when its output is complete; an interrupted training run resumes.
+# Measured on 2 cores: about 40 min in all; easy-pick base 41/50 = 82% [69, 90] (docs/first-runs.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 GEOSEM=${GEOSEM:-.venv/bin/geosem}
 OUT=${OUT:-outputs/demo}
-EPISODES=${EPISODES:-50}
-EVAL_EPISODES=${EVAL_EPISODES:-20}
+EPISODES=${EPISODES:-200}
+EVAL_EPISODES=${EVAL_EPISODES:-50}
+STEPS=${STEPS:-4000}
 WORKERS=${WORKERS:-2}
 mkdir -p "$OUT"
 
 data="$OUT/easy-pick.hdf5"
 if [ ! -f "$data" ]; then
-    "$GEOSEM" collect easy-pick --episodes "$EPISODES" --workers "$WORKERS" --seed 0 --out "$data"
+    "$GEOSEM" collect easy-pick --episodes "$EPISODES" --workers "$WORKERS" --seed 0 --resolution 64 --out "$data"
 fi
 
 run="$OUT/run-geosem"
 if [ -f "$run/config.json" ]; then
     "$GEOSEM" train "$data" --out "$run" --resume
 else
-    "$GEOSEM" train "$data" --variant geosem --preset tiny --seed 0 --out "$run"
+    "$GEOSEM" train "$data" --variant geosem --preset tiny --seed 0 --steps "$STEPS" --batch-size 64 --out "$run" \
+        'image_size=[64,64]' 'aux_size=[32,64]' 'pixel_widths=[32,64,64]' pixel_shift=2 pixel_waypoints=1 \
+        pixel_detach=true pixel_waypoint_input=true pixel_relative=true loss.future_fraction=0.25
 fi
+
+"$GEOSEM" probe "$run" --data "$data" --out "$OUT/probe"
 
 "$GEOSEM" eval "$run" --task easy-pick --scene base,b1,b2,d --episodes "$EVAL_EPISODES" \
     --workers "$WORKERS" --threads 1 --seed 0 --out "$OUT/eval"
-
-"$GEOSEM" probe "$run" --data "$data" --out "$OUT/probe"
 echo "demo outputs in $OUT"
