@@ -315,7 +315,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             per, valid = masked_mean(err_v, frame_mask)
             out["rgb"] = batch_mean(per, valid, self._weight(s_v, cfg.flow.video_shift, cfg.flow.bell_weight))
         if self.dense is not None:
-            gate = cfg.dense.gate_weight(s_v)  # (B,) or None: which noise levels the heads learn from
+            gate = cfg.dense.gate_weight(s_v)  # (b,) or None: which noise levels the heads learn from
             dense_batch = {k: batch[k][: s_v.shape[0]] for k in ("depth", "seg") if k in batch}
             out.update(self.dense.losses([tapped[t] for t in taps], K, dense_batch, frame_mask, gate))
         out["loss"] = w.rgb * out["rgb"] + w.geo * out["geo"] + w.sem * out["sem"] + w.act * out["act"]
