@@ -68,10 +68,8 @@ class LossWeights:
     sem: float = 1.0
     act: float = 1.0
     # The fraction of each batch whose future frames enter the network (ours; 1 = all, as the
-    # paper). The video and dense losses average over those samples, the action loss over all:
-    # action tokens never attend to future frames, so the action loss of the others is exactly
-    # the same without them, and each step costs the video expert's future frames for only part
-    # of the batch.
+    # paper): the video and dense losses average over those, the action loss over all (actions
+    # never attend to future frames, so it is exactly the same; docs/model.md).
     future_fraction: float = 1.0
 
     def __post_init__(self):
