@@ -1,6 +1,6 @@
 """Where the deployed waypoint head points during a rollout, against where the object is.
 
-    python bench/waypoint_drift.py RUN --eval-info EVAL/eval_info.json --seeds 20
+    python bench/waypoint_drift.py RUN --eval-info EVAL/eval_info.json --seeds 20 [--scene b1]
 
 For a run whose waypoint head is deployed (`pixel_waypoint_input`), replays the first evaluation
 seeds of `eval_info.json` through the evaluation's own loop and prints, per episode, the
@@ -57,6 +57,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run")
     ap.add_argument("--eval-info", required=True, help="eval_info.json: replay its first seeds")
+    ap.add_argument("--scene", default="base", help="the cell's scene to replay (the file may hold several)")
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--limit", type=int, default=120)
     args = ap.parse_args(argv)
@@ -64,8 +65,11 @@ def main(argv=None) -> None:
     policy = WAMPolicy(args.run, seed=0)
     if policy.model.pixel_encoder is None or getattr(policy.model.pixel_encoder, "waypoint_head", None) is None:
         raise SystemExit(f"error: {args.run} deploys no waypoint head (train it with pixel_waypoint_input=true)")
-    episodes = json.loads(Path(args.eval_info).read_text())["episodes"][: args.seeds]
-    env = make_env(episodes[0]["task"], episodes[0]["variant"], policy.resolution)
+    episodes = [r for r in json.loads(Path(args.eval_info).read_text())["episodes"] if r["variant"] == args.scene]
+    if not episodes:
+        raise SystemExit(f"error: {args.eval_info} has no episode in scene {args.scene!r}")
+    episodes = episodes[: args.seeds]
+    env = make_env(episodes[0]["task"], args.scene, policy.resolution)
     rows = []
     for r in episodes:
         env.reset(r["seed"])
