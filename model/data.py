@@ -232,7 +232,7 @@ class NormStats:
         return ((a - c) / h).astype(np.float32)
 
     def unnormalize_actions(self, a):
-        c, h = self._center_half(self.action_min, self.action_max)
+        c, h = self.action_center_half()
         return (a * h + c).astype(np.float32)
 
     def normalize_state(self, s):
