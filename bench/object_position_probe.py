@@ -72,31 +72,29 @@ def probe_net(channels: int, downsample: bool) -> nn.Sequential:
 
 class KeypointProbe(nn.Module):
     """The pixel pathway's per-camera keypoint encoders (model/pixel_encoder.py), an MLP on the
-    keypoints of both cameras; `shift` > 0 shifts each camera's image in training."""
+    keypoints of both cameras."""
 
-    def __init__(self, cameras: int = 2, widths=(32, 64, 64), keypoints: int = 32, shift: int = 0):
+    def __init__(self, cameras: int = 2, widths=(32, 64, 64), keypoints: int = 32):
         super().__init__()
-        self.cameras, self.shift = cameras, shift
+        self.cameras = cameras
         self.encoders = nn.ModuleList(CameraEncoder(tuple(widths), keypoints) for _ in range(cameras))
         self.head = nn.Sequential(nn.Linear(cameras * 2 * keypoints, 128), nn.GELU(), nn.Linear(128, 2))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         views = x.chunk(self.cameras, dim=-1)
-        if self.training and self.shift > 0:
-            views = [random_shift(v, self.shift) for v in views]
         return self.head(torch.cat([enc(v) for enc, v in zip(self.encoders, views)], dim=1))
 
 
 def fit(x: torch.Tensor, y: torch.Tensor, train: torch.Tensor, seconds: float, downsample: bool,
         keypoints: bool = False, shift: int = 0) -> tuple[nn.Module, int]:
-    net = KeypointProbe(shift=shift) if keypoints else probe_net(x.shape[1], downsample)
+    net = KeypointProbe() if keypoints else probe_net(x.shape[1], downsample)
     opt = torch.optim.AdamW(net.parameters(), 1e-3 if keypoints else 2e-3)
     xs, ys = x[train], y[train]
     t0, steps = time.perf_counter(), 0
     while time.perf_counter() - t0 < seconds:
         idx = torch.randint(0, len(xs), (64,))
         inp = xs[idx]
-        if shift and not keypoints:
+        if shift:  # each camera's image, as the pathway's pixel_shift
             inp = torch.cat([random_shift(v, shift) for v in inp.chunk(2, dim=-1)], dim=-1)
         loss = ((net(inp) - ys[idx]) ** 2).mean()
         opt.zero_grad()
