@@ -143,21 +143,25 @@ class PixelEncoder(nn.Module):
         text width (pixel_input "context") or the video width ("token")."""
         return self.encode(pixels, dtype)[0]
 
-    def encode(self, pixels: torch.Tensor | None, dtype=None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(the tokens of `forward`, the keypoint coordinates (B, n * 2K) of every camera, or None
-        for grid tokens): the waypoint head (model/waypoints.py) reads the latter. With
-        pixel_waypoint_input the tokens end with one more, the head's prediction."""
+    def encode(self, pixels: torch.Tensor | None, dtype=None
+               ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """(the tokens of `forward`, the keypoint coordinates (B, n * 2K) of every camera or None
+        for grid tokens, the waypoint head's prediction (B, 6) or None): the waypoint head
+        (model/waypoints.py) reads the keypoints. With pixel_waypoint_input the head is here, its
+        prediction is returned (with its gradient, for the waypoint loss) and the tokens end with
+        one more, a map of it (detached with pixel_detach)."""
         if pixels is None:
             raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
         views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
         if self.training and self.shift > 0:
             views = [random_shift(v, self.shift) for v in views]
         if self.grid:
-            return torch.cat([enc(v) for enc, v in zip(self.encoders, views)], dim=1), None
+            return torch.cat([enc(v) for enc, v in zip(self.encoders, views)], dim=1), None, None
         points = [enc(v) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
         read = [k.detach() for k in points] if self.detach else points
         tokens, keypoints = torch.stack([p(k) for p, k in zip(self.proj, read)], dim=1), torch.cat(points, dim=1)
+        way = None
         if self.waypoint_head is not None:
-            way = self.waypoint_head(keypoints.detach() if self.detach else keypoints)  # (B, 6)
+            way = self.waypoint_head(keypoints)  # (B, 6); the waypoint loss trains the pathway through it
             tokens = torch.cat([tokens, self.waypoint_proj(way.detach() if self.detach else way)[:, None]], dim=1)
-        return tokens, keypoints
+        return tokens, keypoints, way

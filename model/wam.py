@@ -276,8 +276,9 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         zero = lat.new_zeros(())
         out = {"rgb": zero, "geo": zero, "sem": zero}
         # The pathway runs once: its tokens feed the experts, its keypoints the waypoint head.
-        pixel_tokens, keypoints = self.pixel_encoder.encode(batch.get("pixels")) if self.pixel_encoder is not None else (None, None)
-        reference = self._reference(batch["state"], keypoints)
+        pixel_tokens, keypoints, way = self.pixel_encoder.encode(batch.get("pixels")) if self.pixel_encoder is not None else (None,) * 3
+        way = self._waypoint_prediction(keypoints, way)
+        reference = self._reference(batch["state"], way)
         if reference is not None:  # pixel_relative: the experts learn offsets from the predicted waypoint
             actions = shift_positions(actions, reference, -1.0)
         # Actions: one shifted-uniform level per sample, independent of the video level (the reference design).
@@ -320,19 +321,29 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             out.update(self.dense.losses([tapped[t] for t in taps], K, dense_batch, frame_mask, gate))
         out["loss"] = w.rgb * out["rgb"] + w.geo * out["geo"] + w.sem * out["sem"] + w.act * out["act"]
         if cfg.pixel_waypoints:
-            out["way"] = self.waypoints().loss(keypoints, batch["waypoints"], batch["waypoints_ahead"])
+            out["way"] = WaypointHead.prediction_loss(way, batch["waypoints"], batch["waypoints_ahead"])
             out["loss"] = out["loss"] + cfg.pixel_waypoints * out["way"]
         return out
 
     def waypoints(self) -> nn.Module | None:  # the waypoint head, wherever it is (or None)
         return self.waypoint_head if self.waypoint_head is not None else getattr(self.pixel_encoder, "waypoint_head", None)
 
-    def _reference(self, state, keypoints) -> torch.Tensor | None:
-        """pixel_relative: (B, 3) the predicted waypoint the chunk's positions are relative to
-        (model/waypoints.py), without gradient; else None."""
+    def _waypoint_prediction(self, keypoints, way):
+        """The waypoint head's (B, 6) prediction: the pathway's own (`way`, from `encode`), else the
+        training-only head's on the keypoints, else None (no head)."""
+        return way if way is not None or self.waypoint_head is None else self.waypoint_head(keypoints)
+
+    @torch.no_grad()
+    def predict_waypoints(self, pixels) -> torch.Tensor:
+        """(B, 6) the waypoint head's normalized grasp and place positions for the current frames."""
+        return self._waypoint_prediction(*self.pixel_encoder.encode(pixels)[1:])
+
+    def _reference(self, state, way) -> torch.Tensor | None:
+        """pixel_relative: (B, 3) the predicted waypoint (`way`, the head's (B, 6)) the chunk's
+        positions are relative to (model/waypoints.py), without gradient; else None."""
         if not self.config.pixel_relative:
             return None
-        return action_reference(self.waypoints()(keypoints).detach(), state[:, self.config.gripper_column])
+        return action_reference(way.detach(), state[:, self.config.gripper_column])
 
     @staticmethod
     def _weight(s, shift, on: bool):
@@ -366,7 +377,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         outputs = {layer: (B, N+1, Dv)} for `collect`.
         """
         context = context if context is not None else self.instruction_context(text, text_mask)
-        tokens, keypoints = self.pixel_encoder.encode(pixels, state.dtype) if self.pixel_encoder is not None else (None, None)
+        tokens, _, way = self.pixel_encoder.encode(pixels, state.dtype) if self.pixel_encoder is not None else (None,) * 3
         context = self._with_observation(context, state, pixels, tokens)
         tmask = context["text_mask"]
         (cur,) = self._video_parts(latent0[:, None], state, None, pixels, tokens)
@@ -378,7 +389,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
                 outputs[i] = cur.x
         ctx = [ckv["action"] for ckv in context["kv"]]
         rot = rope_rotations(self.rope_action, latent0.dtype)
-        return {"kv": kvs, "ctx": ctx, "text_mask": tmask, "rope": rot, "reference": self._reference(state, keypoints)}, outputs
+        return {"kv": kvs, "ctx": ctx, "text_mask": tmask, "rope": rot, "reference": self._reference(state, way)}, outputs
 
     def action_velocity(self, actions_noisy, s_action, cache, time=None) -> torch.Tensor:
         """Action-expert velocity (B, H, A) against a prefill cache; s_action (B,), or `time` =

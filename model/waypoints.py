@@ -3,6 +3,7 @@
     points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length)  # (N, 6) m, (N, 2)
     head = WaypointHead(in_dim)                           # cfg.pixel_waypoints > 0
     loss = head.loss(keypoints, batch["waypoints"], batch["waypoints_ahead"])  # PixelEncoder.encode's keypoints
+    loss = WaypointHead.prediction_loss(pred, batch["waypoints"], batch["waypoints_ahead"])  # a prediction made already
 
 Why. The action loss teaches the pathway where the object is only through the few windows whose
 chunk heads for it from a pose that does not already say so (the reach from the home pose is
@@ -99,8 +100,13 @@ class WaypointHead(nn.Module):
         return self.net(keypoints)
 
     def loss(self, keypoints: torch.Tensor, target: torch.Tensor, ahead: torch.Tensor) -> torch.Tensor:
-        """Squared error per coordinate, averaged over the waypoints still ahead (`ahead` (B, 2));
-        0 for a batch with none."""
-        err = (self.forward(keypoints).float() - target.float()).pow(2).view(-1, 2, 3).mean(-1)  # (B, 2)
+        """`prediction_loss` of this head's prediction from `keypoints`."""
+        return self.prediction_loss(self.forward(keypoints), target, ahead)
+
+    @staticmethod
+    def prediction_loss(pred: torch.Tensor, target: torch.Tensor, ahead: torch.Tensor) -> torch.Tensor:
+        """Squared error per coordinate of a (B, 6) prediction, averaged over the waypoints still
+        ahead (`ahead` (B, 2)); 0 for a batch with none."""
+        err = (pred.float() - target.float()).pow(2).view(-1, 2, 3).mean(-1)  # (B, 2)
         w = ahead.to(err.dtype)
         return (err * w).sum() / w.sum().clamp_min(1.0)
