@@ -40,7 +40,8 @@ class AnalysisMixin:
             ds = levels[i + 1] - levels[i]
             z, a = z + ds * v_vid, a + ds * v_act
         if cfg.pixel_relative:  # the denoised positions are offsets from the predicted waypoint
-            a = shift_positions(a, self._reference(state, self.pixel_encoder.encode(pixels, state.dtype)[2]), 1.0)
+            a = shift_positions(a, self._reference(state, self.pixel_encoder.encode(
+                pixels, state.dtype, self.instruction_vector(text, text_mask))[2]), 1.0)
         return {"actions": a, "latents": z}
 
     @torch.no_grad()

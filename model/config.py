@@ -45,14 +45,11 @@ class AutoencoderConfig:
         if self.downsample < 2 or 2**n != self.downsample:
             raise ValueError(f"autoencoder downsample ({self.downsample}) must be a power of two >= 2")
         if len(self.widths) != n:
-            raise ValueError(
-                f"autoencoder widths {self.widths} must have one entry per stride-2 stage "
-                f"({n} for downsample {self.downsample})"
-            )
+            raise ValueError(f"autoencoder widths {self.widths} must have one entry per stride-2 stage "
+                             f"({n} for downsample {self.downsample})")
         if self.latent_channels < 1 or min(self.widths) < 1:
-            raise ValueError(
-                f"autoencoder latent_channels ({self.latent_channels}) and widths {self.widths} must be positive"
-            )
+            raise ValueError(f"autoencoder latent_channels ({self.latent_channels}) and widths {self.widths} "
+                             "must be positive")
 
 
 @dataclass
@@ -205,11 +202,10 @@ class ModelConfig:
     head_dim: int = 32
     # conditioning
     text_dim: int = 384  # MiniLM-L6 hidden size
-    # How the robot state reaches the experts. "context" (the reference code's path): projected to
-    # the text width and appended to the instruction tokens, so both experts read it through their
-    # cross-attention in every block. "token": one more token of the video expert's current-frame
-    # group, which both experts see through the shared self-attention. "none": the state is not
-    # an input (ours: a policy cannot then infer where the arm is heading from its own pose).
+    # How the robot state reaches the experts. "context" (the reference code's path): one more
+    # context token after the instruction's, read by both experts' cross-attention in every block.
+    # "token": one more token of the video expert's current-frame group (shared self-attention).
+    # "none": not an input (ours: the policy cannot continue its trajectory from its own pose).
     state_input: str = "context"
     # Probability, per training sample, that the state's embedding is replaced by a learnt null
     # embedding (ours): the state then cannot stand in for the images (model/layers.py).
@@ -229,25 +225,25 @@ class ModelConfig:
     pixel_tokens: str = "keypoints"
     pixel_shift: int = 0  # random-shift augmentation of the pathway's input in training, pixels
     # Where the pathway's tokens enter. "context": after the instruction and the state in both
-    # experts' cross-attention, at the text width. "token": more tokens of the video expert's
-    # current-frame group at the video width, so image and action tokens meet in the shared
-    # self-attention of every block (as in the image policies that succeed here).
+    # experts' cross-attention. "token": more tokens of the video expert's current-frame group, so
+    # image and action tokens meet in the shared self-attention (as the image policies here).
     pixel_input: str = "context"
-    # Weight of the pathway's waypoint loss (model/waypoints.py; ours): a training-only head on the
-    # keypoints regresses the episode's next grasp and release positions, read from the demo's own
-    # actions. 0 = off. Needs the keypoint pathway.
+    # Weight of the pathway's waypoint loss (model/waypoints.py; ours): a head on the keypoints
+    # regresses the episode's next grasp and release positions (from the demo's actions). 0 = off.
     pixel_waypoints: float = 0.0
     # Whether only the waypoint loss trains the pathway's convolutions and keypoints (ours): the
-    # experts read the keypoints without passing the action and video gradients back into them.
+    # experts read them without passing their gradients back.
     pixel_detach: bool = False
     # Whether the waypoint head's prediction is also an input (ours): one more context token, a
     # linear map of the six predicted coordinates; the head then belongs to the deployed model.
     pixel_waypoint_input: bool = False
-    # Whether the action chunk's positions are relative to the predicted waypoint (ours): the
-    # grasp point while the gripper is open, the place point while it is closed (model/waypoints.py).
-    # The experts then denoise offsets from the point the head localised, and the prediction adds
-    # it back. Needs pixel_waypoint_input.
+    # Whether the action chunk's positions are offsets from the predicted waypoint (ours): the grasp
+    # point while the gripper is open, the place point once closed (model/waypoints.py); the
+    # prediction adds it back. Needs pixel_waypoint_input.
     pixel_relative: bool = False
+    # Whether the pathway's convolutions are FiLM-conditioned on the instruction (ours), so that
+    # its keypoints can find the object it names among others (model/pixel_encoder.py).
+    pixel_film: bool = False
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -308,6 +304,8 @@ class ModelConfig:
             raise ValueError("pixel_waypoint_input needs pixel_waypoints > 0 and pixel_input 'context'")
         if self.pixel_relative and not self.pixel_waypoint_input:
             raise ValueError("pixel_relative needs pixel_waypoint_input (the deployed waypoint head)")
+        if self.pixel_film and not self.pixel_widths:
+            raise ValueError("pixel_film needs the pixel pathway (pixel_widths)")
         if self.pixel_keypoints < 1:
             raise ValueError(f"pixel_keypoints ({self.pixel_keypoints}) must be positive")
         if self.state_input not in STATE_INPUTS:

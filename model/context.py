@@ -1,8 +1,8 @@
 """The cross-attention context of both experts: the instruction's tokens, then the observation's.
 
-    ctx_v, ctx_a, mask = model._text_contexts(text, text_mask, state, pixels)   # the joint pass
+    ctx_v, ctx_a, mask = model._text_contexts(text, text_mask, state, pixel_tokens)   # the joint pass
     context = model.instruction_context(text, text_mask)    # once per instruction (deployable path)
-    context = model._with_observation(context, state, pixels)                   # once per observation
+    context = model._with_observation(context, state, pixel_tokens)                   # once per observation
 
 After the instruction's MiniLM token states come the observation's own tokens: the robot state
 (ModelConfig.state_input "context", the reference code's path) and, with the pixel pathway
@@ -18,25 +18,28 @@ from __future__ import annotations
 
 import torch
 
+from .pixel_encoder import instruction_vector
+
 
 class ContextMixin:
-    def _observation_context(self, state, pixels, pixel_tokens=None) -> torch.Tensor | None:
+    def _observation_context(self, state, pixel_tokens=None) -> torch.Tensor | None:
         """The observation's own context tokens (B, n, Dt), read after the instruction's: the state
         (state_input "context", as the reference code) and the pixel pathway's keypoint tokens
-        (`pixel_tokens` when the caller has computed them from `pixels` already)."""
+        (`pixel_tokens`, computed by the caller: the pathway may need the instruction)."""
         tokens = []
         if self.config.state_input == "context":
             tokens.append(self.state_embed(state)[:, None])  # (B, 1, Dt)
         if self.pixel_encoder is not None and self.config.pixel_input == "context":
-            tokens.append(self.pixel_encoder(pixels, state.dtype) if pixel_tokens is None
-                          else pixel_tokens.to(state.dtype))  # (B, n_cameras, Dt)
+            if pixel_tokens is None:
+                raise ValueError("the pixel pathway's tokens must be computed by the caller")
+            tokens.append(pixel_tokens.to(state.dtype))  # (B, n_cameras, Dt)
         return torch.cat(tokens, dim=1) if tokens else None
 
-    def _text_contexts(self, text, text_mask, state=None, pixels=None, pixel_tokens=None):
+    def _text_contexts(self, text, text_mask, state=None, pixel_tokens=None):
         """Text states projected to each expert, and the key-padding mask (B, 1, 1, L) of the
         cross-attention (always passed: deciding to drop it would need a host sync). The
         observation's context tokens (state, pixels) are appended to the text first."""
-        obs = self._observation_context(state, pixels, pixel_tokens)
+        obs = self._observation_context(state, pixel_tokens)
         if obs is not None:
             text = torch.cat([text, obs.to(text.dtype)], dim=1)  # (B, L + n, Dt)
             text_mask = torch.cat([text_mask.bool(), text_mask.new_ones(obs.shape[:2], dtype=torch.bool)], 1)
@@ -46,21 +49,26 @@ class ContextMixin:
         """Every block's cross-attention keys and values of both experts."""
         return [{"video": blk.video.context_kv(ctx_v), "action": blk.action.context_kv(ctx_a)} for blk in self.blocks]
 
+    def instruction_vector(self, text, text_mask) -> torch.Tensor | None:
+        """The sentence vector (B, Dt) the FiLM-conditioned pixel pathway reads (pixel_film), the
+        mean of the unpadded token states; None without pixel_film."""
+        return instruction_vector(text, text_mask) if self.config.pixel_film else None
+
     @torch.no_grad()
     def instruction_context(self, text, text_mask) -> dict:
         """What the deployable path computes from the instruction alone, once per instruction:
-        both experts' per-block cross-attention keys and values of the instruction tokens and
-        their key-padding mask (B, 1, 1, L)."""
+        both experts' per-block cross-attention keys and values of the instruction tokens, their
+        key-padding mask (B, 1, 1, L) and the `instruction_vector` (None without pixel_film)."""
         kv = self._context_kv(self.video_text(text), self.action_text(text))
         # Nothing padded (one instruction): no key-padding mask at all, which halves the cost
         # of the small cross-attentions (measured); the check is once per instruction.
         mask = None if bool(text_mask.all()) else text_mask[:, None, None, :].bool()
-        return {"kv": kv, "text_mask": mask}
+        return {"kv": kv, "text_mask": mask, "instruction": self.instruction_vector(text, text_mask)}
 
-    def _with_observation(self, context: dict, state, pixels=None, pixel_tokens=None) -> dict:
+    def _with_observation(self, context: dict, state, pixel_tokens=None) -> dict:
         """The instruction context completed with this observation's context tokens (state,
         pixels): the projections and K/V are per token, so the instruction's stay cached."""
-        obs = self._observation_context(state, pixels, pixel_tokens)
+        obs = self._observation_context(state, pixel_tokens)
         if obs is None:
             return context
         sv, sa = self.video_text(obs), self.action_text(obs)  # (B, n, Dv), (B, n, Da)
@@ -71,4 +79,5 @@ class ContextMixin:
         kv = [{"video": cat(c["video"], blk.video.context_kv(sv)), "action": cat(c["action"], blk.action.context_kv(sa))}
               for blk, c in zip(self.blocks, context["kv"])]
         m = context["text_mask"]
-        return {"kv": kv, "text_mask": None if m is None else torch.cat([m, m.new_ones(*m.shape[:-1], obs.shape[1])], -1)}
+        return {"kv": kv, "text_mask": None if m is None else torch.cat([m, m.new_ones(*m.shape[:-1], obs.shape[1])], -1),
+                "instruction": context.get("instruction")}

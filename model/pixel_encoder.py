@@ -20,6 +20,11 @@ cell, so the value itself says where in the image it is), the input of the image
 succeed on this simulator (per-camera conv encoders to 8x8 tokens, `simulation-facts`).
 `pixel_shift` > 0 shifts each camera's image by up to that many pixels in training (replicate
 padding, a random integer offset per sample and camera; DrQ's augmentation), never in eval.
+`pixel_film` conditions every convolution stage on the instruction (FiLM, Perez et al. 2018; RT-1
+conditions its image encoder so): a linear map of the instruction's sentence vector (the masked
+mean of its MiniLM token states, the pooling MiniLM's sentence embedding uses) gives a per-channel
+scale and shift after each GroupNorm, zero at initialisation (the unconditioned pathway). The
+keypoints can then find the object the instruction names among others (multi-pick).
 `pixel_input="token"` sends the tokens, at the video width, into the video expert's current-frame
 group instead of the cross-attention context (model/wam.py), so that the action tokens attend to
 them in every block's shared self-attention and the video expert's weights process them.
@@ -33,6 +38,12 @@ import torch.nn.functional as F
 
 from .config import ModelConfig
 from .waypoints import WaypointHead
+
+
+def instruction_vector(text: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
+    """(B, L, Dt) token states, (B, L) bool -> (B, Dt): their mean over the unpadded tokens."""
+    m = text_mask.to(text.dtype)[..., None]
+    return (text * m).sum(1) / m.sum(1).clamp_min(1.0)
 
 
 def _groups(channels: int) -> int:
@@ -70,37 +81,74 @@ def conv_features(widths: tuple[int, ...]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def run_features(features: nn.Sequential, x: torch.Tensor, film: torch.Tensor | None) -> torch.Tensor:
+    """`features` (conv_features) over x; film (B, 2 * sum(widths)): per stage a per-channel
+    (scale, shift) applied after its GroupNorm as x * (1 + scale) + shift, or None."""
+    if film is None:
+        return features(x)
+    for i in range(0, len(features), 3):
+        conv, norm, act = features[i: i + 3]
+        x = norm(conv(x))
+        scale, shift = film[:, : 2 * x.shape[1]].unflatten(1, (2, x.shape[1]))[..., None, None].unbind(1)
+        x, film = act(x * (1.0 + scale) + shift), film[:, 2 * x.shape[1]:]
+    return x
+
+
+def film_projection(widths: tuple[int, ...], text_dim: int) -> nn.Linear | None:
+    """Instruction vector (B, text_dim) -> every stage's (scale, shift); zero-initialised. None
+    when text_dim is 0 (no FiLM)."""
+    if not text_dim:
+        return None
+    proj = nn.Linear(text_dim, 2 * sum(widths))
+    nn.init.zeros_(proj.weight)
+    nn.init.zeros_(proj.bias)
+    return proj
+
+
 def with_coords(x: torch.Tensor) -> torch.Tensor:
     """(B, 3, H, W) in [0, 1] -> (B, 5, H, W): RGB in [-1, 1] and the pixel coordinates."""
     B, _, H, W = x.shape
     return torch.cat([x * 2.0 - 1.0, _coords(H, W, x).expand(B, -1, -1, -1)], dim=1)
 
 
-class CameraEncoder(nn.Module):
-    """(B, 3, H, W) in [0, 1] -> (B, 2K) keypoint coordinates of one camera."""
+def _film(proj: nn.Linear | None, instruction: torch.Tensor | None) -> torch.Tensor | None:
+    if proj is None:
+        return None
+    if instruction is None:
+        raise ValueError("this pixel pathway is conditioned on the instruction (pixel_film): pass its vector")
+    return proj(instruction.to(proj.weight.dtype))
 
-    def __init__(self, widths: tuple[int, ...], keypoints: int):
+
+class CameraEncoder(nn.Module):
+    """(B, 3, H, W) in [0, 1] (and the instruction vector (B, text_dim) with FiLM) -> (B, 2K)
+    keypoint coordinates of one camera."""
+
+    def __init__(self, widths: tuple[int, ...], keypoints: int, text_dim: int = 0):
         super().__init__()
         self.features = conv_features(widths)
+        self.film = film_projection(widths, text_dim)
         self.keypoints = nn.Conv2d(widths[-1], keypoints, 1)
         self.softmax = SpatialSoftmax()
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.softmax(self.keypoints(self.features(with_coords(x)))).flatten(1)  # (B, 2K)
+    def forward(self, x: torch.Tensor, instruction: torch.Tensor | None = None) -> torch.Tensor:
+        f = run_features(self.features, with_coords(x), _film(self.film, instruction))
+        return self.softmax(self.keypoints(f)).flatten(1)  # (B, 2K)
 
 
 class GridCameraEncoder(nn.Module):
     """(B, 3, H, W) in [0, 1] -> (B, h*w, Dt): one token per cell of the conv feature map, each
     with a learnt embedding of its cell."""
 
-    def __init__(self, widths: tuple[int, ...], grid: tuple[int, int], dim: int):
+    def __init__(self, widths: tuple[int, ...], grid: tuple[int, int], dim: int, text_dim: int = 0):
         super().__init__()
         self.features = conv_features(widths)
+        self.film = film_projection(widths, text_dim)
         self.proj = nn.Linear(widths[-1], dim)
         self.cell_embed = nn.Parameter(torch.randn(grid[0] * grid[1], dim) * 0.02)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        f = self.features(with_coords(x)).flatten(2).transpose(1, 2)  # (B, h*w, C)
+    def forward(self, x: torch.Tensor, instruction: torch.Tensor | None = None) -> torch.Tensor:
+        f = run_features(self.features, with_coords(x), _film(self.film, instruction))
+        f = f.flatten(2).transpose(1, 2)  # (B, h*w, C)
         return self.proj(f) + self.cell_embed.to(f.dtype)
 
 
@@ -126,24 +174,26 @@ class PixelEncoder(nn.Module):
         self.grid = cfg.pixel_tokens == "grid"
         self.detach = cfg.pixel_detach  # the tokens carry no gradient back into the keypoints
         dim = cfg.text_dim if cfg.pixel_input == "context" else cfg.video_dim
+        film = cfg.text_dim if cfg.pixel_film else 0
         if self.grid:
-            self.encoders = nn.ModuleList(GridCameraEncoder(cfg.pixel_widths, cfg.pixel_grid, dim)
+            self.encoders = nn.ModuleList(GridCameraEncoder(cfg.pixel_widths, cfg.pixel_grid, dim, film)
                                           for _ in cfg.cameras)
             self.proj = None
         else:
             k = cfg.pixel_keypoints
-            self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k) for _ in cfg.cameras)
+            self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k, film) for _ in cfg.cameras)
             self.proj = nn.ModuleList(nn.Linear(2 * k, dim) for _ in cfg.cameras)
         # pixel_waypoint_input: the waypoint head's prediction as one more token (model/waypoints.py)
         self.waypoint_head = WaypointHead(len(cfg.cameras) * 2 * cfg.pixel_keypoints) if cfg.pixel_waypoint_input else None
         self.waypoint_proj = nn.Linear(6, dim) if cfg.pixel_waypoint_input else None
 
-    def forward(self, pixels: torch.Tensor | None, dtype=None) -> torch.Tensor:
+    def forward(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None) -> torch.Tensor:
         """pixels (B, 3, H, n*W) -> (B, n * T, D), T tokens per camera in mosaic order; D is the
-        text width (pixel_input "context") or the video width ("token")."""
-        return self.encode(pixels, dtype)[0]
+        text width (pixel_input "context") or the video width ("token"). instruction: the
+        sentence vector (B, text_dim) of `instruction_vector`, needed with pixel_film only."""
+        return self.encode(pixels, dtype, instruction)[0]
 
-    def encode(self, pixels: torch.Tensor | None, dtype=None
+    def encode(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None
                ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """(the tokens of `forward`, the keypoint coordinates (B, n * 2K) of every camera or None
         for grid tokens, the waypoint head's prediction (B, 6) or None): the waypoint head
@@ -156,8 +206,8 @@ class PixelEncoder(nn.Module):
         if self.training and self.shift > 0:
             views = [random_shift(v, self.shift) for v in views]
         if self.grid:
-            return torch.cat([enc(v) for enc, v in zip(self.encoders, views)], dim=1), None, None
-        points = [enc(v) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
+            return torch.cat([enc(v, instruction) for enc, v in zip(self.encoders, views)], dim=1), None, None
+        points = [enc(v, instruction) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
         read = [k.detach() for k in points] if self.detach else points
         tokens, keypoints = torch.stack([p(k) for p, k in zip(self.proj, read)], dim=1), torch.cat(points, dim=1)
         way = None

@@ -228,8 +228,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         """
         Fr = video_latents.shape[1]
         if self.pixel_encoder is not None and pixel_tokens is None:
-            pixel_tokens = self.pixel_encoder(pixels)
-        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixels, pixel_tokens)
+            pixel_tokens = self.pixel_encoder(pixels, instruction=self.instruction_vector(text, text_mask))
+        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixel_tokens)
         video = self._video_parts(video_latents, state, s_video, pixels, pixel_tokens)
         action, emb_a = self._action_part(actions_noisy, s_action)
         tapped = {}
@@ -276,7 +276,9 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         zero = lat.new_zeros(())
         out = {"rgb": zero, "geo": zero, "sem": zero}
         # The pathway runs once: its tokens feed the experts, its keypoints the waypoint head.
-        pixel_tokens, keypoints, way = self.pixel_encoder.encode(batch.get("pixels")) if self.pixel_encoder is not None else (None,) * 3
+        pixel_tokens, keypoints, way = (self.pixel_encoder.encode(
+            batch.get("pixels"), instruction=self.instruction_vector(batch["text"], batch["text_mask"]))
+            if self.pixel_encoder is not None else (None,) * 3)
         way = self._waypoint_prediction(keypoints, way)
         reference = self._reference(batch["state"], way)
         if reference is not None:  # pixel_relative: the experts learn offsets from the predicted waypoint
@@ -334,9 +336,10 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         return way if way is not None or self.waypoint_head is None else self.waypoint_head(keypoints)
 
     @torch.no_grad()
-    def predict_waypoints(self, pixels) -> torch.Tensor:
-        """(B, 6) the waypoint head's normalized grasp and place positions for the current frames."""
-        return self._waypoint_prediction(*self.pixel_encoder.encode(pixels)[1:])
+    def predict_waypoints(self, pixels, instruction=None) -> torch.Tensor:
+        """(B, 6) the waypoint head's normalized grasp and place positions for the current frames
+        (`instruction`: the `instruction_vector`, needed with pixel_film)."""
+        return self._waypoint_prediction(*self.pixel_encoder.encode(pixels, instruction=instruction)[1:])
 
     def _reference(self, state, way) -> torch.Tensor | None:
         """pixel_relative: (B, 3) the predicted waypoint (`way`, the head's (B, 6)) the chunk's
@@ -377,8 +380,9 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         outputs = {layer: (B, N+1, Dv)} for `collect`.
         """
         context = context if context is not None else self.instruction_context(text, text_mask)
-        tokens, _, way = self.pixel_encoder.encode(pixels, state.dtype) if self.pixel_encoder is not None else (None,) * 3
-        context = self._with_observation(context, state, pixels, tokens)
+        tokens, _, way = (self.pixel_encoder.encode(pixels, state.dtype, context.get("instruction"))
+                          if self.pixel_encoder is not None else (None,) * 3)
+        context = self._with_observation(context, state, tokens)
         tmask = context["text_mask"]
         (cur,) = self._video_parts(latent0[:, None], state, None, pixels, tokens)
         kvs, outputs = [], {}

@@ -121,7 +121,7 @@ def test_token_input_puts_the_pixel_tokens_in_the_current_frame_group_not_the_co
     assert model.pixel_encoder(x["pixels"]).shape == (2, P, cfg.video_dim)
     (cur,) = model._video_parts(x["latent0"][:, None], x["state"], None, x["pixels"])
     assert cur.x.shape[1] == cfg.tokens_per_frame + P and cur.rope.shape[0] == cfg.tokens_per_frame + P
-    _, _, mask = model._text_contexts(x["text"], x["text_mask"], x["state"], x["pixels"])
+    _, _, mask = model._text_contexts(x["text"], x["text_mask"], x["state"], model.pixel_encoder(x["pixels"]))
     assert mask.shape[-1] == x["text"].shape[1] + 1  # the instruction and the state only
     # Each camera's tokens sit inside its own columns of the token grid, at frame 0.
     pos = model._pixel_positions()

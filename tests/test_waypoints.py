@@ -214,3 +214,43 @@ def test_relative_actions_are_offsets_from_the_predicted_waypoint_of_the_phase()
     assert all(p.grad is None for p in rel.waypoints().parameters())
     with pytest.raises(ValueError, match="pixel_relative"):
         config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_relative=True)
+
+
+def test_film_conditions_the_keypoints_on_the_instruction_and_starts_as_the_unconditioned_pathway():
+    kw = dict(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True, pixel_waypoint_input=True,
+              pixel_relative=True)
+    torch.manual_seed(0)
+    film = randomize(GeoSemWAM(config(**kw, pixel_film=True)), scale=0.05).eval()
+    for enc in film.pixel_encoder.encoders:  # FiLM starts at zero: randomize may not touch it here
+        enc.film.weight.data.zero_()
+        enc.film.bias.data.zero_()
+    plain = GeoSemWAM(config(**kw)).eval()
+    plain.load_state_dict(film.state_dict(), strict=False)  # everything but the FiLM projections
+    x = inputs(film.config)
+    other = {**x, "text": x["text"].flip(0)}  # the two samples swap instructions
+    vec = film.instruction_vector(x["text"], x["text_mask"])
+    torch.testing.assert_close(vec, x["text"].mean(1))
+    torch.testing.assert_close(film.predict_waypoints(x["pixels"], vec), plain.predict_waypoints(x["pixels"]))
+    torch.testing.assert_close(predict(film, x, x["pixels"]), predict(plain, x, x["pixels"]))
+    # trained, the keypoints follow the instruction; the waypoint loss reaches the FiLM projection
+    b = {**make_batch(film.config, B=2), "pixels": x["pixels"], "waypoints": torch.rand(2, 6),
+         "waypoints_ahead": torch.ones(2, 2, dtype=torch.bool)}
+    film.train()(b)["way"].backward()
+    assert all(enc.film.weight.grad.abs().sum() > 0 for enc in film.pixel_encoder.encoders)
+    film.eval()
+    for enc in film.pixel_encoder.encoders:
+        enc.film.weight.data.normal_(0.0, 0.05)
+    moved = film.predict_waypoints(x["pixels"], film.instruction_vector(other["text"], other["text_mask"]))
+    assert not torch.allclose(moved, film.predict_waypoints(x["pixels"], vec))
+    # the deployed path conditions on the same vector: its chunk is the joint pass's, with the offset
+    s = torch.full((2,), 0.7)
+    _, xa, emb, _, _ = film._joint(x["latent0"][:, None], None, x["noise"], s, x["state"], x["text"], x["text_mask"],
+                                   pixels=x["pixels"])
+    cache, _ = film.prefill(x["latent0"], x["state"], x["text"], x["text_mask"], pixels=x["pixels"])
+    torch.testing.assert_close(film.action_velocity(x["noise"], s, cache), film.action_head(xa, emb), atol=1e-5, rtol=1e-5)
+    ref = action_reference(film.predict_waypoints(x["pixels"], vec), x["state"][:, film.config.gripper_column])
+    torch.testing.assert_close(cache["reference"], ref)
+    with pytest.raises(ValueError, match="instruction"):
+        film.pixel_encoder.encode(x["pixels"])
+    with pytest.raises(ValueError, match="pixel_film"):
+        config(pixel_film=True)
