@@ -79,6 +79,27 @@ def medians(records: list[dict]) -> dict:
     return {"cos": cos, "norm": norm}
 
 
+def phase_medians(records: list[dict], parts: int = 3) -> list[dict]:
+    """The measurements split into `parts` consecutive, nearly equal runs (fewer with fewer
+    records), early to late: [{"steps": (first, last), "cos": {pair: trunk median},
+    "norm": {objective: trunk median}}]. When in training a pair conflicts."""
+    n, parts = len(records), min(parts, len(records))
+    out, start = [], 0
+    for i in range(parts):
+        part = records[start: start + n // parts + (i < n % parts)]
+        start += len(part)
+        out.append({"steps": (part[0]["step"], part[-1]["step"]),
+                    "cos": {p: _median(r["trunk"]["cos"].get(p) for r in part) for p in records[-1]["trunk"]["cos"]},
+                    "norm": {k: _median(r["trunk"]["norm"].get(k) for r in part) for k in records[-1]["objectives"]}})
+    return out
+
+
+def _columns(rows: list[list[str]]) -> list[str]:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return ["  ".join(x.ljust(w) if i == 0 else x.rjust(w) for i, (x, w) in enumerate(zip(r, widths))).rstrip()
+            for r in rows]
+
+
 def _fmt(v, spec: str = "+.3f") -> str:
     return "-" if v is None else format(v, spec)
 
@@ -86,7 +107,8 @@ def _fmt(v, spec: str = "+.3f") -> str:
 def format_table(records: list[dict], run_dir, cost: dict | None = None) -> str:
     """The medians over the run's measurements as text: one row per objective pair (whole
     trunk, each block, the share of measurements with a negative trunk cosine), then the norms;
-    then the cost (`training_cost`, else the running figure of the last record)."""
+    then the trunk medians in each third of the run (`phase_medians`); then the cost
+    (`training_cost`, else the running figure of the last record)."""
     m = medians(records)
     steps = [r["step"] for r in records]
     last = records[-1]
@@ -101,9 +123,11 @@ def format_table(records: list[dict], run_dir, cost: dict | None = None) -> str:
     rows.append(["median |g|", "trunk"] + [""] * (blocks + 1))
     for k, v in m["norm"].items():
         rows.append([k, _fmt(v, ".3g")] + [""] * (blocks + 1))
-    widths = [max(len(r[i]) for r in rows) for i in range(len(cols))]
-    lines = [head] + ["  ".join(x.ljust(w) if i == 0 else x.rjust(w) for i, (x, w) in enumerate(zip(r, widths))).rstrip()
-                      for r in rows]
+    phases = phase_medians(records)
+    by_phase = [["trunk, by phase"] + [f"steps {a}-{b}" for a, b in (ph["steps"] for ph in phases)]]
+    by_phase += [[p] + [_fmt(ph["cos"][p]) for ph in phases] for p in m["cos"]]
+    by_phase += [[f"|g| {k}"] + [_fmt(ph["norm"][k], ".3g") for ph in phases] for k in m["norm"]]
+    lines = [head] + _columns(rows) + [""] + _columns(by_phase)
     if cost is not None:
         lines.append(f"the measurement took {cost['seconds']:.1f} s, {100 * cost['fraction']:.1f} % of the training loop")
     elif last.get("fraction") is not None:

@@ -258,5 +258,12 @@ def test_inspect_draws_the_curves_and_prints_the_medians(runs, tmp_path):
     values = [r["trunk"]["cos"]["act-sem"] for r in recs if r["trunk"]["cos"]["act-sem"] is not None]
     assert f"{statistics.median(values):+.3f}" == row.split()[1]
     assert len(row.split()) == 1 + 1 + 2 + 2  # pair, trunk, two blocks, "NN %"
+    # then by phase: the trunk medians of the measurements of steps 1-2, 3, 4
+    at = lines.index(next(line for line in lines if line.startswith("trunk, by phase")))
+    assert [c for c in lines[at].split() if "-" in c] == ["1-2", "3-3", "4-4"]
+    phase_row = next(line for line in lines[at:] if line.startswith("act-sem "))
+    cos = [r["trunk"]["cos"]["act-sem"] for r in recs]
+    parts = [[c for c in cs if c is not None] for cs in (cos[:2], cos[2:3], cos[3:])]
+    assert phase_row.split()[1:] == [f"{statistics.median(c):+.3f}" if c else "-" for c in parts]
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert f"wrote {figure}" in lines[-1]
