@@ -61,7 +61,8 @@ def main() -> None:
 
     def batch(frames):
         instr = store.episode_instruction[episode[frames]]
-        vec = instruction_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]))
+        vec = (instruction_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]))
+               if cfg.pixel_film else None)  # what the FiLM-conditioned pathway reads
         pixels = torch.from_numpy(store.rgb[frames].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0))
         return pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames])
 
@@ -74,8 +75,7 @@ def main() -> None:
     for step in range(1, args.steps + 1):
         enc.train()
         pixels, vec, target, mask = batch(rng.choice(train, args.batch_size))
-        loss = WaypointHead.prediction_loss(enc.encode(pixels, instruction=vec if cfg.pixel_film else None)[2],
-                                            target, mask)
+        loss = WaypointHead.prediction_loss(enc.encode(pixels, instruction=vec)[2], target, mask)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(enc.parameters(), 1.0)
@@ -86,7 +86,7 @@ def main() -> None:
             with torch.no_grad():
                 for i in range(0, len(val), 256):
                     pixels, vec, target, _ = batch(val[i: i + 256])
-                    pred = enc.encode(pixels, instruction=vec if cfg.pixel_film else None)[2]
+                    pred = enc.encode(pixels, instruction=vec)[2]
                     errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
             e = np.concatenate(errs)
             print(f"step {step}: training loss {loss.item():.4f}, held-out grasp error median {100 * np.median(e):.2f} cm, "

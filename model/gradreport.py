@@ -81,16 +81,14 @@ def medians(records: list[dict]) -> dict:
 
 def phase_medians(records: list[dict], parts: int = 3) -> list[dict]:
     """The measurements split into `parts` consecutive, nearly equal runs (fewer with fewer
-    records), early to late: [{"steps": (first, last), "cos": {pair: trunk median},
-    "norm": {objective: trunk median}}]. When in training a pair conflicts."""
+    records), early to late: [{"steps": (first, last), **`medians` of that run}]. When in
+    training a pair conflicts."""
     n, parts = len(records), min(parts, len(records))
     out, start = [], 0
     for i in range(parts):
         part = records[start: start + n // parts + (i < n % parts)]
         start += len(part)
-        out.append({"steps": (part[0]["step"], part[-1]["step"]),
-                    "cos": {p: _median(r["trunk"]["cos"].get(p) for r in part) for p in records[-1]["trunk"]["cos"]},
-                    "norm": {k: _median(r["trunk"]["norm"].get(k) for r in part) for k in records[-1]["objectives"]}})
+        out.append({"steps": (part[0]["step"], part[-1]["step"]), **medians(part)})
     return out
 
 
@@ -125,7 +123,7 @@ def format_table(records: list[dict], run_dir, cost: dict | None = None) -> str:
         rows.append([k, _fmt(v, ".3g")] + [""] * (blocks + 1))
     phases = phase_medians(records)
     by_phase = [["trunk, by phase"] + [f"steps {a}-{b}" for a, b in (ph["steps"] for ph in phases)]]
-    by_phase += [[p] + [_fmt(ph["cos"][p]) for ph in phases] for p in m["cos"]]
+    by_phase += [[p] + [_fmt(ph["cos"][p]["trunk"]) for ph in phases] for p in m["cos"]]
     by_phase += [[f"|g| {k}"] + [_fmt(ph["norm"][k], ".3g") for ph in phases] for k in m["norm"]]
     lines = [head] + _columns(rows) + [""] + _columns(by_phase)
     if cost is not None:
