@@ -1,6 +1,7 @@
 """The pixel pathway and its waypoint head trained alone, on their own loss.
 
     python bench/pathway_only.py DATA.hdf5 [--steps 1500] [--set pixel_film=true] [--threads 2]
+    python bench/pathway_only.py DATA.hdf5 --eval B1.hdf5 --set pixel_jitter=0.5   # and on another scene
 
 With `pixel_detach` only the waypoint loss trains the pathway's convolutions, keypoints and head
 (model/waypoints.py), so they learn the same without the rest of the WAM, in minutes instead of
@@ -10,7 +11,9 @@ it never saw. The pathway is the one of the policies in docs/first-runs.md (64 p
 fields); trained as `geosem train` trains it (AdamW 5e-4, betas (0.9, 0.95), weight decay 0.01,
 clipping 1.0, batch 64) on the frames whose grasp is still ahead, of the training episodes of the
 same split (10% held out, seed 0). Prints, every 500 steps, the median distance of the predicted
-grasp point from the demo's on the held-out frames and the share within 3 cm.
+grasp point from the demo's on the held-out frames and the share within 3 cm; with `--eval`, the
+same on every grasp-ahead frame of each further dataset (e.g. demos collected on scene b1, which
+the pathway never trained on), normalized with the training data's statistics.
 """
 
 from __future__ import annotations
@@ -44,28 +47,49 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a ModelConfig field")
+    ap.add_argument("--eval", action="append", default=[], type=Path, metavar="DATA",
+                    help="also report the error on every grasp-ahead frame of this dataset; repeatable")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     cfg = make_config("tiny", "geosem", **{**PATHWAY, **parse_overrides(args.set)})
-    store = D.load_frames([args.data], require=(), image_size=cfg.image_size, aux_size=cfg.aux_size,
-                          load_depth=False, load_seg=False, load_objects=False)
+
+    def load(path):
+        return D.load_frames([path], require=(), image_size=cfg.image_size, aux_size=cfg.aux_size,
+                             load_depth=False, load_seg=False, load_objects=False)
+
+    store = load(args.data)
     train_eps, val_eps = D.split_episodes(store.num_episodes, 0.1, 0)
     norm = D.compute_stats(store, train_eps)
-    points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length)
-    way = normalize_waypoints(points, *norm.action_center_half())
     half = norm.action_center_half()[1][:3]
-    text = encode_text(store.instructions)
-    episode = np.repeat(np.arange(store.num_episodes), store.episode_length)
-    train, val = (f[ahead[f, 0]] for f in (store.frames_of(train_eps), store.frames_of(val_eps)))
 
-    def batch(frames):
-        instr = store.episode_instruction[episode[frames]]
+    def frames_of(store):
+        """What `batch` reads from a dataset: (store, episode of each frame, text table, targets, ahead)."""
+        points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length)
+        episode = np.repeat(np.arange(store.num_episodes), store.episode_length)
+        return store, episode, encode_text(store.instructions), normalize_waypoints(points, *norm.action_center_half()), ahead
+
+    def batch(frames, source=None):
+        st, episode, text, way, ahead = source or train_source
+        instr = st.episode_instruction[episode[frames]]
         vec = (instruction_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]))
                if cfg.pixel_film else None)  # what the FiLM-conditioned pathway reads
-        pixels = torch.from_numpy(store.rgb[frames].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0))
+        pixels = torch.from_numpy(st.rgb[frames].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0))
         return pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames])
 
+    def grasp_errors(frames, source=None):
+        errs = []
+        with torch.no_grad():
+            for i in range(0, len(frames), 256):
+                pixels, vec, target, _ = batch(frames[i: i + 256], source)
+                pred = enc.encode(pixels, instruction=vec)[2]
+                errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
+        return np.concatenate(errs)
+
+    train_source = frames_of(store)
+    ahead = train_source[-1]
+    others = [(path.stem, frames_of(load(path))) for path in args.eval]
+    train, val = (f[ahead[f, 0]] for f in (store.frames_of(train_eps), store.frames_of(val_eps)))
     enc = PixelEncoder(cfg)
     opt = torch.optim.AdamW(enc.parameters(), lr=5e-4, betas=(0.9, 0.95), weight_decay=0.01)
     rng = np.random.default_rng(args.seed)
@@ -82,15 +106,13 @@ def main() -> None:
         opt.step()
         if step % 500 == 0 or step == args.steps:
             enc.eval()
-            errs = []
-            with torch.no_grad():
-                for i in range(0, len(val), 256):
-                    pixels, vec, target, _ = batch(val[i: i + 256])
-                    pred = enc.encode(pixels, instruction=vec)[2]
-                    errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
-            e = np.concatenate(errs)
-            print(f"step {step}: training loss {loss.item():.4f}, held-out grasp error median {100 * np.median(e):.2f} cm, "
-                  f"{100 * np.mean(e < 0.03):.0f}% within 3 cm ({time.perf_counter() - t0:.0f} s)", flush=True)
+            e = grasp_errors(val)
+            line = (f"step {step}: training loss {loss.item():.4f}, held-out grasp error median {100 * np.median(e):.2f} cm, "
+                    f"{100 * np.mean(e < 0.03):.0f}% within 3 cm")
+            for name, source in others:
+                e = grasp_errors(np.flatnonzero(source[-1][:, 0]), source)
+                line += f"; {name} {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}%"
+            print(f"{line} ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
 if __name__ == "__main__":

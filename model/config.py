@@ -224,6 +224,7 @@ class ModelConfig:
     # cell of the conv feature map, with a learnt cell embedding (model/pixel_encoder.py).
     pixel_tokens: str = "keypoints"
     pixel_shift: int = 0  # random-shift augmentation of the pathway's input in training, pixels
+    pixel_jitter: float = 0.0  # random colour maps of the pathway's input in training, strength (ours)
     # Where the pathway's tokens enter. "context": after the instruction and the state in both
     # experts' cross-attention. "token": more tokens of the video expert's current-frame group, so
     # image and action tokens meet in the shared self-attention (as the image policies here).
@@ -291,8 +292,8 @@ class ModelConfig:
             raise ValueError("state_keys needs a state input (state_input is 'none')")
         if self.pixel_input not in PIXEL_INPUTS:
             raise ValueError(f"pixel_input ({self.pixel_input!r}) must be one of {', '.join(PIXEL_INPUTS)}")
-        if self.pixel_shift < 0:
-            raise ValueError(f"pixel_shift ({self.pixel_shift}) must be >= 0")
+        if self.pixel_shift < 0 or self.pixel_jitter < 0:
+            raise ValueError(f"pixel_shift ({self.pixel_shift}) and pixel_jitter ({self.pixel_jitter}) must be >= 0")
         self.pixel_waypoints = float(self.pixel_waypoints)
         if self.pixel_waypoints < 0:
             raise ValueError(f"pixel_waypoints ({self.pixel_waypoints}) must be >= 0")

@@ -20,6 +20,9 @@ cell, so the value itself says where in the image it is), the input of the image
 succeed on this simulator (per-camera conv encoders to 8x8 tokens, `simulation-facts`).
 `pixel_shift` > 0 shifts each camera's image by up to that many pixels in training (replicate
 padding, a random integer offset per sample and camera; DrQ's augmentation), never in eval.
+`pixel_jitter` > 0 passes each camera's image through its own random affine colour map in
+training (`random_colour`: a random 1x1 convolution, the colour part of RandConv, Xu et al. 2021),
+so that the keypoints cannot rely on the absolute colour of the table; label-free, never in eval.
 `pixel_film` conditions every convolution stage on the instruction (FiLM, Perez et al. 2018; RT-1
 conditions its image encoder so): a linear map of the instruction's sentence vector (the masked
 mean of its MiniLM token states, the pooling MiniLM's sentence embedding uses) gives a per-channel
@@ -170,7 +173,7 @@ class PixelEncoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cameras = len(cfg.cameras)
-        self.shift = cfg.pixel_shift
+        self.shift, self.jitter = cfg.pixel_shift, cfg.pixel_jitter
         self.grid = cfg.pixel_tokens == "grid"
         self.detach = cfg.pixel_detach  # the tokens carry no gradient back into the keypoints
         dim = cfg.text_dim if cfg.pixel_input == "context" else cfg.video_dim
@@ -205,6 +208,8 @@ class PixelEncoder(nn.Module):
         views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
         if self.training and self.shift > 0:
             views = [random_shift(v, self.shift) for v in views]
+        if self.training and self.jitter > 0:
+            views = [random_colour(v, self.jitter) for v in views]
         if self.grid:
             return torch.cat([enc(v, instruction) for enc, v in zip(self.encoders, views)], dim=1), None, None
         points = [enc(v, instruction) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
@@ -215,3 +220,14 @@ class PixelEncoder(nn.Module):
             way = self.waypoint_head(keypoints)  # (B, 6); the waypoint loss trains the pathway through it
             tokens = torch.cat([tokens, self.waypoint_proj(way.detach() if self.detach else way)[:, None]], dim=1)
         return tokens, keypoints, way
+
+
+def random_colour(x: torch.Tensor, strength: float) -> torch.Tensor:
+    """(B, 3, H, W) in [0, 1] -> each image through its own affine colour map, clamped to [0, 1]:
+    (I + s G) x + s g / 2 per pixel, G (3 x 3) and g (3) standard normal per image, s = strength.
+    Brightness, contrast, saturation and hue all move; edges and layout do not. Draws from
+    torch's global generator."""
+    B = x.shape[0]
+    mix = torch.eye(3, device=x.device, dtype=x.dtype) + strength * torch.randn(B, 3, 3, device=x.device, dtype=x.dtype)
+    bias = 0.5 * strength * torch.randn(B, 3, 1, 1, device=x.device, dtype=x.dtype)
+    return (torch.einsum("bij,bjhw->bihw", mix, x) + bias).clamp(0.0, 1.0)

@@ -182,7 +182,7 @@ def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, d
     if out is None:
         where = f"the last good checkpoint is {t.folder}" if t.folder else "no checkpoint was written yet"
         raise NonFiniteLoss(f"the training loss became non-finite at step {t.step}; {where}")
-    gnorm = torch.nn.utils.clip_grad_norm_(t.wam.parameters(), cfg.grad_clip, foreach=True)
+    gnorm = clip_gradients(t.wam, cfg)
     t.opt.step()
     t.sched.step()
     t.ema.update(t.wam)
@@ -191,6 +191,17 @@ def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, d
     t.terms = loss_terms(out)
     t.curve.append((t.step, t.terms["loss"]))
     return float(gnorm), out.get("grad_conflict")
+
+
+def clip_gradients(wam: GeoSemWAM, cfg: TrainConfig) -> float:
+    """Clip the gradient to cfg.grad_clip, the pixel pathway's on its own to cfg.pathway_clip when
+    that is > 0; returns the norm of the whole gradient before clipping."""
+    if cfg.pathway_clip <= 0:
+        return float(torch.nn.utils.clip_grad_norm_(wam.parameters(), cfg.grad_clip, foreach=True))
+    pathway = {id(p) for p in wam.pixel_encoder.parameters()}
+    rest = torch.nn.utils.clip_grad_norm_([p for p in wam.parameters() if id(p) not in pathway], cfg.grad_clip, foreach=True)
+    own = torch.nn.utils.clip_grad_norm_(wam.pixel_encoder.parameters(), cfg.pathway_clip, foreach=True)
+    return float(torch.hypot(rest, own))
 
 
 def _log_step(t: _Training, gnorm: float, dist: Dist, log: MetricsLog, bar) -> None:

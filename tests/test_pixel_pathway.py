@@ -16,7 +16,7 @@ from model.config import make_config
 from model.distributed import Dist
 from model.policy import WAMPolicy
 from model.runconfig import RunConfig
-from model.pixel_encoder import SpatialSoftmax, random_shift
+from model.pixel_encoder import SpatialSoftmax, random_colour, random_shift
 from model.wam import GeoSemWAM
 from model.wam_data import prepare_data, to_torch
 from test_model_wam import make_batch
@@ -159,11 +159,36 @@ def test_random_shift_moves_whole_images_by_at_most_pad_and_only_in_training():
     assert not torch.equal(model.pixel_encoder(pixels), model.pixel_encoder(pixels))
 
 
+def test_random_colour_maps_each_image_by_its_own_affine_colour_map_and_only_in_training():
+    torch.manual_seed(0)
+    x = torch.rand(32, 3, 8, 8) * 0.5 + 0.25  # away from the clamp
+    y = random_colour(x, 0.2)
+    assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1
+    inside = ((y > 0) & (y < 1)).all(1).flatten(1)  # (B, H*W): pixels the clamp left alone
+    fits = []
+    for i in range(len(x)):  # unclamped pixels are an exact affine map of the input colours
+        keep = inside[i]
+        a = torch.cat([x[i].flatten(1).T[keep], torch.ones(int(keep.sum()), 1)], dim=1)
+        coef = torch.linalg.lstsq(a, y[i].flatten(1).T[keep]).solution
+        assert torch.allclose(a @ coef, y[i].flatten(1).T[keep], atol=1e-5)
+        fits.append(coef)
+    assert min((fits[0] - f).abs().max() for f in fits[1:]) > 1e-2  # the maps differ between images
+    assert torch.equal(random_colour(x, 0.0), x)
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_jitter=0.3))
+    pixels = inputs(model.config)["pixels"]
+    model.eval()
+    assert torch.equal(model.pixel_encoder(pixels), model.pixel_encoder(pixels))
+    model.train()
+    assert not torch.equal(model.pixel_encoder(pixels), model.pixel_encoder(pixels))
+
+
 def test_pixel_tokens_and_shift_are_checked():
     with pytest.raises(ValueError, match="pixel_tokens"):
         config(pixel_widths=WIDTHS, pixel_tokens="patches")
     with pytest.raises(ValueError, match="pixel_shift"):
         config(pixel_widths=WIDTHS, pixel_shift=-1)
+    with pytest.raises(ValueError, match="pixel_jitter"):
+        config(pixel_widths=WIDTHS, pixel_jitter=-0.1)
     with pytest.raises(ValueError, match="pixel_input"):
         config(pixel_widths=WIDTHS, pixel_input="cross")
 

@@ -153,6 +153,39 @@ def test_with_pixel_detach_only_the_waypoint_loss_trains_the_keypoints():
         config(pixel_widths=WIDTHS, pixel_detach=True)
 
 
+def test_pathway_clip_clips_the_pathway_on_its_own_and_needs_the_pathway():
+    from model.runconfig import TrainConfig
+
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True))
+    pathway = {id(p) for p in model.pixel_encoder.parameters()}
+
+    def grads(scale_rest, scale_pathway):
+        g = torch.Generator().manual_seed(0)
+        for p in model.parameters():
+            p.grad = torch.randn(p.shape, generator=g) * (scale_pathway if id(p) in pathway else scale_rest)
+        return [p.grad.clone() for p in model.parameters()]
+
+    def norm(gs, of_pathway):
+        return float(torch.cat([g.flatten() for g, p in zip(gs, model.parameters())
+                                if (id(p) in pathway) == of_pathway]).norm())
+
+    before = grads(1.0, 1e-3)  # the rest's gradient far above its clip, the pathway's far below
+    total = T.clip_gradients(model, TrainConfig(grad_clip=1.0, pathway_clip=1.0))
+    after = [p.grad for p in model.parameters()]
+    assert total == pytest.approx(float(np.hypot(norm(before, False), norm(before, True))), rel=1e-5)
+    assert norm(after, False) == pytest.approx(1.0, rel=1e-4)
+    assert all(torch.equal(a, b) for a, b, p in zip(after, before, model.parameters()) if id(p) in pathway)
+    before = grads(1.0, 1e-3)  # one clip over everything scales the pathway's steps down with the rest
+    T.clip_gradients(model, TrainConfig(grad_clip=1.0))
+    assert norm([p.grad for p in model.parameters()], True) == pytest.approx(norm(before, True) / total, rel=1e-4)
+    with pytest.raises(ValueError, match="pathway_clip"):
+        TrainConfig(pathway_clip=-1.0)
+    d = RunConfig.defaults([], "geosem", "tiny").to_dict()
+    d["train"]["pathway_clip"] = 1.0
+    with pytest.raises(Exception, match="pathway_clip needs the pixel pathway"):
+        RunConfig.from_dict(d)
+
+
 def test_the_predicted_waypoints_as_an_input_are_deployed_and_cached_like_the_other_tokens():
     torch.manual_seed(0)
     cfg = config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True, pixel_waypoint_input=True)
