@@ -11,7 +11,8 @@ objectives' gradient conflict is measured every 50 steps (`geosem inspect RUN` p
 
 Stages, each skipped when its output is complete and resumed when it is not:
 1. collect: base-scene demos of easy-pick, multi-pick, multi-goal and pick-pour;
-2. train:   rgb, geo, sem, geosem (and plain if asked) on identical data, preset, steps and seeds;
+2. train:   rgb, geo, sem, geosem (and plain if asked) on identical data, preset, steps and seeds,
+           one stage-1 autoencoder per seed (trained by the first variant's run, reused by the rest);
 3. eval:    every checkpoint on every task x {base, b1, b2, d}, identical episodes;
 4. probe:   depth probe and token clustering of every checkpoint on identical samples;
 5. report:  docs/results.md from the stages' own outputs (tables A-D, commands, wall times).
@@ -94,9 +95,15 @@ class Study:
                                  "--seed", str(self.a.data_seed), "--resolution", str(self.a.resolution),
                                  "--out", str(path)])
 
+    def stage1(self, seed: int) -> Path:
+        """The run that trains the stage-1 autoencoder of a seed: the first variant's. Every other
+        variant of that seed reuses it (`geosem train --autoencoder`), as the paper's variants share
+        one frozen VAE, so their differences are the WAM stage's alone."""
+        return self.out / "runs" / f"{self.a.variants[0]}-s{seed}"
+
     def train(self):
         data = [str(self.data(t)) for t in self.a.tasks]
-        for variant, seed, run in self.runs():
+        for variant, seed, run in self.runs():  # every seed of the first variant comes first
             if (run / "export" / "config.json").exists():
                 continue
             if (run / "checkpoints" / "last").exists():
@@ -104,6 +111,8 @@ class Study:
             else:
                 cmd = ["train", *data, "--variant", variant, "--preset", self.a.preset, "--seed", str(seed),
                        "--out", str(run), "--no-progress", "--overwrite"]
+                if run != self.stage1(seed):
+                    cmd += ["--autoencoder", str(self.stage1(seed))]
                 if self.a.train_steps:  # 0 keeps the preset's
                     cmd += ["--steps", str(self.a.train_steps)]
                 if self.a.batch_size:

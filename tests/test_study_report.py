@@ -156,3 +156,19 @@ def test_the_gradient_conflict_flags_reach_every_variant_that_has_something_to_c
     assert "--grad-conflict-every 10 --grad-surgery pcgrad" in study_mod.study_command(a)
     with pytest.raises(SystemExit):
         _parse(study_mod, ["--grad-surgery", "mgda"])
+
+
+def test_every_variant_of_a_seed_reuses_the_stage_1_of_that_seeds_first_run(study_mod, tmp_path, monkeypatch):
+    a = _parse(study_mod, ["--out", str(tmp_path / "study"), "--variants", "rgb,geosem,plain", "--seeds", "0,1"])
+    s = study_mod.Study(a)
+    commands = []
+    monkeypatch.setattr(s, "run", lambda stage, cmd: commands.append(cmd))
+    s.train()
+    runs = tmp_path / "study" / "runs"
+    reused = {cmd[cmd.index("--out") + 1]: cmd[cmd.index("--autoencoder") + 1] if "--autoencoder" in cmd else None
+              for cmd in commands}
+    assert list(reused) == [str(runs / r) for r in ("rgb-s0", "rgb-s1", "geosem-s0", "geosem-s1", "plain-s0", "plain-s1")]
+    assert reused[str(runs / "rgb-s0")] is None and reused[str(runs / "rgb-s1")] is None  # they train stage 1
+    for variant in ("geosem", "plain"):
+        for seed in (0, 1):
+            assert reused[str(runs / f"{variant}-s{seed}")] == str(runs / f"rgb-s{seed}")
