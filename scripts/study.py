@@ -3,6 +3,7 @@
     python scripts/study.py                                  # every stage, then docs/results.md (~2 h)
     python scripts/study.py --stage eval                     # one stage (collect, train, eval, probe, report)
     python scripts/study.py --seeds 0,1 --eval-episodes 50   # the issue's full protocol (much longer)
+    python scripts/study.py --recipe pathway --train-steps 4000 --batch-size 64   # on the policies that succeed
 
 The defaults are the budget that fits this 2-core machine: rgb, geo, sem and geosem, one seed,
 50 demos per task at 64 px, 1000 WAM steps of 32 windows, 8 episodes per evaluation cell; the
@@ -48,6 +49,12 @@ STUDY_VARIANTS = ("rgb", "geo", "sem", "geosem")  # the paper's ablation (Table 
 # The default budget (about 2 hours on 2 CPU cores; see docs/results.md for the measured stages):
 # 64 px demos and model input, 1000 WAM steps of 32 windows, 8 episodes per evaluation cell.
 DEFAULT_OVERRIDES = ("image_size=64", "aux_size=[32,64]")
+# --recipe pathway (ours): the pixel pathway supervised by the demos' grasp and place points, the
+# chunk as offsets from them, the pathway conditioned on the instruction, a quarter of each batch's
+# futures (docs/first-runs.md; the configuration of the policies that succeed), the same for every
+# variant and added to the overrides.
+PATHWAY_RECIPE = ("pixel_widths=[32,64,64]", "pixel_shift=2", "pixel_waypoints=1", "pixel_detach=true",
+                  "pixel_waypoint_input=true", "pixel_relative=true", "pixel_film=true", "loss.future_fraction=0.25")
 
 
 def geosem_exe() -> list[str]:
@@ -320,7 +327,8 @@ def render_report(study: Study) -> str:
               f"both cameras): {count_text}.",
               f"- Model variants: {', '.join(a.variants)}; preset `{a.preset}`; training seeds {list(a.seeds)}; "
               f"steps: {a.train_steps or 'preset default'}; batch size: {a.batch_size or 'preset default'}; "
-              f"overrides: {' '.join(a.overrides) or 'none'}.",
+              f"overrides: {' '.join(a.overrides) or 'none'}. One stage-1 autoencoder per seed, trained by the "
+              f"{a.variants[0] if a.variants else '-'} run and reused by the others (`geosem train --autoencoder`).",
               f"- Evaluation: {a.eval_episodes} episodes per task x scene cell ({', '.join(SCENES)}); episode i "
               f"of a cell uses `episode_seed({a.eval_seed}, i, 'eval')`, the same for every checkpoint and disjoint "
               "from the training seeds. Policies run with the default action execution (5 of 16 per replan).",
@@ -383,6 +391,8 @@ def render_report(study: Study) -> str:
         name = t if s == "base" else f"{t}-{s}"
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {diff} |")
     lines.append("")
+
+    lines += seed_table(study, records) + failure_table(study, by_variant)
 
     # Table C: representations.
     probe_file = study.out / "probe" / "probe.json"
@@ -457,8 +467,109 @@ def render_report(study: Study) -> str:
 
     lines += ["## Reading", ""]
     lines += reading(study, by_variant, diffs, probe, prior, costs)
+    lines += ["", "### What it would take", ""] + what_it_would_take(study, records, by_variant)
     lines += ["", READING_NOTE, ""]
     return "\n".join(lines)
+
+
+def _per_seed(study: Study, records: list[dict]) -> dict[str, dict[int, tuple[int, int]]]:
+    """variant -> seed -> (successes, episodes) on the base scenes."""
+    out = {}
+    for variant, seed, run in study.runs():
+        recs = [r for r in records if r["variant"] == "base" and r["policy"] in (str(run), run.name)]
+        if recs:
+            out.setdefault(variant, {})[seed] = _success(recs)
+    return out
+
+
+def seed_table(study: Study, records: list[dict]) -> list[str]:
+    """Base-scene success of every training seed, their mean and their spread (sample sd)."""
+    per = _per_seed(study, records)
+    if not per:
+        return []
+    seeds = list(study.a.seeds)
+    lines = ["## Table E: training seeds (base scenes, success %)", "",
+             "| variant | " + " | ".join(f"seed {s}" for s in seeds) + " | mean | sd over seeds |",
+             "|---" * (len(seeds) + 3) + "|"]
+    for v in study.a.variants:
+        if v not in per:
+            continue
+        rates = [k / n for k, n in per[v].values()]
+        cells = [f"{pct(per[v][s][0] / per[v][s][1])} ({per[v][s][0]}/{per[v][s][1]})" if s in per[v] else "-" for s in seeds]
+        sd = f"{100 * statistics.stdev(rates):.1f}" if len(rates) > 1 else "- (one seed)"
+        lines.append(f"| {v} | " + " | ".join(cells) + f" | {pct(statistics.mean(rates))} | {sd} |")
+    return lines + [""]
+
+
+def failure_table(study: Study, by_variant: dict[str, list[dict]]) -> list[str]:
+    """How the episodes of every variant ended, over all cells (sim/outcome.py's failure reasons)."""
+    if not by_variant:
+        return []
+    reasons = sorted({r.get("reason") or "unclassified" for recs in by_variant.values() for r in recs if not r["success"]})
+    lines = ["## Failure reasons (episodes, all cells)", "",
+             "| variant | episodes | successes | " + " | ".join(reasons) + " |", "|---" * (len(reasons) + 3) + "|"]
+    for v in study.a.variants:
+        recs = by_variant.get(v, [])
+        if recs:
+            counts = [sum(1 for r in recs if not r["success"] and (r.get("reason") or "unclassified") == x) for x in reasons]
+            lines.append(f"| {v} | {len(recs)} | {_success(recs)[0]} | " + " | ".join(map(str, counts)) + " |")
+    return lines + [""]
+
+
+Z95, Z80 = 1.96, 0.8416  # two-sided 95% test, 80% power
+
+
+def episodes_needed(p1: float, p2: float) -> int | None:
+    """Evaluation episodes per policy for a two-proportion z-test to tell p1 from p2 (95%, 80%
+    power); None when they are equal."""
+    if p1 == p2:
+        return None
+    pbar = (p1 + p2) / 2
+    root = Z95 * math.sqrt(2 * pbar * (1 - pbar)) + Z80 * math.sqrt(p1 * (1 - p1) + p2 * (1 - p2))
+    return math.ceil((root / (p2 - p1)) ** 2)
+
+
+def seeds_needed(sd1: float, sd2: float, d: float) -> int | None:
+    """Training seeds per variant for a difference d of mean success between seeds whose
+    success rates spread by sd1 and sd2 (normal approximation; 95%, 80% power)."""
+    if d == 0:
+        return None
+    return max(2, math.ceil((Z95 + Z80) ** 2 * (sd1 ** 2 + sd2 ** 2) / d ** 2))
+
+
+def what_it_would_take(study: Study, records: list[dict], by_variant: dict[str, list[dict]]) -> list[str]:
+    """For every variant against rgb on the base scenes: the episodes and the seeds that would
+    resolve the observed difference, from the observed rates and the observed spread over seeds."""
+    if "rgb" not in by_variant:
+        return ["No rgb policy was evaluated: nothing to size."]
+    per = _per_seed(study, records)
+    base = lambda v: _success([r for r in by_variant[v] if r["variant"] == "base"])  # noqa: E731
+    k0, n0 = base("rgb")
+    out = []
+    for v in study.a.variants:
+        if v == "rgb" or v not in by_variant:
+            continue
+        k, n = base(v)
+        if not (n and n0):
+            continue
+        p0, p = k0 / n0, k / n
+        d, lo, hi = newcombe_diff(k0, n0, k, n)
+        eps = episodes_needed(p0, p)
+        line = f"- {v} vs rgb, base scenes: {100 * d:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+        if eps is None:
+            out.append(line + ": no difference observed, so no sample size resolves it.")
+            continue
+        line += f"; a difference this size needs about {eps} base episodes per policy (we ran {n0} and {n})"
+        sds = [statistics.stdev([a / b for a, b in per.get(x, {}).values()]) if len(per.get(x, {})) > 1 else None
+               for x in ("rgb", v)]
+        if None in sds:
+            line += "; the spread over training seeds is unknown with one seed per variant."
+        else:
+            seeds = seeds_needed(sds[0], sds[1], p - p0)
+            line += (f" and, at the observed spread over seeds (sd {100 * sds[0]:.1f} and {100 * sds[1]:.1f} points), "
+                     f"about {seeds} training seeds per variant (we ran {len(per['rgb'])} and {len(per[v])}).")
+        out.append(line)
+    return out or ["Only rgb was evaluated: nothing to compare."]
 
 
 def study_command(a) -> str:
@@ -538,9 +649,10 @@ READING_NOTE = (
     "seeds and a few episodes per cell, the intervals above are wide compared with the paper's gaps "
     "(+0.5 to +1 point on LIBERO, +4 to +12 on the real Franka); telling such gaps apart needs more "
     "seeds, more evaluation episodes and, likely, a larger preset or far more training than here. "
-    "Why the tiny policies fall short of the success bar is measured in [first-runs.md](first-runs.md): "
-    "the latent autoencoder reconstructs the small target objects with about 12x the error of the rest "
-    "of the image, and 4x the demos halved the open-loop error without a single closed-loop success."
+    "The policies that succeed on these 2 cores need the pixel pathway supervised by the demos' grasp "
+    "and place points (docs/first-runs.md: easy-pick 82% from 200 demos, multi-pick 62% from 1000 with "
+    "the instruction-conditioned pathway); without it the frozen latent keeps the small objects too "
+    "poorly and every variant stays near 0%."
 )
 
 
@@ -561,6 +673,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
                    help="model config override passed to `geosem train` (repeatable; replaces the default "
                         f"{' '.join(DEFAULT_OVERRIDES)})")
+    p.add_argument("--recipe", default="latent", choices=["latent", "pathway"],
+                   help="latent: the frame enters as the frozen latent only (the paper); pathway: adds the "
+                        "supervised pixel pathway of the policies that succeed (docs/first-runs.md)")
     p.add_argument("--lambda-geo", type=float, default=None, help="depth-loss weight of geo and geosem")
     p.add_argument("--lambda-sem", type=float, default=None, help="segmentation-loss weight of sem and geosem")
     p.add_argument("--dense-taps", default=None, metavar="I,J,...",
@@ -583,6 +698,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     a.seeds = tuple(int(s) for s in a.seeds.split(",") if s)
     if a.overrides is None:
         a.overrides = list(DEFAULT_OVERRIDES)
+    if a.recipe == "pathway":
+        a.overrides += [o for o in PATHWAY_RECIPE if o not in a.overrides]
     return a
 
 

@@ -172,3 +172,61 @@ def test_every_variant_of_a_seed_reuses_the_stage_1_of_that_seeds_first_run(stud
     for variant in ("geosem", "plain"):
         for seed in (0, 1):
             assert reused[str(runs / f"{variant}-s{seed}")] == str(runs / f"rgb-s{seed}")
+
+
+def test_report_gives_every_seed_the_failure_reasons_and_what_would_resolve_each_difference(study_mod, tmp_path):
+    out = tmp_path / "study"
+    a = _parse(study_mod, ["--out", str(out), "--results", str(tmp_path / "r.md"), "--tasks", "easy-pick",
+                           "--variants", "rgb,geosem", "--seeds", "0,1"])
+    s = study_mod.Study(a)
+    base = {("rgb", 0): 4, ("rgb", 1): 6, ("geosem", 0): 7, ("geosem", 1): 9}  # successes of 10 base episodes
+    records = []
+    for (variant, seed), k in base.items():
+        label = str(out / "runs" / f"{variant}-s{seed}")
+        for scene in ("base", "b1"):
+            for i in range(10):
+                ok = scene == "base" and i < k
+                reason = None if ok else ("missed grasp" if i % 2 else "timeout")
+                records.append({"policy": label, "task": "easy-pick", "variant": scene, "index": i, "success": ok,
+                                "reason": reason, "failure": None if ok else "step limit reached"})
+    (out / "eval").mkdir(parents=True)
+    (out / "eval" / "eval_info.json").write_text(json.dumps({"episodes": records}))
+    text = study_mod.render_report(s)
+    # Table E: each seed's base success, their mean and sample sd (rgb 40, 60: sd 14.1; geosem 70, 90).
+    assert "| rgb | 40.0 (4/10) | 60.0 (6/10) | 50.0 | 14.1 |" in text
+    assert "| geosem | 70.0 (7/10) | 90.0 (9/10) | 80.0 | 14.1 |" in text
+    # Failure reasons counted per variant from the episodes' classified reasons, over all cells.
+    expected = {v: {"missed grasp": 0, "timeout": 0} for v in ("rgb", "geosem")}
+    for r in records:
+        if not r["success"]:
+            expected["rgb" if "rgb-s" in r["policy"] else "geosem"][r["reason"]] += 1
+    assert "| variant | episodes | successes | missed grasp | timeout |" in text
+    assert f"| rgb | 40 | 10 | {expected['rgb']['missed grasp']} | {expected['rgb']['timeout']} |" in text
+    assert f"| geosem | 40 | 16 | {expected['geosem']['missed grasp']} | {expected['geosem']['timeout']} |" in text
+    # What it would take: the two-proportion sample size, 50% vs 80%:
+    # (1.96 sqrt(2 .65 .35) + 0.8416 sqrt(.25 + .16))^2 / 0.3^2 = 38.5 -> 39 per arm, and the seeds
+    # at the observed spread, (1.96 + 0.8416)^2 (0.02 + 0.02) / 0.3^2 = 3.5 -> 4.
+    assert study_mod.episodes_needed(0.5, 0.8) == 39
+    assert study_mod.episodes_needed(0.5, 0.6) > study_mod.episodes_needed(0.5, 0.7) > 39
+    assert study_mod.episodes_needed(0.5, 0.5) is None
+    line = next(x for x in text.splitlines() if x.startswith("- geosem vs rgb, base scenes"))
+    assert "+30.0 points" in line and "about 39 base episodes per policy (we ran 20 and 20)" in line
+    assert "about 4 training seeds per variant (we ran 2 and 2)" in line
+
+
+def test_the_pathway_recipe_reaches_every_variant_as_overrides_geosem_train_accepts(study_mod, tmp_path, monkeypatch):
+    from model.overrides import parse_overrides
+    from model.runconfig import resolve_run_config
+
+    a = _parse(study_mod, ["--out", str(tmp_path / "study"), "--variants", "plain,geosem", "--recipe", "pathway"])
+    assert a.overrides == [*study_mod.DEFAULT_OVERRIDES, *study_mod.PATHWAY_RECIPE]
+    assert _parse(study_mod, []).overrides == list(study_mod.DEFAULT_OVERRIDES)  # the paper's path by default
+    s = study_mod.Study(a)
+    commands = []
+    monkeypatch.setattr(s, "run", lambda stage, cmd: commands.append(cmd))
+    s.train()
+    for cmd, variant in zip(commands, ("plain", "geosem")):
+        assert all(o in cmd for o in study_mod.PATHWAY_RECIPE)
+        cfg = resolve_run_config(["d.hdf5"], variant, "tiny", overrides=parse_overrides(a.overrides))
+        assert cfg.model.pixel_relative and cfg.model.pixel_film and cfg.model.loss.future_fraction == 0.25
+    assert "--recipe" not in study_mod.study_command(a) and "--set pixel_film=true" in study_mod.study_command(a)
