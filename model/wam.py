@@ -176,9 +176,9 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         )
 
     # Token construction ---------------------------------------------------------------------
-    def _video_parts(self, video_latents, state, s_video, pixels=None, pixel_tokens=None) -> list[Part]:
-        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state + pixel tokens,
-        each when it is an input there; `pixel_tokens` when computed already)] + [FUT] if F > 1."""
+    def _video_parts(self, video_latents, state, s_video, pixel_tokens=None) -> list[Part]:
+        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state + the pathway's
+        `pixel_tokens`, each when it is an input there)] + [FUT] if F > 1."""
         cfg = self.config
         B, Fr = video_latents.shape[:2]
         N = cfg.tokens_per_frame
@@ -188,8 +188,9 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             cur = torch.cat([cur, self.state_embed(state)[:, None]], dim=1)  # (B, N + 1, Dv)
             ang = torch.cat([ang, self.rope_state])  # (N + 1, hd/2)
         if self.pixel_encoder is not None and cfg.pixel_input == "token":
-            tokens = self.pixel_encoder(pixels, x.dtype) if pixel_tokens is None else pixel_tokens.to(x.dtype)
-            cur = torch.cat([cur, tokens], dim=1)  # (B, N (+1) + P, Dv)
+            if pixel_tokens is None:
+                raise ValueError("this model has a pixel pathway (pixel_widths): pass its tokens of the current frame")
+            cur = torch.cat([cur, pixel_tokens.to(x.dtype)], dim=1)  # (B, N (+1) + P, Dv)
             ang = torch.cat([ang, self.rope_pixels])
         zero = torch.zeros(B, 1, device=x.device, dtype=x.dtype)
         if Fr == 1:
@@ -230,7 +231,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         if self.pixel_encoder is not None and pixel_tokens is None:
             pixel_tokens = self.pixel_encoder(pixels, instruction=self.instruction_vector(text, text_mask))
         ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixel_tokens)
-        video = self._video_parts(video_latents, state, s_video, pixels, pixel_tokens)
+        video = self._video_parts(video_latents, state, s_video, pixel_tokens)
         action, emb_a = self._action_part(actions_noisy, s_action)
         tapped = {}
         for i, (blk, ckv) in enumerate(zip(self.blocks, self._context_kv(ctx_v, ctx_a))):
@@ -384,7 +385,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
                           if self.pixel_encoder is not None else (None,) * 3)
         context = self._with_observation(context, state, tokens)
         tmask = context["text_mask"]
-        (cur,) = self._video_parts(latent0[:, None], state, None, pixels, tokens)
+        (cur,) = self._video_parts(latent0[:, None], state, None, tokens)
         kvs, outputs = [], {}
         for i, (blk, ckv) in enumerate(zip(self.blocks, context["kv"])):
             (cur.x,), _, kv = blk([cur], None, ckv, tmask)  # CUR attends to CUR only

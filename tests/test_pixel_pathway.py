@@ -119,7 +119,7 @@ def test_token_input_puts_the_pixel_tokens_in_the_current_frame_group_not_the_co
     P = cfg.pixel_tokens_per_frame
     assert P == (2 * (cfg.image_size[0] // 4) * (cfg.image_size[1] // 4) if tokens == "grid" else 2)
     assert model.pixel_encoder(x["pixels"]).shape == (2, P, cfg.video_dim)
-    (cur,) = model._video_parts(x["latent0"][:, None], x["state"], None, x["pixels"])
+    (cur,) = model._video_parts(x["latent0"][:, None], x["state"], None, model.pixel_encoder(x["pixels"]))
     assert cur.x.shape[1] == cfg.tokens_per_frame + P and cur.rope.shape[0] == cfg.tokens_per_frame + P
     _, _, mask = model._text_contexts(x["text"], x["text_mask"], x["state"], model.pixel_encoder(x["pixels"]))
     assert mask.shape[-1] == x["text"].shape[1] + 1  # the instruction and the state only
