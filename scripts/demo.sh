@@ -4,7 +4,7 @@
 #   waypoint-relative pixel pathway; docs/first-runs.md) -> probe -> evaluate in closed loop,
 #   printing the success table last.
 # Each stage is skipped when its output is complete; an interrupted training run resumes.
-# Measured on 2 cores: about 40 min in all; easy-pick base 41/50 = 82% [69, 90] (docs/first-runs.md).
+# Measured on 2 cores: 42.6 min in all; easy-pick base 41/50 = 82% [69, 90] (docs/first-runs.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
