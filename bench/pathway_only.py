@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from model import data as D  # noqa: E402
+from model.autoencoder_stage import mosaic_to_tensor  # noqa: E402
 from model.config import make_config  # noqa: E402
 from model.overrides import parse_overrides  # noqa: E402
 from model.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
@@ -74,7 +75,7 @@ def main() -> None:
         instr = st.episode_instruction[episode[frames]]
         vec = (instruction_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]))
                if cfg.pixel_film else None)  # what the FiLM-conditioned pathway reads
-        pixels = torch.from_numpy(st.rgb[frames].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0))
+        pixels = mosaic_to_tensor(st.rgb[frames], "cpu")
         return pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames])
 
     def grasp_errors(frames, source=None):

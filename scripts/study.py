@@ -202,18 +202,25 @@ PAPER_DIRECTION = {  # what the paper reports for each variant against rgb (Tabl
 }
 
 
-def _episodes_by_variant(study: Study, records: list[dict]) -> dict[str, list[dict]]:
-    """Pool the episodes of every seed of a model variant (policy labels are run folder names)."""
+def _episodes_by_run(study: Study, records: list[dict]) -> dict[tuple[str, int], list[dict]]:
+    """The episodes of every study run, keyed (variant, seed); a policy label names its run by
+    path or folder name. Episodes of other policies are left out."""
+    runs = {}
+    for variant, seed, run in study.runs():
+        runs[run.name] = runs[str(run)] = (variant, seed)
     by = {}
-    label_to_variant = {}
-    for variant, _, run in study.runs():
-        label_to_variant[run.name] = variant
-        label_to_variant[str(run)] = variant
     for r in records:
-        label = r["policy"]
-        variant = label_to_variant.get(label) or label_to_variant.get(Path(label).name)
-        if variant is not None:
-            by.setdefault(variant, []).append(r)
+        key = runs.get(r["policy"]) or runs.get(Path(r["policy"]).name)
+        if key is not None:
+            by.setdefault(key, []).append(r)
+    return by
+
+
+def _episodes_by_variant(study: Study, records: list[dict]) -> dict[str, list[dict]]:
+    """Pool the episodes of every seed of a model variant."""
+    by = {}
+    for (variant, _), recs in _episodes_by_run(study, records).items():
+        by.setdefault(variant, []).extend(recs)
     return by
 
 
@@ -474,11 +481,11 @@ def render_report(study: Study) -> str:
 
 def _per_seed(study: Study, records: list[dict]) -> dict[str, dict[int, tuple[int, int]]]:
     """variant -> seed -> (successes, episodes) on the base scenes."""
+    by_run = _episodes_by_run(study, [r for r in records if r["variant"] == "base"])
     out = {}
-    for variant, seed, run in study.runs():
-        recs = [r for r in records if r["variant"] == "base" and r["policy"] in (str(run), run.name)]
-        if recs:
-            out.setdefault(variant, {})[seed] = _success(recs)
+    for variant, seed, _ in study.runs():  # in the study's order of variants and seeds
+        if (variant, seed) in by_run:
+            out.setdefault(variant, {})[seed] = _success(by_run[(variant, seed)])
     return out
 
 
