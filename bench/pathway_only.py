@@ -2,14 +2,16 @@
 
     python bench/pathway_only.py DATA.hdf5 [--steps 1500] [--set pixel_film=true] [--threads 2]
     python bench/pathway_only.py DATA.hdf5 --eval B1.hdf5 --set pixel_jitter=0.5   # and on another scene
+    python bench/pathway_only.py DATA.hdf5 --lr 2e-3 --seed 1   # what `train.pathway_lr=2e-3` gives the pathway
 
 With `pixel_detach` only the waypoint loss trains the pathway's convolutions, keypoints and head
 (model/waypoints.py), so they learn the same without the rest of the WAM, in minutes instead of
 the WAM's half hour: the quick test of whether a pathway can localise the grasp point on layouts
 it never saw. The pathway is the one of the policies in docs/first-runs.md (64 px,
 `pixel_widths=[32,64,64]`, shift 2, the head deployed), overridden by `--set` (ModelConfig
-fields); trained as `geosem train` trains it (AdamW 5e-4, betas (0.9, 0.95), weight decay 0.01,
-clipping 1.0, batch 64) on the frames whose grasp is still ahead, of the training episodes of the
+fields); trained with `geosem train`'s optimizer (AdamW, betas (0.9, 0.95), weight decay 0.01,
+clipping 1.0, batch 64) at a constant `--lr` (default the tiny preset's 5e-4; `geosem train`
+decays it by a cosine) on the frames whose grasp is still ahead, of the training episodes of the
 same split (10% held out, seed 0). Prints, every 500 steps, the median distance of the predicted
 grasp point from the demo's on the held-out frames and the share within 3 cm; with `--eval`, the
 same on every grasp-ahead frame of each further dataset (e.g. demos collected on scene b1, which
@@ -46,6 +48,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--lr", type=float, default=5e-4, help="AdamW's learning rate (the tiny preset's 5e-4)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a ModelConfig field")
     ap.add_argument("--eval", action="append", default=[], type=Path, metavar="DATA",
@@ -92,10 +95,10 @@ def main() -> None:
     others = [(path.stem, frames_of(load(path))) for path in args.eval]
     train, val = (f[ahead[f, 0]] for f in (store.frames_of(train_eps), store.frames_of(val_eps)))
     enc = PixelEncoder(cfg)
-    opt = torch.optim.AdamW(enc.parameters(), lr=5e-4, betas=(0.9, 0.95), weight_decay=0.01)
+    opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, betas=(0.9, 0.95), weight_decay=0.01)
     rng = np.random.default_rng(args.seed)
     print(f"{len(train_eps)} training / {len(val_eps)} held-out episodes, {len(train)} / {len(val)} frames; "
-          f"overrides {args.set or 'none'}")
+          f"lr {args.lr:g}, overrides {args.set or 'none'}")
     t0 = time.perf_counter()
     for step in range(1, args.steps + 1):
         enc.train()

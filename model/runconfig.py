@@ -58,6 +58,9 @@ class TrainConfig:
     # clipped to this norm on its own and the rest of the network's to grad_clip, so that the
     # dense and video losses' large gradients do not scale down the pathway's steps; 0: one clip.
     pathway_clip: float = 0.0
+    # > 0 (ours): the pixel pathway's lr (its waypoint head included), under the same warmup and
+    # cosine; 0: the pathway trains at `lr` like the rest (model/schedule.py).
+    pathway_lr: float = 0.0
     ema_decay: float = 0.999
     seed: int = 0
     val_fraction: float = 0.1
@@ -112,6 +115,8 @@ class TrainConfig:
             raise ValueError(f"warmup_frac ({self.warmup_frac}) must be in [0, 1)")
         if not all(0.0 <= b < 1.0 for b in self.betas) or len(self.betas) != 2:
             raise ValueError(f"betas ({self.betas}) must be two numbers in [0, 1)")
+        if self.pathway_lr < 0:
+            raise ValueError(f"pathway_lr ({self.pathway_lr}) must be >= 0 (0 trains the pathway at lr)")
         if self.grad_clip <= 0 or self.pathway_clip < 0:
             raise ValueError(f"grad_clip ({self.grad_clip}) must be > 0 and pathway_clip ({self.pathway_clip}) >= 0")
         if not 0.0 <= self.ema_decay < 1.0:
@@ -192,8 +197,9 @@ class RunConfig:
             if train.grad_surgery != "none" and len(objectives) < 2:
                 raise ValueError(f"grad_surgery {train.grad_surgery!r} needs two or more objectives, but variant "
                                  f"{d['variant']} trains {', '.join(objectives)} alone")
-            if train.pathway_clip > 0 and not model.pixel_widths:
-                raise ValueError("pathway_clip needs the pixel pathway (pixel_widths)")
+            for name in ("pathway_clip", "pathway_lr"):
+                if getattr(train, name) > 0 and not model.pixel_widths:
+                    raise ValueError(f"{name} needs the pixel pathway (pixel_widths)")
             layout = Layout(**d["layout"]) if d.get("layout") else None
             return cls(d["variant"], d["preset"], list(d["data"]), model, train, layout)
         except KeyError as e:

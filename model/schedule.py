@@ -19,11 +19,18 @@ def lr_at(step: int, total: int, warmup_frac: float) -> float:
 
 def make_optimizer(model, cfg) -> torch.optim.Optimizer:
     """AdamW with weight decay on matrices only (nanoGPT / timm): norms, biases, embeddings of
-    size-1 dims are not decayed. cfg: a TrainConfig (lr, betas, weight_decay)."""
-    params = [p for p in model.parameters() if p.requires_grad]
-    decay = [p for p in params if p.ndim >= 2]
-    rest = [p for p in params if p.ndim < 2]
-    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": rest, "weight_decay": 0.0}]
+    size-1 dims are not decayed. cfg: a TrainConfig (lr, betas, weight_decay); with
+    cfg.pathway_lr > 0 the model's pixel pathway (`pixel_encoder`) trains at that lr instead,
+    under the same schedule (LambdaLR scales every group's own lr)."""
+    own_lr = getattr(cfg, "pathway_lr", 0.0)
+    pathway = getattr(model, "pixel_encoder", None) if own_lr > 0 else None
+    own = {id(p) for p in pathway.parameters()} if pathway is not None else set()
+    groups = []
+    for ids_in, lr in ((False, cfg.lr), (True, own_lr)):
+        params = [p for p in model.parameters() if p.requires_grad and (id(p) in own) == ids_in]
+        if params:
+            groups += [{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay, "lr": lr},
+                       {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0, "lr": lr}]
     # fused: one kernel over all tensors instead of ~10 per tensor (the per-tensor loop cost a
     # quarter of a tiny step on the CPU, measured in docs/model.md); the same update rule.
     return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, fused=True)

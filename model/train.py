@@ -156,7 +156,7 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         # a longer run after resume stretches the cosine over the new total (LambdaLR keeps the step)
-        sched.lr_lambdas[0] = lambda s: lr_at(s, cfg.steps, cfg.warmup_frac)
+        sched.lr_lambdas = [lambda s: lr_at(s, cfg.steps, cfg.warmup_frac)] * len(opt.param_groups)
         ema.load_state_dict(state["ema"])
         sampler.load_state_dict(state["sampler"])
         step = int(state["step"])

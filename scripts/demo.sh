@@ -4,7 +4,8 @@
 #   waypoint-relative pixel pathway; docs/first-runs.md) -> probe -> evaluate in closed loop,
 #   printing the success table last.
 # Each stage is skipped when its output is complete; an interrupted training run resumes.
-# Measured on 2 cores: 42.6 min in all; easy-pick base 41/50 = 82% [69, 90] (docs/first-runs.md).
+# Measured on 2 cores: 54.8 min in all on a machine whose 2-thread matmul probe read 119 GFLOP/s
+# (about 44 min scaled to one reading 147); easy-pick base 43/50 = 86% [74, 93] (docs/first-runs.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -27,7 +28,8 @@ if [ -f "$run/config.json" ]; then
 else
     "$GEOSEM" train "$data" --variant geosem --preset tiny --seed 0 --steps "$STEPS" --batch-size 64 --out "$run" \
         'image_size=[64,64]' 'aux_size=[32,64]' 'pixel_widths=[32,64,64]' pixel_shift=2 pixel_waypoints=1 \
-        pixel_detach=true pixel_waypoint_input=true pixel_relative=true loss.future_fraction=0.25
+        pixel_detach=true pixel_waypoint_input=true pixel_relative=true loss.future_fraction=0.25 \
+        train.pathway_lr=2e-3
 fi
 
 "$GEOSEM" probe "$run" --data "$data" --out "$OUT/probe"

@@ -186,6 +186,33 @@ def test_pathway_clip_clips_the_pathway_on_its_own_and_needs_the_pathway():
         RunConfig.from_dict(d)
 
 
+def test_pathway_lr_trains_the_pathway_at_its_own_lr_under_the_same_schedule():
+    from model.runconfig import TrainConfig
+    from model.schedule import lr_at, make_optimizer
+
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True))
+    pathway = {id(p) for p in model.pixel_encoder.parameters()}
+    plain = make_optimizer(model, TrainConfig(lr=1e-4))
+    assert len(plain.param_groups) == 2 and all(g["lr"] == 1e-4 for g in plain.param_groups)
+    opt = make_optimizer(model, TrainConfig(lr=1e-4, pathway_lr=2e-3))
+    lr_of = {id(p): g["lr"] for g in opt.param_groups for p in g["params"]}
+    assert sorted(lr_of) == sorted(id(p) for p in model.parameters())  # every parameter once
+    assert all(lr_of[i] == (2e-3 if i in pathway else 1e-4) for i in lr_of)
+    assert {g["weight_decay"] for g in opt.param_groups if any(id(p) in pathway for p in g["params"])} == {0.0, 0.01}
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_at(s, 100, 0.05))
+    for _ in range(10):
+        opt.step()
+        sched.step()
+    ratios = [g["lr"] / (2e-3 if id(g["params"][0]) in pathway else 1e-4) for g in opt.param_groups]
+    assert ratios == pytest.approx([lr_at(10, 100, 0.05)] * 4)
+    with pytest.raises(ValueError, match="pathway_lr"):
+        TrainConfig(pathway_lr=-1.0)
+    d = RunConfig.defaults([], "geosem", "tiny").to_dict()
+    d["train"]["pathway_lr"] = 1e-3
+    with pytest.raises(Exception, match="pathway_lr needs the pixel pathway"):
+        RunConfig.from_dict(d)
+
+
 def test_the_predicted_waypoints_as_an_input_are_deployed_and_cached_like_the_other_tokens():
     torch.manual_seed(0)
     cfg = config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True, pixel_waypoint_input=True)
