@@ -50,11 +50,12 @@ STUDY_VARIANTS = ("rgb", "geo", "sem", "geosem")  # the paper's ablation (Table 
 # 64 px demos and model input, 1000 WAM steps of 32 windows, 8 episodes per evaluation cell.
 DEFAULT_OVERRIDES = ("image_size=64", "aux_size=[32,64]")
 # --recipe pathway (ours): the pixel pathway supervised by the demos' grasp and place points, the
-# chunk as offsets from them, the pathway conditioned on the instruction, a quarter of each batch's
-# futures (docs/first-runs.md; the configuration of the policies that succeed), the same for every
-# variant and added to the overrides.
+# chunk as offsets from them, the pathway conditioned on the instruction and trained at its own lr,
+# a quarter of each batch's futures (docs/first-runs.md; the configuration of the policies that
+# succeed), the same for every variant and added to the overrides.
 PATHWAY_RECIPE = ("pixel_widths=[32,64,64]", "pixel_shift=2", "pixel_waypoints=1", "pixel_detach=true",
-                  "pixel_waypoint_input=true", "pixel_relative=true", "pixel_film=true", "loss.future_fraction=0.25")
+                  "pixel_waypoint_input=true", "pixel_relative=true", "pixel_film=true", "loss.future_fraction=0.25",
+                  "train.pathway_lr=2e-3")
 
 
 def geosem_exe() -> list[str]:
