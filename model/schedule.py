@@ -17,17 +17,24 @@ def lr_at(step: int, total: int, warmup_frac: float) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
+def split_pathway(model) -> tuple[list, list]:
+    """(the model's parameters outside its pixel pathway `pixel_encoder`, those inside it); all
+    are outside when the model has none."""
+    pathway = getattr(model, "pixel_encoder", None)
+    own = {id(p) for p in pathway.parameters()} if pathway is not None else set()
+    params = list(model.parameters())
+    return [p for p in params if id(p) not in own], [p for p in params if id(p) in own]
+
+
 def make_optimizer(model, cfg) -> torch.optim.Optimizer:
     """AdamW with weight decay on matrices only (nanoGPT / timm): norms, biases, embeddings of
     size-1 dims are not decayed. cfg: a TrainConfig (lr, betas, weight_decay); with
-    cfg.pathway_lr > 0 the model's pixel pathway (`pixel_encoder`) trains at that lr instead,
+    cfg.pathway_lr > 0 the model's pixel pathway (`split_pathway`) trains at that lr instead,
     under the same schedule (LambdaLR scales every group's own lr)."""
-    own_lr = getattr(cfg, "pathway_lr", 0.0)
-    pathway = getattr(model, "pixel_encoder", None) if own_lr > 0 else None
-    own = {id(p) for p in pathway.parameters()} if pathway is not None else set()
+    rest, pathway = split_pathway(model) if cfg.pathway_lr > 0 else (list(model.parameters()), [])
     groups = []
-    for ids_in, lr in ((False, cfg.lr), (True, own_lr)):
-        params = [p for p in model.parameters() if p.requires_grad and (id(p) in own) == ids_in]
+    for params, lr in ((rest, cfg.lr), (pathway, cfg.pathway_lr)):
+        params = [p for p in params if p.requires_grad]
         if params:
             groups += [{"params": [p for p in params if p.ndim >= 2], "weight_decay": cfg.weight_decay, "lr": lr},
                        {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0, "lr": lr}]

@@ -42,7 +42,7 @@ from model.overrides import ConfigError
 from model.rng import seed_everything, set_rng_state
 from model.runconfig import RunConfig, TrainConfig, add_layout, resolve_for_resume, resolve_run_config
 from model.runlog import MetricsLog, NonFiniteLoss
-from model.schedule import lr_at, make_optimizer
+from model.schedule import lr_at, make_optimizer, split_pathway
 from model.validation import LOSS_KEYS, loss_terms, validate
 from model.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
 from model.wam_data import WAMData, prepare_data, to_torch
@@ -147,6 +147,8 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
     seed_everything(cfg.seed)
     wam = GeoSemWAM(config.model).to(device)
     opt = make_optimizer(wam, cfg)
+    # the schedule's lambda is a function, so a checkpoint never stores it: after a resume it is
+    # this one, and a longer run stretches the cosine over the new total (LambdaLR keeps the step)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_at(s, cfg.steps, cfg.warmup_frac))
     ema = EMA(wam, cfg.ema_decay)
     sampler = D.EpochSampler(data.store.frames_of(data.train_eps), cfg.batch_size, cfg.seed, dist.rank, dist.world)
@@ -155,8 +157,6 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
         wam.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
-        # a longer run after resume stretches the cosine over the new total (LambdaLR keeps the step)
-        sched.lr_lambdas = [lambda s: lr_at(s, cfg.steps, cfg.warmup_frac)] * len(opt.param_groups)
         ema.load_state_dict(state["ema"])
         sampler.load_state_dict(state["sampler"])
         step = int(state["step"])
@@ -198,9 +198,9 @@ def clip_gradients(wam: GeoSemWAM, cfg: TrainConfig) -> float:
     that is > 0; returns the norm of the whole gradient before clipping."""
     if cfg.pathway_clip <= 0:
         return float(torch.nn.utils.clip_grad_norm_(wam.parameters(), cfg.grad_clip, foreach=True))
-    pathway = {id(p) for p in wam.pixel_encoder.parameters()}
-    rest = torch.nn.utils.clip_grad_norm_([p for p in wam.parameters() if id(p) not in pathway], cfg.grad_clip, foreach=True)
-    own = torch.nn.utils.clip_grad_norm_(wam.pixel_encoder.parameters(), cfg.pathway_clip, foreach=True)
+    rest_params, pathway = split_pathway(wam)
+    rest = torch.nn.utils.clip_grad_norm_(rest_params, cfg.grad_clip, foreach=True)
+    own = torch.nn.utils.clip_grad_norm_(pathway, cfg.pathway_clip, foreach=True)
     return float(torch.hypot(rest, own))
 
 

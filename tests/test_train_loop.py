@@ -258,3 +258,21 @@ def test_a_resume_before_the_first_checkpoint_repeats_no_metrics_record(data, tm
     last = ckpt.last_step_folder(run_dir)
     modes = {p.name: p.stat().st_mode & 0o777 for p in [*last.iterdir(), run_dir / "autoencoder.safetensors"]}
     assert modes[ckpt.MODEL] == modes[ckpt.CONFIG] == modes["autoencoder.safetensors"], modes
+
+
+@pytest.mark.slow
+def test_a_longer_run_after_resume_stretches_the_cosine_of_every_optimizer_group(data, tmp_path):
+    from model.schedule import lr_at
+
+    T.run(tmp_path / "run", tiny_config(data), progress=False, stop_after=6)
+    T.run(tmp_path / "run", tiny_config(data, steps=24), resume=True, progress=False)
+    recs = wam_records(tmp_path / "run")
+    assert [r["step"] for r in recs] == list(range(1, 25))
+    # the logged lr is the one for the next step: the preset's lr times the schedule over the new total
+    for r in recs[6:]:
+        assert r["lr"] == pytest.approx(TINY_TRAIN["lr"] * lr_at(r["step"], 24, 0.05))
+    # every group, not only the first (over the old total of 12 steps the lr would be 0 by now)
+    state = ckpt.load_training_state(tmp_path / "run" / "checkpoints" / "step_0000018")
+    groups = state["optimizer"]["param_groups"]
+    assert state["step"] == 18 and len(groups) == 2
+    assert [g["lr"] for g in groups] == pytest.approx([TINY_TRAIN["lr"] * lr_at(18, 24, 0.05)] * 2)
