@@ -48,6 +48,9 @@ def train_command(
         help="Every N steps, measure the objectives' gradient norms and cosines on the video expert (0: off)."),
     grad_surgery: SurgeryName = typer.Option(
         None, "--grad-surgery", help="How the objectives' gradients combine: none (their sum) or pcgrad."),
+    for_minutes: float = typer.Option(
+        None, "--for-minutes", metavar="M",
+        help="Stop at the first step after M minutes, with a checkpoint of that step; --resume continues it."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
 ) -> None:
     """Train a World Action Model: the autoencoder stage, then the WAM, with checkpoints and an export."""
@@ -60,6 +63,8 @@ def train_command(
         if resume and overwrite:
             raise UserError("--resume and --overwrite contradict each other; pick one")
         check_output_dir(out, "--out")
+        if for_minutes is not None and not for_minutes > 0:
+            raise UserError(f"--for-minutes must be a positive number of minutes, got {for_minutes}")
         if autoencoder is not None and not autoencoder.is_dir():
             raise UserError(f"--autoencoder {autoencoder} is not a folder; expected a finished run folder")
         try:
@@ -72,7 +77,8 @@ def train_command(
             if autoencoder is not None:
                 overrides["train.autoencoder_from"] = str(autoencoder.resolve())
             summary = train(out, data, variant, preset, _read_config(config), overrides, resume=resume,
-                            overwrite=overwrite, progress=progress)
+                            overwrite=overwrite, progress=progress,
+                            time_limit_s=None if for_minutes is None else 60.0 * for_minutes)
         except (ConfigError, NonFiniteLoss) as e:
             raise UserError(str(e)) from None
         if summary.is_main:
@@ -122,6 +128,9 @@ def _summary_text(s) -> str:
         lines.append(f"  checkpoint {s.checkpoint}")
     if s.export:
         lines.append(f"  export     {s.export}")
+    elif s.steps < cfg.train.steps:
+        lines.append(f"  stopped at step {s.steps} of {cfg.train.steps}: `geosem train --out {s.run_dir} --resume` "
+                     "continues it")
     return "\n".join(lines)
 
 

@@ -251,11 +251,14 @@ def _save_step(t: _Training, run_dir: Path, config: RunConfig, ae, data: WAMData
 
 
 def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool = True,
-        stop_after: int | None = None, export: bool = True) -> TrainSummary:
+        stop_after: int | None = None, export: bool = True, time_limit_s: float | None = None) -> TrainSummary:
     """Train (or continue) the run in run_dir with its config; only rank 0 writes.
 
     stop_after: leave the loop after this many optimizer steps have been taken in total (the run
     stays resumable; tests use it to interrupt a run at a known step).
+    time_limit_s: leave the loop at the first step boundary this many seconds after the call
+    began, with a checkpoint of that step (a sitting's share of a long run; `--resume` continues
+    it as if it had never stopped). The run is exported only once it reaches its last step.
     """
     t_start = time.perf_counter()
     run_dir = Path(run_dir)
@@ -296,6 +299,10 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
     first = t.step
     while t.step < end:
         raise_if_interrupted()
+        if time_limit_s is not None and _out_of_time(t_start + time_limit_s, dist, device):
+            if t.step != first and t.step % cfg.ckpt_every != 0:  # else that step's checkpoint exists
+                _save_step(t, run_dir, config, ae, data, cfg, dist)
+            break
         gnorm, conflict = _optimizer_step(t, data, cfg, dist, device)
         if cfg.compile and t.step == first + 1:  # the first compiled step pays for the compilation
             compile_s = time.perf_counter() - t.t_loop
@@ -328,6 +335,16 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
     return summary
 
 
+def _out_of_time(deadline: float, dist: Dist, device: str) -> bool:
+    """Whether the deadline has passed, the same answer on every rank (rank 0's clock decides)."""
+    late = time.perf_counter() >= deadline
+    if not dist.enabled:
+        return late
+    flag = torch.tensor([float(late)], device=device)
+    torch.distributed.broadcast(flag, src=0)
+    return bool(flag.item())
+
+
 def _check_device(device: str) -> None:
     try:
         check_device(device)
@@ -341,9 +358,9 @@ def looks_like_run(path: Path) -> bool:
 
 def train(out: Path, data_paths=(), variant: str | None = None, preset: str | None = None,
           file_config: dict | None = None, overrides: dict | None = None, resume: bool = False,
-          overwrite: bool = False, progress: bool = True) -> TrainSummary:
+          overwrite: bool = False, progress: bool = True, time_limit_s: float | None = None) -> TrainSummary:
     """`geosem train`: a new run in `out` (refusing to replace what is there unless `overwrite`,
-    and only a run folder) or the continuation of the run in `out`; then `run`.
+    and only a run folder) or the continuation of the run in `out`; then `run` (time_limit_s: its).
 
     Raises ConfigError for a config or folder the user can fix, NonFiniteLoss when training diverges.
     """
@@ -370,4 +387,4 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
         if overwrite and dist.main and out.exists():
             shutil.rmtree(out)
     barrier(dist)
-    return run(out, config, resume=resume, progress=progress)
+    return run(out, config, resume=resume, progress=progress, time_limit_s=time_limit_s)

@@ -4,6 +4,7 @@
     python scripts/study.py --stage eval                     # one stage (collect, train, eval, probe, report)
     python scripts/study.py --seeds 0,1 --eval-episodes 50   # the issue's full protocol (much longer)
     python scripts/study.py --recipe pathway --train-steps 4000 --batch-size 64   # on the policies that succeed
+    python scripts/study.py ... --hours 2                    # one sitting of at most 2 h; the same command continues
 
 The defaults are the budget that fits this 2-core machine: rgb, geo, sem and geosem, one seed,
 50 demos per task at 64 px, 1000 WAM steps of 32 windows, 8 episodes per evaluation cell; the
@@ -19,7 +20,8 @@ Stages, each skipped when its output is complete and resumed when it is not:
 5. report:  docs/results.md from the stages' own outputs (tables A-D, commands, wall times).
 
 Every stage runs the `geosem` command line, so the commands written into the report are exactly
-the ones that produced its numbers. Wall times per stage go to OUT/stages.json.
+the ones that produced its numbers. Wall times per stage go to OUT/stages.json, summed over
+sittings.
 """
 
 from __future__ import annotations
@@ -58,6 +60,13 @@ PATHWAY_RECIPE = ("pixel_widths=[32,64,64]", "pixel_shift=2", "pixel_waypoints=1
                   "train.pathway_lr=2e-3")
 
 
+class PartOver(Exception):
+    """This sitting's --hours are spent; the same command continues the study where it stopped."""
+
+
+PART_OVER_EXIT = 75  # EX_TEMPFAIL: not done yet, try again
+
+
 def geosem_exe() -> list[str]:
     exe = Path(sys.executable).with_name("geosem")
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "geosem_cli.main"]
@@ -70,14 +79,37 @@ class Study:
         self.out.mkdir(parents=True, exist_ok=True)
         self.stages_file = self.out / "stages.json"
         self.stages = json.loads(self.stages_file.read_text()) if self.stages_file.exists() else {}
+        self.t_start = time.time()
 
     # -- bookkeeping ---------------------------------------------------------------------------
+    def time_left(self) -> float | None:
+        """Seconds left of this sitting's --hours (None: no limit)."""
+        return None if self.a.hours is None else self.t_start + 3600.0 * self.a.hours - time.time()
+
     def run(self, stage: str, cmd: list[str]) -> None:
-        """Run one command of a stage, record it and its wall time (summed over reruns)."""
+        """Run one command of a stage, record it and its wall time (summed over reruns and sittings).
+
+        Under --hours a training run is told the time left (`--for-minutes`: it stops at a step
+        with a checkpoint) and any other command is stopped with SIGTERM when the time is up (an
+        evaluation keeps its finished episodes); then PartOver ends the sitting."""
         line = " ".join(shlex.quote(c) for c in ["geosem", *cmd])
+        left = self.time_left()
+        if left is not None and left <= 0:
+            raise PartOver
         print(f"\n$ {line}", flush=True)
-        t0 = time.time()
-        subprocess.run([*geosem_exe(), *cmd], check=True, cwd=ROOT, env=os.environ | {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
+        full = [*geosem_exe(), *cmd]
+        if left is not None and cmd[0] == "train":
+            full += ["--for-minutes", f"{math.ceil(left / 60 * 1000) / 1000:.3f}"]  # it stops at the first step after
+        t0, stopped = time.time(), False
+        proc = subprocess.Popen(full, cwd=ROOT, env=os.environ | {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
+        try:
+            rc = proc.wait(timeout=None if left is None or cmd[0] == "train" else left)
+        except subprocess.TimeoutExpired:
+            proc.terminate()  # geosem takes SIGTERM as Ctrl-C: it stops and keeps what it finished
+            rc, stopped = proc.wait(), True
+        except KeyboardInterrupt:
+            proc.wait()  # the child got the terminal's Ctrl-C too
+            raise
         entry = self.stages.setdefault(stage, {"wall_s": 0.0, "commands": []})
         entry["wall_s"] += time.time() - t0
         if line not in entry["commands"]:
@@ -85,6 +117,12 @@ class Study:
         tmp = self.stages_file.with_suffix(".tmp")
         tmp.write_text(json.dumps(self.stages, indent=2))
         tmp.replace(self.stages_file)
+        if stopped:
+            raise PartOver
+        if rc != 0:
+            raise subprocess.CalledProcessError(rc, full)
+        if left is not None and self.time_left() <= 0:
+            raise PartOver
 
     def data(self, task: str) -> Path:
         return self.out / "data" / f"{task}.hdf5"
@@ -99,7 +137,7 @@ class Study:
             if path.exists():  # collect writes to a temporary file and renames when complete
                 continue
             path.parent.mkdir(parents=True, exist_ok=True)
-            self.run("collect", ["collect", task, "--episodes", str(self.a.demos), "--workers", str(self.a.workers),
+            self.run("collect", ["collect", task, "--episodes", str(self.a.demos[task]), "--workers", str(self.a.workers),
                                  "--seed", str(self.a.data_seed), "--resolution", str(self.a.resolution),
                                  "--out", str(path)])
 
@@ -128,11 +166,26 @@ class Study:
                 cmd += self.a.overrides + model_choices(self.a, variant) + training_choices(self.a, variant)
             self.run("train", cmd)
 
+    def eval_groups(self) -> list[tuple[tuple[str, ...], int, Path]]:
+        """(scenes, episodes per cell, output folder) of every evaluation call: one for all scenes,
+        or, with --shifted-episodes, the base scenes and the shifted ones (b1, b2, d) apart."""
+        shifted = self.a.shifted_episodes
+        if shifted is None or shifted == self.a.eval_episodes:
+            return [(SCENES, self.a.eval_episodes, self.out / "eval")]
+        return [(("base",), self.a.eval_episodes, self.out / "eval"),
+                (tuple(s for s in SCENES if s != "base"), shifted, self.out / "eval-shifted")]
+
     def evaluate(self):
         runs = [str(r) for _, _, r in self.runs()]
-        self.run("eval", ["eval", *runs, "--task", ",".join(self.a.tasks), "--scene", ",".join(SCENES),
-                          "--episodes", str(self.a.eval_episodes), "--workers", str(self.a.workers), "--threads", "1",
-                          "--seed", str(self.a.eval_seed), "--out", str(self.out / "eval"), "--no-progress"])
+        for scenes, episodes, out in self.eval_groups():
+            self.run("eval", ["eval", *runs, "--task", ",".join(self.a.tasks), "--scene", ",".join(scenes),
+                              "--episodes", str(episodes), "--workers", str(self.a.workers), "--threads", "1",
+                              "--seed", str(self.a.eval_seed), "--out", str(out), "--no-progress"])
+
+    def records(self) -> list[dict]:
+        """Every evaluated episode of every evaluation call (eval_info.json's records, version 1)."""
+        files = [out / "eval_info.json" for _, _, out in self.eval_groups()]
+        return [r for f in files if f.exists() for r in json.loads(f.read_text())["episodes"]]
 
     def probe(self):
         runs = [str(r) for _, _, r in self.runs()]
@@ -328,6 +381,7 @@ def render_report(study: Study) -> str:
              f"(`{study.out}`); the figures are copied into `{rel(fig_dir)}/`.", ""]
 
     counts = {t: _data_counts(study.data(t)) for t in a.tasks}
+    eval_text = "; ".join(f"{n} episodes per task x scene cell ({', '.join(scenes)})" for scenes, n, _ in study.eval_groups())
     count_text = ", ".join(f"{t} {c[0]} episodes / {c[1]} steps" if c else f"{t} not collected"
                            for t, c in counts.items())
     lines += ["## Setup", "",
@@ -337,14 +391,13 @@ def render_report(study: Study) -> str:
               f"steps: {a.train_steps or 'preset default'}; batch size: {a.batch_size or 'preset default'}; "
               f"overrides: {' '.join(a.overrides) or 'none'}. One stage-1 autoencoder per seed, trained by the "
               f"{a.variants[0] if a.variants else '-'} run and reused by the others (`geosem train --autoencoder`).",
-              f"- Evaluation: {a.eval_episodes} episodes per task x scene cell ({', '.join(SCENES)}); episode i "
+              f"- Evaluation: {eval_text}; episode i "
               f"of a cell uses `episode_seed({a.eval_seed}, i, 'eval')`, the same for every checkpoint and disjoint "
               "from the training seeds. Policies run with the default action execution (5 of 16 per replan).",
               "- Intervals: 95% Wilson score intervals for rates; Newcombe's hybrid score interval for differences.", ""]
 
-    eval_file = study.out / "eval" / "eval_info.json"
     # eval_info.json's episode records name their scene "variant" (the file's format, version 1).
-    records = json.loads(eval_file.read_text())["episodes"] if eval_file.exists() else []
+    records = study.records()
     by_variant = _episodes_by_variant(study, records)
 
     # Table A: ablation.
@@ -583,7 +636,7 @@ def what_it_would_take(study: Study, records: list[dict], by_variant: dict[str, 
 def study_command(a) -> str:
     """The command line that reproduces this study's configuration."""
     parts = ["python scripts/study.py", f"--out {a.out}", f"--tasks {','.join(a.tasks)}",
-             f"--variants {','.join(a.variants)}", f"--seeds {','.join(map(str, a.seeds))}", f"--demos {a.demos}",
+             f"--variants {','.join(a.variants)}", f"--seeds {','.join(map(str, a.seeds))}", f"--demos {demos_text(a.demos)}",
              f"--resolution {a.resolution}", f"--preset {a.preset}"]
     if a.train_steps:
         parts.append(f"--train-steps {a.train_steps}")
@@ -593,7 +646,10 @@ def study_command(a) -> str:
     parts.append(f"--grad-conflict-every {a.grad_conflict_every}")
     if a.grad_surgery is not None:
         parts.append(f"--grad-surgery {a.grad_surgery}")
-    parts += [f"--eval-episodes {a.eval_episodes}", f"--data-seed {a.data_seed}", f"--eval-seed {a.eval_seed}"]
+    parts.append(f"--eval-episodes {a.eval_episodes}")
+    if a.shifted_episodes is not None:
+        parts.append(f"--shifted-episodes {a.shifted_episodes}")
+    parts += [f"--data-seed {a.data_seed}", f"--eval-seed {a.eval_seed}"]
     return " ".join(parts)
 
 
@@ -664,6 +720,31 @@ READING_NOTE = (
 )
 
 
+def parse_demos(text: str, tasks: tuple[str, ...]) -> dict[str, int]:
+    """'50' or '200,multi-pick=1000' -> the demo count of every task (a bare count is the default)."""
+    default, counts = None, {}
+    for item in (x.strip() for x in str(text).split(",") if x.strip()):
+        name, _, value = item.rpartition("=")
+        if name and name not in tasks:
+            raise ValueError(f"--demos names {name!r}, which is not one of the study's tasks ({', '.join(tasks)})")
+        if not value.isdigit() or int(value) < 1:
+            raise ValueError(f"--demos needs positive whole counts, got {item!r}")
+        if name:
+            counts[name] = int(value)
+        else:
+            default = int(value)
+    missing = [t for t in tasks if t not in counts]
+    if missing and default is None:
+        raise ValueError(f"--demos gives no count for {', '.join(missing)}; add a bare default count")
+    return {t: counts.get(t, default) for t in tasks}
+
+
+def demos_text(demos: dict[str, int]) -> str:
+    """The --demos value that gives these counts: the most common count bare, the others by task."""
+    default = statistics.mode(demos.values())
+    return ",".join([str(default)] + [f"{t}={n}" for t, n in demos.items() if n != default])
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="outputs/study", help="study folder (data, runs, eval, probe, stages.json)")
@@ -673,7 +754,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--variants", default=",".join(STUDY_VARIANTS),
                    help=f"model variants, comma-separated (any of {', '.join(MODEL_VARIANTS)})")
     p.add_argument("--seeds", default="0", help="training seeds, comma-separated")
-    p.add_argument("--demos", type=int, default=50)
+    p.add_argument("--demos", default="50", metavar="N[,TASK=N...]",
+                   help="demos collected per task: one count, or per task (e.g. 200,multi-pick=1000: 1000 for "
+                        "multi-pick, 200 for the others)")
     p.add_argument("--preset", default="tiny")
     p.add_argument("--train-steps", type=int, default=1000, help="WAM steps (0: the preset's)")
     p.add_argument("--batch-size", type=int, default=32, help="WAM batch size (0: the preset's)")
@@ -696,7 +779,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="every N WAM steps, log the objectives' gradient norms and cosines (0: off)")
     p.add_argument("--grad-surgery", default=None, choices=GRAD_SURGERIES,
                    help="how the objectives' gradients combine in every variant with two or more (default: none)")
-    p.add_argument("--eval-episodes", type=int, default=8)
+    p.add_argument("--eval-episodes", type=int, default=8, help="episodes per evaluation cell")
+    p.add_argument("--shifted-episodes", type=int, default=None, metavar="N",
+                   help="episodes per b1, b2 and d cell (default: --eval-episodes)")
+    p.add_argument("--hours", type=float, default=None, metavar="H",
+                   help="end this sitting after H hours: a training run stops at a step with a checkpoint, an "
+                        "evaluation keeps its finished episodes; the same command continues (exit code 75 until done)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--data-seed", type=int, default=0)
     p.add_argument("--eval-seed", type=int, default=0)
@@ -704,6 +792,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     a.tasks = tuple(t for t in a.tasks.split(",") if t)
     a.variants = tuple(v for v in a.variants.split(",") if v)
     a.seeds = tuple(int(s) for s in a.seeds.split(",") if s)
+    try:
+        a.demos = parse_demos(a.demos, a.tasks)
+    except ValueError as e:
+        p.error(str(e))
+    if a.hours is not None and not a.hours > 0:
+        p.error(f"--hours must be positive, got {a.hours}")
     if a.overrides is None:
         a.overrides = list(DEFAULT_OVERRIDES)
     if a.recipe == "pathway":
@@ -715,9 +809,13 @@ def main(argv=None):
     a = parse_args(argv)
     study = Study(a)
     stages = ["collect", "train", "eval", "probe", "report"] if a.stage == "all" else [a.stage]
-    for stage in stages:
-        {"collect": study.collect, "train": study.train, "eval": study.evaluate, "probe": study.probe,
-         "report": study.report}[stage]()
+    try:
+        for stage in stages:
+            {"collect": study.collect, "train": study.train, "eval": study.evaluate, "probe": study.probe,
+             "report": study.report}[stage]()
+    except PartOver:
+        print(f"this sitting's --hours {a.hours} are spent; run the same command again to continue", flush=True)
+        sys.exit(PART_OVER_EXIT)
 
 
 if __name__ == "__main__":

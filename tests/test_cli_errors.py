@@ -111,6 +111,7 @@ CASES = [
     ("train {data} --out r --steps 0", "steps (0) must be >= 1"),
     ("train {data} --out r --batch-size 0", "batch_size (0) must be >= 1"),
     ("train {data} --out r --ae-steps -1", "ae_steps (-1) must be >= 0"),
+    ("train {data} --out r --for-minutes 0", "--for-minutes must be a positive number of minutes"),
     ("train {data} --out r --variant bogus", "Invalid value for '--variant'"),
     ("train {data} --out r --preset huge", "Invalid value for '--preset'"),
     ("train {data} --out r --steps abc", "Invalid value for '--steps'"),

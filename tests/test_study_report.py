@@ -230,3 +230,93 @@ def test_the_pathway_recipe_reaches_every_variant_as_overrides_geosem_train_acce
         cfg = resolve_run_config(["d.hdf5"], variant, "tiny", overrides=parse_overrides(a.overrides))
         assert cfg.model.pixel_relative and cfg.model.pixel_film and cfg.model.loss.future_fraction == 0.25
     assert "--recipe" not in study_mod.study_command(a) and "--set pixel_film=true" in study_mod.study_command(a)
+
+
+def test_demo_counts_per_task_reach_collection_and_the_reproduction_command(study_mod, tmp_path, monkeypatch):
+    tasks = ("easy-pick", "multi-pick", "multi-goal")
+    assert study_mod.parse_demos("50", tasks) == dict.fromkeys(tasks, 50)
+    assert study_mod.parse_demos("200,multi-pick=1000", tasks) == {"easy-pick": 200, "multi-pick": 1000,
+                                                                   "multi-goal": 200}
+    for bad, words in (("200,pick=5", "not one of the study's tasks"), ("multi-pick=1000", "no count for easy-pick"),
+                       ("0", "positive whole counts"), ("multi-pick=x,5", "positive whole counts")):
+        with pytest.raises(ValueError, match=words):
+            study_mod.parse_demos(bad, tasks)
+    a = _parse(study_mod, ["--out", str(tmp_path / "study"), "--tasks", ",".join(tasks), "--demos", "200,multi-pick=1000"])
+    s = study_mod.Study(a)
+    commands = []
+    monkeypatch.setattr(s, "run", lambda stage, cmd: commands.append(cmd))
+    s.collect()
+    assert [(c[1], c[c.index("--episodes") + 1]) for c in commands] == [("easy-pick", "200"), ("multi-pick", "1000"),
+                                                                         ("multi-goal", "200")]
+    assert "--demos 200,multi-pick=1000 " in study_mod.study_command(a)
+    assert study_mod.parse_args(study_mod.study_command(a).split()[2:]).demos == a.demos  # the command round-trips
+    with pytest.raises(SystemExit):
+        _parse(study_mod, ["--demos", "200,pick=5"])
+
+
+def test_shifted_scenes_get_their_own_episode_count_and_the_report_reads_both_calls(study_mod, tmp_path, monkeypatch):
+    out = tmp_path / "study"
+    a = _parse(study_mod, ["--out", str(out), "--results", str(tmp_path / "r.md"), "--tasks", "easy-pick",
+                           "--variants", "rgb,geosem", "--eval-episodes", "10", "--shifted-episodes", "4"])
+    s = study_mod.Study(a)
+    commands = []
+    monkeypatch.setattr(s, "run", lambda stage, cmd: commands.append(cmd))
+    s.evaluate()
+    calls = [(c[c.index("--scene") + 1], c[c.index("--episodes") + 1], c[c.index("--out") + 1]) for c in commands]
+    assert calls == [("base", "10", str(out / "eval")), ("b1,b2,d", "4", str(out / "eval-shifted"))]
+    for folder, scenes, n in (("eval", ("base",), 10), ("eval-shifted", ("b1", "b2", "d"), 4)):
+        records = [{"policy": str(out / "runs" / f"{v}-s0"), "task": "easy-pick", "variant": scene, "index": i,
+                    "success": v == "geosem" and scene == "base", "reason": None}
+                   for v in ("rgb", "geosem") for scene in scenes for i in range(n)]
+        (out / folder).mkdir(parents=True)
+        (out / folder / "eval_info.json").write_text(json.dumps({"episodes": records}))
+    text = study_mod.render_report(s)
+    assert "10 episodes per task x scene cell (base); 4 episodes per task x scene cell (b1, b2, d)" in text
+    # geosem: 10/10 on base, 0/12 on the shifted cells -> 10/22 over all cells
+    assert "| geosem | v | v | v | 100.0 [" in text and "| 45.5 [" in text
+    row = next(line for line in text.splitlines() if line.startswith("| easy-pick-b2 |"))
+    assert "0.0 [0.0, 49.0]" in row  # 0 of 4
+    assert "--shifted-episodes 4" in study_mod.study_command(a)
+    same = study_mod.Study(_parse(study_mod, ["--out", str(out), "--eval-episodes", "10", "--shifted-episodes", "10"]))
+    assert [g[2] for g in same.eval_groups()] == [out / "eval"]  # one call when the counts agree
+
+
+FAKE_GEOSEM = """
+import json, signal, sys, time
+from pathlib import Path
+args = sys.argv[1:]
+Path(sys.argv[0]).with_name("calls.jsonl").open("a").write(json.dumps(args) + "\\n")
+signal.signal(signal.SIGTERM, lambda *_: sys.exit(130))
+if args[0] == "train":  # honours --for-minutes like geosem train: stops at the first step after it
+    time.sleep(min(float(args[args.index("--for-minutes") + 1]) * 60 + 0.2, 30) if "--for-minutes" in args else 0)
+else:
+    time.sleep(float(args[1]))
+"""
+
+
+def test_a_sitting_ends_at_its_hours_and_the_same_command_continues(study_mod, tmp_path, monkeypatch):
+    fake = tmp_path / "bin" / "geosem.py"
+    fake.parent.mkdir()
+    fake.write_text(FAKE_GEOSEM)
+    monkeypatch.setattr(study_mod, "geosem_exe", lambda: [study_mod.sys.executable, str(fake)])
+    calls = lambda: [json.loads(x) for x in fake.with_name("calls.jsonl").read_text().splitlines()]  # noqa: E731
+    a = _parse(study_mod, ["--out", str(tmp_path / "study"), "--hours", str(1.0 / 3600)])  # one second
+    s = study_mod.Study(a)
+    s.run("eval", ["eval", "0"])  # done within the second
+    with pytest.raises(study_mod.PartOver):
+        s.run("eval", ["eval", "60"])  # stopped by SIGTERM when the second is up
+    assert s.stages["eval"]["wall_s"] < 30 and s.stages["eval"]["commands"] == ["geosem eval 0", "geosem eval 60"]
+    with pytest.raises(study_mod.PartOver):
+        s.run("train", ["train", "x"])  # nothing starts once the time is spent
+    assert len(calls()) == 2
+    s2 = study_mod.Study(_parse(study_mod, ["--out", str(tmp_path / "study"), "--hours", str(2.0 / 3600)]))
+    assert s2.stages["eval"]["commands"] == ["geosem eval 0", "geosem eval 60"]  # the next sitting's bookkeeping
+    with pytest.raises(study_mod.PartOver):
+        s2.run("train", ["train", "x"])  # told the time left, it stops at it
+    last = calls()[-1]
+    assert last[:2] == ["train", "x"] and last[2] == "--for-minutes" and 0 < float(last[3]) <= 2.06 / 60  # rounded up to 0.001 min
+    assert s2.stages["train"]["commands"] == ["geosem train x"]  # the limit is not part of the recorded command
+    monkeypatch.setattr(study_mod.Study, "collect", lambda self: (_ for _ in ()).throw(study_mod.PartOver()))
+    with pytest.raises(SystemExit) as e:
+        study_mod.main(["--out", str(tmp_path / "study"), "--hours", "1", "--stage", "collect"])
+    assert e.value.code == study_mod.PART_OVER_EXIT

@@ -104,6 +104,31 @@ def test_resumed_run_reproduces_the_uninterrupted_loss_curve(data, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_time_limit_stops_at_a_step_boundary_with_a_checkpoint_that_resumes_bit_identically(data, tmp_path,
+                                                                                              monkeypatch):
+    cfg = tiny_config(data)
+    T.run(tmp_path / "full", cfg, progress=False)
+    checks = []
+
+    def out_of_time(deadline, dist, device):  # the clock, read before every step: late before step 5
+        checks.append(deadline)
+        return len(checks) == 5
+
+    monkeypatch.setattr(T, "_out_of_time", out_of_time)
+    cut = T.run(tmp_path / "cut", cfg, progress=False, time_limit_s=60.0)
+    assert cut.steps == 4 and cut.export is None and not (tmp_path / "cut" / "export").exists()
+    assert ckpt.last_step_folder(tmp_path / "cut").name == "step_0000004"  # between the 6-step checkpoints
+    monkeypatch.undo()
+    T.run(tmp_path / "cut", cfg, resume=True, progress=False)
+    a = [(r["step"], r["loss"]) for r in wam_records(tmp_path / "full")]
+    b = [(r["step"], r["loss"]) for r in wam_records(tmp_path / "cut")]
+    assert len(a) == 12 and a == b
+    fa = ckpt.load(tmp_path / "full" / "export").model
+    fb = ckpt.load(tmp_path / "cut" / "export").model
+    assert fa.keys() == fb.keys() and all(torch.equal(fa[k], fb[k]) for k in fa)
+
+
+@pytest.mark.slow
 def test_non_finite_loss_stops_naming_the_step_and_keeps_the_last_checkpoint(data, tmp_path, monkeypatch):
     real = T.GeoSemWAM
 
