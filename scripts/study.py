@@ -127,8 +127,17 @@ class Study:
     def data(self, task: str) -> Path:
         return self.out / "data" / f"{task}.hdf5"
 
+    def arms(self) -> list[str]:
+        """What the report compares: every variant, then every --alternative (a geosem variant)."""
+        return [*self.a.variants, *(alt_label(name) for name, _ in self.a.alternatives)]
+
     def runs(self) -> list[tuple[str, int, Path]]:
-        return [(v, s, self.out / "runs" / f"{v}-s{s}") for v in self.a.variants for s in self.a.seeds]
+        """(arm, seed, run folder) of every training run: every variant at every seed, then every
+        --alternative at the first seed."""
+        runs = [(v, s, self.out / "runs" / f"{v}-s{s}") for v in self.a.variants for s in self.a.seeds]
+        seed = self.a.seeds[0]
+        return runs + [(alt_label(name), seed, self.out / "runs" / f"{alt_label(name)}-s{seed}")
+                       for name, _ in self.a.alternatives]
 
     # -- stages --------------------------------------------------------------------------------
     def collect(self):
@@ -149,7 +158,9 @@ class Study:
 
     def train(self):
         data = [str(self.data(t)) for t in self.a.tasks]
-        for variant, seed, run in self.runs():  # every seed of the first variant comes first
+        alternatives = {alt_label(name): list(sets) for name, sets in self.a.alternatives}
+        for arm, seed, run in self.runs():  # every seed of the first variant comes first
+            variant = arm_variant(arm)
             if (run / "export" / "config.json").exists():
                 continue
             if (run / "checkpoints" / "last").exists():
@@ -164,6 +175,7 @@ class Study:
                 if self.a.batch_size:
                     cmd += ["--batch-size", str(self.a.batch_size)]
                 cmd += self.a.overrides + model_choices(self.a, variant) + training_choices(self.a, variant)
+                cmd += alternatives.get(arm, [])  # last, so they win over the study's own choices
             self.run("train", cmd)
 
     def eval_groups(self) -> list[tuple[tuple[str, ...], int, Path]]:
@@ -315,17 +327,17 @@ def _train_cost(run: Path) -> dict:
     return {"samples_per_s": rate, "step_ms": step_ms, "wall_s": wall}
 
 
-def _verdict(d: float, lo: float, hi: float) -> str:
+def _verdict(d: float, lo: float, hi: float, ref: str = "rgb") -> str:
     if lo > 0:
-        return "higher than rgb (interval excludes 0)"
+        return f"higher than {ref} (interval excludes 0)"
     if hi < 0:
-        return "lower than rgb (interval excludes 0)"
-    return "not distinguishable from rgb (interval contains 0)"
+        return f"lower than {ref} (interval excludes 0)"
+    return f"not distinguishable from {ref} (interval contains 0)"
 
 
 def _success_figure(study: Study, by_variant: dict[str, list[dict]], path: Path) -> bool:
     """Bar chart of success per task (base scenes) and on the perturbed scenes, with Wilson intervals."""
-    variants = [v for v in study.a.variants if v in by_variant]
+    variants = [v for v in study.arms() if v in by_variant]
     if not variants:
         return False
     import matplotlib
@@ -370,6 +382,38 @@ def _probe_rows(rep: dict) -> dict[str, dict]:
     return out
 
 
+PROBE_METRICS = (("AbsRel", "depth", "abs_rel"), ("d<1.25", "depth", "delta1"),
+                 ("kNN bal. acc", "cluster", "knn_bal_acc"), ("silhouette", "cluster", "silhouette"))
+
+
+def probe_means(study: Study, rows: dict[str, dict]) -> dict[str, dict[str, tuple[float, float, int]]]:
+    """arm -> metric -> (mean, sample sd (0 for one), seeds) over the arm's probed checkpoints, at the figure layer."""
+    out = {}
+    for arm in study.arms():
+        got = [rows[run.name] for a_, _, run in study.runs() if a_ == arm and run.name in rows]
+        for _, part, key in PROBE_METRICS:
+            xs = [r[part][key] for r in got if r.get(part, {}).get(key) is not None]
+            if xs:
+                sd = statistics.stdev(xs) if len(xs) > 1 else 0.0
+                out.setdefault(arm, {})[key] = (statistics.mean(xs), sd, len(xs))
+    return out
+
+
+def probe_seed_table(study: Study, rows: dict[str, dict]) -> list[str]:
+    """Every arm's probe metrics at the figure layer: mean and spread (sample sd) over its seeds."""
+    means = probe_means(study, rows)
+    lines = []
+    for arm, m in means.items():
+        cells = ["-" if key not in m else f"{m[key][0]:.3f}" + (f" +- {m[key][1]:.3f}" if m[key][2] > 1 else " (one seed)")
+                 for _, _, key in PROBE_METRICS]
+        lines.append(f"| {arm} | {max(x[2] for x in m.values())} | " + " | ".join(cells) + " |")
+    if not lines:
+        return []
+    head = ["Over training seeds (the figure layer; mean +- sample sd):", "",
+            "| arm | seeds | " + " | ".join(m[0] for m in PROBE_METRICS) + " |", "|---" * (len(PROBE_METRICS) + 2) + "|"]
+    return head + lines + [""]
+
+
 def render_report(study: Study) -> str:
     a = study.a
     results = Path(a.results)
@@ -391,6 +435,8 @@ def render_report(study: Study) -> str:
               f"steps: {a.train_steps or 'preset default'}; batch size: {a.batch_size or 'preset default'}; "
               f"overrides: {' '.join(a.overrides) or 'none'}. One stage-1 autoencoder per seed, trained by the "
               f"{a.variants[0] if a.variants else '-'} run and reused by the others (`geosem train --autoencoder`).",
+              *[f"- Alternative `{alt_label(name)}`: {ALTERNATIVE_VARIANT} with {' '.join(f'`{x}`' for x in sets)}, "
+                f"seed {a.seeds[0]}, otherwise the same." for name, sets in a.alternatives],
               f"- Evaluation: {eval_text}; episode i "
               f"of a cell uses `episode_seed({a.eval_seed}, i, 'eval')`, the same for every checkpoint and disjoint "
               "from the training seeds. Policies run with the default action execution (5 of 16 per replan).",
@@ -408,10 +454,10 @@ def render_report(study: Study) -> str:
              "geosem": ("v", "v", "v")}
     ref = by_variant.get("rgb", [])
     diffs = {}
-    for v in a.variants:
+    for v in study.arms():
         recs = by_variant.get(v, [])
         if not recs:
-            lines.append(f"| {v} | {' | '.join(flags.get(v, ('?',) * 3))} | not evaluated | | |")
+            lines.append(f"| {v} | {' | '.join(flags.get(arm_variant(v), ('?',) * 3))} | not evaluated | | |")
             continue
         kb, nb = _success([r for r in recs if r["variant"] == "base"])
         k, n = _success(recs)
@@ -422,7 +468,7 @@ def render_report(study: Study) -> str:
             d, dlo, dhi = newcombe_diff(*_success(ref), k, n)
             diffs[v] = (d, dlo, dhi)
             delta = f"{100 * d:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}]"
-        lines.append(f"| {v} | {' | '.join(flags.get(v, ('?',) * 3))} | {pct(kb / max(nb, 1))} [{pct(lo)}, {pct(hi)}] "
+        lines.append(f"| {v} | {' | '.join(flags.get(arm_variant(v), ('?',) * 3))} | {pct(kb / max(nb, 1))} [{pct(lo)}, {pct(hi)}] "
                      f"| {pct(k / max(n, 1))} [{pct(lo2)}, {pct(hi2)}] | {delta} |")
     lines.append("")
     if "geosem" in by_variant:
@@ -435,7 +481,7 @@ def render_report(study: Study) -> str:
 
     # Table B: per task x scene, rgb vs geosem (and plain when it was trained).
     cols = [(t, s) for t in a.tasks for s in SCENES]
-    shown = [v for v in ("plain", "rgb", "geo", "sem", "geosem") if v in by_variant]
+    shown = [v for v in (*MODEL_VARIANTS, *study.arms()[len(a.variants):]) if v in by_variant]
     lines += ["## Table B: per task and scene variant (success %, 95% CI)", "",
               "| cell | " + " | ".join(shown) + " | geosem - rgb [95% CI] |", "|---" * (len(shown) + 2) + "|"]
     for t, s in cols:
@@ -485,6 +531,7 @@ def render_report(study: Study) -> str:
             lines.append(f"| (per-pixel mean depth) | - | {prior['abs_rel']:.3f} | {f(third)} | {prior['rmse']:.3f} | "
                          f"{prior['delta1']:.3f} | | | | |")
         lines.append("")
+        lines += probe_seed_table(study, probe)
         for key, fig in rep.get("figures", {}).items():
             src = study.out / "probe" / fig
             if src.exists():
@@ -552,7 +599,7 @@ def seed_table(study: Study, records: list[dict]) -> list[str]:
     lines = ["## Table E: training seeds (base scenes, success %)", "",
              "| variant | " + " | ".join(f"seed {s}" for s in seeds) + " | mean | sd over seeds |",
              "|---" * (len(seeds) + 3) + "|"]
-    for v in study.a.variants:
+    for v in study.arms():
         if v not in per:
             continue
         rates = [k / n for k, n in per[v].values()]
@@ -569,7 +616,7 @@ def failure_table(study: Study, by_variant: dict[str, list[dict]]) -> list[str]:
     reasons = sorted({r.get("reason") or "unclassified" for recs in by_variant.values() for r in recs if not r["success"]})
     lines = ["## Failure reasons (episodes, all cells)", "",
              "| variant | episodes | successes | " + " | ".join(reasons) + " |", "|---" * (len(reasons) + 3) + "|"]
-    for v in study.a.variants:
+    for v in study.arms():
         recs = by_variant.get(v, [])
         if recs:
             counts = [sum(1 for r in recs if not r["success"] and (r.get("reason") or "unclassified") == x) for x in reasons]
@@ -598,37 +645,42 @@ def seeds_needed(sd1: float, sd2: float, d: float) -> int | None:
     return max(2, math.ceil((Z95 + Z80) ** 2 * (sd1 ** 2 + sd2 ** 2) / d ** 2))
 
 
+def comparisons(study: Study, by_variant: dict[str, list[dict]]) -> list[tuple[str, str]]:
+    """(reference, arm) of every comparison the reading makes: each arm against rgb, and each
+    --alternative also against the default it varies."""
+    pairs = [("rgb", v) for v in study.arms() if v != "rgb" and v in by_variant and "rgb" in by_variant]
+    return pairs + [(ALTERNATIVE_VARIANT, alt_label(name)) for name, _ in study.a.alternatives
+                    if alt_label(name) in by_variant and ALTERNATIVE_VARIANT in by_variant]
+
+
 def what_it_would_take(study: Study, records: list[dict], by_variant: dict[str, list[dict]]) -> list[str]:
-    """For every variant against rgb on the base scenes: the episodes and the seeds that would
-    resolve the observed difference, from the observed rates and the observed spread over seeds."""
-    if "rgb" not in by_variant:
+    """For every comparison on the base scenes: the episodes and the seeds that would resolve the
+    observed difference, from the observed rates and the observed spread over seeds."""
+    if "rgb" not in by_variant and not comparisons(study, by_variant):
         return ["No rgb policy was evaluated: nothing to size."]
     per = _per_seed(study, records)
     base = lambda v: _success([r for r in by_variant[v] if r["variant"] == "base"])  # noqa: E731
-    k0, n0 = base("rgb")
     out = []
-    for v in study.a.variants:
-        if v == "rgb" or v not in by_variant:
-            continue
-        k, n = base(v)
+    for ref, v in comparisons(study, by_variant):
+        (k0, n0), (k, n) = base(ref), base(v)
         if not (n and n0):
             continue
         p0, p = k0 / n0, k / n
         d, lo, hi = newcombe_diff(k0, n0, k, n)
         eps = episodes_needed(p0, p)
-        line = f"- {v} vs rgb, base scenes: {100 * d:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+        line = f"- {v} vs {ref}, base scenes: {100 * d:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]"
         if eps is None:
             out.append(line + ": no difference observed, so no sample size resolves it.")
             continue
         line += f"; a difference this size needs about {eps} base episodes per policy (we ran {n0} and {n})"
         sds = [statistics.stdev([a / b for a, b in per.get(x, {}).values()]) if len(per.get(x, {})) > 1 else None
-               for x in ("rgb", v)]
+               for x in (ref, v)]
         if None in sds:
             line += "; the spread over training seeds is unknown with one seed per variant."
         else:
             seeds = seeds_needed(sds[0], sds[1], p - p0)
             line += (f" and, at the observed spread over seeds (sd {100 * sds[0]:.1f} and {100 * sds[1]:.1f} points), "
-                     f"about {seeds} training seeds per variant (we ran {len(per['rgb'])} and {len(per[v])}).")
+                     f"about {seeds} training seeds per variant (we ran {len(per[ref])} and {len(per[v])}).")
         out.append(line)
     return out or ["Only rgb was evaluated: nothing to compare."]
 
@@ -643,9 +695,14 @@ def study_command(a) -> str:
     if a.batch_size:
         parts.append(f"--batch-size {a.batch_size}")
     parts += [f"--set {shlex.quote(o)}" for o in a.overrides]
+    for flag, value in (("--lambda-geo", a.lambda_geo), ("--lambda-sem", a.lambda_sem), ("--dense-taps", a.dense_taps),
+                        ("--dense-gate", a.dense_gate), ("--state-input", a.state_input)):
+        if value is not None:
+            parts.append(f"{flag} {value}")
     parts.append(f"--grad-conflict-every {a.grad_conflict_every}")
     if a.grad_surgery is not None:
         parts.append(f"--grad-surgery {a.grad_surgery}")
+    parts += [f"--alternative {shlex.quote(name + ':' + ','.join(sets))}" for name, sets in a.alternatives]
     parts.append(f"--eval-episodes {a.eval_episodes}")
     if a.shifted_episodes is not None:
         parts.append(f"--shifted-episodes {a.shifted_episodes}")
@@ -666,20 +723,37 @@ def reading(study: Study, by_variant: dict, diffs: dict, rows: dict, prior: dict
             d, lo, hi = newcombe_diff(*pert("rgb"), *pert("geosem"))
             out.append(f"    - Generalization (b1, b2, d only), geosem vs rgb: {100 * d:+.1f} points "
                        f"[{100 * lo:+.1f}, {100 * hi:+.1f}], {_verdict(d, lo, hi)}.")
+        by_run, seed = _episodes_by_run(study, study.records()), study.a.seeds[0]
+        for ref, v in comparisons(study, by_variant):  # an alternative against its default at the same seed
+            if ref == "rgb" or (ref, seed) not in by_run:
+                continue
+            for scope, keep in (("base scenes", lambda r: r["variant"] == "base"), ("all cells", lambda r: True)):
+                d, lo, hi = newcombe_diff(*_success([r for r in by_run[(ref, seed)] if keep(r)]),
+                                          *_success([r for r in by_variant[v] if keep(r)]))
+                out.append(f"    - {v} vs {ref} at seed {seed} (the same stage 1), {scope}: {100 * d:+.1f} points "
+                           f"[{100 * lo:+.1f}, {100 * hi:+.1f}], {_verdict(d, lo, hi, ref)}.")
         k_all = sum(_success(r)[0] for r in by_variant.values())
         if k_all == 0:
             out.append("    - No checkpoint succeeded in any episode, so this study cannot rank the variants on "
                        "success at all; only Tables C and D carry information.")
-    name_of = {v: run.name for v, s, run in study.runs() if s == study.a.seeds[0]}
-    if rows and name_of.get("rgb") in rows:
-        base = rows[name_of["rgb"]]
-        out.append(f"- Depth probe, layer {base['layer']} (paper: {PAPER_DIRECTION['depth']}), one seed, no interval:")
+    means = probe_means(study, rows)
+    if "rgb" in means:
+        base = means["rgb"]
+        layer = next(iter(rows.values()))["layer"]
+
+        def vs(v, key, name):
+            (m, sd, n), (mb, sdb, nb) = means[v][key], base[key]
+            spread = f" (sd {sd:.3f} / {sdb:.3f})" if n > 1 and nb > 1 else ""
+            return f"{name} {m:.3f} vs rgb {mb:.3f}{spread}"
+
+        seeds = max(n for _, _, n in base.values())
+        over = "one seed, no interval" if seeds < 2 else f"means over {seeds} seeds, sd in brackets"
+        out.append(f"- Depth probe, layer {layer} (paper: {PAPER_DIRECTION['depth']}), {over}:")
         for v in ("geo", "sem", "geosem"):
-            r = rows.get(name_of.get(v))
-            if r and "depth" in r and "depth" in base:
-                a_, b_ = r["depth"]["abs_rel"], base["depth"]["abs_rel"]
-                out.append(f"    - {v}: AbsRel {a_:.3f} vs rgb {b_:.3f} ({'better' if a_ < b_ else 'not better'}), "
-                           f"d<1.25 {r['depth']['delta1']:.3f} vs {base['depth']['delta1']:.3f}.")
+            if v in means and means[v].get("abs_rel") and base.get("abs_rel"):
+                better = means[v]["abs_rel"][0] < base["abs_rel"][0]
+                out.append(f"    - {v}: {vs(v, 'abs_rel', 'AbsRel')} ({'better' if better else 'not better'}), "
+                           f"{vs(v, 'delta1', 'd<1.25')}.")
         if prior:
             third = prior.get("per_camera", {}).get("third", {}).get("abs_rel")
             best = min((r["depth"]["per_camera"].get("third", {}).get("abs_rel", float("inf"))
@@ -689,13 +763,11 @@ def reading(study: Study, by_variant: dict, diffs: dict, rows: dict, prior: dict
                            f"every probe (best {best:.3f}): that view is nearly static, so the probes' advantage over "
                            "the prior comes from the moving wrist camera; upsampled from the token grid, the probes' "
                            "third-person maps are blocky (see the depth figure).")
-        out.append(f"- Token clustering (paper: {PAPER_DIRECTION['cluster']}), one seed, no interval:")
+        out.append(f"- Token clustering (paper: {PAPER_DIRECTION['cluster']}), {over}:")
         for v in ("geo", "sem", "geosem"):
-            r = rows.get(name_of.get(v))
-            if r and "cluster" in r and "cluster" in base:
-                c, cb = r["cluster"], base["cluster"]
-                out.append(f"    - {v}: kNN balanced accuracy {c['knn_bal_acc']:.3f} vs rgb {cb['knn_bal_acc']:.3f}, "
-                           f"silhouette {c['silhouette']:.3f} vs {cb['silhouette']:.3f}.")
+            if v in means and means[v].get("knn_bal_acc") and base.get("knn_bal_acc"):
+                out.append(f"    - {v}: {vs(v, 'knn_bal_acc', 'kNN balanced accuracy')}, "
+                           f"{vs(v, 'silhouette', 'silhouette')}.")
     lat = {v: costs[run.name][1] for v, s, run in study.runs() if s == study.a.seeds[0]}
     step = {v: costs[run.name][0]["step_ms"] for v, s, run in study.runs() if s == study.a.seeds[0]}
     if lat.get("rgb") and lat.get("geosem"):
@@ -718,6 +790,39 @@ READING_NOTE = (
     "the instruction-conditioned pathway); without it the frozen latent keeps the small objects too "
     "poorly and every variant stays near 0%."
 )
+
+
+ALTERNATIVE_VARIANT = "geosem"  # the protocol's one alternative choice is tried on geosem
+
+
+def alt_label(name: str) -> str:
+    return f"{ALTERNATIVE_VARIANT}-{name}"
+
+
+def arm_variant(arm: str) -> str:
+    """The model variant an arm trains: its own name, or geosem for an --alternative."""
+    return arm if arm in MODEL_VARIANTS else ALTERNATIVE_VARIANT
+
+
+def parse_alternative(text: str) -> tuple[str, tuple[str, ...]]:
+    """'gate-linear:dense.gate=linear,loss.geo=0.05' -> ('gate-linear', ('dense.gate=linear', 'loss.geo=0.05')).
+
+    Commas split the overrides except inside brackets (dense.taps=[1,3] stays one)."""
+    name, sep, rest = text.partition(":")
+    if not sep or not name or not all(c.isalnum() or c in "-_." for c in name):
+        raise ValueError(f"--alternative wants NAME:KEY=VALUE[,KEY=VALUE...] with a plain NAME, got {text!r}")
+    sets, depth, cur = [], 0, ""
+    for c in rest + ",":
+        depth += (c == "[") - (c == "]")
+        if c == "," and depth == 0:
+            if cur.strip():
+                sets.append(cur.strip())
+            cur = ""
+        else:
+            cur += c
+    if not sets or not all("=" in x for x in sets):
+        raise ValueError(f"--alternative {name}: give its config overrides as KEY=VALUE, got {rest!r}")
+    return name, tuple(sets)
 
 
 def parse_demos(text: str, tasks: tuple[str, ...]) -> dict[str, int]:
@@ -779,6 +884,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="every N WAM steps, log the objectives' gradient norms and cosines (0: off)")
     p.add_argument("--grad-surgery", default=None, choices=GRAD_SURGERIES,
                    help="how the objectives' gradients combine in every variant with two or more (default: none)")
+    p.add_argument("--alternative", dest="alternatives", action="append", default=[], metavar="NAME:KEY=VALUE,...",
+                   help=f"also train {ALTERNATIVE_VARIANT} with these config overrides at the first seed, as the "
+                        f"arm {ALTERNATIVE_VARIANT}-NAME (reported beside the default; repeatable), e.g. "
+                        "gate-linear:dense.gate=linear")
     p.add_argument("--eval-episodes", type=int, default=8, help="episodes per evaluation cell")
     p.add_argument("--shifted-episodes", type=int, default=None, metavar="N",
                    help="episodes per b1, b2 and d cell (default: --eval-episodes)")
@@ -794,8 +903,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     a.seeds = tuple(int(s) for s in a.seeds.split(",") if s)
     try:
         a.demos = parse_demos(a.demos, a.tasks)
+        a.alternatives = [parse_alternative(x) for x in a.alternatives]
     except ValueError as e:
         p.error(str(e))
+    if len({n for n, _ in a.alternatives}) < len(a.alternatives):
+        p.error("--alternative names must differ")
+    if a.alternatives and ALTERNATIVE_VARIANT not in a.variants:
+        p.error(f"--alternative is a variant of {ALTERNATIVE_VARIANT}, which --variants leaves out")
     if a.hours is not None and not a.hours > 0:
         p.error(f"--hours must be positive, got {a.hours}")
     if a.overrides is None:

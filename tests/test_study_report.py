@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -320,3 +321,53 @@ def test_a_sitting_ends_at_its_hours_and_the_same_command_continues(study_mod, t
     with pytest.raises(SystemExit) as e:
         study_mod.main(["--out", str(tmp_path / "study"), "--hours", "1", "--stage", "collect"])
     assert e.value.code == study_mod.PART_OVER_EXIT
+
+
+def test_an_alternative_trains_geosem_at_the_first_seed_and_is_read_against_the_default(study_mod, tmp_path,
+                                                                                        monkeypatch):
+    out = tmp_path / "study"
+    argv = ["--out", str(out), "--results", str(tmp_path / "r.md"), "--tasks", "easy-pick", "--variants",
+            "rgb,geosem", "--seeds", "0,1", "--dense-gate", "none", "--alternative",
+            "gate-linear:dense.gate=linear,dense.taps=[1,3]"]
+    a = _parse(study_mod, argv)
+    assert a.alternatives == [("gate-linear", ("dense.gate=linear", "dense.taps=[1,3]"))]
+    s = study_mod.Study(a)
+    assert [(arm, seed) for arm, seed, _ in s.runs()] == [("rgb", 0), ("rgb", 1), ("geosem", 0), ("geosem", 1),
+                                                          ("geosem-gate-linear", 0)]
+    commands = []
+    monkeypatch.setattr(s, "run", lambda stage, cmd: commands.append(cmd))
+    s.train()
+    alt = commands[-1]
+    assert alt[alt.index("--variant") + 1] == "geosem" and alt[alt.index("--seed") + 1] == "0"
+    assert alt[alt.index("--autoencoder") + 1] == str(out / "runs" / "rgb-s0")  # the seed's one stage 1
+    assert alt[-2:] == ["dense.gate=linear", "dense.taps=[1,3]"] and "dense.gate=none" in alt  # the alternative wins
+    assert "dense.gate=linear" not in commands[2]  # the default geosem keeps the study's choice
+    assert "--alternative 'gate-linear:dense.gate=linear,dense.taps=[1,3]'" in study_mod.study_command(a)
+    assert " --dense-gate none " in study_mod.study_command(a)
+    assert study_mod.parse_args(shlex.split(study_mod.study_command(a))[2:]).alternatives == a.alternatives
+
+    base = {("rgb", 0): 4, ("rgb", 1): 6, ("geosem", 0): 5, ("geosem", 1): 9, ("geosem-gate-linear", 0): 9}
+    records = [{"policy": str(out / "runs" / f"{arm}-s{seed}"), "task": "easy-pick", "variant": "base", "index": i,
+                "success": i < k, "reason": None if i < k else "timeout"}
+               for (arm, seed), k in base.items() for i in range(10)]
+    (out / "eval").mkdir(parents=True)
+    (out / "eval" / "eval_info.json").write_text(json.dumps({"episodes": records}))
+    (out / "probe").mkdir(parents=True)
+    probe = {"checkpoints": [{"name": str(out / "runs" / name), "figure_layer": 2, "layers": {"2": _probe_layer(r, k)}}
+                             for name, r, k in (("rgb-s0", 0.4, 0.6), ("rgb-s1", 0.6, 0.8), ("geosem-s0", 0.3, 0.7),
+                                                ("geosem-s1", 0.3, 0.9), ("geosem-gate-linear-s0", 0.2, 0.5))]}
+    (out / "probe" / "probe.json").write_text(json.dumps(probe))
+    text = study_mod.render_report(s)
+    assert "| geosem-gate-linear | v | v | v | 90.0 [" in text  # Table A: its own row
+    assert "- Alternative `geosem-gate-linear`: geosem with `dense.gate=linear` `dense.taps=[1,3]`, seed 0" in text
+    # against the default at the same seed (5/10 -> 9/10), not against the pooled seeds (14/20)
+    line = next(x for x in text.splitlines() if "geosem-gate-linear vs geosem at seed 0" in x and "base scenes" in x)
+    assert "+40.0 points" in line
+    assert any(x.startswith("- geosem-gate-linear vs geosem, base scenes:") for x in text.splitlines())
+    # probes: every arm's mean and sd over its seeds (rgb AbsRel 0.4, 0.6 -> 0.500 +- 0.141)
+    assert "| rgb | 2 | 0.500 +- 0.141 |" in text and "| geosem-gate-linear | 1 | 0.200 (one seed) |" in text
+    assert "means over 2 seeds" in text and "AbsRel 0.300 vs rgb 0.500 (sd 0.000 / 0.141) (better)" in text
+    for bad in (["--alternative", "nocolon"], ["--alternative", "x:notakeyvalue"], ["--variants", "rgb", "--alternative", "x:a=1"],
+                ["--alternative", "x:a=1", "--alternative", "x:b=2"]):
+        with pytest.raises(SystemExit):
+            _parse(study_mod, bad)
