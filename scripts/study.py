@@ -309,7 +309,8 @@ def _data_counts(path: Path) -> tuple[int, int] | None:
 
 
 def _train_cost(run: Path) -> dict:
-    """Median WAM samples/s and step time, and the run's wall time, from its metrics.jsonl."""
+    """Median WAM samples/s and step time, and the run's wall time (summed over its sittings: each
+    ends with a summary record), from its metrics.jsonl."""
     rates, wall, batch = [], None, None
     cfg = run / "config.json"
     if cfg.exists():
@@ -320,8 +321,8 @@ def _train_cost(run: Path) -> dict:
             rec = json.loads(line)
             if rec.get("stage") == "wam" and "samples_per_s" in rec:
                 rates.append(rec["samples_per_s"])
-            if rec.get("stage") == "summary":
-                wall = rec.get("wall_s")
+            if rec.get("stage") == "summary" and rec.get("wall_s") is not None:
+                wall = (wall or 0.0) + rec["wall_s"]
     rate = _median(rates)
     step_ms = 1000.0 * batch / rate if rate and batch else None
     return {"samples_per_s": rate, "step_ms": step_ms, "wall_s": wall}

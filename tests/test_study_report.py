@@ -371,3 +371,12 @@ def test_an_alternative_trains_geosem_at_the_first_seed_and_is_read_against_the_
                 ["--alternative", "x:a=1", "--alternative", "x:b=2"]):
         with pytest.raises(SystemExit):
             _parse(study_mod, bad)
+
+
+def test_a_run_trained_in_several_sittings_reports_their_summed_wall_time(study_mod, tmp_path):
+    run = tmp_path / "geosem-s0"
+    _run_folder(run, 32, 64.0)  # one sitting of 600 s
+    with (run / "metrics.jsonl").open("a") as f:
+        f.write("\n" + json.dumps({"stage": "summary", "wall_s": 300.0}))  # the resumed sitting
+    cost = study_mod._train_cost(run)
+    assert cost["wall_s"] == 900.0 and cost["samples_per_s"] == 64.0 and cost["step_ms"] == 500.0
