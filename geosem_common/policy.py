@@ -11,6 +11,11 @@ convention. How many actions of it run before the next observation is not the po
 the episode loop executes ``actions_to_execute(len(chunk), n_action_steps)`` of them, where
 ``n_action_steps`` is the user's or, by default, a third of the chunk (the reference's 10 of 32).
 The scripted expert, a trained checkpoint and any baseline all implement this.
+
+A policy may say which image modalities it reads in a `modalities` attribute (e.g. ``("rgb",)``);
+the evaluation harness then renders only those, which skips the second render pass (depth,
+segmentation, instance ids) of every camera at every step. Without the attribute every modality
+is rendered. RGB is always rendered, and is the same either way.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from geosem_common.schema import IMAGE_MODALITIES
 
 # The scripted expert of an environment: it reads the simulator's privileged state, so the
 # episode loop builds it from the environment instead of receiving an object.
@@ -58,6 +65,26 @@ class Prebuilt:
 
 def is_expert(policy) -> bool:
     return isinstance(policy, str) and policy == EXPERT
+
+
+# The image modalities an environment can render per camera (the schema's, less the extrinsics
+# that every observation carries).
+RENDERED_MODALITIES = tuple(m for m in IMAGE_MODALITIES if m != "extrinsics")
+
+
+def observation_modalities(policy) -> tuple[str, ...]:
+    """The image modalities to render for this policy: its declared `modalities` (rgb always
+    among them), rgb alone for the scripted expert (it reads the simulator's state), else all."""
+    if is_expert(policy):
+        return ("rgb",)
+    declared = getattr(policy, "modalities", None)
+    if declared is None:
+        return RENDERED_MODALITIES
+    bad = [m for m in declared if m not in RENDERED_MODALITIES]
+    if bad:
+        raise ValueError(f"the policy's modalities {list(declared)} name unknown ones {bad}; "
+                         f"choose among {', '.join(RENDERED_MODALITIES)}")
+    return tuple(m for m in RENDERED_MODALITIES if m == "rgb" or m in declared)
 
 
 def reset_policy(policy, seed: int) -> None:

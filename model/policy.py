@@ -42,6 +42,8 @@ from model.text import TextEncoder
 from model.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
 
 class WAMPolicy:
+    modalities = ("rgb",)  # what act() reads of the images (geosem_common/policy.py): the cameras' RGB
+
     def __init__(self, path, device: str = "cpu", steps: int | None = None, seed: int | None = None,
                  compile: bool = False):
         self.path = str(path)

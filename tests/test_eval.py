@@ -229,7 +229,8 @@ def test_diverging_simulation_fails_the_episode_and_evaluation_goes_on(monkeypat
     import sim.evaluation.pool as pool
 
     real = pool.make_env
-    monkeypatch.setattr(pool, "make_env", lambda task, scene, resolution: _DivergesAt(real(task, scene, resolution), 3))
+    monkeypatch.setattr(pool, "make_env", lambda task, scene, resolution, modalities: _DivergesAt(
+        real(task, scene, resolution, modalities=modalities), 3))
     config = _short(scenes=("base",), max_steps=10)
     result = evaluate(config, {EXPERT: EXPERT}, tmp_path, progress=False)
     assert len(result.records) == 2
@@ -279,6 +280,44 @@ def test_executes_a_third_of_each_chunk_then_replans():
     rec = run_episode(TASK, "base", episode_seed(0, 0, "eval"), _CountingPolicy(32), 4, resolution=32, max_steps=10)
     assert rec.inferences == 3  # 4 + 4 + 2
     assert rec.failure == "step limit (10) reached" and rec.failure_kind is Failure.STEP_LIMIT
+
+
+class _LookingPolicy:
+    """Moves by what it sees (the mean of the third camera's RGB) and remembers what it was shown."""
+
+    def __init__(self, modalities=None):
+        if modalities is not None:
+            self.modalities = modalities
+        self.seen = []
+
+    def reset(self):
+        pass
+
+    def act(self, obs):
+        self.seen.append((sorted(k for k in obs if k.startswith("third_")), obs["third_rgb"].tobytes()))
+        a = np.zeros((4, ACTION_DIM), np.float32)
+        a[:, :3] = obs["ee_pos"] + np.float32(obs["third_rgb"].mean() / 255.0 - 0.5) * 0.02
+        a[:, 3:9] = obs["ee_rot6d"]
+        return a
+
+
+def test_a_policy_that_reads_rgb_only_gets_the_same_rgb_without_the_second_render_pass():
+    from geosem_common.policy import Prebuilt, RENDERED_MODALITIES, observation_modalities
+
+    assert observation_modalities(EXPERT) == ("rgb",)
+    assert observation_modalities(_LookingPolicy()) == RENDERED_MODALITIES  # undeclared: everything
+    assert observation_modalities(_LookingPolicy(("seg",))) == ("rgb", "seg")  # rgb always, schema order
+    with pytest.raises(ValueError, match="unknown ones"):
+        observation_modalities(_LookingPolicy(("normals",)))
+    rgb_only, everything = _LookingPolicy(("rgb",)), _LookingPolicy()
+    config = _short(scenes=("base",), max_steps=12)
+    result = evaluate(config, {"rgb-only": Prebuilt(rgb_only), "all": Prebuilt(everything)}, None, progress=False)
+    assert rgb_only.seen[0][0] == ["third_extrinsics", "third_rgb"]
+    assert everything.seen[0][0] == ["third_depth", "third_extrinsics", "third_instance", "third_rgb", "third_seg"]
+    assert [x[1] for x in rgb_only.seen] == [x[1] for x in everything.seen] and len(rgb_only.seen) == 24  # 2 episodes x 12 replans
+    by = {r.policy: r for r in result.records if r.index == 1}
+    assert (by["rgb-only"].steps, by["rgb-only"].failure) == (by["all"].steps, by["all"].failure)
+    assert by["rgb-only"].close_offset_m == by["all"].close_offset_m
 
 
 # --- workers, videos, table -------------------------------------------------------------------

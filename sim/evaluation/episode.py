@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from geosem_common.policy import observation_modalities
 from geosem_common.schema import DEFAULT_RESOLUTION
 from sim.env import make_env
 from sim.evaluation.video import video_frame
@@ -96,7 +97,7 @@ def run_episode(
     """
     t_start = time.perf_counter()
     if env is None:
-        env = make_env(task, scene=scene, resolution=resolution)
+        env = make_env(task, scene=scene, resolution=resolution, modalities=observation_modalities(policy))
     result = run_loop(env, seed, policy, n_action_steps, max_steps=max_steps,
                       hooks=_Frames(frames) if frames is not None else None)
     lat_ms = [1e3 * x for x in result.act_s]

@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from geosem_common.lifetime import raise_if_interrupted, watch_parent
-from geosem_common.policy import EXPERT, is_expert
+from geosem_common.policy import EXPERT, RENDERED_MODALITIES, is_expert, observation_modalities
 from sim.env import CONTROL_HZ, make_env
 from sim.evaluation.config import EpisodeJob, EvalConfig
 from sim.evaluation.episode import EpisodeRecord, run_episode
@@ -44,20 +44,24 @@ class EpisodeRunner:
             self.policies[label] = EXPERT if is_expert(factory) else factory()
         return self.policies[label]
 
-    def env(self, task: str, scene: str):
-        if (task, scene) not in self.envs:
-            self.envs[(task, scene)] = make_env(task, scene=scene, resolution=self.config.resolution)
-        return self.envs[(task, scene)]
+    def env(self, task: str, scene: str, modalities: tuple[str, ...] = RENDERED_MODALITIES):
+        """The environment of a cell rendering these modalities (one per cell and modality set)."""
+        key = (task, scene, modalities)
+        if key not in self.envs:
+            self.envs[key] = make_env(task, scene=scene, resolution=self.config.resolution, modalities=modalities)
+        return self.envs[key]
 
     def run(self, job: EpisodeJob) -> EpisodeRecord:
         frames = [] if (job.video and self.video_dir is not None) else None
+        policy = self.policy(job.policy)
+        env = self.env(job.task, job.scene, observation_modalities(policy))
         record = run_episode(
             job.task,
             job.scene,
             job.seed,
-            self.policy(job.policy),
+            policy,
             self.config.n_action_steps,
-            env=self.env(job.task, job.scene),
+            env=env,
             max_steps=self.config.max_steps,
             frames=frames,
             label=job.policy,
@@ -65,7 +69,7 @@ class EpisodeRunner:
         )
         if frames:
             name = f"{slug(job.policy)}_{job.task}_{job.scene}_{job.index:03d}.mp4"
-            hz = float(getattr(self.env(job.task, job.scene), "control_hz", CONTROL_HZ))
+            hz = float(getattr(env, "control_hz", CONTROL_HZ))
             record.video = str(write_video(frames, self.video_dir / name, fps=hz))
         return record
 
