@@ -787,8 +787,9 @@ READING_NOTE = (
     "(+0.5 to +1 point on LIBERO, +4 to +12 on the real Franka); telling such gaps apart needs more "
     "seeds, more evaluation episodes and, likely, a larger preset or far more training than here. "
     "The policies that succeed on these 2 cores need the pixel pathway supervised by the demos' grasp "
-    "and place points (docs/first-runs.md: easy-pick 82% from 200 demos, multi-pick 62% from 1000 with "
-    "the instruction-conditioned pathway); without it the frozen latent keeps the small objects too "
+    "and place points (docs/first-runs.md: easy-pick 84-86% from 200 demos for geosem, rgb and plain alike, "
+    "multi-pick 62% from 1000 with the instruction-conditioned pathway); without it the frozen latent "
+    "keeps the small objects too "
     "poorly and every variant stays near 0%."
 )
 
