@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # The main job on the built-in default, resumable stage by stage:
-#   collect 200 easy-pick demos at 64 px -> train tiny geosem (stage 1, then 4000 steps with the
+#   collect 200 easy-pick demos at 64 px -> train tiny geosem (stage 1, then 3200 steps with the
 #   waypoint-relative pixel pathway; docs/first-runs.md) -> probe -> evaluate in closed loop,
 #   printing the success table last.
 # Each stage is skipped when its output is complete; an interrupted training run resumes.
-# Measured on 2 cores: 54.8 min in all on a machine whose 2-thread matmul probe read 119 GFLOP/s
-# (about 44 min scaled to one reading 147); easy-pick base 43/50 = 86% [74, 93] (docs/first-runs.md).
+# Measured on 2 cores (2026-12-18): training 33.4 min, stage 1 included (109 samples/s, 205k
+# samples); easy-pick base 45/50 = 90% [79, 96] (docs/first-runs.md). STEPS=4000 gave 86% [74, 93].
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -13,7 +13,7 @@ GEOSEM=${GEOSEM:-.venv/bin/geosem}
 OUT=${OUT:-outputs/demo}
 EPISODES=${EPISODES:-200}
 EVAL_EPISODES=${EVAL_EPISODES:-50}
-STEPS=${STEPS:-4000}
+STEPS=${STEPS:-3200}
 WORKERS=${WORKERS:-2}
 mkdir -p "$OUT"
 
