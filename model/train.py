@@ -360,7 +360,7 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
           file_config: dict | None = None, overrides: dict | None = None, resume: bool = False,
           overwrite: bool = False, progress: bool = True, time_limit_s: float | None = None) -> TrainSummary:
     """`geosem train`: a new run in `out` (refusing to replace what is there unless `overwrite`,
-    and only a run folder) or the continuation of the run in `out`; then `run` (time_limit_s: its).
+    and only a run folder) or the continuation of the run in `out`; then `run`, given time_limit_s.
 
     Raises ConfigError for a config or folder the user can fix, NonFiniteLoss when training diverges.
     """
