@@ -134,10 +134,12 @@ class Study:
     def runs(self) -> list[tuple[str, int, Path]]:
         """(arm, seed, run folder) of every training run: every variant at every seed, then every
         --alternative at the first seed."""
-        runs = [(v, s, self.out / "runs" / f"{v}-s{s}") for v in self.a.variants for s in self.a.seeds]
+        runs = [(v, s, self.run_dir(v, s)) for v in self.a.variants for s in self.a.seeds]
         seed = self.a.seeds[0]
-        return runs + [(alt_label(name), seed, self.out / "runs" / f"{alt_label(name)}-s{seed}")
-                       for name, _ in self.a.alternatives]
+        return runs + [(alt_label(name), seed, self.run_dir(alt_label(name), seed)) for name, _ in self.a.alternatives]
+
+    def run_dir(self, arm: str, seed: int) -> Path:
+        return self.out / "runs" / f"{arm}-s{seed}"
 
     # -- stages --------------------------------------------------------------------------------
     def collect(self):
@@ -154,7 +156,7 @@ class Study:
         """The run that trains the stage-1 autoencoder of a seed: the first variant's. Every other
         variant of that seed reuses it (`geosem train --autoencoder`), as the paper's variants share
         one frozen VAE, so their differences are the WAM stage's alone."""
-        return self.out / "runs" / f"{self.a.variants[0]}-s{seed}"
+        return self.run_dir(self.a.variants[0], seed)
 
     def train(self):
         data = [str(self.data(t)) for t in self.a.tasks]
@@ -575,7 +577,7 @@ def render_report(study: Study) -> str:
               f"    {study_command(a)}", ""]
 
     lines += ["## Reading", ""]
-    lines += reading(study, by_variant, diffs, probe, prior, costs)
+    lines += reading(study, records, by_variant, diffs, probe, prior, costs)
     lines += ["", "### What it would take", ""] + what_it_would_take(study, records, by_variant)
     lines += ["", READING_NOTE, ""]
     return "\n".join(lines)
@@ -711,7 +713,8 @@ def study_command(a) -> str:
     return " ".join(parts)
 
 
-def reading(study: Study, by_variant: dict, diffs: dict, rows: dict, prior: dict | None, costs: dict) -> list[str]:
+def reading(study: Study, records: list[dict], by_variant: dict, diffs: dict, rows: dict, prior: dict | None,
+            costs: dict) -> list[str]:
     """Sentences computed from the tables: each comparison against rgb, next to the paper's direction."""
     out = []
     if by_variant:
@@ -724,7 +727,7 @@ def reading(study: Study, by_variant: dict, diffs: dict, rows: dict, prior: dict
             d, lo, hi = newcombe_diff(*pert("rgb"), *pert("geosem"))
             out.append(f"    - Generalization (b1, b2, d only), geosem vs rgb: {100 * d:+.1f} points "
                        f"[{100 * lo:+.1f}, {100 * hi:+.1f}], {_verdict(d, lo, hi)}.")
-        by_run, seed = _episodes_by_run(study, study.records()), study.a.seeds[0]
+        by_run, seed = _episodes_by_run(study, records), study.a.seeds[0]
         for ref, v in comparisons(study, by_variant):  # an alternative against its default at the same seed
             if ref == "rgb" or (ref, seed) not in by_run:
                 continue
