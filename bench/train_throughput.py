@@ -57,6 +57,7 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
     from model.ema import EMA
     from model.runconfig import add_layout, resolve_run_config
     from model.schedule import make_optimizer
+    from model.train import compile_blocks
     from model.wam import GeoSemWAM
     from model.wam_data import prepare_data, to_torch
 
@@ -69,7 +70,10 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
     opt = make_optimizer(wam, tc)
     ema = EMA(wam, tc.ema_decay)
     sampler = EpochSampler(data.store.frames_of(data.train_eps), batch_size, 0)
-    fwd, first_s = (torch.compile(wam) if tc.compile else wam), 0.0  # train.compile, as model/train.py
+    flops = step_flops(wam, to_torch(data.batch(sampler.next()), "cpu"))  # eager: the counter sees no compiled kernel
+    if tc.compile:
+        compile_blocks(wam)  # train.compile, as model/train.py
+    first_s = 0.0
     parts = {"batch": [], "forward": [], "backward": [], "optimizer": []}
     cpu = []
     for i in range(steps + 2):
@@ -77,7 +81,7 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
         t0 = time.perf_counter()
         batch = to_torch(data.batch(sampler.next()), "cpu")
         t1 = time.perf_counter()
-        loss = fwd(batch)["loss"]
+        loss = wam(batch)["loss"]
         t2 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -94,7 +98,6 @@ def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: 
                 parts[k].append(v)
     med = {k: float(np.median(v)) for k, v in parts.items()}
     step_s = sum(med.values())
-    flops = step_flops(wam, to_torch(data.batch(sampler.next()), "cpu"))
     top = []
     if profile:
         from torch.profiler import ProfilerActivity, profile as prof

@@ -194,13 +194,17 @@ class MoTBlock(nn.Module):
         self.video = ExpertBlock(cfg.video_dim, cfg.video_ffn, cfg.heads, cfg.head_dim)
         self.action = ExpertBlock(cfg.action_dim_model, cfg.action_ffn, cfg.heads, cfg.head_dim)
 
-    def forward(self, video: list[Part], action: Part | None, ctx_kv: dict, text_mask: torch.Tensor | None):
+    def forward(self, video: list[Part], action: Part | None, ctx_kv: dict, text_mask: torch.Tensor | None,
+                cur_out: bool = True):
         """One layer of the joint pass (or of the prefill, with action None).
 
         video: the video expert's parts, CUR first, then FUT if any (for the first b <= B samples of
         the batch: it then attends to theirs); action: the ACT part or None.
         ctx_kv: {"video": (k, v), "action": (k, v)} this block's cross-attention keys and values.
         CUR attends to itself; every other part attends to CUR and to itself (module docstring).
+        cur_out False: CUR's new x is not needed (the last block, where the other parts need only
+        CUR's keys and values): the rest of its block (output projection, cross-attention, FFN)
+        is skipped and its x comes back as None.
         Returns (new x of each video part, new action x or None, CUR's (k, v) for a cache).
         """
         parts = [(self.video, p, ctx_kv["video"]) for p in video]
@@ -211,6 +215,9 @@ class MoTBlock(nn.Module):
         kc, vc = qkv[0][1], qkv[0][2]  # CUR: the keys every part sees
         new = []
         for i, ((e, p, ckv), m, (q, k, v)) in enumerate(zip(parts, mods, qkv)):
+            if i == 0 and not cur_out:
+                new.append(None)
+                continue
             b, kp, vp, tm = p.x.shape[0], kc, vc, text_mask
             if b < kc.shape[0]:  # FUT of the batch's first b samples only (LossConfig.future_fraction)
                 kp, vp, ckv = kc[:b], vc[:b], (ckv[0][:b], ckv[1][:b])

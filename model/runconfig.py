@@ -71,10 +71,10 @@ class TrainConfig:
     keep_checkpoints: int = 3
     num_threads: int = 0  # torch intra-op threads per process; 0 keeps torch's choice
     device: str = "cpu"
-    # torch.compile the training forward (inductor): the same math as eager to float rounding
-    # (tested; inductor draws the flow noise from its own generator, so the draws differ), about
-    # 1.5x faster per step on the CPU; the first run of a config compiles for minutes, later ones
-    # reuse inductor's on-disk cache (the time is logged as "compile_s").
+    # torch.compile the MoT blocks of the training step (inductor; model/train.py compile_blocks):
+    # the same numbers as eager to float rounding, the same noise draws (tested); 1.08-1.11x per
+    # geosem step on the CPU (docs/model.md); the first run of a config compiles for about a
+    # minute, later ones reuse inductor's on-disk cache (the time is logged as "compile_s").
     compile: bool = False
     # bf16 autocast of the forward on a GPU ("bf16"); "none" keeps float32 (CPUs without bf16
     # matrix units gain nothing from it, but it runs there and stays close to float32, tested).

@@ -66,6 +66,19 @@ class TrainSummary:
     grad_conflict: dict = field(default_factory=dict)
 
 
+def compile_blocks(wam: GeoSemWAM, backend: str = "inductor") -> None:
+    """train.compile: the MoT blocks compiled in place (inductor), the rest of the step eager.
+
+    The blocks hold the step's many small operators (norms, modulation, RoPE, GELU around small
+    matmuls), which inductor fuses; the dense heads are convolutions that run near the matmul
+    peak already and were slower compiled, and the noise draws stay eager, so a compiled run
+    draws what an eager one does. The blocks share one graph (one more for the last block), so
+    compiling them takes about a minute the first time, not the whole model's several.
+    """
+    for blk in wam.blocks:
+        blk.compile(backend=backend)
+
+
 def forward_backward(model, opt, batch: dict, dist: Dist, amp: str = "none", conflict: GradConflict | None = None,
                      step: int = 0) -> dict | None:
     """Losses and gradients of this rank's share of the global batch (DDP averages them).
@@ -168,7 +181,7 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
     # the summed gradient must not run (every rank applies the same update, so the weights stay equal)
     model = wrap_ddp(wam, dist, cfg.device) if cfg.grad_surgery == "none" else wam
     if cfg.compile:
-        model = torch.compile(model)  # compiles on the first step (inductor; cached on disk)
+        compile_blocks(wam)  # compiles on the first step (inductor; cached on disk)
     model.train()
     return _Training(wam, model, opt, sched, ema, sampler, step,
                      conflict=make_grad_conflict(wam, config.model.loss, cfg, dist))

@@ -233,9 +233,10 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixel_tokens)
         video = self._video_parts(video_latents, state, s_video, pixel_tokens)
         action, emb_a = self._action_part(actions_noisy, s_action)
-        tapped = {}
+        tapped, last = {}, len(self.blocks) - 1
         for i, (blk, ckv) in enumerate(zip(self.blocks, self._context_kv(ctx_v, ctx_a))):
-            xv, action.x, _ = blk(video, action, ckv, tmask)
+            # Nothing reads CUR's tokens after the last block (the other parts have its K/V).
+            xv, action.x, _ = blk(video, action, ckv, tmask, cur_out=i < last)
             for part, x in zip(video, xv):
                 part.x = x
             if i in taps:
@@ -386,9 +387,10 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         context = self._with_observation(context, state, tokens)
         tmask = context["text_mask"]
         (cur,) = self._video_parts(latent0[:, None], state, None, tokens)
-        kvs, outputs = [], {}
+        kvs, outputs, last = [], {}, len(self.blocks) - 1
         for i, (blk, ckv) in enumerate(zip(self.blocks, context["kv"])):
-            (cur.x,), _, kv = blk([cur], None, ckv, tmask)  # CUR attends to CUR only
+            # CUR attends to CUR only; after the last block only its K/V are needed (unless collected)
+            (cur.x,), _, kv = blk([cur], None, ckv, tmask, cur_out=i < last or i in collect)
             kvs.append(kv)
             if i in collect:
                 outputs[i] = cur.x

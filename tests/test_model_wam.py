@@ -88,27 +88,72 @@ def test_current_frame_ignores_future_and_actions():
     assert not torch.allclose(ref[0], out2[0])
     assert not torch.allclose(ref[1], out2[1])
     # the CUR group, compared through video_tokens of a prefill, equals the joint pass's CUR
-    cur = model.video_tokens(b["latents"][:, 0], *args, layers=[3])[3]
+    # (after the second-to-last block: the last one computes only CUR's keys and values, below)
+    cur = model.video_tokens(b["latents"][:, 0], *args, layers=[2])[2]
     lat3 = b["latents"].clone()
     lat3[:, 1:] = torch.randn_like(lat3[:, 1:])
-    xv_full = _joint_cur_tokens(model, lat3, b["actions"] * -1, s, args)
+    xv_full, kv_last = _joint_cur_outputs(model, lat3, b["actions"] * -1, s, args, block=2)
     torch.testing.assert_close(cur, xv_full, atol=1e-10, rtol=0)
+    cache, _ = model.prefill(b["latents"][:, 0], *args)
+    for joint, prefilled in zip(kv_last, cache["kv"][-1]):
+        torch.testing.assert_close(joint, prefilled, atol=1e-10, rtol=0)
 
 
-def _joint_cur_tokens(model, lat, actions, s, args):
-    """Current-frame tokens after the last block of a full joint pass (hooked from the blocks)."""
+def _joint_cur_outputs(model, lat, actions, s, args, block):
+    """Current-frame tokens after `block` and CUR's (k, v) in the last block, of a full joint pass
+    (hooked from the blocks)."""
     N = model.config.tokens_per_frame
     seen = {}
 
     def hook(_m, _inp, out):
         seen["xv"] = out[0][0]  # the CUR part of the video expert's parts
 
-    h = model.blocks[-1].register_forward_hook(hook)
+    def hook_last(_m, _inp, out):
+        seen["kv"] = out[2]
+
+    hooks = [model.blocks[block].register_forward_hook(hook), model.blocks[-1].register_forward_hook(hook_last)]
     try:
         model._joint(lat, s, actions, s, *args)
     finally:
-        h.remove()
-    return seen["xv"][:, :N]
+        for h in hooks:
+            h.remove()
+    return seen["xv"][:, :N], seen["kv"]
+
+
+@pytest.mark.parametrize("variant", ["plain", "rgb", "geosem"])
+def test_skipping_the_last_blocks_unread_current_frame_work_changes_nothing(monkeypatch, variant):
+    """The last block computes CUR's keys and values only (nothing reads its CUR tokens after it):
+    losses, gradients, the prefill's cache, the chunk and the probes' last-layer tokens are those of
+    the block run whole."""
+    from model.mot import MoTBlock
+
+    cfg = small_cfg(variant)
+    model = randomize(GeoSemWAM(cfg))
+    b = make_batch(cfg)
+    lat0, st, tx, tm = inputs(b)
+    noise = torch.randn(3, cfg.chunk_size, cfg.action_dim)
+
+    def run():
+        torch.manual_seed(0)
+        model.zero_grad(set_to_none=True)
+        losses = model(b)
+        losses["loss"].backward()
+        grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+        chunk = model.predict_actions(lat0, st, tx, tm, noise=noise)
+        tokens = model.video_tokens(lat0, st, tx, tm, layers=[cfg.depth - 1])[cfg.depth - 1]
+        return {k: v.detach() for k, v in losses.items()}, grads, chunk, tokens
+
+    skipped = run()
+    whole = MoTBlock.forward
+    monkeypatch.setattr(MoTBlock, "forward", lambda self, *a, cur_out=True: whole(self, *a, cur_out=True))
+    full = run()
+    for a, c in zip(skipped, full):
+        if isinstance(a, dict):
+            assert a.keys() == c.keys()
+            for k in a:
+                torch.testing.assert_close(a[k], c[k], atol=0, rtol=0)  # the same operations
+        else:
+            torch.testing.assert_close(a, c, atol=0, rtol=0)
 
 
 def test_actions_ignore_future_frames():
@@ -521,31 +566,38 @@ def test_real_rope_equals_the_complex_rotation():
 
 
 # Compiled and mixed-precision paths ---------------------------------------------------------------
-def _loss_and_grads(model, batch, fwd=None):
+def _loss_and_grads(model, batch):
     torch.manual_seed(0)
     model.zero_grad(set_to_none=True)
-    out = (fwd if fwd is not None else model)(batch)
+    out = model(batch)
     out["loss"].backward()
     return float(out["loss"]), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
-def test_the_compiled_forward_equals_eager(backend):
-    # aot_eager traces the graph as inductor does (the real-arithmetic RoPE included) without
-    # generating code; inductor also generates it. Each takes about a minute on this small model.
+def test_the_compiled_blocks_equal_eager(backend):
+    """train.compile (model/train.py compile_blocks): the same loss and gradients as eager, from
+    the same noise draws (they stay eager). aot_eager traces the graphs as inductor does (the
+    real-arithmetic RoPE included) without generating code; inductor also generates it. About a
+    minute each on this small model."""
+    import copy
+
+    from model.train import compile_blocks
+
     torch._dynamo.reset()
     cfg = small_cfg("geosem")
     model = randomize(GeoSemWAM(cfg))
     batch = make_batch(cfg)
+    compiled = copy.deepcopy(model)
+    compile_blocks(compiled, backend=backend)
     loss, grads = _loss_and_grads(model, batch)
-    # inductor draws the flow noise and times from its own generator unless told to use eager's
-    with torch._inductor.config.patch(fallback_random=True):
-        c_loss, c_grads = _loss_and_grads(model, batch, torch.compile(model, backend=backend))
+    c_loss, c_grads = _loss_and_grads(compiled, batch)
     assert c_loss == pytest.approx(loss, abs=1e-5)
     assert grads.keys() == c_grads.keys()
     for name in grads:
         torch.testing.assert_close(c_grads[name], grads[name], atol=1e-5, rtol=1e-4, msg=name)
+    assert compiled.state_dict().keys() == model.state_dict().keys()  # checkpoints keep their names
 
 
 def test_bf16_autocast_runs_and_stays_close_to_float32():
