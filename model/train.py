@@ -312,7 +312,7 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
     first = t.step
     while t.step < end:
         raise_if_interrupted()
-        if time_limit_s is not None and _out_of_time(t_start + time_limit_s, dist, device):
+        if time_limit_s is not None and _out_of_time(t_start + time_limit_s, dist, device, t.step, cfg.log_every):
             if t.step != first and t.step % cfg.ckpt_every != 0:  # else that step's checkpoint exists
                 _save_step(t, run_dir, config, ae, data, cfg, dist)
             break
@@ -348,11 +348,17 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
     return summary
 
 
-def _out_of_time(deadline: float, dist: Dist, device: str) -> bool:
-    """Whether the deadline has passed, the same answer on every rank (rank 0's clock decides)."""
+def _out_of_time(deadline: float, dist: Dist, device: str, step: int, every: int) -> bool:
+    """Whether the deadline has passed, the same answer on every rank (rank 0's clock decides).
+
+    One process asks its clock before every step. Under DDP the answer is rank 0's, broadcast,
+    which is a host sync, so the ranks ask only at steps that are multiples of `every` (log_every,
+    where the logging syncs anyway) and stop at the first of those after the deadline."""
     late = time.perf_counter() >= deadline
     if not dist.enabled:
         return late
+    if step % every != 0:
+        return False
     flag = torch.tensor([float(late)], device=device)
     torch.distributed.broadcast(flag, src=0)
     return bool(flag.item())

@@ -182,3 +182,23 @@ def test_pcgrad_and_the_measurement_under_two_gloo_processes_equal_one_process(t
     # and the surgery did something on this batch: some projection happened, the update differs
     assert int(count) == ddp["records"]["pcgrad"]["projections"] > 0
     assert any(not torch.allclose(got[n], ddp["grads"]["plain"][n], atol=1e-7) for n in got)
+
+
+# --- `geosem train --for-minutes` under DDP (model/train.py _out_of_time)
+
+
+def _clock_worker(rank, world, port, out):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
+                      LOCAL_RANK=str(rank))
+    dist = init_distributed("cpu")
+    # rank 0's deadline has passed, rank 1's never will: rank 0 decides, at multiples of `every` only
+    deadline = 0.0 if rank == 0 else float("inf")
+    answers = [T._out_of_time(deadline, dist, "cpu", step, every=5) for step in (3, 5, 7, 10)]
+    torch.save(answers, out / f"rank{rank}.pt")
+    torch.distributed.destroy_process_group()
+
+
+def test_under_ddp_the_ranks_agree_on_the_time_limit_and_ask_every_log_every_steps(tmp_path):
+    mp.start_processes(_clock_worker, args=(2, _free_port(), tmp_path), nprocs=2, join=True, start_method="spawn")
+    for rank in range(2):
+        assert torch.load(tmp_path / f"rank{rank}.pt") == [False, True, False, True]
