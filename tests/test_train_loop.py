@@ -110,7 +110,7 @@ def test_a_time_limit_stops_at_a_step_boundary_with_a_checkpoint_that_resumes_bi
     T.run(tmp_path / "full", cfg, progress=False)
     checks = []
 
-    def out_of_time(deadline, dist, device):  # the clock, read before every step: late before step 5
+    def out_of_time(deadline, dist, device, step, every):  # the clock, read before every step: late before step 5
         checks.append(deadline)
         return len(checks) == 5
 
