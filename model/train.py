@@ -70,10 +70,11 @@ def compile_blocks(wam: GeoSemWAM, backend: str = "inductor") -> None:
     """train.compile: the MoT blocks compiled in place (inductor), the rest of the step eager.
 
     The blocks hold the step's many small operators (norms, modulation, RoPE, GELU around small
-    matmuls), which inductor fuses; the dense heads are convolutions that run near the matmul
-    peak already and were slower compiled, and the noise draws stay eager, so a compiled run
-    draws what an eager one does. The blocks share one graph (one more for the last block), so
-    compiling them takes about a minute the first time, not the whole model's several.
+    matmuls), which inductor fuses. The dense heads stay eager: their convolutions run at what
+    oneDNN reaches with 8-16 channels, and compiled they were slower (docs/model.md). The noise
+    draws stay eager too, so a compiled run draws what an eager one does. The blocks share one
+    graph (one more for the last block): about a minute to compile the first time, against
+    nearly three for the whole model.
     """
     for blk in wam.blocks:
         blk.compile(backend=backend)
