@@ -15,6 +15,9 @@ EPISODES=${EPISODES:-200}
 EVAL_EPISODES=${EVAL_EPISODES:-50}
 STEPS=${STEPS:-3200}
 WORKERS=${WORKERS:-2}
+# more `geosem train` overrides, space-separated, e.g. TRAIN_SET=train.compile=true (the compiled
+# blocks: 31.6 min to the same 90%, docs/training.md)
+read -r -a train_set <<< "${TRAIN_SET:-}"
 mkdir -p "$OUT"
 
 data="$OUT/easy-pick.hdf5"
@@ -29,7 +32,7 @@ else
     "$GEOSEM" train "$data" --variant geosem --preset tiny --seed 0 --steps "$STEPS" --batch-size 64 --out "$run" \
         'image_size=[64,64]' 'aux_size=[32,64]' 'pixel_widths=[32,64,64]' pixel_shift=2 pixel_waypoints=1 \
         pixel_detach=true pixel_waypoint_input=true pixel_relative=true loss.future_fraction=0.25 \
-        train.pathway_lr=2e-3
+        train.pathway_lr=2e-3 "${train_set[@]}"
 fi
 
 "$GEOSEM" probe "$run" --data "$data" --out "$OUT/probe"
