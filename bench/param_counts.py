@@ -36,8 +36,8 @@ def fmt(n: int) -> str:
 
 def step_flops(preset: str, variant: str, batch: int = 32, text_len: int = 8) -> tuple[float, float]:
     """(forward+backward GFLOP of one training step, GFLOP of one deployable inference call),
-    counted by torch's FlopCounterMode (matmuls, convolutions, attention)."""
-    from torch.utils.flop_counter import FlopCounterMode
+    counted by torch's FlopCounterMode (matmuls, convolutions, attention: model/flops.py)."""
+    from model.flops import flop_counter
 
     cfg = make_config(preset, variant)
     model = GeoSemWAM(cfg)
@@ -53,11 +53,11 @@ def step_flops(preset: str, variant: str, batch: int = 32, text_len: int = 8) ->
         depth=torch.ones(batch, K, Ho, Wo),
         seg=torch.zeros(batch, K, Ho, Wo, dtype=torch.long),
     )
-    with FlopCounterMode(display=False) as fc:
+    with flop_counter() as fc:
         model(b)["loss"].backward()
     train = fc.get_total_flops() / 1e9
     ae = ImageAutoencoder(cfg.autoencoder)
-    with FlopCounterMode(display=False) as fc:
+    with flop_counter() as fc:
         z = ae.encode(torch.rand(1, 3, *cfg.mosaic_size))
         model.predict_actions(z, b["state"][:1], b["text"][:1], b["text_mask"][:1])
     return train, fc.get_total_flops() / 1e9

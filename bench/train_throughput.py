@@ -5,7 +5,7 @@
 
 Prints, per (preset, variant): samples/s, ms per step split into batch assembly / forward /
 backward / optimizer + EMA, model FLOPs per step (torch's FlopCounterMode over forward +
-backward), MFU against the matmul peak measured here (2048 x 2048 fp32), and the top operators of
+backward, the CPU's attention included: model/flops.py), MFU against the matmul peak measured here (2048 x 2048 fp32), and the top operators of
 a torch.profiler trace. Also the autoencoder stage's step time. The machine may be shared with
 other jobs: figures are the median over steps and vary by a few tens of percent between runs.
 """
@@ -42,9 +42,9 @@ def matmul_peak_gflops(n: int = 2048, reps: int = 10) -> float:
 
 
 def step_flops(wam, batch) -> float:
-    from torch.utils.flop_counter import FlopCounterMode
+    from model.flops import flop_counter  # torch's counter, with the CPU's attention
 
-    with FlopCounterMode(display=False) as fc:
+    with flop_counter() as fc:
         wam(batch)["loss"].backward()
     wam.zero_grad(set_to_none=True)
     return float(fc.get_total_flops())

@@ -734,3 +734,20 @@ def test_a_future_fraction_leaves_the_action_loss_and_supervises_the_future_of_t
     assert moved["rgb"] != out["rgb"] and moved["geo"] != out["geo"]
     with pytest.raises(ValueError, match="future_fraction"):
         small_cfg(loss=dict(future_fraction=0.0))
+
+
+def test_the_flop_counter_counts_the_cpus_attention():
+    import torch.nn.functional as F
+    from torch.utils.flop_counter import sdpa_backward_flop_count
+
+    from model.flops import flop_counter
+
+    b, h, sq, sk, d = 2, 3, 5, 7, 8
+    q = torch.randn(b, h, sq, d, requires_grad=True)
+    k, v = torch.randn(b, h, sk, d, requires_grad=True), torch.randn(b, h, sk, d, requires_grad=True)
+    with flop_counter() as fc:
+        out = F.scaled_dot_product_attention(q, k, v)
+    assert fc.get_total_flops() == 2 * (2 * b * h * sq * sk * d)  # scores, then the weighted values
+    with flop_counter() as fc:
+        out.backward(torch.ones_like(out))
+    assert fc.get_total_flops() == sdpa_backward_flop_count((b, h, sq, d), (b, h, sq, d), (b, h, sk, d), (b, h, sk, d)) > 0
