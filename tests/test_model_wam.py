@@ -141,9 +141,14 @@ def test_skipping_the_last_blocks_unread_current_frame_work_changes_nothing(monk
         grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
         chunk = model.predict_actions(lat0, st, tx, tm, noise=noise)
         tokens = model.video_tokens(lat0, st, tx, tm, layers=[cfg.depth - 1])[cfg.depth - 1]
-        return {k: v.detach() for k, v in losses.items()}, grads, chunk, tokens
+        kv = torch.stack([t for layer in model.prefill(lat0, st, tx, tm)[0]["kv"] for t in layer])
+        return {k: v.detach() for k, v in losses.items()}, grads, chunk, tokens, kv
 
+    seen = []
+    hook = model.blocks[-1].register_forward_hook(lambda _m, _inp, out: seen.append(out[0][0]))
     skipped = run()
+    hook.remove()
+    assert seen[0] is None  # the training pass's last block returned no CUR tokens: the work was skipped
     whole = MoTBlock.forward
     monkeypatch.setattr(MoTBlock, "forward", lambda self, *a, cur_out=True: whole(self, *a, cur_out=True))
     full = run()
