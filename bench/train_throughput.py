@@ -3,11 +3,13 @@
     python bench/train_throughput.py --data /path/easy-pick.hdf5 --variants rgb,geosem,plain
     python bench/train_throughput.py                     # synthetic data at the preset resolution
 
-Prints, per (preset, variant): samples/s, ms per step split into batch assembly / forward /
-backward / optimizer + EMA, model FLOPs per step (torch's FlopCounterMode over forward +
-backward, the CPU's attention included: model/flops.py), MFU against the matmul peak measured here (2048 x 2048 fp32), and the top operators of
-a torch.profiler trace. Also the autoencoder stage's step time. The machine may be shared with
-other jobs: figures are the median over steps and vary by a few tens of percent between runs.
+The variants' steps alternate (one step of each in turn), so that load on a shared machine hits
+all of them alike. Prints, per (preset, variant): samples/s, ms per step split into batch
+assembly / forward / backward / optimizer + EMA, model FLOPs per step (torch's FlopCounterMode
+over forward + backward, the CPU's attention included: model/flops.py), MFU against a 2048 x 2048
+fp32 matmul probe taken before and after the steps (the faster reading), and the top operators of
+a torch.profiler trace. Also the autoencoder stage's step time. Figures are medians over steps
+and vary by a few tens of percent between runs on a shared machine.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from model.wam_data import prepare_data, to_torch  # noqa: E402
 
 
 # The figure the throughput work started from: tiny geosem at 64 px, batch 32, 2 threads, 770 ms
@@ -50,69 +54,81 @@ def step_flops(wam, batch) -> float:
     return float(fc.get_total_flops())
 
 
-def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: int, profile: bool,
-                  overrides: dict) -> dict:
-    from model.data import EpochSampler
-    from model.distributed import Dist
-    from model.ema import EMA
-    from model.runconfig import add_layout, resolve_run_config
-    from model.schedule import make_optimizer
-    from model.train import compile_blocks
-    from model.wam import GeoSemWAM
-    from model.wam_data import prepare_data, to_torch
+class VariantBench:
+    """One variant's network, optimizer, EMA and sampler, timed one step at a time, so that the
+    variants' steps can alternate and drift on a shared machine hits all of them alike."""
 
-    cfg = resolve_run_config([data_path], variant, preset, None, {"train.ae_steps": 0, "train.batch_size": batch_size, **overrides})
-    cfg = add_layout(cfg)
-    data, _, _ = prepare_data(cfg, [data_path], None, Dist(), progress=False)
-    tc = cfg.train
-    torch.manual_seed(0)
-    wam = GeoSemWAM(cfg.model)
-    opt = make_optimizer(wam, tc)
-    ema = EMA(wam, tc.ema_decay)
-    sampler = EpochSampler(data.store.frames_of(data.train_eps), batch_size, 0)
-    flops = step_flops(wam, to_torch(data.batch(sampler.next()), "cpu"))  # eager: the counter sees no compiled kernel
-    if tc.compile:
-        compile_blocks(wam)  # train.compile, as model/train.py
-    first_s = 0.0
-    parts = {"batch": [], "forward": [], "backward": [], "optimizer": []}
-    cpu = []
-    for i in range(steps + 2):
+    WARMUP = 2  # the first steps pay for allocations (and, with train.compile, the compilation)
+
+    def __init__(self, data_path, preset: str, variant: str, batch_size: int, overrides: dict):
+        from model.data import EpochSampler
+        from model.distributed import Dist
+        from model.ema import EMA
+        from model.runconfig import add_layout, resolve_run_config
+        from model.schedule import make_optimizer
+        from model.train import compile_blocks
+        from model.wam import GeoSemWAM
+
+        cfg = resolve_run_config([data_path], variant, preset, None,
+                                 {"train.ae_steps": 0, "train.batch_size": batch_size, **overrides})
+        cfg = add_layout(cfg)
+        self.data, _, _ = prepare_data(cfg, [data_path], None, Dist(), progress=False)
+        self.tc, self.batch_size = cfg.train, batch_size
+        torch.manual_seed(0)
+        self.wam = GeoSemWAM(cfg.model)
+        self.opt = make_optimizer(self.wam, self.tc)
+        self.ema = EMA(self.wam, self.tc.ema_decay)
+        self.sampler = EpochSampler(self.data.store.frames_of(self.data.train_eps), batch_size, 0)
+        self.flops = step_flops(self.wam, self._batch())  # eager: the counter sees no compiled kernel
+        if self.tc.compile:
+            compile_blocks(self.wam)  # train.compile, as model/train.py
+        self.first_s, self.steps = 0.0, 0
+        self.parts = {"batch": [], "forward": [], "backward": [], "optimizer": []}
+        self.cpu = []
+
+    def _batch(self):
+        return to_torch(self.data.batch(self.sampler.next()), "cpu")
+
+    def step(self) -> None:
         c0 = time.process_time()  # CPU time: steadier than wall time on a shared machine
         t0 = time.perf_counter()
-        batch = to_torch(data.batch(sampler.next()), "cpu")
+        batch = self._batch()
         t1 = time.perf_counter()
-        loss = wam(batch)["loss"]
+        loss = self.wam(batch)["loss"]
         t2 = time.perf_counter()
-        opt.zero_grad(set_to_none=True)
+        self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(wam.parameters(), tc.grad_clip)
+        torch.nn.utils.clip_grad_norm_(self.wam.parameters(), self.tc.grad_clip)
         t3 = time.perf_counter()
-        opt.step()
-        ema.update(wam)
+        self.opt.step()
+        self.ema.update(self.wam)
         t4 = time.perf_counter()
-        if i == 0:
-            first_s = t4 - t0  # with train.compile: the compilation (inductor; cached on disk)
-        if i >= 2:  # the first steps pay for allocations
-            cpu.append(time.process_time() - c0)
-            for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
-                parts[k].append(v)
-    med = {k: float(np.median(v)) for k, v in parts.items()}
-    step_s = sum(med.values())
-    top = []
-    if profile:
-        from torch.profiler import ProfilerActivity, profile as prof
+        if self.steps == 0:
+            self.first_s = t4 - t0  # with train.compile: the compilation (inductor; cached on disk)
+        if self.steps >= self.WARMUP:
+            self.cpu.append(time.process_time() - c0)
+            for k, v in zip(self.parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+                self.parts[k].append(v)
+        self.steps += 1
 
-        with prof(activities=[ProfilerActivity.CPU]) as p:
-            for _ in range(3):
-                b = to_torch(data.batch(sampler.next()), "cpu")
-                wam(b)["loss"].backward()
-                opt.step()
-                opt.zero_grad(set_to_none=True)
-        events = sorted(p.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
-        total = sum(e.self_cpu_time_total for e in events)
-        top = [(e.key, e.self_cpu_time_total / total) for e in events[:8]]
-    return {"cpu_s": float(np.median(cpu)), "step_s": step_s, "first_s": first_s, "compiled": tc.compile, "parts": med, "samples_per_s": batch_size / step_s, "flops": flops, "top": top,
-            "params": sum(p.numel() for p in wam.parameters())}
+    def result(self, profile: bool) -> dict:
+        med = {k: float(np.median(v)) for k, v in self.parts.items()}
+        step_s = sum(med.values())
+        top = []
+        if profile:
+            from torch.profiler import ProfilerActivity, profile as prof
+
+            with prof(activities=[ProfilerActivity.CPU]) as p:
+                for _ in range(3):
+                    self.wam(self._batch())["loss"].backward()
+                    self.opt.step()
+                    self.opt.zero_grad(set_to_none=True)
+            events = sorted(p.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+            total = sum(e.self_cpu_time_total for e in events)
+            top = [(e.key, e.self_cpu_time_total / total) for e in events[:8]]
+        return {"cpu_s": float(np.median(self.cpu)), "step_s": step_s, "first_s": self.first_s,
+                "compiled": self.tc.compile, "parts": med, "samples_per_s": self.batch_size / step_s,
+                "flops": self.flops, "top": top, "params": sum(p.numel() for p in self.wam.parameters())}
 
 
 def bench_autoencoder(data_path, preset: str, batch_size: int, overrides: dict, steps: int = 5) -> float:
@@ -173,15 +189,24 @@ def main() -> None:
     peak = matmul_peak_gflops()
     input_px = size or "the preset's"
     print(f"model input {input_px} px per camera, batch {args.batch_size}")
-    print(f"threads {args.threads}; matmul peak (2048x2048 fp32) {peak:.0f} GFLOP/s; data {data}")
+    print(f"threads {args.threads}; matmul probe (2048x2048 fp32) {peak:.0f} GFLOP/s; data {data}")
     print("(shared machine: other jobs may be running; compare figures from the same invocation)")
     results = {}
     for preset in args.presets.split(","):
         ae_s = bench_autoencoder(data, preset, args.batch_size, overrides)
         print(f"\n[{preset}] autoencoder stage: {1e3 * ae_s:.0f} ms/step at batch {args.batch_size} (crops)")
-        for variant in args.variants.split(","):
-            r = bench_variant(data, preset, variant, args.steps, args.batch_size, not args.no_profile, overrides)
-            results[(preset, variant)] = r
+        variants = args.variants.split(",")
+        benches = {v: VariantBench(data, preset, v, args.batch_size, overrides) for v in variants}
+        for _ in range(args.steps + VariantBench.WARMUP):  # the variants' steps in turn
+            for b in benches.values():
+                b.step()
+        # the probe again after the steps: MFU is against the faster reading (a transient load
+        # during one probe would otherwise inflate every MFU of the run)
+        again = matmul_peak_gflops()
+        peak = max(peak, again)
+        print(f"[{preset}] matmul probe after the steps {again:.0f} GFLOP/s; MFU below against {peak:.0f}")
+        for variant in variants:
+            r = results[(preset, variant)] = benches[variant].result(not args.no_profile)
             mfu = r["flops"] / r["step_s"] / (peak * 1e9)
             parts = ", ".join(f"{k} {1e3 * v:.0f}" for k, v in r["parts"].items())
             print(f"[{preset} {variant}] {r['params'] / 1e6:.2f}M params  {r['samples_per_s']:.0f} samples/s  "
