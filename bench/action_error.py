@@ -26,11 +26,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model import checkpoint as ckpt  # noqa: E402
-from model.distributed import Dist  # noqa: E402
-from model.policy import _build_autoencoder, _build_model  # noqa: E402
-from model.runconfig import RunConfig  # noqa: E402
-from model.wam_data import prepare_data, to_torch  # noqa: E402
+from model.training import checkpoint as ckpt  # noqa: E402
+from model.training.distributed import Dist  # noqa: E402
+from model.policy.policy import _build_autoencoder, _build_model  # noqa: E402
+from model.training.runconfig import RunConfig  # noqa: E402
+from model.training.wam_data import prepare_data, to_torch  # noqa: E402
 
 
 @torch.no_grad()

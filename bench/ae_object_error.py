@@ -31,9 +31,9 @@ def main(argv=None):
     from pathlib import Path
 
     from geosem_common.schema import CLASS_NAMES, OBJECT_CLASSES, validate
-    from model import checkpoint as ckpt
-    from model.autoencoder_stage import load_autoencoder
-    from model.preprocess import observation_mosaic
+    from model.training import checkpoint as ckpt
+    from model.training.autoencoder_stage import load_autoencoder
+    from model.network.preprocess import observation_mosaic
 
     # the run's frozen stage 1 (RUN/autoencoder.safetensors exists as soon as stage 1 is done),
     # or the autoencoder of a step or export folder: both files have the same name

@@ -72,7 +72,7 @@ def main() -> None:
 
     policies = [(EXPERT, EXPERT)]
     if args.checkpoint:
-        from model.policy import WAMPolicy
+        from model.policy.policy import WAMPolicy
 
         probe = WAMPolicy(args.checkpoint)
         args.resolution = args.resolution or probe.resolution

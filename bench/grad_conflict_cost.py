@@ -1,4 +1,4 @@
-"""What the gradient-conflict tools cost (model/gradconflict.py): one measurement and one PCGrad
+"""What the gradient-conflict tools cost (model/training/gradconflict.py): one measurement and one PCGrad
 step against a plain training step, per variant.
 
     python bench/grad_conflict_cost.py                       # tiny, rgb and geosem, batch 8, synthetic data
@@ -27,12 +27,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
 def bench_variant(data_path, preset: str, variant: str, steps: int, batch_size: int) -> dict:
-    from model.data import EpochSampler
-    from model.distributed import Dist
-    from model.gradconflict import GradConflict
-    from model.runconfig import add_layout, resolve_run_config
-    from model.wam import GeoSemWAM
-    from model.wam_data import prepare_data, to_torch
+    from model.training.data import EpochSampler
+    from model.training.distributed import Dist
+    from model.training.gradconflict import GradConflict
+    from model.training.runconfig import add_layout, resolve_run_config
+    from model.network.wam import GeoSemWAM
+    from model.training.wam_data import prepare_data, to_torch
 
     cfg = add_layout(resolve_run_config([data_path], variant, preset, None,
                                         {"train.ae_steps": 0, "train.batch_size": batch_size}))
@@ -84,7 +84,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from test_data_pipeline import write_synthetic
 
-    from model.config import PRESETS
+    from model.network.config import PRESETS
 
     res = PRESETS[args.preset].model["image_size"][0]
     data = write_synthetic(Path(tempfile.mkdtemp()) / "synth.hdf5", episodes=6, length=30, res=res)

@@ -35,12 +35,12 @@ from tqdm import tqdm  # noqa: E402
 
 from geosem_common import schema  # noqa: E402
 from geosem_common.policy import Prebuilt  # noqa: E402
-from model import flow  # noqa: E402
-from model.data import WindowSpec, compute_stats, load_frames, window_index  # noqa: E402
-from model.ema import EMA  # noqa: E402
-from model.layers import timestep_features  # noqa: E402
-from model.pixel_encoder import random_shift  # noqa: E402
-from model.preprocess import observation_mosaic  # noqa: E402
+from model.network import flow  # noqa: E402
+from model.training.data import WindowSpec, compute_stats, load_frames, window_index  # noqa: E402
+from model.training.ema import EMA  # noqa: E402
+from model.network.layers import timestep_features  # noqa: E402
+from model.network.pixel_encoder import random_shift  # noqa: E402
+from model.network.preprocess import observation_mosaic  # noqa: E402
 
 
 def conv_block(c_in: int, c_out: int) -> nn.Sequential:
@@ -108,7 +108,7 @@ def windows(store, episodes, chunk: int):
 
 
 def shift(images: torch.Tensor, pad: int, n_cameras: int) -> torch.Tensor:
-    """Each camera of the mosaic shifted on its own (model.pixel_encoder.random_shift, DrQ)."""
+    """Each camera of the mosaic shifted on its own (model.network.pixel_encoder.random_shift, DrQ)."""
     if pad <= 0:
         return images
     return torch.cat([random_shift(v, pad) for v in images.chunk(n_cameras, dim=-1)], -1)

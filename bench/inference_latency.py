@@ -33,10 +33,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from geosem_common.schema import ACTION_DIM, CAMERAS  # noqa: E402
-from model import train as T  # noqa: E402
-from model.config import PRESETS  # noqa: E402
-from model.policy import WAMPolicy  # noqa: E402
-from model.runconfig import add_layout, resolve_run_config  # noqa: E402
+from model.training import train as T  # noqa: E402
+from model.network.config import PRESETS  # noqa: E402
+from model.policy.policy import WAMPolicy  # noqa: E402
+from model.training.runconfig import add_layout, resolve_run_config  # noqa: E402
 
 BAR_MS = 15.0
 

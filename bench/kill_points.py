@@ -152,7 +152,7 @@ class Train:
                       "--no-progress", *(["--resume"] if resume else []), *TINY)
 
     def after(self) -> str | None:
-        from model import checkpoint as ckpt
+        from model.training import checkpoint as ckpt
 
         if not self.out.exists():
             return None

@@ -13,7 +13,7 @@ far worse, stage 1 loses the object. If both are far worse on held-out layouts t
 ones, the number of distinct layouts limits localisation.
 
 `--net pool` (default): stride-2 convolutions, average pooling and an MLP. `--net keypoints`:
-the pixel pathway's form (model/pixel_encoder.py: per camera, stride-2 3x3 convolutions with
+the pixel pathway's form (model/network/pixel_encoder.py: per camera, stride-2 3x3 convolutions with
 GroupNorm and GELU over RGB and coordinates, 32 spatial-softmax keypoints), an MLP on the
 keypoints of both cameras: what `pixel_waypoints` trains. `--shift N`: random shifts of up to N
 pixels per sample and camera in training (the pathway's `pixel_shift`).
@@ -34,9 +34,9 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.autoencoder_stage import load_autoencoder  # noqa: E402
-from model.pixel_encoder import CameraEncoder, random_shift  # noqa: E402
-from model.runconfig import RunConfig  # noqa: E402
+from model.training.autoencoder_stage import load_autoencoder  # noqa: E402
+from model.network.pixel_encoder import CameraEncoder, random_shift  # noqa: E402
+from model.training.runconfig import RunConfig  # noqa: E402
 
 
 def pre_grasp_frames(path: Path, first_only: bool = False, demos: int | None = None
@@ -71,7 +71,7 @@ def probe_net(channels: int, downsample: bool) -> nn.Sequential:
 
 
 class KeypointProbe(nn.Module):
-    """The pixel pathway's per-camera keypoint encoders (model/pixel_encoder.py), an MLP on the
+    """The pixel pathway's per-camera keypoint encoders (model/network/pixel_encoder.py), an MLP on the
     keypoints of both cameras."""
 
     def __init__(self, cameras: int = 2, widths=(32, 64, 64), keypoints: int = 32):

@@ -13,9 +13,9 @@ import argparse
 
 import torch
 
-from model.autoencoder import ImageAutoencoder
-from model.config import PRESETS, make_config
-from model.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
+from model.network.autoencoder import ImageAutoencoder
+from model.network.config import PRESETS, make_config
+from model.network.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
 
 
 def split_counts(model) -> dict[str, int]:
@@ -36,8 +36,8 @@ def fmt(n: int) -> str:
 
 def step_flops(preset: str, variant: str, batch: int = 32, text_len: int = 8) -> tuple[float, float]:
     """(forward+backward GFLOP of one training step, GFLOP of one deployable inference call),
-    counted by torch's FlopCounterMode (matmuls, convolutions, attention: model/flops.py)."""
-    from model.flops import flop_counter
+    counted by torch's FlopCounterMode (matmuls, convolutions, attention: model/training/flops.py)."""
+    from model.training.flops import flop_counter
 
     cfg = make_config(preset, variant)
     model = GeoSemWAM(cfg)

@@ -5,7 +5,7 @@
     python bench/pathway_only.py DATA.hdf5 --lr 2e-3 --seed 1   # what `train.pathway_lr=2e-3` gives the pathway
 
 With `pixel_detach` only the waypoint loss trains the pathway's convolutions, keypoints and head
-(model/waypoints.py), so they learn the same without the rest of the WAM, in minutes instead of
+(model/network/waypoints.py), so they learn the same without the rest of the WAM, in minutes instead of
 the WAM's half hour: the quick test of whether a pathway can localise the grasp point on layouts
 it never saw. The pathway is the one of the policies in docs/first-runs.md (64 px,
 `pixel_widths=[32,64,64]`, shift 2, the head deployed), overridden by `--set` (ModelConfig
@@ -30,13 +30,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from model import data as D  # noqa: E402
-from model.autoencoder_stage import mosaic_to_tensor  # noqa: E402
-from model.config import make_config  # noqa: E402
-from model.overrides import parse_overrides  # noqa: E402
-from model.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
-from model.wam_data import encode_text  # noqa: E402
-from model.waypoints import WaypointHead, normalize_waypoints, waypoint_targets  # noqa: E402
+from model.training import data as D  # noqa: E402
+from model.training.autoencoder_stage import mosaic_to_tensor  # noqa: E402
+from model.network.config import make_config  # noqa: E402
+from model.training.overrides import parse_overrides  # noqa: E402
+from model.network.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
+from model.training.wam_data import encode_text  # noqa: E402
+from model.network.waypoints import WaypointHead, normalize_waypoints, waypoint_targets  # noqa: E402
 
 PATHWAY = {"image_size": [64, 64], "aux_size": [32, 64], "pixel_widths": [32, 64, 64], "pixel_shift": 2,
            "pixel_waypoints": 1.0, "pixel_detach": True, "pixel_waypoint_input": True}

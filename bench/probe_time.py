@@ -31,8 +31,8 @@ def make_dataset(folder: Path, episodes: int, resolution: int) -> Path:
 
 
 def make_checkpoint(folder: Path, data: Path, steps: int) -> Path:
-    from model import train as T
-    from model.runconfig import add_layout, resolve_run_config
+    from model.training import train as T
+    from model.training.runconfig import add_layout, resolve_run_config
 
     cfg = resolve_run_config([data], "geosem", "tiny", overrides={
         "train.steps": steps, "train.ae_steps": steps, "train.batch_size": 8, "train.ae_batch_size": 8,

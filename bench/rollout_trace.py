@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from geosem_common.policy import EXPERT  # noqa: E402
-from model.policy import WAMPolicy  # noqa: E402
+from model.policy.policy import WAMPolicy  # noqa: E402
 from sim.env import make_env  # noqa: E402
 from sim.loop import LoopHooks, run_loop  # noqa: E402
 

@@ -6,7 +6,7 @@
 The variants' steps alternate (one step of each in turn), so that load on a shared machine hits
 all of them alike. Prints, per (preset, variant): samples/s, ms per step split into batch
 assembly / forward / backward / optimizer + EMA, model FLOPs per step (torch's FlopCounterMode
-over forward + backward, the CPU's attention included: model/flops.py), MFU against a 2048 x 2048
+over forward + backward, the CPU's attention included: model/training/flops.py), MFU against a 2048 x 2048
 fp32 matmul probe taken before and after the steps (the faster reading), and the top operators of
 a torch.profiler trace. Also the autoencoder stage's step time. Figures are medians over steps
 and vary by a few tens of percent between runs on a shared machine.
@@ -25,7 +25,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from model.wam_data import prepare_data, to_torch  # noqa: E402
+from model.training.wam_data import prepare_data, to_torch  # noqa: E402
 
 
 # The figure the throughput work started from: tiny geosem at 64 px, batch 32, 2 threads, 770 ms
@@ -46,7 +46,7 @@ def matmul_peak_gflops(n: int = 2048, reps: int = 10) -> float:
 
 
 def step_flops(wam, batch) -> float:
-    from model.flops import flop_counter  # torch's counter, with the CPU's attention
+    from model.training.flops import flop_counter  # torch's counter, with the CPU's attention
 
     with flop_counter() as fc:
         wam(batch)["loss"].backward()
@@ -61,13 +61,13 @@ class VariantBench:
     WARMUP = 2  # the first steps pay for allocations (and, with train.compile, the compilation)
 
     def __init__(self, data_path, preset: str, variant: str, batch_size: int, overrides: dict):
-        from model.data import EpochSampler
-        from model.distributed import Dist
-        from model.ema import EMA
-        from model.runconfig import add_layout, resolve_run_config
-        from model.schedule import make_optimizer
-        from model.train import compile_blocks
-        from model.wam import GeoSemWAM
+        from model.training.data import EpochSampler
+        from model.training.distributed import Dist
+        from model.training.ema import EMA
+        from model.training.runconfig import add_layout, resolve_run_config
+        from model.training.schedule import make_optimizer
+        from model.training.train import compile_blocks
+        from model.network.wam import GeoSemWAM
 
         cfg = resolve_run_config([data_path], variant, preset, None,
                                  {"train.ae_steps": 0, "train.batch_size": batch_size, **overrides})
@@ -81,7 +81,7 @@ class VariantBench:
         self.sampler = EpochSampler(self.data.store.frames_of(self.data.train_eps), batch_size, 0)
         self.flops = step_flops(self.wam, self._batch())  # eager: the counter sees no compiled kernel
         if self.tc.compile:
-            compile_blocks(self.wam)  # train.compile, as model/train.py
+            compile_blocks(self.wam)  # train.compile, as model/training/train.py
         self.first_s, self.steps = 0.0, 0
         self.parts = {"batch": [], "forward": [], "backward": [], "optimizer": []}
         self.cpu = []
@@ -132,10 +132,10 @@ class VariantBench:
 
 
 def bench_autoencoder(data_path, preset: str, batch_size: int, overrides: dict, steps: int = 5) -> float:
-    from model import data as D
-    from model.autoencoder import ImageAutoencoder
-    from model.autoencoder_stage import mosaic_to_tensor, random_crops
-    from model.runconfig import add_layout, resolve_run_config
+    from model.training import data as D
+    from model.network.autoencoder import ImageAutoencoder
+    from model.training.autoencoder_stage import mosaic_to_tensor, random_crops
+    from model.training.runconfig import add_layout, resolve_run_config
 
     cfg = add_layout(resolve_run_config([data_path], "rgb", preset, None, overrides))
     mc = cfg.model
@@ -174,7 +174,7 @@ def main() -> None:
     args = ap.parse_args()
     size = args.image_size
     overrides = {"image_size": size, "aux_size": [size // 2, 2 * (size // 2)]} if size else {}
-    from model.overrides import parse_overrides
+    from model.training.overrides import parse_overrides
 
     overrides.update(parse_overrides(args.set))
     torch.set_num_threads(args.threads)
@@ -182,7 +182,7 @@ def main() -> None:
     if data is None:
         from test_data_pipeline import write_synthetic
 
-        from model.config import PRESETS
+        from model.network.config import PRESETS
 
         res = size or PRESETS[args.presets.split(",")[0]].model["image_size"][0]
         data = write_synthetic(Path(tempfile.mkdtemp()) / "synth.hdf5", episodes=8, length=40, res=res)

@@ -25,8 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from model.policy import WAMPolicy  # noqa: E402
-from model.waypoints import GRIPPER_CLOSED  # noqa: E402
+from model.policy.policy import WAMPolicy  # noqa: E402
+from model.network.waypoints import GRIPPER_CLOSED  # noqa: E402
 from sim.env import make_env  # noqa: E402
 from sim.loop import LoopHooks, run_loop  # noqa: E402
 

@@ -63,9 +63,9 @@ def deploy_command(
             if policy == EXPERT:
                 actor, label, res = EXPERT, EXPERT, resolution or DEFAULT_RESOLUTION
             else:
-                from model.checkpoint import summary
-                from model.device import check_device
-                from model.policy import WAMPolicy  # torch: only when a checkpoint is deployed
+                from model.training.checkpoint import summary
+                from model.training.device import check_device
+                from model.policy.policy import WAMPolicy  # torch: only when a checkpoint is deployed
 
                 with as_user_error():
                     check_device(device)

@@ -32,8 +32,8 @@ def split_list(values: list[str] | None) -> list[str]:
 def inspect_checkpoints(paths: list[str], device: str) -> tuple[dict, list[str]]:
     """Every checkpoint's summary (config and fingerprint, no weights), one per content: the same
     checkpoint spelled twice is evaluated once. Returns (label -> summary, notes for the user)."""
-    from model.checkpoint import summary
-    from model.device import check_device
+    from model.training.checkpoint import summary
+    from model.training.device import check_device
 
     with as_user_error():
         check_device(device)
@@ -51,7 +51,7 @@ def inspect_checkpoints(paths: list[str], device: str) -> tuple[dict, list[str]]
 def load_policies(summaries: dict, device: str, workers: int, compile: bool = False) -> dict:
     """Load every checkpoint once here (workers build their own copy from a picklable factory;
     in-process, the loaded one is reused). Returns label -> factory."""
-    from model.policy import WAMPolicy  # torch: only when there are checkpoints to load
+    from model.policy.policy import WAMPolicy  # torch: only when there are checkpoints to load
 
     factories = {}
     for path in summaries:

@@ -3,7 +3,7 @@
     geosem inspect runs/geosem                      # runs/geosem/grad_conflict.png + the table
     geosem inspect runs/geosem --out conflict.png
 
-Reads the records `geosem train --grad-conflict-every N` wrote (model/gradreport.py)."""
+Reads the records `geosem train --grad-conflict-every N` wrote (model/training/gradreport.py)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def inspect_command(
 ) -> None:
     """Plot the objectives' gradient cosines over training (one line per pair) and print their medians."""
     with user_errors():
-        from model import gradreport
+        from model.training import gradreport
 
         with as_user_error():
             records = gradreport.read_records(run)

@@ -38,7 +38,7 @@ def probe_command(
         if cache is not None and not no_cache:
             check_output_dir(cache, "--cache")
         from model import probe as P
-        from model.clustering import ClusterConfig
+        from model.probe.clustering import ClusterConfig
 
         try:
             cfg = P.ProbeConfig(

@@ -1,4 +1,4 @@
-"""`geosem train`: parse the options, call model.train.train, print the summary.
+"""`geosem train`: parse the options, call model.training.train.train, print the summary.
 
     geosem train data.hdf5 --variant geosem --preset tiny --out runs/geosem
     geosem train data.hdf5 --out runs/geosem lr=3e-4 depth=6 autoencoder.latent_channels=16
@@ -18,7 +18,7 @@ import typer
 from geosem_cli.errors import UserError, user_errors
 from geosem_cli.paths import check_output_dir
 # plain dataclasses and dicts (no torch), so that `--help` stays fast
-from model.config import DEFAULT_PRESET, DEFAULT_VARIANT, GRAD_SURGERIES, PRESETS, VARIANTS
+from model.network.config import DEFAULT_PRESET, DEFAULT_VARIANT, GRAD_SURGERIES, PRESETS, VARIANTS
 
 # The choices of --variant and --preset are the registries' keys.
 VariantName = Literal[tuple(VARIANTS)]
@@ -55,9 +55,9 @@ def train_command(
 ) -> None:
     """Train a World Action Model: the autoencoder stage, then the WAM, with checkpoints and an export."""
     with user_errors():
-        from model.overrides import ConfigError, parse_overrides
-        from model.runlog import NonFiniteLoss
-        from model.train import train
+        from model.training.overrides import ConfigError, parse_overrides
+        from model.training.runlog import NonFiniteLoss
+        from model.training.train import train
 
         data, pairs = split_args(list(args or []))
         if resume and overwrite:

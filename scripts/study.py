@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sim.evaluation.stats import wilson_interval as wilson  # noqa: E402  the same interval as the eval table
-from model.config import DENSE_GATES, GRAD_SURGERIES, STATE_INPUTS  # noqa: E402  the choices the study flags offer
+from model.network.config import DENSE_GATES, GRAD_SURGERIES, STATE_INPUTS  # noqa: E402  the choices the study flags offer
 from sim.tasks import SCENES  # noqa: E402  every scene is evaluated
 
 TASKS = ("easy-pick", "multi-pick", "multi-goal", "pick-pour")

@@ -69,10 +69,10 @@ def write_checkpoint(run_dir: Path, data: Path, step: int = 1, seed: int = 0) ->
     """A run folder with one step folder and `last`: the network untrained (seeded init)."""
     import torch
 
-    from model import checkpoint as ckpt
-    from model.autoencoder import ImageAutoencoder
-    from model.runconfig import add_layout, resolve_run_config
-    from model.wam import GeoSemWAM
+    from model.training import checkpoint as ckpt
+    from model.network.autoencoder import ImageAutoencoder
+    from model.training.runconfig import add_layout, resolve_run_config
+    from model.network.wam import GeoSemWAM
 
     cfg = add_layout(resolve_run_config([data], "geosem", "tiny", None,
                                         {f"model.{k}": v for k, v in TINY_MODEL.items()}))

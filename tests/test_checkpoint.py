@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from model import checkpoint as ckpt
+from model.training import checkpoint as ckpt
 
 
 def _tensors(seed=0):

@@ -371,13 +371,13 @@ def no_work(monkeypatch):
     """Where each command's real work starts: a case that gets there fails at once (instead of
     training or running episodes for minutes)."""
     import model.probe.report
-    import model.train
+    import model.training.train
     import sim.collect
     import sim.policy_server
     from geosem_cli import deploy_sim, eval as eval_cli
 
     monkeypatch.setattr(sim.collect, "_records", _reached)
-    monkeypatch.setattr(model.train, "run", _reached)
+    monkeypatch.setattr(model.training.train, "run", _reached)
     monkeypatch.setattr(eval_cli, "load_policies", _reached)
     monkeypatch.setattr(eval_cli, "evaluate", _reached)
     monkeypatch.setattr(model.probe.report, "_probe_checkpoint", _reached)

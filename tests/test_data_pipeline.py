@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from geosem_common import schema
-from model import data as D
+from model.training import data as D
 
 
 def write_synthetic(path, episodes=4, length=12, res=32, depth=True, seg=True, seed=0, cameras=schema.CAMERAS,

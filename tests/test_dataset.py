@@ -87,7 +87,7 @@ def test_dataset_info_and_view(tiny_dataset, tmp_path):
 
 
 def test_a_version_1_file_with_depth_without_a_channel_axis_still_reads(tiny_dataset, tmp_path):
-    from model.data import load_frames
+    from model.training.data import load_frames
 
     old = tmp_path / "v1.hdf5"
     old.write_bytes(tiny_dataset.read_bytes())

@@ -23,8 +23,8 @@ pytestmark = pytest.mark.slow
 def run_dir(tiny_dataset, tmp_path_factory):
     import torch
 
-    from model import train as T
-    from model.runconfig import add_layout, resolve_run_config
+    from model.training import train as T
+    from model.training.runconfig import add_layout, resolve_run_config
 
     torch.set_num_threads(1)
     config = resolve_run_config([tiny_dataset], "geosem", "tiny", None,
@@ -37,7 +37,7 @@ def run_dir(tiny_dataset, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def policy(run_dir):
-    from model.policy import WAMPolicy
+    from model.policy.policy import WAMPolicy
 
     return WAMPolicy(str(run_dir))
 
@@ -81,7 +81,7 @@ def test_checkpoint_episode_replays_identically(policy):
 
 def test_served_checkpoint_matches_the_direct_call_and_drives_deploy(run_dir, policy, tmp_path):
     """One server for both checks: starting one (torch import, checkpoint load) is the slow part."""
-    from model.policy import WAMPolicy
+    from model.policy.policy import WAMPolicy
     from sim.deploy import DeployLogger, run_deploy
     from sim.policy_server import PolicyServer
     from sim.seeds import episode_seed

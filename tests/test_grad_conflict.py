@@ -1,4 +1,4 @@
-"""The objectives' gradient conflict (model/gradconflict.py): the measurement against analytic
+"""The objectives' gradient conflict (model/training/gradconflict.py): the measurement against analytic
 values, PCGrad against its formula, both inside the trainer (the measurement never changes a
 weight; training without either is untouched), and `geosem inspect` on the records."""
 
@@ -12,10 +12,10 @@ import torch
 from typer.testing import CliRunner
 
 from geosem_cli.main import app
-from model import checkpoint as ckpt
-from model import gradconflict as GC
-from model import train as T
-from model.distributed import Dist
+from model.training import checkpoint as ckpt
+from model.training import gradconflict as GC
+from model.training import train as T
+from model.training.distributed import Dist
 from test_data_pipeline import write_synthetic
 from test_train_loop import tiny_config
 

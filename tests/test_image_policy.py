@@ -32,7 +32,7 @@ def test_tokens_carry_their_image_position():
 
 
 def test_sampling_replays_with_the_episode_seed(tiny_dataset):
-    from model.data import compute_stats, load_frames
+    from model.training.data import compute_stats, load_frames
 
     store = load_frames([tiny_dataset], load_depth=False, load_seg=False)
     stats = compute_stats(store, np.arange(store.num_episodes))

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from model.autoencoder import ImageAutoencoder, psnr
-from model.config import AutoencoderConfig
+from model.network.autoencoder import ImageAutoencoder, psnr
+from model.network.config import AutoencoderConfig
 
 torch.set_num_threads(1)
 
@@ -78,8 +78,8 @@ def _object_ratio(weight_gain: float, mode: str) -> float:
     """Train a small AE on synthetic scenes; return object-pixel error / whole-image error."""
     import numpy as np
 
-    from model import data as D
-    from model.autoencoder_stage import Foreground, focused_crops
+    from model.training import data as D
+    from model.training.autoencoder_stage import Foreground, focused_crops
 
     gen = torch.Generator().manual_seed(0)
     x, objects = _scenes(96, gen)

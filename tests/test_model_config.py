@@ -5,8 +5,8 @@ import dataclasses
 import pytest
 import torch
 
-from model.config import PRESETS, VARIANTS, ModelConfig, make_config
-from model.wam import GeoSemWAM
+from model.network.config import PRESETS, VARIANTS, ModelConfig, make_config
+from model.network.wam import GeoSemWAM
 
 
 def test_variants_match_the_paper_table():

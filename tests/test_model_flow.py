@@ -2,7 +2,7 @@
 
 import torch
 
-from model import flow
+from model.network import flow
 
 
 def test_shift_moves_mass_to_high_noise():

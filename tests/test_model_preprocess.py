@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from geosem_common.schema import CAMERAS, DEPTH_RANGE
-from model.preprocess import (
+from model.network.preprocess import (
     denormalize_depth,
     mosaic_images,
     mosaic_maps,

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from model.text import HIDDEN_SIZE, TextEncoder
+from model.network.text import HIDDEN_SIZE, TextEncoder
 
 torch.set_num_threads(1)
 

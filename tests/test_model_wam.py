@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from model.config import make_config
-from model.mot import ACT, CUR, FUT, attention_mask
-from model.wam import GeoSemWAM
+from model.network.config import make_config
+from model.network.mot import ACT, CUR, FUT, attention_mask
+from model.network.wam import GeoSemWAM
 
 torch.set_num_threads(1)
 
@@ -125,7 +125,7 @@ def test_skipping_the_last_blocks_unread_current_frame_work_changes_nothing(monk
     """The last block computes CUR's keys and values only (nothing reads its CUR tokens after it):
     losses, gradients, the prefill's cache, the chunk and the probes' last-layer tokens are those of
     the block run whole."""
-    from model.mot import MoTBlock
+    from model.network.mot import MoTBlock
 
     cfg = small_cfg(variant)
     model = randomize(GeoSemWAM(cfg))
@@ -180,7 +180,7 @@ def test_actions_ignore_future_frames():
 # Cached == joint -------------------------------------------------------------------------------
 @pytest.mark.parametrize("steps", [1, 4])
 def test_cached_prediction_equals_joint_forward(steps):
-    from model import flow
+    from model.network import flow
 
     cfg = small_cfg("geosem")
     model = randomize(GeoSemWAM(cfg).double()).eval()
@@ -500,7 +500,7 @@ def test_the_state_token_path_is_the_earlier_model():
 
 
 def test_configs_without_the_option_load_as_the_token_path():
-    from model.config import ModelConfig
+    from model.network.config import ModelConfig
 
     d = small_cfg("rgb").to_dict()
     d.pop("state_input")
@@ -515,7 +515,7 @@ def _dense_terms(gate: dict, s_video):
     """The geo and sem terms of one forward at the given video noise levels (samples `keep`)."""
     from unittest import mock
 
-    from model import flow
+    from model.network import flow
 
     cfg = small_cfg("geosem", dense=dict(features=8, reassemble_channels=(4, 4, 8, 8), **gate))
     torch.manual_seed(0)
@@ -544,7 +544,7 @@ def test_the_noise_gate_off_matches_the_ungated_loss_and_zeroes_above_its_thresh
 
 
 def test_the_gated_batch_mean_keeps_the_supervised_samples_only():
-    from model.dpt import _weighted_mean
+    from model.network.dpt import _weighted_mean
 
     err = torch.tensor([[1.0, 3.0], [10.0, 10.0], [5.0, 7.0]])  # (B, K) per-frame losses
     mask = torch.tensor([[True, True], [True, True], [True, False]])
@@ -555,7 +555,7 @@ def test_the_gated_batch_mean_keeps_the_supervised_samples_only():
 
 
 def test_real_rope_equals_the_complex_rotation():
-    from model.layers import apply_rope, apply_rope_real, rope_3d, rope_rotations
+    from model.network.layers import apply_rope, apply_rope_real, rope_3d, rope_rotations
 
     g = torch.Generator().manual_seed(0)
     x = torch.randn(2, 7, 3, 12, generator=g)
@@ -582,13 +582,13 @@ def _loss_and_grads(model, batch):
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
 def test_the_compiled_blocks_equal_eager(backend):
-    """train.compile (model/train.py compile_blocks): the same loss and gradients as eager, from
+    """train.compile (model/training/train.py compile_blocks): the same loss and gradients as eager, from
     the same noise draws (they stay eager). aot_eager traces the graphs as inductor does (the
     real-arithmetic RoPE included) without generating code; inductor also generates it. About a
     minute each on this small model."""
     import copy
 
-    from model.train import compile_blocks
+    from model.training.train import compile_blocks
 
     torch._dynamo.reset()
     cfg = small_cfg("geosem")
@@ -606,8 +606,8 @@ def test_the_compiled_blocks_equal_eager(backend):
 
 
 def test_bf16_autocast_runs_and_stays_close_to_float32():
-    from model.distributed import Dist
-    from model.train import forward_backward
+    from model.training.distributed import Dist
+    from model.training.train import forward_backward
 
     cfg = small_cfg("geosem")
     model = randomize(GeoSemWAM(cfg))
@@ -625,7 +625,7 @@ def test_bf16_autocast_runs_and_stays_close_to_float32():
 def test_the_bell_weight_reaches_each_loss_only_where_it_is_on(monkeypatch):
     """flow.bell_weight weighs the video loss, flow.action_bell_weight the action loss; off, a
     sample's loss counts as much at s = 1 (where only the observation can tell the chunk) as anywhere."""
-    from model import flow
+    from model.network import flow
 
     seen = []
     real = flow.bell_weight
@@ -745,7 +745,7 @@ def test_the_flop_counter_counts_the_cpus_attention():
     import torch.nn.functional as F
     from torch.utils.flop_counter import sdpa_backward_flop_count
 
-    from model.flops import flop_counter
+    from model.training.flops import flop_counter
 
     b, h, sq, sk, d = 2, 3, 5, 7, 8
     q = torch.randn(b, h, sq, d, requires_grad=True)

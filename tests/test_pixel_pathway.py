@@ -11,14 +11,14 @@ import pytest
 import torch
 
 from fakes import TINY_MODEL
-from model import train as T
-from model.config import make_config
-from model.distributed import Dist
-from model.policy import WAMPolicy
-from model.runconfig import RunConfig
-from model.pixel_encoder import SpatialSoftmax, random_colour, random_shift
-from model.wam import GeoSemWAM
-from model.wam_data import prepare_data, to_torch
+from model.training import train as T
+from model.network.config import make_config
+from model.training.distributed import Dist
+from model.policy.policy import WAMPolicy
+from model.training.runconfig import RunConfig
+from model.network.pixel_encoder import SpatialSoftmax, random_colour, random_shift
+from model.network.wam import GeoSemWAM
+from model.training.wam_data import prepare_data, to_torch
 from test_model_wam import make_batch
 from test_train_loop import tiny_config
 

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from geosem_common import schema
 from model import probe as P
-from model.clustering import ClusterConfig
+from model.probe.clustering import ClusterConfig
 
 torch.set_num_threads(1)
 
@@ -22,8 +22,8 @@ pytestmark = pytest.mark.slow  # minutes of multi-process or trained-checkpoint 
 def tiny_run(tiny_dataset, tmp_path_factory):
     """A tiny-preset run trained for a handful of steps at the dataset's 48 px (a real checkpoint
     with the real loader, autoencoder and video expert; the numbers it gives are not meaningful)."""
-    from model import train as T
-    from model.runconfig import add_layout, resolve_run_config
+    from model.training import train as T
+    from model.training.runconfig import add_layout, resolve_run_config
 
     run_dir = tmp_path_factory.mktemp("probe_run") / "run"
     cfg = resolve_run_config(

@@ -15,7 +15,7 @@ import torch
 
 from geosem_common import schema
 from model import probe as P
-from model.clustering import ClusterConfig
+from model.probe.clustering import ClusterConfig
 
 torch.set_num_threads(1)
 

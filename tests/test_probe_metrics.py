@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from geosem_common import schema
-from model import clustering as C
+from model.probe import clustering as C
 from model import probe as P
 from model.probe import clusters as PC
 from model.probe import depth as PD

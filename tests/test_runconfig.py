@@ -11,9 +11,9 @@ from typer.testing import CliRunner
 
 from geosem_cli import train as train_cli
 from geosem_cli.main import app
-from model.config import GRAD_SURGERIES, PRESETS, VARIANTS, make_config
-from model.overrides import ConfigError, parse_overrides
-from model.runconfig import RunConfig, TrainConfig, resolve_for_resume, resolve_run_config
+from model.network.config import GRAD_SURGERIES, PRESETS, VARIANTS, make_config
+from model.training.overrides import ConfigError, parse_overrides
+from model.training.runconfig import RunConfig, TrainConfig, resolve_for_resume, resolve_run_config
 
 DATA = ["/nonexistent/demos.hdf5"]  # resolving a config reads no dataset (add_layout does)
 
@@ -154,7 +154,7 @@ def test_cli_choices_and_help_come_from_the_registries():
 
 
 def test_the_layout_says_how_images_are_resized_to_the_network():
-    from model.runconfig import describe_resize
+    from model.training.runconfig import describe_resize
 
     assert describe_resize((64, 64), (96, 96)) == "upsampled (bilinear) from the data's 64x64 to model.image_size 96x96 per camera"
     assert describe_resize((96, 96), (96, 96)).startswith("none")

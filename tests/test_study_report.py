@@ -120,8 +120,8 @@ def test_report_without_outputs_says_so(tmp_path, study_mod):
 
 
 def test_model_choice_flags_reach_only_the_variants_with_that_head(study_mod):
-    from model.overrides import parse_overrides
-    from model.runconfig import resolve_run_config
+    from model.training.overrides import parse_overrides
+    from model.training.runconfig import resolve_run_config
 
     a = _parse(study_mod, ["--lambda-geo", "0.5", "--lambda-sem", "2", "--dense-taps", "0,1,1,3",
                            "--dense-gate", "linear", "--state-input", "token"])
@@ -142,8 +142,8 @@ def test_model_choice_flags_reach_only_the_variants_with_that_head(study_mod):
 
 
 def test_the_gradient_conflict_flags_reach_every_variant_that_has_something_to_compare(study_mod):
-    from model.overrides import parse_overrides
-    from model.runconfig import resolve_run_config
+    from model.training.overrides import parse_overrides
+    from model.training.runconfig import resolve_run_config
 
     assert study_mod.training_choices(_parse(study_mod, []), "geosem") == ["grad_conflict_every=50"]  # the default
     a = _parse(study_mod, ["--grad-surgery", "pcgrad", "--grad-conflict-every", "10"])
@@ -216,8 +216,8 @@ def test_report_gives_every_seed_the_failure_reasons_and_what_would_resolve_each
 
 
 def test_the_pathway_recipe_reaches_every_variant_as_overrides_geosem_train_accepts(study_mod, tmp_path, monkeypatch):
-    from model.overrides import parse_overrides
-    from model.runconfig import resolve_run_config
+    from model.training.overrides import parse_overrides
+    from model.training.runconfig import resolve_run_config
 
     a = _parse(study_mod, ["--out", str(tmp_path / "study"), "--variants", "plain,geosem", "--recipe", "pathway"])
     assert a.overrides == [*study_mod.DEFAULT_OVERRIDES, *study_mod.PATHWAY_RECIPE]

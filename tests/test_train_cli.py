@@ -9,7 +9,7 @@ import torch
 from typer.testing import CliRunner
 
 from geosem_cli.main import app
-from model import checkpoint as ckpt
+from model.training import checkpoint as ckpt
 from test_data_pipeline import write_synthetic
 from test_train_loop import TINY_MODEL, TINY_TRAIN
 

@@ -11,13 +11,13 @@ import numpy as np
 import torch
 import torch.multiprocessing as mp
 
-from model import data as D
-from model import train as T
-from model.distributed import Dist, init_distributed, wrap_ddp
-from model.rng import seed_everything
-from model.schedule import make_optimizer
-from model.wam import GeoSemWAM
-from model.wam_data import prepare_data, to_torch
+from model.training import data as D
+from model.training import train as T
+from model.training.distributed import Dist, init_distributed, wrap_ddp
+from model.training.rng import seed_everything
+from model.training.schedule import make_optimizer
+from model.network.wam import GeoSemWAM
+from model.training.wam_data import prepare_data, to_torch
 from test_data_pipeline import write_synthetic
 from test_train_loop import tiny_config
 
@@ -83,7 +83,7 @@ def test_two_gloo_processes_match_the_single_process_gradient(tmp_path):
     assert np.array_equal(np.sort(starts), np.sort(np.concatenate([starts[0::2], starts[1::2]])))
 
 
-# --- the gradient-conflict measurement and PCGrad under DDP (model/gradconflict.py)
+# --- the gradient-conflict measurement and PCGrad under DDP (model/training/gradconflict.py)
 
 
 def _perturb(wam):
@@ -96,7 +96,7 @@ def _perturb(wam):
 
 
 def _conflict_worker(rank, world, port, cfg, path, out):
-    from model.gradconflict import GradConflict
+    from model.training.gradconflict import GradConflict
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
                       LOCAL_RANK=str(rank))
@@ -122,7 +122,7 @@ def _conflict_worker(rank, world, port, cfg, path, out):
 
 
 def test_pcgrad_and_the_measurement_under_two_gloo_processes_equal_one_process(tmp_path):
-    from model.gradconflict import GradConflict, conflict_stats, objective_gradients, pcgrad, surgery_generator
+    from model.training.gradconflict import GradConflict, conflict_stats, objective_gradients, pcgrad, surgery_generator
 
     torch.set_num_threads(1)
     path = write_synthetic(tmp_path / "d.hdf5", episodes=5)
@@ -184,7 +184,7 @@ def test_pcgrad_and_the_measurement_under_two_gloo_processes_equal_one_process(t
     assert any(not torch.allclose(got[n], ddp["grads"]["plain"][n], atol=1e-7) for n in got)
 
 
-# --- `geosem train --for-minutes` under DDP (model/train.py _out_of_time)
+# --- `geosem train --for-minutes` under DDP (model/training/train.py _out_of_time)
 
 
 def _clock_worker(rank, world, port, out):

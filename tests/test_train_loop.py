@@ -12,12 +12,12 @@ from fakes import TINY_MODEL
 from test_data_pipeline import write_synthetic
 
 from geosem_common import schema
-from model import checkpoint as ckpt
-from model import train as T
-from model.distributed import Dist
-from model.runconfig import RunConfig, add_layout, resolve_run_config
-from model.wam import GeoSemWAM
-from model.wam_data import prepare_data, to_torch
+from model.training import checkpoint as ckpt
+from model.training import train as T
+from model.training.distributed import Dist
+from model.training.runconfig import RunConfig, add_layout, resolve_run_config
+from model.network.wam import GeoSemWAM
+from model.training.wam_data import prepare_data, to_torch
 
 torch.set_num_threads(1)
 
@@ -248,7 +248,7 @@ def test_a_reused_autoencoder_gives_bit_identical_latents(data, tmp_path):
 
 
 def test_an_autoencoder_for_other_images_is_refused(data, tmp_path):
-    from model.overrides import ConfigError
+    from model.training.overrides import ConfigError
 
     first = tmp_path / "rgb"
     T.run(first, tiny_config(data, "rgb", steps=1, ckpt_every=1), progress=False)
@@ -287,7 +287,7 @@ def test_a_resume_before_the_first_checkpoint_repeats_no_metrics_record(data, tm
 
 @pytest.mark.slow
 def test_a_longer_run_after_resume_stretches_the_cosine_of_every_optimizer_group(data, tmp_path):
-    from model.schedule import lr_at
+    from model.training.schedule import lr_at
 
     T.run(tmp_path / "run", tiny_config(data), progress=False, stop_after=6)
     T.run(tmp_path / "run", tiny_config(data, steps=24), resume=True, progress=False)

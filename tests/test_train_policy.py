@@ -10,12 +10,12 @@ import torch
 
 from geosem_common import schema
 from geosem_common.policy import Policy
-from model import checkpoint as ckpt
-from model import train as T
-from model.distributed import Dist
-from model.policy import WAMPolicy
-from model.runconfig import RunConfig
-from model.wam_data import prepare_data
+from model.training import checkpoint as ckpt
+from model.training import train as T
+from model.training.distributed import Dist
+from model.policy.policy import WAMPolicy
+from model.training.runconfig import RunConfig
+from model.training.wam_data import prepare_data
 from test_train_loop import tiny_config
 
 torch.set_num_threads(1)

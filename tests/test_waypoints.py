@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from model import train as T
-from model.policy import WAMPolicy
-from model.runconfig import RunConfig
-from model.waypoints import action_reference, normalize_waypoints, waypoint_targets
-from model.wam import GeoSemWAM
+from model.training import train as T
+from model.policy.policy import WAMPolicy
+from model.training.runconfig import RunConfig
+from model.network.waypoints import action_reference, normalize_waypoints, waypoint_targets
+from model.network.wam import GeoSemWAM
 from test_model_wam import make_batch, randomize
 from test_pixel_pathway import WIDTHS, config, inputs, predict
 from test_train_loop import tiny_config, wam_records
@@ -154,7 +154,7 @@ def test_with_pixel_detach_only_the_waypoint_loss_trains_the_keypoints():
 
 
 def test_pathway_clip_clips_the_pathway_on_its_own_and_needs_the_pathway():
-    from model.runconfig import TrainConfig
+    from model.training.runconfig import TrainConfig
 
     model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True))
     pathway = {id(p) for p in model.pixel_encoder.parameters()}
@@ -187,8 +187,8 @@ def test_pathway_clip_clips_the_pathway_on_its_own_and_needs_the_pathway():
 
 
 def test_pathway_lr_trains_the_pathway_at_its_own_lr_under_the_same_schedule():
-    from model.runconfig import TrainConfig
-    from model.schedule import lr_at, make_optimizer
+    from model.training.runconfig import TrainConfig
+    from model.training.schedule import lr_at, make_optimizer
 
     model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True))
     pathway = {id(p) for p in model.pixel_encoder.parameters()}

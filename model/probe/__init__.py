@@ -11,7 +11,7 @@ comparable across checkpoints:
                  current-frame tokens, computed as the deployed policy computes them
                  (no future frame, no noise)
     tokens + depth ─ fit_depth_probe / probe_depth ─> AbsRel, RMSE, delta < 1.25^k      depth.py
-    tokens + seg   ─ probe_clusters (model.clustering) ─> silhouette, kNN, linear acc   clusters.py
+    tokens + seg   ─ probe_clusters (model.probe.clustering) ─> silhouette, kNN, linear acc   clusters.py
     run_probe: every checkpoint on the identical samples with the identical probe       report.py
                recipe, figures (plots.py) and probe.json; ProbeConfig in config.py.
 
@@ -19,7 +19,7 @@ Only training-episode samples ever fit anything (feature standardization, probe 
 reference set, logistic regression); held-out-episode samples are only predicted.
 """
 
-from model.checkpoint import file_fingerprint  # re-exported: the probe's cache keys use it
+from model.training.checkpoint import file_fingerprint  # re-exported: the probe's cache keys use it
 from model.probe.clusters import probe_clusters
 from model.probe.config import PROBES, DepthProbeConfig, ProbeConfig, ProbeInputError, parse_layer, resolve_layers
 from model.probe.depth import (

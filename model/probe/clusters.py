@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from geosem_common import schema
-from model.clustering import ClusterConfig, balanced_pick, cluster_metrics, embed_2d, token_labels
+from model.probe.clustering import ClusterConfig, balanced_pick, cluster_metrics, embed_2d, token_labels
 from model.probe.samples import SampleSet
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from geosem_common.schema import SchemaError
-from model.clustering import ClusterConfig
+from model.probe.clustering import ClusterConfig
 
 PROBES = ("linear", "conv")
 

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model import checkpoint as ck
-from model.policy import WAMPolicy
+from model.training import checkpoint as ck
+from model.policy.policy import WAMPolicy
 from model.probe.samples import SampleSet
 
 # Bumped whenever the extraction path changes what a cached token means.
@@ -24,7 +24,7 @@ class TokenFeatures:
     """Current-frame video tokens of one checkpoint on a SampleSet.
 
     tokens: {layer: (S, N, D) float32}; grid (h, w): the N = h*w tokens tile the image mosaic
-    row-major (model.preprocess layout); num_layers: video blocks of the backbone.
+    row-major (model.network.preprocess layout); num_layers: video blocks of the backbone.
     """
 
     tokens: dict[int, np.ndarray]

@@ -14,8 +14,8 @@ import torch
 from tqdm.auto import tqdm
 
 from geosem_common import schema
-from model.clustering import plot_embeddings
-from model.device import check_device
+from model.probe.clustering import plot_embeddings
+from model.training.device import check_device
 from model.probe.clusters import probe_clusters
 from model.probe.config import ProbeConfig, ProbeInputError, resolve_layers
 from model.probe.depth import camera_metrics, depth_metrics, depth_prior, probe_depth

@@ -14,8 +14,8 @@ import torch
 import torch.nn.functional as F
 
 from geosem_common import schema
-from model.data import split_episodes
-from model.preprocess import mosaic_images, mosaic_maps
+from model.training.data import split_episodes
+from model.network.preprocess import mosaic_images, mosaic_maps
 from model.probe.config import ProbeInputError
 
 
@@ -99,7 +99,7 @@ def read_observations(path: Path, samples: SampleSet, cameras) -> list[dict]:
 
 @dataclass
 class Targets:
-    """Per-sample mosaics (CAMERAS side by side, model.preprocess layout).
+    """Per-sample mosaics (CAMERAS side by side, model.network.preprocess layout).
 
     rgb:   (S, Hm, Wm, 3) uint8 at the dataset resolution (for the figures)
     depth: (S, Ho, Wo) float32 metres at the probe resolution, or None
@@ -124,7 +124,7 @@ def load_targets(info: schema.DatasetInfo, samples: SampleSet, depth_height: int
         for ep, idx in _by_episode(samples).items():
             obs = f["data"][ep]["obs"]
             steps = [samples.steps[i] for i in idx]
-            # model.preprocess returns a float (k, 3, Hm, Wm) mosaic in [0, 1]; back to uint8 HWC
+            # model.network.preprocess returns a float (k, 3, Hm, Wm) mosaic in [0, 1]; back to uint8 HWC
             m_rgb = mosaic_images([obs[f"{c}_rgb"][steps] for c in cams], cameras=cams)
             m_rgb = (m_rgb * 255.0).round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()  # (k, Hm, Wm, 3)
             m_depth = m_seg = None

@@ -6,10 +6,10 @@
     cfg.to_dict()                                        # RUN_DIR/config.json
     cfg = resolve_for_resume(run_dir, [], None, None, {}, {"steps": 8000})   # the run's own config
 
-Resolution order: the preset (model.config.PRESETS: network sizes and training defaults), the
+Resolution order: the preset (model.network.config.PRESETS: network sizes and training defaults), the
 variant's loss weights, the `model` and `train` sections of a config file, then `key=value`
 overrides (`lr` and `depth` find their section; `autoencoder.latent_channels` goes deeper).
-Values are type-checked against the dataclass annotations (model/overrides.py), then the
+Values are type-checked against the dataclass annotations (model/training/overrides.py), then the
 dataclasses' own __post_init__ checks run once on the whole config.
 """
 
@@ -21,9 +21,9 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from geosem_common import schema
-from model import data as D
-from model.config import GRAD_SURGERIES, PRESETS, ModelConfig, make_config
-from model.overrides import ConfigError, check_section, leaves, set_path
+from model.training import data as D
+from model.network.config import GRAD_SURGERIES, PRESETS, ModelConfig, make_config
+from model.training.overrides import ConfigError, check_section, leaves, set_path
 
 
 AE_WEIGHTS = ("none", "median", "objects")
@@ -48,7 +48,7 @@ class TrainConfig:
     ae_weight: str = "none"
     ae_weight_gain: float = 20.0
     ae_focus: float = 0.0
-    lr: float = 1e-4  # reference default; presets may override (model.config.PRESETS)
+    lr: float = 1e-4  # reference default; presets may override (model.network.config.PRESETS)
     ae_lr: float = 1e-3
     betas: tuple[float, float] = (0.9, 0.95)
     weight_decay: float = 0.01
@@ -59,7 +59,7 @@ class TrainConfig:
     # dense and video losses' large gradients do not scale down the pathway's steps; 0: one clip.
     pathway_clip: float = 0.0
     # > 0 (ours): the pixel pathway's lr (its waypoint head included), under the same warmup and
-    # cosine; 0: the pathway trains at `lr` like the rest (model/schedule.py).
+    # cosine; 0: the pathway trains at `lr` like the rest (model/training/schedule.py).
     pathway_lr: float = 0.0
     ema_decay: float = 0.999
     seed: int = 0
@@ -71,7 +71,7 @@ class TrainConfig:
     keep_checkpoints: int = 3
     num_threads: int = 0  # torch intra-op threads per process; 0 keeps torch's choice
     device: str = "cpu"
-    # torch.compile the MoT blocks of the training step (inductor; model/train.py compile_blocks):
+    # torch.compile the MoT blocks of the training step (inductor; model/training/train.py compile_blocks):
     # the same numbers as eager to float rounding, the same noise draws (tested); 1.08-1.11x per
     # geosem step on the CPU (docs/model.md); the first run of a config compiles for about a
     # minute, later ones reuse inductor's on-disk cache (the time is logged as "compile_s").
@@ -82,7 +82,7 @@ class TrainConfig:
     # A finished run whose frozen stage-1 autoencoder and latent statistics this run reuses
     # instead of training its own (the paper's one frozen VAE for every variant); None trains one.
     autoencoder_from: str | None = None
-    # The objectives' gradients on the shared video expert (model/gradconflict.py): every N-th
+    # The objectives' gradients on the shared video expert (model/training/gradconflict.py): every N-th
     # step, one extra backward per objective measures their norms and pairwise cosines (0: off;
     # the study uses 50); "pcgrad" projects conflicting gradients every step (Yu et al. 2020).
     grad_conflict_every: int = 0
@@ -142,7 +142,7 @@ class Layout:
 
 
 def describe_resize(resolution, image_size) -> str:
-    """One line for Layout.image_resize, with model.preprocess.resize_images' methods."""
+    """One line for Layout.image_resize, with model.network.preprocess.resize_images' methods."""
     (h, w), (H, W) = tuple(resolution), tuple(image_size)
     if (h, w) == (H, W):
         return f"none: the data's {h}x{w} images are model.image_size"

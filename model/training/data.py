@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from geosem_common import schema
-from model.preprocess import aux_map_size, mosaic_images, mosaic_maps
+from model.network.preprocess import aux_map_size, mosaic_images, mosaic_maps
 
 # A dimension whose range over the training data is below this is treated as constant: it
 # normalizes to 0 and unnormalizes back to its value (a fixed rot6d entry of top-down grasps).
@@ -123,7 +123,7 @@ def load_frames(
     aux_size: (Ho, Wo) of the whole depth/seg mosaic the auxiliary heads predict. Depth and
     segmentation are only read when the caller asks (a variant without heads never pays for them);
     load_objects adds the object masks at the mosaic's resolution, for stage 1's object weighting.
-    Mosaics come from model.preprocess, the same code the policy runs on live observations.
+    Mosaics come from model.network.preprocess, the same code the policy runs on live observations.
     """
     infos = validate_datasets([Path(p) for p in paths], require=tuple(require) + (("seg",) if load_objects else ()))
     cameras = infos[0].cameras
@@ -349,7 +349,7 @@ def assemble_batch(
 ) -> dict[str, np.ndarray]:
     """The batch of docs/architecture.md for windows starting at `starts`, as numpy arrays;
     with_pixels adds the current frame's mosaic (the pixel pathway's input), `waypoints` (the
-    per-frame positions (N, 6) and whether each is ahead (N, 2), model/waypoints.py) the current
+    per-frame positions (N, 6) and whether each is ahead (N, 2), model/network/waypoints.py) the current
     frame's rows."""
     w = window_index(store, starts, spec)
     cur = np.asarray(starts, np.int64)[:, None]  # (B, 1)

@@ -3,7 +3,7 @@
     model = GeoSemWAM(make_config("tiny", "geosem"))
     losses = model(batch)                       # {"rgb", "geo", "sem", "act", "loss"}
     actions = model.predict_actions(latent0, state, text, text_mask)   # deployable path
-    out = model.imagine(latent0, state, text, text_mask)               # joint video + actions (model/analysis.py)
+    out = model.imagine(latent0, state, text, text_mask)               # joint video + actions (model/network/analysis.py)
 
 Joint token sequence (video expert stream first, then the action expert stream):
 
@@ -12,7 +12,7 @@ Joint token sequence (video expert stream first, then the action expert stream):
 
 The robot state reaches both experts as one more token of the cross-attention context, after
 the instruction's tokens (ModelConfig.state_input "context", the reference code's path; the pixel
-pathway's keypoint tokens follow it: model/context.py). With state_input "token" it is one more
+pathway's keypoint tokens follow it: model/network/context.py). With state_input "token" it is one more
 token of the video expert's CUR group instead: every group attends to CUR, so both experts see
 it, and CUR never attends outside itself, so it does not break the K/V cache; its 3D RoPE
 position is (t = -1, 0, 0), just before frame 0. The pixel pathway's tokens join CUR the same
@@ -71,7 +71,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         self.video_head = FinalLayer(Dv, C * p * p) if cfg.loss.rgb > 0 else None
         geo, sem = cfg.loss.geo > 0, cfg.loss.sem > 0
         self.dense = DenseHeads(cfg, geometry=geo, semantic=sem) if (geo or sem) else None
-        # The pathway's waypoint head (model/waypoints.py; ours): training only like the dense heads,
+        # The pathway's waypoint head (model/network/waypoints.py; ours): training only like the dense heads,
         # unless its prediction is an input (pixel_waypoint_input: the pathway holds it).
         training_head = cfg.pixel_waypoints and not cfg.pixel_waypoint_input
         self.waypoint_head = WaypointHead(len(cfg.cameras) * 2 * cfg.pixel_keypoints) if training_head else None
@@ -345,7 +345,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
 
     def _reference(self, state, way) -> torch.Tensor | None:
         """pixel_relative: (B, 3) the predicted waypoint (`way`, the head's (B, 6)) the chunk's
-        positions are relative to (model/waypoints.py), without gradient; else None."""
+        positions are relative to (model/network/waypoints.py), without gradient; else None."""
         if not self.config.pixel_relative:
             return None
         return action_reference(way.detach(), state[:, self.config.gripper_column])

@@ -8,7 +8,7 @@
     policy.last_aux                             # {"depth": (K, Ho, Wo) m, "seg": (K, Ho, Wo)} or None
     WAMPolicy("runs/geosem", compile=True)      # the same numbers through torch.compile (inductor)
 
-One call: mosaic the cameras (model.preprocess, as in training), encode with the frozen
+One call: mosaic the cameras (model.network.preprocess, as in training), encode with the frozen
 autoencoder and normalize the latent, normalize the state, look up the cached instruction
 states, run GeoSemWAM.predict_actions (video expert once with K/V cache, then Euler steps on
 the action tokens), unnormalize to the schema's action convention.
@@ -33,13 +33,13 @@ import numpy as np
 import torch
 
 from geosem_common import schema
-from model import checkpoint as ckpt
-from model.autoencoder import ImageAutoencoder
-from model.data import NormStats
-from model.dpt import dense_predictions
-from model.preprocess import observation_mosaic
-from model.text import TextEncoder
-from model.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
+from model.training import checkpoint as ckpt
+from model.network.autoencoder import ImageAutoencoder
+from model.training.data import NormStats
+from model.network.dpt import dense_predictions
+from model.network.preprocess import observation_mosaic
+from model.network.text import TextEncoder
+from model.network.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
 
 class WAMPolicy:
     modalities = ("rgb",)  # what act() reads of the images (geosem_common/policy.py): the cameras' RGB

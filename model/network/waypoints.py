@@ -17,7 +17,7 @@ demonstration's own actions, each for as long as it lies ahead. No simulator lab
 every variant has its actions, so `rgb` and `plain` can use it as much as `geosem`.
 
 Like the dense heads of the paper, the head is training only (`GeoSemWAM.waypoint_head`, under
-TRAINING_ONLY_PREFIXES in model/wam.py), unless `pixel_waypoint_input` makes its prediction an
+TRAINING_ONLY_PREFIXES in model/network/wam.py), unless `pixel_waypoint_input` makes its prediction an
 input: it then lives in the pathway (`pixel_encoder.waypoint_head`) and is deployed.
 
 `pixel_relative` goes one step further: the action chunk's positions become offsets from the

@@ -14,15 +14,15 @@ import numpy as np
 import torch
 
 from geosem_common import schema
-from model import data as D
-from model.autoencoder import ImageAutoencoder
-from model.autoencoder_stage import mosaic_to_tensor, train_autoencoder
-from model.distributed import Dist
-from model.rng import seed_everything
-from model.runconfig import RunConfig
-from model.runlog import MetricsLog
-from model.text import TextEncoder
-from model.waypoints import normalize_waypoints, waypoint_targets
+from model.training import data as D
+from model.network.autoencoder import ImageAutoencoder
+from model.training.autoencoder_stage import mosaic_to_tensor, train_autoencoder
+from model.training.distributed import Dist
+from model.training.rng import seed_everything
+from model.training.runconfig import RunConfig
+from model.training.runlog import MetricsLog
+from model.network.text import TextEncoder
+from model.network.waypoints import normalize_waypoints, waypoint_targets
 
 
 @dataclass
@@ -42,7 +42,7 @@ class WAMData:
     latent_std: np.ndarray  # (C,)
     with_pixels: bool = False  # the model has a pixel pathway: batches carry the current frame
     # ((N, 6) normalized grasp and place positions, (N, 2) whether each is ahead) per frame
-    # (model/waypoints.py), or None
+    # (model/network/waypoints.py), or None
     waypoints: tuple[np.ndarray, np.ndarray] | None = None
 
     def stats_dict(self) -> dict:

@@ -7,7 +7,7 @@
 Overrides go to ModelConfig fields; `autoencoder`, `flow` and `dense` take a dict of their own
 fields, `loss` a variant name or a dict of weights. PRESETS is the one registry of named sizes:
 each preset holds the network's sizes and the training defaults that go with them
-(model/runconfig.py applies those to TrainConfig); it lives in model/presets.py.
+(model/training/runconfig.py applies those to TrainConfig); it lives in model/network/presets.py.
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ class LossWeights:
 
     @property
     def objectives(self) -> tuple[str, ...]:
-        """The terms that are on, action first (the order of model/gradconflict.py's records)."""
+        """The terms that are on, action first (the order of model/training/gradconflict.py's records)."""
         return tuple(k for k in ("act", "rgb", "geo", "sem") if getattr(self, k) > 0)
 
 
@@ -136,7 +136,7 @@ class FlowConfig:
 
 
 DENSE_GATES = ("none", "linear", "threshold")
-# TrainConfig.grad_surgery: how the objectives' gradients combine (model/gradconflict.py).
+# TrainConfig.grad_surgery: how the objectives' gradients combine (model/training/gradconflict.py).
 GRAD_SURGERIES = ("none", "pcgrad")
 STATE_INPUTS = ("context", "token", "none")
 PIXEL_TOKENS = ("keypoints", "grid")
@@ -208,20 +208,20 @@ class ModelConfig:
     # "none": not an input (ours: the policy cannot continue its trajectory from its own pose).
     state_input: str = "context"
     # Probability, per training sample, that the state's embedding is replaced by a learnt null
-    # embedding (ours): the state then cannot stand in for the images (model/layers.py).
+    # embedding (ours): the state then cannot stand in for the images (model/network/layers.py).
     state_dropout: float = 0.0
     # The parts of the state the model reads (ours; schema.STATE_KEYS order is the default, all
     # of it). E.g. ("gripper_opening",): whether the gripper is closed, the phase of the task,
     # without the arm pose from which the policy could continue its trajectory blind.
     state_keys: tuple[str, ...] = STATE_KEYS
-    # A pixel pathway (model/pixel_encoder.py; ours, not the paper's): per camera, a small conv
+    # A pixel pathway (model/network/pixel_encoder.py; ours, not the paper's): per camera, a small conv
     # encoder (one width per stride-2 stage) and `pixel_keypoints` spatial-softmax keypoints,
     # one context token per camera, trained by the WAM's losses; () = off, the current frame
     # enters only as the frozen latent (the paper).
     pixel_widths: tuple[int, ...] = ()
     pixel_keypoints: int = 32
     # "keypoints": one token per camera of 2 x pixel_keypoints coordinates; "grid": one token per
-    # cell of the conv feature map, with a learnt cell embedding (model/pixel_encoder.py).
+    # cell of the conv feature map, with a learnt cell embedding (model/network/pixel_encoder.py).
     pixel_tokens: str = "keypoints"
     pixel_shift: int = 0  # random-shift augmentation of the pathway's input in training, pixels
     pixel_jitter: float = 0.0  # random colour maps of the pathway's input in training, strength (ours)
@@ -229,7 +229,7 @@ class ModelConfig:
     # experts' cross-attention. "token": more tokens of the video expert's current-frame group, so
     # image and action tokens meet in the shared self-attention (as the image policies here).
     pixel_input: str = "context"
-    # Weight of the pathway's waypoint loss (model/waypoints.py; ours): a head on the keypoints
+    # Weight of the pathway's waypoint loss (model/network/waypoints.py; ours): a head on the keypoints
     # regresses the episode's next grasp and release positions (from the demo's actions). 0 = off.
     pixel_waypoints: float = 0.0
     # Whether only the waypoint loss trains the pathway's convolutions and keypoints (ours): the
@@ -239,11 +239,11 @@ class ModelConfig:
     # linear map of the six predicted coordinates; the head then belongs to the deployed model.
     pixel_waypoint_input: bool = False
     # Whether the action chunk's positions are offsets from the predicted waypoint (ours): the grasp
-    # point while the gripper is open, the place point once closed (model/waypoints.py); the
+    # point while the gripper is open, the place point once closed (model/network/waypoints.py); the
     # prediction adds it back. Needs pixel_waypoint_input.
     pixel_relative: bool = False
     # Whether the pathway's convolutions are FiLM-conditioned on the instruction (ours), so that
-    # its keypoints can find the object it names among others (model/pixel_encoder.py).
+    # its keypoints can find the object it names among others (model/network/pixel_encoder.py).
     pixel_film: bool = False
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0

@@ -30,7 +30,7 @@ import time
 
 import torch
 
-from model.distributed import Dist, average_tensor
+from model.training.distributed import Dist, average_tensor
 
 
 def pair_names(names) -> list[str]:

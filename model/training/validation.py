@@ -10,8 +10,8 @@ import numpy as np
 import torch
 
 from geosem_common import schema
-from model.dpt import dense_predictions
-from model.wam_data import WAMData, to_torch
+from model.network.dpt import dense_predictions
+from model.training.wam_data import WAMData, to_torch
 
 LOSS_KEYS = ("rgb", "geo", "sem", "act")
 

@@ -23,7 +23,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from geosem_common.schema import ACTION_DIM, STATE_DIM, SchemaError
-from model.config import ModelConfig
+from model.network.config import ModelConfig
 
 CONFIG = "config.json"
 MODEL = "model.safetensors"

@@ -29,7 +29,7 @@ mean of its MiniLM token states, the pooling MiniLM's sentence embedding uses) g
 scale and shift after each GroupNorm, zero at initialisation (the unconditioned pathway). The
 keypoints can then find the object the instruction names among others (multi-pick).
 `pixel_input="token"` sends the tokens, at the video width, into the video expert's current-frame
-group instead of the cross-attention context (model/wam.py), so that the action tokens attend to
+group instead of the cross-attention context (model/network/wam.py), so that the action tokens attend to
 them in every block's shared self-attention and the video expert's weights process them.
 """
 
@@ -186,7 +186,7 @@ class PixelEncoder(nn.Module):
             k = cfg.pixel_keypoints
             self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k, film) for _ in cfg.cameras)
             self.proj = nn.ModuleList(nn.Linear(2 * k, dim) for _ in cfg.cameras)
-        # pixel_waypoint_input: the waypoint head's prediction as one more token (model/waypoints.py)
+        # pixel_waypoint_input: the waypoint head's prediction as one more token (model/network/waypoints.py)
         self.waypoint_head = WaypointHead(len(cfg.cameras) * 2 * cfg.pixel_keypoints) if cfg.pixel_waypoint_input else None
         self.waypoint_proj = nn.Linear(6, dim) if cfg.pixel_waypoint_input else None
 
@@ -200,7 +200,7 @@ class PixelEncoder(nn.Module):
                ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """(the tokens of `forward`, the keypoint coordinates (B, n * 2K) of every camera or None
         for grid tokens, the waypoint head's prediction (B, 6) or None): the waypoint head
-        (model/waypoints.py) reads the keypoints. With pixel_waypoint_input the head is here, its
+        (model/network/waypoints.py) reads the keypoints. With pixel_waypoint_input the head is here, its
         prediction is returned (with its gradient, for the waypoint loss) and the tokens end with
         one more, a map of it (detached with pixel_detach)."""
         if pixels is None:

@@ -10,7 +10,7 @@ import torch
 import torch.distributed as tdist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
-from model.rng import rng_state
+from model.training.rng import rng_state
 
 
 @dataclass

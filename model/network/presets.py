@@ -1,6 +1,6 @@
 """Named model sizes (DiT's DiT_models): ModelConfig fields over the defaults, and the
-TrainConfig defaults that suit each (applied by model/runconfig.py). `make_config` in
-model/config.py builds a ModelConfig from one."""
+TrainConfig defaults that suit each (applied by model/training/runconfig.py). `make_config` in
+model/network/config.py builds a ModelConfig from one."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 @dataclass(frozen=True)
 class Preset:
     """A named size: ModelConfig fields over the defaults, and the TrainConfig defaults
-    (model/runconfig.py) that suit it; a preset without `train` keeps TrainConfig's own."""
+    (model/training/runconfig.py) that suit it; a preset without `train` keeps TrainConfig's own."""
 
     model: dict
     train: dict = field(default_factory=dict)

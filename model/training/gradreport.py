@@ -1,4 +1,4 @@
-"""A run's gradient-conflict records (model/gradconflict.py) read back: medians and the figure.
+"""A run's gradient-conflict records (model/training/gradconflict.py) read back: medians and the figure.
 
     records = read_records(run_dir)          # the "grad_conflict" records of metrics.jsonl, by step
     print(format_table(records, run_dir, training_cost(run_dir)))   # medians of each pair, the cost

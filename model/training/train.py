@@ -1,12 +1,12 @@
 """A training run: the latent autoencoder (stage 1), then the World Action Model (stage 2).
 
     stage 1  autoencoder on dataset mosaics -> frozen; latent per-channel mean/std; held-out PSNR
-             (model/autoencoder_stage.py, called from model/wam_data.py)
-    stage 2  latents of every frame cached once (model/wam_data.py); the WAM trained on windows
+             (model/training/autoencoder_stage.py, called from model/training/wam_data.py)
+    stage 2  latents of every frame cached once (model/training/wam_data.py); the WAM trained on windows
              with the variant's loss weights; AdamW + warmup/cosine + grad clip + EMA; periodic
-             validation (model/validation.py); checkpoints with a `last` pointer; resume; DDP
-             under torchrun (model/distributed.py); optionally the objectives' gradient conflict
-             measured, and PCGrad (model/gradconflict.py)
+             validation (model/training/validation.py); checkpoints with a `last` pointer; resume; DDP
+             under torchrun (model/training/distributed.py); optionally the objectives' gradient conflict
+             measured, and PCGrad (model/training/gradconflict.py)
 
     summary = run(run_dir, add_layout(resolve_run_config(...)))       # the library call
     summary = train(out, data_paths, variant=..., overrides=...)     # `geosem train`: folder rules too
@@ -29,23 +29,23 @@ import torch
 from tqdm import tqdm
 
 from geosem_common.lifetime import raise_if_interrupted
-from model import checkpoint as ckpt
-from model import data as D
-from model.config import DEFAULT_PRESET, DEFAULT_VARIANT
-from model.autoencoder_stage import (AUTOENCODER_FILE, check_reusable, load_autoencoder, reuse_autoencoder,
+from model.training import checkpoint as ckpt
+from model.training import data as D
+from model.network.config import DEFAULT_PRESET, DEFAULT_VARIANT
+from model.training.autoencoder_stage import (AUTOENCODER_FILE, check_reusable, load_autoencoder, reuse_autoencoder,
                                      save_autoencoder)
-from model.device import check_device
-from model.distributed import Dist, all_finite, barrier, gather_rng, init_distributed, mean_over_ranks, wrap_ddp
-from model.ema import EMA
-from model.gradconflict import GradConflict, make_grad_conflict
-from model.overrides import ConfigError
-from model.rng import seed_everything, set_rng_state
-from model.runconfig import RunConfig, TrainConfig, add_layout, resolve_for_resume, resolve_run_config
-from model.runlog import MetricsLog, NonFiniteLoss
-from model.schedule import lr_at, make_optimizer, split_pathway
-from model.validation import LOSS_KEYS, loss_terms, validate
-from model.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
-from model.wam_data import WAMData, prepare_data, to_torch
+from model.training.device import check_device
+from model.training.distributed import Dist, all_finite, barrier, gather_rng, init_distributed, mean_over_ranks, wrap_ddp
+from model.training.ema import EMA
+from model.training.gradconflict import GradConflict, make_grad_conflict
+from model.training.overrides import ConfigError
+from model.training.rng import seed_everything, set_rng_state
+from model.training.runconfig import RunConfig, TrainConfig, add_layout, resolve_for_resume, resolve_run_config
+from model.training.runlog import MetricsLog, NonFiniteLoss
+from model.training.schedule import lr_at, make_optimizer, split_pathway
+from model.training.validation import LOSS_KEYS, loss_terms, validate
+from model.network.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
+from model.training.wam_data import WAMData, prepare_data, to_torch
 
 
 @dataclass

@@ -18,13 +18,13 @@ import torch
 from safetensors.torch import load_file
 from tqdm import tqdm
 
-from model import checkpoint as ckpt
-from model import data as D
-from model.autoencoder import ImageAutoencoder, psnr
-from model.distributed import Dist, all_finite, average_gradients
-from model.overrides import ConfigError
-from model.runlog import MetricsLog, NonFiniteLoss
-from model.schedule import lr_at
+from model.training import checkpoint as ckpt
+from model.training import data as D
+from model.network.autoencoder import ImageAutoencoder, psnr
+from model.training.distributed import Dist, all_finite, average_gradients
+from model.training.overrides import ConfigError
+from model.training.runlog import MetricsLog, NonFiniteLoss
+from model.training.schedule import lr_at
 
 # RUN_DIR/autoencoder.safetensors: the same file name as in a checkpoint folder
 AUTOENCODER_FILE = ckpt.AUTOENCODER
