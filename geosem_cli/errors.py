@@ -8,10 +8,16 @@ import sys
 import typer
 from typer.core import TyperGroup
 
-try:  # typer >= 0.20 carries its own copy of click
-    from typer._click import exceptions as click_errors
-except ImportError:  # pragma: no cover - older typer runs on click itself
-    from click import exceptions as click_errors
+# The framework's exception classes by their public names only: typer >= 0.20 raises the
+# exceptions of its own copy of click (a private module whose contents changed between releases),
+# older typers click's. typer.BadParameter is public in all of them, and its bases are the
+# UsageError and ClickException of whichever click raises.
+def _base(name: str) -> type[Exception]:
+    return next(c for c in typer.BadParameter.__mro__ if c.__name__ == name)
+
+
+ClickError = _base("ClickException")
+UsageError = _base("UsageError")
 
 from geosem_common.lifetime import interrupt_handled, sigterm_as_interrupt
 from geosem_common.schema import SchemaError
@@ -60,19 +66,19 @@ class OneLineErrors(TyperGroup):
             return super().main(*args, standalone_mode=False, **kwargs)
         try:
             rv = super().main(*args, standalone_mode=False, **kwargs)
-        except click_errors.NoArgsIsHelpError as e:
-            e.show()
-            sys.exit(e.exit_code)
-        except click_errors.UsageError as e:
+        except UsageError as e:
+            if type(e).__name__ == "NoArgsIsHelpError":  # click >= 8.2: `geosem` alone prints the help
+                e.show()
+                sys.exit(e.exit_code)
             hint = f"; see `{e.ctx.command_path} --help`" if e.ctx is not None else ""
             # one line: click wraps long messages; pydantic prefixes its own
             message = " ".join(e.format_message().split()).replace("Value error, ", "").rstrip(".")
             typer.echo(f"error: {message}{hint}", err=True)
             sys.exit(2)
-        except click_errors.ClickException as e:
+        except ClickError as e:
             typer.echo(f"error: {' '.join(e.format_message().split())}", err=True)
             sys.exit(e.exit_code)
-        except (click_errors.Abort, typer.Abort):
+        except typer.Abort:
             typer.echo("interrupted", err=True)
             sys.exit(130)
         sys.exit(rv if isinstance(rv, int) else 0)
