@@ -3,9 +3,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-fast demo bench study
+.PHONY: setup test test-fast test-latest constraints demo bench study
 
-$(PY): pyproject.toml scripts/setup.sh
+$(PY): pyproject.toml scripts/setup.sh scripts/constraints.txt
 	bash scripts/setup.sh
 	@touch $(PY)
 
@@ -16,6 +16,17 @@ test: $(PY)
 
 test-fast: $(PY)  # the tier to run while working: everything not marked slow (about a minute)
 	$(PY) -m pytest tests -m "not slow"
+
+# The suite on the newest versions pyproject.toml allows (no constraints), in its own venv, so that
+# a dependency's new release shows up here before a user meets it.
+test-latest:
+	VENV=.venv-latest CONSTRAINTS= bash scripts/setup.sh
+	.venv-latest/bin/python -m pytest tests
+
+# Write the tested set (scripts/constraints.txt) from .venv after the suite passed in it.
+constraints: $(PY)
+	{ sed -n '1,3p' scripts/constraints.txt; $(PY) -m pip freeze --exclude-editable | grep -v '^robomimic==' | sed 's/^torch==2.13.0+.*/torch==2.13.0/'; } > scripts/constraints.txt.new
+	mv scripts/constraints.txt.new scripts/constraints.txt
 
 demo: $(PY)
 	bash scripts/demo.sh

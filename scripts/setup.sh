@@ -6,6 +6,11 @@ cd "$(dirname "$0")/.."
 
 PY=${PYTHON:-python3}
 VENV=${VENV:-.venv}
+# The tested versions of every package (scripts/constraints.txt); CONSTRAINTS= (empty) resolves the
+# newest versions that pyproject.toml allows instead (`make test-latest`).
+CONSTRAINTS=${CONSTRAINTS-scripts/constraints.txt}
+pin=()
+[ -n "$CONSTRAINTS" ] && pin=(-c "$CONSTRAINTS")
 
 # MuJoCo renders headless through EGL (Mesa on a CPU machine). Install the libraries if missing.
 if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1' || ! ls /usr/lib/*/dri/swrast_dri.so >/dev/null 2>&1; then
@@ -18,6 +23,11 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1' || ! ls /usr/lib/*/dri/swra
     fi
 fi
 
+if [ -z "$CONSTRAINTS" ]; then
+    upgrade=(--upgrade --upgrade-strategy eager)
+else
+    upgrade=()
+fi
 if [ ! -x "$VENV/bin/python" ]; then
     "$PY" -m venv "$VENV"
 fi
@@ -27,7 +37,7 @@ fi
 if ! "$VENV/bin/python" -c 'import torch, sys; sys.exit(0 if torch.__version__.startswith("2.13.0") else 1)' 2>/dev/null; then
     "$VENV/bin/python" -m pip install -q torch==2.13.0
 fi
-"$VENV/bin/python" -m pip install -q -e '.[test]'
+"$VENV/bin/python" -m pip install -q "${pin[@]}" "${upgrade[@]}" -e '.[test]'
 # robomimic's own dataset code reads our files in tests/test_robomimic.py. Without its
 # dependencies: they would replace torch 2.13.0 (pip resolves torchvision and a newer torch).
 "$VENV/bin/python" -m pip install -q --no-deps 'robomimic==0.3.0'
