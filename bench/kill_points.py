@@ -148,8 +148,8 @@ class Train:
         shutil.rmtree(self.out, ignore_errors=True)
 
     def command(self, resume: bool = False):
-        return geosem("train", self.data, "--out", self.out, "--steps", 8, "--ae-steps", 30, "--batch-size", 4,
-                      "--no-progress", *(["--resume"] if resume else []), *TINY)
+        return geosem("train", self.data, "--out", self.out, "--recipe", "paper", "--steps", 8, "--ae-steps", 30,
+                      "--batch-size", 4, "--no-progress", *(["--resume"] if resume else []), *TINY)
 
     def after(self) -> str | None:
         from model.training import checkpoint as ckpt
@@ -249,8 +249,8 @@ def prepare(work: Path, needed: set[str]) -> dict:
         out["data"] = data
     if "deploy-sim" in needed:
         base = work / "base_run"
-        done = run(geosem("train", out["data"], "--out", base, "--steps", 2, "--ae-steps", 5, "--batch-size", 4,
-                          "--no-progress", *TINY))
+        done = run(geosem("train", out["data"], "--out", base, "--recipe", "paper", "--steps", 2, "--ae-steps", 5,
+                          "--batch-size", 4, "--no-progress", *TINY))
         assert done.returncode == 0, done.stderr
         out["checkpoint"] = base
     return out

@@ -15,13 +15,13 @@ import torch
 
 from model.network.autoencoder import ImageAutoencoder
 from model.network.config import PRESETS, make_config
-from model.network.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
+from model.network.wam import GeoSemWAM
 
 
 def split_counts(model) -> dict[str, int]:
     out = {"video expert": 0, "action expert": 0, "dense heads": 0}
     for name, p in model.named_parameters():
-        if name.startswith(TRAINING_ONLY_PREFIXES):
+        if name.startswith(model.training_only_prefixes):
             out["dense heads"] += p.numel()
         elif ".action." in name or name.startswith("action_"):
             out["action expert"] += p.numel()

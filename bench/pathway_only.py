@@ -1,13 +1,13 @@
 """The pixel pathway and its waypoint head trained alone, on their own loss.
 
     python bench/pathway_only.py DATA.hdf5 [--steps 1500] [--set pixel_film=true] [--threads 2]
-    python bench/pathway_only.py DATA.hdf5 --eval B1.hdf5 --set pixel_jitter=0.5   # and on another scene
+    python bench/pathway_only.py DATA.hdf5 --eval B1.hdf5 --set pixel_shift=4   # and on another scene
     python bench/pathway_only.py DATA.hdf5 --lr 2e-3 --seed 1   # what `train.pathway_lr=2e-3` gives the pathway
 
 With `pixel_detach` only the waypoint loss trains the pathway's convolutions, keypoints and head
 (model/network/waypoints.py), so they learn the same without the rest of the WAM, in minutes instead of
 the WAM's half hour: the quick test of whether a pathway can localise the grasp point on layouts
-it never saw. The pathway is the one of the policies in docs/first-runs.md (64 px,
+it never saw. The pathway is the one of the policies in docs/history.md (64 px,
 `pixel_widths=[32,64,64]`, shift 2, the head deployed), overridden by `--set` (ModelConfig
 fields); trained with `geosem train`'s optimizer (AdamW, betas (0.9, 0.95), weight decay 0.01,
 clipping 1.0, batch 64) at a constant `--lr` (default the tiny preset's 5e-4; `geosem train`

@@ -62,7 +62,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     policy = WAMPolicy(args.run, seed=0)
-    if policy.model.pixel_encoder is None or getattr(policy.model.pixel_encoder, "waypoint_head", None) is None:
+    if not policy.model_cfg.pixel_waypoint_input:
         raise SystemExit(f"error: {args.run} deploys no waypoint head (train it with pixel_waypoint_input=true)")
     episodes = [r for r in json.loads(Path(args.eval_info).read_text())["episodes"] if r["variant"] == args.scene]
     if not episodes:

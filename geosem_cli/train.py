@@ -1,6 +1,7 @@
 """`geosem train`: parse the options, call model.training.train.train, print the summary.
 
-    geosem train data.hdf5 --variant geosem --preset tiny --out runs/geosem
+    geosem train data.hdf5 --variant geosem --preset tiny --out runs/geosem     # the default recipe
+    geosem train data.hdf5 --recipe paper --out runs/paper      # the paper's path (model/training/recipes.py)
     geosem train data.hdf5 --out runs/geosem lr=3e-4 depth=6 autoencoder.latent_channels=16
     geosem train --out runs/geosem --resume --steps 8000          # continue, extend the schedule
     geosem train data.hdf5 --out runs/pc --grad-surgery pcgrad --grad-conflict-every 50
@@ -19,11 +20,15 @@ from geosem_cli.errors import UserError, user_errors
 from geosem_cli.paths import check_output_dir
 # plain dataclasses and dicts (no torch), so that `--help` stays fast
 from model.network.config import DEFAULT_PRESET, DEFAULT_VARIANT, GRAD_SURGERIES, PRESETS, VARIANTS
+from model.training.recipes import DEFAULT_RECIPE, RECIPES
 
-# The choices of --variant and --preset are the registries' keys.
+# The choices of --variant, --preset and --recipe are the registries' keys.
 VariantName = Literal[tuple(VARIANTS)]
 PresetName = Literal[tuple(PRESETS)]
+RecipeName = Literal[tuple(RECIPES)]
 SurgeryName = Literal[tuple(GRAD_SURGERIES)]
+RECIPE_HELP = (f"Named training options over the preset (default {DEFAULT_RECIPE}), under --config, "
+               "key=value and the flags: " + "; ".join(f"{name}, {r.summary}" for name, r in RECIPES.items()) + ".")
 
 
 def train_command(
@@ -33,6 +38,7 @@ def train_command(
                                         help=f"Which losses the model gets (default {DEFAULT_VARIANT})."),
     preset: PresetName = typer.Option(None, "--preset",
                                       help=f"Model size preset and its training defaults (default {DEFAULT_PRESET})."),
+    recipe: RecipeName = typer.Option(None, "--recipe", help=RECIPE_HELP),
     steps: int = typer.Option(None, "--steps", help="WAM optimizer steps."),
     ae_steps: int = typer.Option(None, "--ae-steps", help="Autoencoder optimizer steps (stage 1)."),
     batch_size: int = typer.Option(None, "--batch-size", help="Global batch size (split across processes)."),
@@ -78,7 +84,7 @@ def train_command(
                 overrides["train.autoencoder_from"] = str(autoencoder.resolve())
             summary = train(out, data, variant, preset, _read_config(config), overrides, resume=resume,
                             overwrite=overwrite, progress=progress,
-                            time_limit_s=None if for_minutes is None else 60.0 * for_minutes)
+                            time_limit_s=None if for_minutes is None else 60.0 * for_minutes, recipe=recipe)
         except (ConfigError, NonFiniteLoss) as e:
             raise UserError(str(e)) from None
         if summary.is_main:
@@ -112,7 +118,8 @@ def _read_config(path: Path | None) -> dict:
 
 def _summary_text(s) -> str:
     cfg = s.config
-    lines = [f"trained {cfg.variant} ({cfg.preset}) for {s.steps} steps in {s.wall_s / 60:.1f} min "
+    recipe = f"recipe {cfg.recipe}" if cfg.recipe is not None else "no recipe"
+    lines = [f"trained {cfg.variant} ({cfg.preset}, {recipe}) for {s.steps} steps in {s.wall_s / 60:.1f} min "
              f"({s.samples_per_s:.0f} samples/s)"]
     if s.ae_psnr is not None:
         lines.append(f"  autoencoder held-out PSNR {s.ae_psnr:.2f} dB")

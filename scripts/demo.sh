@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # The main job on the built-in default, resumable stage by stage:
-#   collect 200 easy-pick demos at 64 px -> train tiny geosem (stage 1, then 3200 steps with the
-#   waypoint-relative pixel pathway; docs/first-runs.md) -> probe -> evaluate in closed loop,
+#   collect 200 easy-pick demos at 64 px -> train tiny geosem with the `pathway` recipe (stage 1,
+#   then 3200 steps with the waypoint-relative pixel pathway, model/training/recipes.py;
+#   docs/history.md) -> probe -> evaluate in closed loop,
 #   printing the success table last.
 # Each stage is skipped when its output is complete; an interrupted training run resumes.
 # Measured on 2 cores (2026-12-18): training 33.4 min, stage 1 included (109 samples/s, 205k
-# samples); easy-pick base 45/50 = 90% [79, 96] (docs/first-runs.md). STEPS=4000 gave 86% [74, 93].
+# samples); easy-pick base 45/50 = 90% [79, 96] (docs/results.md). STEPS=4000 gave 86% [74, 93].
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -13,11 +14,13 @@ GEOSEM=${GEOSEM:-.venv/bin/geosem}
 OUT=${OUT:-outputs/demo}
 EPISODES=${EPISODES:-200}
 EVAL_EPISODES=${EVAL_EPISODES:-50}
-STEPS=${STEPS:-3200}
+STEPS=${STEPS:-}  # WAM steps; empty keeps the recipe's 3200
 WORKERS=${WORKERS:-2}
 # more `geosem train` overrides, space-separated, e.g. TRAIN_SET=train.compile=true (the compiled
 # blocks: 31.6 min to the same 90%, docs/training.md)
 read -r -a train_set <<< "${TRAIN_SET:-}"
+steps=()
+if [ -n "$STEPS" ]; then steps=(--steps "$STEPS"); fi
 mkdir -p "$OUT"
 
 data="$OUT/easy-pick.hdf5"
@@ -29,10 +32,8 @@ run="$OUT/run-geosem"
 if [ -f "$run/config.json" ]; then
     "$GEOSEM" train "$data" --out "$run" --resume
 else
-    "$GEOSEM" train "$data" --variant geosem --preset tiny --seed 0 --steps "$STEPS" --batch-size 64 --out "$run" \
-        'image_size=[64,64]' 'aux_size=[32,64]' 'pixel_widths=[32,64,64]' pixel_shift=2 pixel_waypoints=1 \
-        pixel_detach=true pixel_waypoint_input=true pixel_relative=true loss.future_fraction=0.25 \
-        train.pathway_lr=2e-3 "${train_set[@]}"
+    "$GEOSEM" train "$data" --variant geosem --preset tiny --recipe pathway --seed 0 "${steps[@]}" --out "$run" \
+        "${train_set[@]}"
 fi
 
 "$GEOSEM" probe "$run" --data "$data" --out "$OUT/probe"

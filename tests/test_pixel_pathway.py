@@ -10,17 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from fakes import TINY_MODEL
+from fakes import TINY_MODEL, tiny_config
 from model.training import train as T
-from model.network.config import make_config
+from model.network.config import ModelConfig, make_config
 from model.training.distributed import Dist
 from model.policy.policy import WAMPolicy
 from model.training.runconfig import RunConfig
-from model.network.pixel_encoder import SpatialSoftmax, random_colour, random_shift
+from model.network.pixel_encoder import SpatialSoftmax, random_shift
 from model.network.wam import GeoSemWAM
 from model.training.wam_data import prepare_data, to_torch
-from test_model_wam import make_batch
-from test_train_loop import tiny_config
 
 torch.set_num_threads(1)
 
@@ -73,13 +71,11 @@ def test_each_camera_gives_its_own_token_and_the_actions_follow_the_pixels():
     assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
 
 
-@pytest.mark.parametrize("tokens", ["keypoints", "grid"])
-@pytest.mark.parametrize("where", ["context", "token"])
-def test_the_cached_path_equals_the_joint_pass_with_pixels(tokens, where):
-    """prefill's cache (the context K/V with the observation's tokens, or CUR's self-attention
-    K/V with the pixel tokens in it) gives the joint pass's action velocity."""
+def test_the_cached_path_equals_the_joint_pass_with_pixels():
+    """prefill's cache (the context K/V with the observation's tokens) gives the joint pass's
+    action velocity."""
     torch.manual_seed(0)
-    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_tokens=tokens, pixel_input=where)).double()
+    model = GeoSemWAM(config(pixel_widths=WIDTHS)).double()
     for p in model.parameters():
         p.data.add_(torch.randn_like(p) * 0.05)
     x = {k: (v.double() if v.is_floating_point() else v) for k, v in inputs(model.config).items()}
@@ -90,53 +86,6 @@ def test_the_cached_path_equals_the_joint_pass_with_pixels(tokens, where):
     _, xa, emb, _, _ = model._joint(video, None, x["noise"], s, x["state"], x["text"], x["text_mask"],
                                     pixels=x["pixels"])
     torch.testing.assert_close(cached, model.action_head(xa, emb), atol=1e-10, rtol=0)
-
-
-def test_grid_tokens_are_one_per_cell_and_each_camera_reaches_only_its_own():
-    torch.manual_seed(0)
-    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_tokens="grid"))
-    cfg = model.config
-    x = inputs(cfg)
-    cells = (cfg.image_size[0] // 4) * (cfg.image_size[1] // 4)
-    tokens = model.pixel_encoder(x["pixels"])
-    assert tokens.shape == (2, 2 * cells, cfg.text_dim)
-    for p in model.parameters():
-        p.data.add_(torch.randn_like(p) * 0.05)
-    changed = x["pixels"].clone()
-    changed[:, :, :, cfg.image_size[1]:] = torch.rand_like(changed[:, :, :, cfg.image_size[1]:])
-    assert torch.equal(model.pixel_encoder(changed)[:, :cells], model.pixel_encoder(x["pixels"])[:, :cells])
-    assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
-
-
-@pytest.mark.parametrize("tokens", ["keypoints", "grid"])
-def test_token_input_puts_the_pixel_tokens_in_the_current_frame_group_not_the_context(tokens):
-    torch.manual_seed(0)
-    cfg = config(pixel_widths=WIDTHS, pixel_tokens=tokens, pixel_input="token")
-    model = GeoSemWAM(cfg)
-    for p in model.parameters():
-        p.data.add_(torch.randn_like(p) * 0.05)
-    x = inputs(cfg)
-    P = cfg.pixel_tokens_per_frame
-    assert P == (2 * (cfg.image_size[0] // 4) * (cfg.image_size[1] // 4) if tokens == "grid" else 2)
-    assert model.pixel_encoder(x["pixels"]).shape == (2, P, cfg.video_dim)
-    (cur,) = model._video_parts(x["latent0"][:, None], x["state"], None, model.pixel_encoder(x["pixels"]))
-    assert cur.x.shape[1] == cfg.tokens_per_frame + P and cur.rope.shape[0] == cfg.tokens_per_frame + P
-    _, _, mask = model._text_contexts(x["text"], x["text_mask"], x["state"], model.pixel_encoder(x["pixels"]))
-    assert mask.shape[-1] == x["text"].shape[1] + 1  # the instruction and the state only
-    # Each camera's tokens sit inside its own columns of the token grid, at frame 0.
-    pos = model._pixel_positions()
-    per = cfg.token_grid[1] / len(cfg.cameras)
-    for c in range(len(cfg.cameras)):
-        block = pos[c * P // 2:(c + 1) * P // 2]
-        assert (block[:, 0] == 0).all() and (block[:, 2] >= c * per - 0.5).all() and (block[:, 2] <= (c + 1) * per - 0.5).all()
-        assert (block[:, 1] >= -0.5).all() and (block[:, 1] <= cfg.token_grid[0] - 0.5).all()
-    changed = x["pixels"].clone()
-    changed[:, :, :, cfg.image_size[1]:] = torch.rand_like(changed[:, :, :, cfg.image_size[1]:])
-    assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
-    # The full training objective runs with future frames beside them.
-    out = model({**make_batch(cfg, B=2), "pixels": x["pixels"]})
-    out["loss"].backward()
-    assert torch.isfinite(out["loss"]) and model.pixel_encoder.encoders[0].features[0].weight.grad.abs().sum() > 0
 
 
 def test_random_shift_moves_whole_images_by_at_most_pad_and_only_in_training():
@@ -151,7 +100,7 @@ def test_random_shift_moves_whole_images_by_at_most_pad_and_only_in_training():
         assert len(hits) == 1
         seen.add(hits[0])
     assert len(seen) > 10  # the offsets differ between samples
-    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_tokens="grid", pixel_shift=2))
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_shift=2))
     pixels = inputs(model.config)["pixels"]
     model.eval()
     assert torch.equal(model.pixel_encoder(pixels), model.pixel_encoder(pixels))
@@ -159,38 +108,26 @@ def test_random_shift_moves_whole_images_by_at_most_pad_and_only_in_training():
     assert not torch.equal(model.pixel_encoder(pixels), model.pixel_encoder(pixels))
 
 
-def test_random_colour_maps_each_image_by_its_own_affine_colour_map_and_only_in_training():
-    torch.manual_seed(0)
-    x = torch.rand(32, 3, 8, 8) * 0.5 + 0.25  # away from the clamp
-    y = random_colour(x, 0.2)
-    assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1
-    inside = ((y > 0) & (y < 1)).all(1).flatten(1)  # (B, H*W): pixels the clamp left alone
-    fits = []
-    for i in range(len(x)):  # unclamped pixels are an exact affine map of the input colours
-        keep = inside[i]
-        a = torch.cat([x[i].flatten(1).T[keep], torch.ones(int(keep.sum()), 1)], dim=1)
-        coef = torch.linalg.lstsq(a, y[i].flatten(1).T[keep]).solution
-        assert torch.allclose(a @ coef, y[i].flatten(1).T[keep], atol=1e-5)
-        fits.append(coef)
-    assert min((fits[0] - f).abs().max() for f in fits[1:]) > 1e-2  # the maps differ between images
-    assert torch.equal(random_colour(x, 0.0), x)
-    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_jitter=0.3))
-    pixels = inputs(model.config)["pixels"]
-    model.eval()
-    assert torch.equal(model.pixel_encoder(pixels), model.pixel_encoder(pixels))
-    model.train()
-    assert not torch.equal(model.pixel_encoder(pixels), model.pixel_encoder(pixels))
-
-
-def test_pixel_tokens_and_shift_are_checked():
-    with pytest.raises(ValueError, match="pixel_tokens"):
-        config(pixel_widths=WIDTHS, pixel_tokens="patches")
+def test_pixel_shift_is_checked():
     with pytest.raises(ValueError, match="pixel_shift"):
         config(pixel_widths=WIDTHS, pixel_shift=-1)
-    with pytest.raises(ValueError, match="pixel_jitter"):
-        config(pixel_widths=WIDTHS, pixel_jitter=-0.1)
-    with pytest.raises(ValueError, match="pixel_input"):
-        config(pixel_widths=WIDTHS, pixel_input="cross")
+
+
+REMOVED = {"pixel_tokens": "grid", "pixel_input": "token", "pixel_jitter": 0.5}
+
+
+@pytest.mark.parametrize("key", sorted(REMOVED))
+def test_a_saved_config_may_hold_a_removed_option_at_its_kept_value_only(key):
+    """Options measured and not kept are no fields any more: an override of one is an unknown
+    field, a saved config that holds one at the value every run had loads (it means nothing
+    else), and one that holds another value is refused in one sentence."""
+    saved = config(pixel_widths=WIDTHS).to_dict()
+    kept = {"pixel_tokens": "keypoints", "pixel_input": "context", "pixel_jitter": 0.0}[key]
+    assert ModelConfig.from_dict({**saved, key: kept}) == ModelConfig.from_dict(saved)
+    with pytest.raises(ValueError, match=rf"sets model\.{key}={REMOVED[key]!r}, an option this version does not have"):
+        ModelConfig.from_dict({**saved, key: REMOVED[key]})
+    with pytest.raises(ValueError, match="unknown model config fields"):
+        config(pixel_widths=WIDTHS, **{key: kept})
 
 
 def test_a_model_with_the_pathway_refuses_to_run_without_pixels():

@@ -35,9 +35,10 @@ def _train(*args):
 def test_train_resume_and_refusals(setup):
     root, data, config = setup
     out = root / "run"
-    code, text = _train(data, "--out", out, "--config", config, "--seed", 3, "train.lr=5e-4", "ema_decay=0.99")
+    code, text = _train(data, "--out", out, "--recipe", "paper", "--config", config, "--seed", 3, "train.lr=5e-4",
+                        "ema_decay=0.99")
     assert code == 0, text
-    assert "trained geosem (tiny) for 4 steps" in text and "export" in text
+    assert "trained geosem (tiny, recipe paper) for 4 steps" in text and "export" in text
     saved = json.loads((out / "config.json").read_text())
     assert saved["train"]["lr"] == 5e-4 and saved["train"]["ema_decay"] == 0.99 and saved["train"]["seed"] == 3
     assert saved["model"]["video_dim"] == TINY_MODEL["video_dim"] and saved["variant"] == "geosem"
@@ -58,5 +59,5 @@ def test_train_resume_and_refusals(setup):
              if '"split"' not in x and '"wam"' in x]
     assert steps == [1, 2, 3, 4, 5, 6]  # continued, not restarted
 
-    code, text = _train(data, "--out", out, "--config", config, "--overwrite")
+    code, text = _train(data, "--out", out, "--recipe", "paper", "--config", config, "--overwrite")
     assert code == 0 and ckpt.last_step_folder(out).name == "step_0000004"

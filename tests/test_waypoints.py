@@ -1,6 +1,7 @@
 """The pathway's waypoint head (ModelConfig.pixel_waypoints): targets read from the demo's own
-actions, a loss that reaches the pathway, a head the deployed policy never holds, and training
-with it off unchanged."""
+actions, a loss that reaches the pathway, a head the deployed policy holds only when its
+prediction is an input, one name for its tensors whatever the flags (and checkpoints that named
+it otherwise still load), and training with it off unchanged."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import numpy as np
 import pytest
 import torch
 
+from fakes import tiny_config
+from model.training import checkpoint as ckpt
 from model.training import train as T
 from model.policy.policy import WAMPolicy
 from model.training.runconfig import RunConfig
@@ -17,7 +20,7 @@ from model.network.waypoints import action_reference, normalize_waypoints, waypo
 from model.network.wam import GeoSemWAM
 from test_model_wam import make_batch, randomize
 from test_pixel_pathway import WIDTHS, config, inputs, predict
-from test_train_loop import tiny_config, wam_records
+from test_train_loop import wam_records
 
 torch.set_num_threads(1)
 
@@ -52,7 +55,7 @@ def test_each_frame_gets_the_next_unfinished_grasp_and_its_release():
     np.testing.assert_allclose(n[:, 0], (points[:, 0] - 1.0) / 2.0)
 
 
-def test_the_waypoint_loss_trains_the_pathway_and_is_needed_only_with_keypoints():
+def test_the_waypoint_loss_trains_the_pathway_and_needs_the_pathway():
     torch.manual_seed(0)
     cfg = config(pixel_widths=WIDTHS, pixel_waypoints=0.5)
     model = GeoSemWAM(cfg)
@@ -67,19 +70,17 @@ def test_the_waypoint_loss_trains_the_pathway_and_is_needed_only_with_keypoints(
     moved["waypoints"][1, :3] += 5.0  # sample 1's grasp is behind it
     torch.manual_seed(0)
     model_b = GeoSemWAM(cfg)
-    torch.testing.assert_close(model_b.waypoint_head.loss(model_b.pixel_encoder.encode(x["pixels"])[1],
-                                                          moved["waypoints"], ahead),
-                               model_b.waypoint_head.loss(model_b.pixel_encoder.encode(x["pixels"])[1],
-                                                          batch["waypoints"], ahead))
+    torch.testing.assert_close(model_b.waypoints().loss(model_b.pixel_encoder.encode(x["pixels"])[1],
+                                                        moved["waypoints"], ahead),
+                               model_b.waypoints().loss(model_b.pixel_encoder.encode(x["pixels"])[1],
+                                                        batch["waypoints"], ahead))
     plain = out["loss"] - 0.5 * out["way"]
     torch.testing.assert_close(plain, cfg.loss.rgb * out["rgb"] + cfg.loss.geo * out["geo"] + cfg.loss.sem * out["sem"]
                                + cfg.loss.act * out["act"])
     out["way"].backward()
     assert model.pixel_encoder.encoders[0].features[0].weight.grad.abs().sum() > 0
-    with pytest.raises(ValueError, match="keypoint pixel pathway"):
+    with pytest.raises(ValueError, match="pixel_waypoints needs the pixel pathway"):
         config(pixel_waypoints=1.0)
-    with pytest.raises(ValueError, match="keypoint pixel pathway"):
-        config(pixel_widths=WIDTHS, pixel_tokens="grid", pixel_waypoints=1.0)
 
 
 def test_the_head_learns_the_waypoints_of_a_fixed_batch():
@@ -88,11 +89,10 @@ def test_the_head_learns_the_waypoints_of_a_fixed_batch():
     model = GeoSemWAM(cfg)
     pixels = inputs(cfg, B=8)["pixels"]
     target = torch.rand(8, 6) * 2 - 1
-    params = list(model.pixel_encoder.parameters()) + list(model.waypoint_head.parameters())
-    opt = torch.optim.Adam(params, 3e-3)
+    opt = torch.optim.Adam(model.pixel_encoder.parameters(), 3e-3)  # the head's included
     first = None
     for _ in range(150):
-        loss = model.waypoint_head.loss(model.pixel_encoder.encode(pixels)[1], target, torch.ones(8, 2, dtype=torch.bool))
+        loss = model.waypoints().loss(model.pixel_encoder.encode(pixels)[1], target, torch.ones(8, 2, dtype=torch.bool))
         first = first if first is not None else loss.item()
         opt.zero_grad()
         loss.backward()
@@ -122,14 +122,14 @@ def test_a_run_with_waypoints_logs_them_and_deploys_without_the_head(tiny_datase
     from safetensors.torch import load_file
 
     exported = load_file(run_dir / "export" / "model.safetensors")
-    assert not any(k.startswith("waypoint_head.") for k in exported)  # the deployed model has no head
+    assert not any("waypoint_head." in k for k in exported)  # the deployed model has no head
     policy = WAMPolicy(run_dir / "export")
     assert policy.act(_observation(tiny_dataset)).shape == (policy.chunk_size, 10)
     saved = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
     assert saved.model.pixel_waypoints == 1.0
-    assert policy.model.waypoint_head is not None  # built from the config, unused at inference
-    assert not any(k.startswith("waypoint_head.") for k in policy.model.inference_state_dict())
-    assert any(k.startswith("waypoint_head.") for k in policy.model.state_dict())
+    assert policy.model.waypoints() is not None  # built from the config, unused at inference
+    assert not any("waypoint_head." in k for k in policy.model.inference_state_dict())
+    assert any(k.startswith("pixel_encoder.waypoint_head.") for k in policy.model.state_dict())
 
 
 def test_with_pixel_detach_only_the_waypoint_loss_trains_the_keypoints():
@@ -153,37 +153,17 @@ def test_with_pixel_detach_only_the_waypoint_loss_trains_the_keypoints():
         config(pixel_widths=WIDTHS, pixel_detach=True)
 
 
-def test_pathway_clip_clips_the_pathway_on_its_own_and_needs_the_pathway():
-    from model.training.runconfig import TrainConfig
-
-    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True))
-    pathway = {id(p) for p in model.pixel_encoder.parameters()}
-
-    def grads(scale_rest, scale_pathway):
-        g = torch.Generator().manual_seed(0)
-        for p in model.parameters():
-            p.grad = torch.randn(p.shape, generator=g) * (scale_pathway if id(p) in pathway else scale_rest)
-        return [p.grad.clone() for p in model.parameters()]
-
-    def norm(gs, of_pathway):
-        return float(torch.cat([g.flatten() for g, p in zip(gs, model.parameters())
-                                if (id(p) in pathway) == of_pathway]).norm())
-
-    before = grads(1.0, 1e-3)  # the rest's gradient far above its clip, the pathway's far below
-    total = T.clip_gradients(model, TrainConfig(grad_clip=1.0, pathway_clip=1.0))
-    after = [p.grad for p in model.parameters()]
-    assert total == pytest.approx(float(np.hypot(norm(before, False), norm(before, True))), rel=1e-5)
-    assert norm(after, False) == pytest.approx(1.0, rel=1e-4)
-    assert all(torch.equal(a, b) for a, b, p in zip(after, before, model.parameters()) if id(p) in pathway)
-    before = grads(1.0, 1e-3)  # one clip over everything scales the pathway's steps down with the rest
-    T.clip_gradients(model, TrainConfig(grad_clip=1.0))
-    assert norm([p.grad for p in model.parameters()], True) == pytest.approx(norm(before, True) / total, rel=1e-4)
-    with pytest.raises(ValueError, match="pathway_clip"):
-        TrainConfig(pathway_clip=-1.0)
+def test_a_saved_pathway_clip_loads_only_at_its_kept_value_0():
+    """train.pathway_clip was measured and not kept: a config that holds it at 0 (every run that
+    left it alone) loads, any other value is refused in one sentence, and it is no override."""
     d = RunConfig.defaults([], "geosem", "tiny").to_dict()
-    d["train"]["pathway_clip"] = 1.0
-    with pytest.raises(Exception, match="pathway_clip needs the pixel pathway"):
-        RunConfig.from_dict(d)
+    assert RunConfig.from_dict({**d, "train": {**d["train"], "pathway_clip": 0.0}}) == RunConfig.from_dict(d)
+    with pytest.raises(Exception, match="sets train.pathway_clip=1.0, an option this version does not have"):
+        RunConfig.from_dict({**d, "train": {**d["train"], "pathway_clip": 1.0}})
+    from model.training.runconfig import qualify_key
+
+    with pytest.raises(Exception, match="unknown config key 'pathway_clip'"):
+        qualify_key("pathway_clip")
 
 
 def test_pathway_lr_trains_the_pathway_at_its_own_lr_under_the_same_schedule():
@@ -198,6 +178,7 @@ def test_pathway_lr_trains_the_pathway_at_its_own_lr_under_the_same_schedule():
     lr_of = {id(p): g["lr"] for g in opt.param_groups for p in g["params"]}
     assert sorted(lr_of) == sorted(id(p) for p in model.parameters())  # every parameter once
     assert all(lr_of[i] == (2e-3 if i in pathway else 1e-4) for i in lr_of)
+    assert all(lr_of[id(p)] == 2e-3 for p in model.waypoints().parameters())  # the head trains with it
     assert {g["weight_decay"] for g in opt.param_groups if any(id(p) in pathway for p in g["params"])} == {0.0, 0.01}
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_at(s, 100, 0.05))
     for _ in range(10):
@@ -219,7 +200,7 @@ def test_the_predicted_waypoints_as_an_input_are_deployed_and_cached_like_the_ot
     model = GeoSemWAM(cfg)
     for p in model.parameters():
         p.data.add_(torch.randn_like(p) * 0.05)
-    assert model.waypoint_head is None and model.waypoints() is model.pixel_encoder.waypoint_head
+    assert model.waypoints() is model.pixel_encoder.waypoint_head
     assert any(k.startswith("pixel_encoder.waypoint_head.") for k in model.inference_state_dict())
     x = inputs(cfg)
     tokens, keypoints, _ = model.pixel_encoder.encode(x["pixels"])
@@ -234,8 +215,6 @@ def test_the_predicted_waypoints_as_an_input_are_deployed_and_cached_like_the_ot
     torch.testing.assert_close(model.action_velocity(x["noise"], s, cache), joint, atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="pixel_waypoint_input"):
         config(pixel_widths=WIDTHS, pixel_waypoint_input=True)
-    with pytest.raises(ValueError, match="pixel_waypoint_input"):
-        config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_input="token", pixel_waypoint_input=True)
 
 
 def test_relative_actions_are_offsets_from_the_predicted_waypoint_of_the_phase():
@@ -314,3 +293,71 @@ def test_film_conditions_the_keypoints_on_the_instruction_and_starts_as_the_unco
         film.pixel_encoder.encode(x["pixels"])
     with pytest.raises(ValueError, match="pixel_film"):
         config(pixel_film=True)
+
+
+HEAD_FLAGS = {
+    "training only": dict(pixel_waypoints=1.0),
+    "detached": dict(pixel_waypoints=1.0, pixel_detach=True),
+    "an input": dict(pixel_waypoints=1.0, pixel_detach=True, pixel_waypoint_input=True),
+    "relative": dict(pixel_waypoints=1.0, pixel_detach=True, pixel_waypoint_input=True, pixel_relative=True),
+}
+
+
+def test_the_waypoint_head_has_one_name_whatever_the_flags():
+    names = {}
+    for label, flags in HEAD_FLAGS.items():
+        model = GeoSemWAM(config(pixel_widths=WIDTHS, **flags))
+        names[label] = [k for k in model.state_dict() if "waypoint_head." in k]
+        deployed = [k for k in model.inference_state_dict() if "waypoint_head." in k]
+        assert deployed == (names[label] if flags.get("pixel_waypoint_input") else [])
+    assert names["training only"] and all(k.startswith("pixel_encoder.waypoint_head.") for k in names["training only"])
+    assert all(n == names["training only"] for n in names.values())
+
+
+def _earlier_names(state: dict) -> dict:
+    """The tensor names of the layout in which the training-only head was the WAM's `waypoint_head`."""
+    return {k.replace("pixel_encoder.waypoint_head.", "waypoint_head."): v for k, v in state.items()}
+
+
+def test_a_checkpoint_that_named_the_training_only_head_otherwise_loads_with_identical_outputs(tiny_dataset, tmp_path):
+    from model.network.autoencoder import ImageAutoencoder
+
+    from geosem_common import schema
+
+    cfg = tiny_config(tiny_dataset)
+    cfg.model = type(cfg.model).from_dict({**cfg.model.to_dict(), "pixel_widths": WIDTHS, "pixel_waypoints": 1.0})
+    torch.manual_seed(0)
+    model = randomize(GeoSemWAM(cfg.model), scale=0.05).eval()
+    old = _earlier_names(model.state_dict())
+    assert any(k.startswith("waypoint_head.") for k in old) and old.keys() != model.state_dict().keys()
+    channels = cfg.model.autoencoder.latent_channels
+    stats = {"action_min": [-1.0] * schema.ACTION_DIM, "action_max": [1.0] * schema.ACTION_DIM,
+             "state_min": [-1.0] * schema.STATE_DIM, "state_max": [1.0] * schema.STATE_DIM,
+             "latent_mean": [0.0] * channels, "latent_std": [1.0] * channels}
+    ae = ImageAutoencoder(cfg.model.autoencoder).state_dict()
+    folder = ckpt.save_step(tmp_path / "run", 1, cfg.to_dict(), old, ae, stats, {"step": 1, "model": old})
+    ckpt._save_folder(tmp_path / "export", cfg.to_dict(), {k: v for k, v in old.items()
+                                                           if not k.startswith(("dense.", "waypoint_head."))}, ae, stats)
+
+    loaded = ckpt.load(folder)
+    assert sorted(loaded.model) == sorted(model.state_dict())  # this layout's names
+    fresh = GeoSemWAM(cfg.model).eval()
+    fresh.load_state_dict(loaded.model)  # strict: every tensor has its place
+    x = inputs(cfg.model)
+    batch = {**make_batch(cfg.model, B=2), "pixels": x["pixels"], "waypoints": torch.rand(2, 6) * 2 - 1,
+             "waypoints_ahead": torch.ones(2, 2, dtype=torch.bool)}
+    torch.manual_seed(1)
+    want = model(batch)
+    torch.manual_seed(1)
+    got = fresh(batch)
+    assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
+    assert torch.equal(predict(fresh, x, x["pixels"]), predict(model, x, x["pixels"]))
+    # the earlier step folder and export deploy; a new export drops the head under its name now
+    obs = _observation(tiny_dataset)
+    chunks = [WAMPolicy(path, seed=0).predict_chunk(obs) for path in (folder, tmp_path / "export")]
+    np.testing.assert_array_equal(chunks[0], chunks[1])
+    exported = ckpt.load(ckpt.export(folder, tmp_path / "export2", fresh.training_only_prefixes))
+    assert not any("waypoint_head." in k for k in exported.model)
+    # its optimizer state follows the earlier parameter order: a resume is refused in one sentence
+    with pytest.raises(ckpt.CheckpointError, match="cannot be resumed; its checkpoints still load"):
+        ckpt.load_training_state(folder)

@@ -124,7 +124,7 @@ class FlowConfig:
     # The same weight on the action loss (the reference applies it to both). Off by default (ours):
     # it is zero at s = 1 and small near it, where the chunk can only come from the observation,
     # and the sampler's first steps, which set where the chunk goes, run there. With it on, the
-    # tiny policies learn the reach from the state alone and ignore the images (docs/first-runs.md).
+    # tiny policies learn the reach from the state alone and ignore the images (docs/history.md).
     action_bell_weight: bool = False
 
     def __post_init__(self):
@@ -139,8 +139,20 @@ DENSE_GATES = ("none", "linear", "threshold")
 # TrainConfig.grad_surgery: how the objectives' gradients combine (model/training/gradconflict.py).
 GRAD_SURGERIES = ("none", "pcgrad")
 STATE_INPUTS = ("context", "token", "none")
-PIXEL_TOKENS = ("keypoints", "grid")
-PIXEL_INPUTS = ("context", "token")
+# Options a config.json of an earlier run may still hold, each with the one value this version
+# implements (what every run that left the option alone has): ModelConfig.from_dict drops such
+# a key and refuses any other value (docs/model.md, Inputs: "measured and not kept").
+REMOVED_MODEL_OPTIONS = {"pixel_tokens": "keypoints", "pixel_input": "context", "pixel_jitter": 0.0}
+
+
+def drop_removed(section: dict, removed: dict, name: str) -> dict:
+    """`section` (a config dict) without the `removed` options it holds at their kept value; a
+    ValueError names one that is set to anything else."""
+    for key, kept in removed.items():
+        if key in section and section[key] != kept:
+            raise ValueError(f"the config sets {name}.{key}={section[key]!r}, an option this version does not "
+                             f"have (it implements {kept!r} only)")
+    return {k: v for k, v in section.items() if k not in removed}
 
 
 @dataclass
@@ -220,17 +232,10 @@ class ModelConfig:
     # enters only as the frozen latent (the paper).
     pixel_widths: tuple[int, ...] = ()
     pixel_keypoints: int = 32
-    # "keypoints": one token per camera of 2 x pixel_keypoints coordinates; "grid": one token per
-    # cell of the conv feature map, with a learnt cell embedding (model/network/pixel_encoder.py).
-    pixel_tokens: str = "keypoints"
     pixel_shift: int = 0  # random-shift augmentation of the pathway's input in training, pixels
-    pixel_jitter: float = 0.0  # random colour maps of the pathway's input in training, strength (ours)
-    # Where the pathway's tokens enter. "context": after the instruction and the state in both
-    # experts' cross-attention. "token": more tokens of the video expert's current-frame group, so
-    # image and action tokens meet in the shared self-attention (as the image policies here).
-    pixel_input: str = "context"
     # Weight of the pathway's waypoint loss (model/network/waypoints.py; ours): a head on the keypoints
-    # regresses the episode's next grasp and release positions (from the demo's actions). 0 = off.
+    # (`pixel_encoder.waypoint_head`) regresses the episode's next grasp and release positions
+    # (from the demo's actions). 0 = off.
     pixel_waypoints: float = 0.0
     # Whether only the waypoint loss trains the pathway's convolutions and keypoints (ours): the
     # experts read them without passing their gradients back.
@@ -277,8 +282,6 @@ class ModelConfig:
         if self.pixel_widths and (min(self.pixel_widths) < 1 or 2 ** len(self.pixel_widths) > min(self.image_size)):
             raise ValueError(f"pixel_widths {self.pixel_widths} must be positive, at most one stride-2 stage "
                              f"per factor 2 of image_size {self.image_size}")
-        if self.pixel_tokens not in PIXEL_TOKENS:
-            raise ValueError(f"pixel_tokens ({self.pixel_tokens!r}) must be one of {', '.join(PIXEL_TOKENS)}")
         if not 0.0 <= self.state_dropout < 1.0:
             raise ValueError(f"state_dropout ({self.state_dropout}) must be in [0, 1)")
         if self.state_dropout > 0 and self.state_input == "none":
@@ -290,19 +293,17 @@ class ModelConfig:
                              f"{', '.join(STATE_KEYS)}")
         if self.state_keys != STATE_KEYS and self.state_input == "none":
             raise ValueError("state_keys needs a state input (state_input is 'none')")
-        if self.pixel_input not in PIXEL_INPUTS:
-            raise ValueError(f"pixel_input ({self.pixel_input!r}) must be one of {', '.join(PIXEL_INPUTS)}")
-        if self.pixel_shift < 0 or self.pixel_jitter < 0:
-            raise ValueError(f"pixel_shift ({self.pixel_shift}) and pixel_jitter ({self.pixel_jitter}) must be >= 0")
+        if self.pixel_shift < 0:
+            raise ValueError(f"pixel_shift ({self.pixel_shift}) must be >= 0")
         self.pixel_waypoints = float(self.pixel_waypoints)
         if self.pixel_waypoints < 0:
             raise ValueError(f"pixel_waypoints ({self.pixel_waypoints}) must be >= 0")
-        if self.pixel_waypoints > 0 and (not self.pixel_widths or self.pixel_tokens != "keypoints"):
-            raise ValueError("pixel_waypoints needs the keypoint pixel pathway (pixel_widths set, pixel_tokens 'keypoints')")
+        if self.pixel_waypoints > 0 and not self.pixel_widths:
+            raise ValueError("pixel_waypoints needs the pixel pathway (pixel_widths)")
         if self.pixel_detach and self.pixel_waypoints <= 0:
             raise ValueError("pixel_detach needs pixel_waypoints > 0: nothing else would train the pathway")
-        if self.pixel_waypoint_input and (self.pixel_waypoints <= 0 or self.pixel_input != "context"):
-            raise ValueError("pixel_waypoint_input needs pixel_waypoints > 0 and pixel_input 'context'")
+        if self.pixel_waypoint_input and self.pixel_waypoints <= 0:
+            raise ValueError("pixel_waypoint_input needs pixel_waypoints > 0 (the waypoint head)")
         if self.pixel_relative and not self.pixel_waypoint_input:
             raise ValueError("pixel_relative needs pixel_waypoint_input (the deployed waypoint head)")
         if self.pixel_film and not self.pixel_widths:
@@ -371,27 +372,6 @@ class ModelConfig:
         return [k for k in STATE_KEYS for _ in range(STATE_DIMS[k])].index("gripper_opening")
 
     @property
-    def pixel_grid(self) -> tuple[int, int]:
-        """(h, w) cells of one camera's pixel-pathway feature map: each stride-2, padding-1 3x3
-        convolution gives ceil(n / 2)."""
-        h, w = self.image_size
-        for _ in self.pixel_widths:
-            h, w = (h + 1) // 2, (w + 1) // 2
-        return h, w
-
-    @property
-    def pixel_cells(self) -> tuple[int, int]:
-        """(h, w) pathway tokens of one camera: its feature-map grid, or (1, 1) for keypoints."""
-        return self.pixel_grid if self.pixel_tokens == "grid" else (1, 1)
-
-    @property
-    def pixel_tokens_per_frame(self) -> int:
-        """The pathway's tokens per observation, all cameras together (0 without the pathway)."""
-        if not self.pixel_widths:
-            return 0
-        return self.pixel_cells[0] * self.pixel_cells[1] * len(self.cameras)
-
-    @property
     def tokens_per_frame(self) -> int:
         gh, gw = self.token_grid
         return gh * gw
@@ -413,7 +393,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
-        d = dict(d)
+        d = drop_removed(d, REMOVED_MODEL_OPTIONS, "model")
         d.setdefault("state_input", "token")  # configs written before the option had only this path
         if isinstance(d.get("flow"), dict) and "action_bell_weight" not in d["flow"]:
             # configs written before the option weighed the action loss as the video loss

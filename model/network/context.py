@@ -6,9 +6,9 @@
 
 After the instruction's MiniLM token states come the observation's own tokens: the robot state
 (ModelConfig.state_input "context", the reference code's path) and, with the pixel pathway
-(ModelConfig.pixel_widths, ours; pixel_input "context"), its tokens per camera. Every block's cross-attention
-of both experts reads them. K/V are per token, so the instruction's stay cached while the
-observation's are computed per call.
+(ModelConfig.pixel_widths, ours), its tokens per camera (and of the predicted waypoints, with
+pixel_waypoint_input). Every block's cross-attention of both experts reads them. K/V are per
+token, so the instruction's stay cached while the observation's are computed per call.
 
 A mixin of GeoSemWAM (it uses the model's state_embed, pixel_encoder, video_text, action_text
 and blocks), so that parameter names stay those of the model.
@@ -29,10 +29,10 @@ class ContextMixin:
         tokens = []
         if self.config.state_input == "context":
             tokens.append(self.state_embed(state)[:, None])  # (B, 1, Dt)
-        if self.pixel_encoder is not None and self.config.pixel_input == "context":
+        if self.pixel_encoder is not None:
             if pixel_tokens is None:
                 raise ValueError("the pixel pathway's tokens must be computed by the caller")
-            tokens.append(pixel_tokens.to(state.dtype))  # (B, n_cameras, Dt)
+            tokens.append(pixel_tokens.to(state.dtype))  # (B, n_cameras (+ 1), Dt)
         return torch.cat(tokens, dim=1) if tokens else None
 
     def _text_contexts(self, text, text_mask, state=None, pixel_tokens=None):

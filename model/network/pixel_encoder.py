@@ -6,7 +6,7 @@
 The paper's experts see the current frame only through the frozen VAE latent, as RoPE-positioned
 tokens whose values carry no position of their own. At our scale that latent keeps small objects
 poorly, and the policies learnt on it memorise the training layouts instead of reading where the
-object is (docs/first-runs.md). This pathway hands the experts the positions directly: per
+object is (docs/history.md). This pathway hands the experts the positions directly: per
 camera, a small convolutional encoder (stride-2 3x3 convolutions with GroupNorm and GELU, over
 RGB plus two coordinate channels), a 1x1 convolution to K keypoint maps, and a spatial softmax
 that turns each map into its expected image coordinates (x, y) in [-1, 1] (Levine et al. 2016;
@@ -14,23 +14,17 @@ robomimic's image encoders end so). The 2K coordinates become one context token 
 text width, read by both experts' cross-attention in every block, like the state token.
 Everything is trained end to end by the WAM's losses.
 
-`pixel_tokens="grid"` keeps the conv feature map instead: every cell of the (H / 2^n, W / 2^n)
-grid becomes one context token (a linear map to the text width plus a learnt embedding of the
-cell, so the value itself says where in the image it is), the input of the image policies that
-succeed on this simulator (per-camera conv encoders to 8x8 tokens, `simulation-facts`).
 `pixel_shift` > 0 shifts each camera's image by up to that many pixels in training (replicate
 padding, a random integer offset per sample and camera; DrQ's augmentation), never in eval.
-`pixel_jitter` > 0 passes each camera's image through its own random affine colour map in
-training (`random_colour`: a random 1x1 convolution, the colour part of RandConv, Xu et al. 2021),
-so that the keypoints cannot rely on the absolute colour of the table; label-free, never in eval.
 `pixel_film` conditions every convolution stage on the instruction (FiLM, Perez et al. 2018; RT-1
 conditions its image encoder so): a linear map of the instruction's sentence vector (the masked
 mean of its MiniLM token states, the pooling MiniLM's sentence embedding uses) gives a per-channel
 scale and shift after each GroupNorm, zero at initialisation (the unconditioned pathway). The
 keypoints can then find the object the instruction names among others (multi-pick).
-`pixel_input="token"` sends the tokens, at the video width, into the video expert's current-frame
-group instead of the cross-attention context (model/network/wam.py), so that the action tokens attend to
-them in every block's shared self-attention and the video expert's weights process them.
+With `pixel_waypoints` > 0 the pathway also holds the waypoint head (`waypoint_head`,
+model/network/waypoints.py) that reads its keypoints, so the head's parameters have one name
+whatever the other flags: training only unless `pixel_waypoint_input` makes its prediction one
+more token (then deployed).
 """
 
 from __future__ import annotations
@@ -138,23 +132,6 @@ class CameraEncoder(nn.Module):
         return self.softmax(self.keypoints(f)).flatten(1)  # (B, 2K)
 
 
-class GridCameraEncoder(nn.Module):
-    """(B, 3, H, W) in [0, 1] -> (B, h*w, Dt): one token per cell of the conv feature map, each
-    with a learnt embedding of its cell."""
-
-    def __init__(self, widths: tuple[int, ...], grid: tuple[int, int], dim: int, text_dim: int = 0):
-        super().__init__()
-        self.features = conv_features(widths)
-        self.film = film_projection(widths, text_dim)
-        self.proj = nn.Linear(widths[-1], dim)
-        self.cell_embed = nn.Parameter(torch.randn(grid[0] * grid[1], dim) * 0.02)
-
-    def forward(self, x: torch.Tensor, instruction: torch.Tensor | None = None) -> torch.Tensor:
-        f = run_features(self.features, with_coords(x), _film(self.film, instruction))
-        f = f.flatten(2).transpose(1, 2)  # (B, h*w, C)
-        return self.proj(f) + self.cell_embed.to(f.dtype)
-
-
 def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
     """(B, C, H, W) -> the same images shifted by a random integer offset in [-pad, pad] per sample
     and axis, edges replicated (DrQ). Draws from torch's global generator."""
@@ -168,66 +145,48 @@ def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
 
 
 class PixelEncoder(nn.Module):
-    """One encoder per camera of the mosaic: one keypoint token each, or a grid of tokens each."""
+    """One keypoint encoder per camera of the mosaic, one context token each; with
+    pixel_waypoints, the waypoint head on their keypoints."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cameras = len(cfg.cameras)
-        self.shift, self.jitter = cfg.pixel_shift, cfg.pixel_jitter
-        self.grid = cfg.pixel_tokens == "grid"
+        self.shift = cfg.pixel_shift
         self.detach = cfg.pixel_detach  # the tokens carry no gradient back into the keypoints
-        dim = cfg.text_dim if cfg.pixel_input == "context" else cfg.video_dim
-        film = cfg.text_dim if cfg.pixel_film else 0
-        if self.grid:
-            self.encoders = nn.ModuleList(GridCameraEncoder(cfg.pixel_widths, cfg.pixel_grid, dim, film)
-                                          for _ in cfg.cameras)
-            self.proj = None
-        else:
-            k = cfg.pixel_keypoints
-            self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k, film) for _ in cfg.cameras)
-            self.proj = nn.ModuleList(nn.Linear(2 * k, dim) for _ in cfg.cameras)
-        # pixel_waypoint_input: the waypoint head's prediction as one more token (model/network/waypoints.py)
-        self.waypoint_head = WaypointHead(len(cfg.cameras) * 2 * cfg.pixel_keypoints) if cfg.pixel_waypoint_input else None
+        self.waypoint_input = cfg.pixel_waypoint_input
+        k, dim, film = cfg.pixel_keypoints, cfg.text_dim, cfg.text_dim if cfg.pixel_film else 0
+        # Construction order is init order (PyTorch's default init draws module by module from the
+        # global generator): encoders, token maps, head, head token map, so a seed's weights stay put.
+        self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k, film) for _ in cfg.cameras)
+        self.proj = nn.ModuleList(nn.Linear(2 * k, dim) for _ in cfg.cameras)
+        # The waypoint head (model/network/waypoints.py): training only, unless pixel_waypoint_input
+        # makes its prediction one more token (through waypoint_proj).
+        self.waypoint_head = WaypointHead(len(cfg.cameras) * 2 * k) if cfg.pixel_waypoints else None
         self.waypoint_proj = nn.Linear(6, dim) if cfg.pixel_waypoint_input else None
 
     def forward(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None) -> torch.Tensor:
-        """pixels (B, 3, H, n*W) -> (B, n * T, D), T tokens per camera in mosaic order; D is the
-        text width (pixel_input "context") or the video width ("token"). instruction: the
+        """pixels (B, 3, H, n*W) -> (B, n (+ 1), Dt): one token per camera in mosaic order (and
+        the predicted waypoints' with pixel_waypoint_input), at the text width. instruction: the
         sentence vector (B, text_dim) of `instruction_vector`, needed with pixel_film only."""
         return self.encode(pixels, dtype, instruction)[0]
 
     def encode(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """(the tokens of `forward`, the keypoint coordinates (B, n * 2K) of every camera or None
-        for grid tokens, the waypoint head's prediction (B, 6) or None): the waypoint head
-        (model/network/waypoints.py) reads the keypoints. With pixel_waypoint_input the head is here, its
-        prediction is returned (with its gradient, for the waypoint loss) and the tokens end with
-        one more, a map of it (detached with pixel_detach)."""
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(the tokens of `forward`, the keypoint coordinates (B, n * 2K) of every camera, the
+        waypoint head's prediction (B, 6) with pixel_waypoint_input, else None). The prediction
+        keeps its gradient (for the waypoint loss); the token that maps it is detached with
+        pixel_detach. A training-only head is not run here: the WAM's loss runs it on the
+        keypoints (GeoSemWAM._waypoint_prediction)."""
         if pixels is None:
             raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
         views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
         if self.training and self.shift > 0:
             views = [random_shift(v, self.shift) for v in views]
-        if self.training and self.jitter > 0:
-            views = [random_colour(v, self.jitter) for v in views]
-        if self.grid:
-            return torch.cat([enc(v, instruction) for enc, v in zip(self.encoders, views)], dim=1), None, None
         points = [enc(v, instruction) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
         read = [k.detach() for k in points] if self.detach else points
         tokens, keypoints = torch.stack([p(k) for p, k in zip(self.proj, read)], dim=1), torch.cat(points, dim=1)
         way = None
-        if self.waypoint_head is not None:
+        if self.waypoint_input:
             way = self.waypoint_head(keypoints)  # (B, 6); the waypoint loss trains the pathway through it
             tokens = torch.cat([tokens, self.waypoint_proj(way.detach() if self.detach else way)[:, None]], dim=1)
         return tokens, keypoints, way
-
-
-def random_colour(x: torch.Tensor, strength: float) -> torch.Tensor:
-    """(B, 3, H, W) in [0, 1] -> each image through its own affine colour map, clamped to [0, 1]:
-    (I + s G) x + s g / 2 per pixel, G (3 x 3) and g (3) standard normal per image, s = strength.
-    Brightness, contrast, saturation and hue all move; edges and layout do not. Draws from
-    torch's global generator."""
-    B = x.shape[0]
-    mix = torch.eye(3, device=x.device, dtype=x.dtype) + strength * torch.randn(B, 3, 3, device=x.device, dtype=x.dtype)
-    bias = 0.5 * strength * torch.randn(B, 3, 1, 1, device=x.device, dtype=x.dtype)
-    return (torch.einsum("bij,bjhw->bihw", mix, x) + bias).clamp(0.0, 1.0)

@@ -15,12 +15,12 @@ the instruction's tokens (ModelConfig.state_input "context", the reference code'
 pathway's keypoint tokens follow it: model/network/context.py). With state_input "token" it is one more
 token of the video expert's CUR group instead: every group attends to CUR, so both experts see
 it, and CUR never attends outside itself, so it does not break the K/V cache; its 3D RoPE
-position is (t = -1, 0, 0), just before frame 0. The pixel pathway's tokens join CUR the same
-way with pixel_input "token" (after the state token, at frame 0 and the centre of their cell).
+position is (t = -1, 0, 0), just before frame 0.
 
 The deployable path is: video expert once over CUR (prefill, per-layer K/V cached), then H action
-tokens alone for `sample_steps` Euler steps. Dense heads (`dense.*`) and the waypoint head
-(`waypoint_head.*`) are training only and not in `inference_state_dict()`.
+tokens alone for `sample_steps` Euler steps. Dense heads (`dense.*`) and, unless its prediction
+is an input, the pathway's waypoint head (`pixel_encoder.waypoint_head.*`) are training only and
+not in `inference_state_dict()` (`GeoSemWAM.training_only_prefixes`).
 """
 
 from __future__ import annotations
@@ -38,8 +38,6 @@ from .mot import FinalLayer, MoTBlock, Part, TextProjection, TimeEmbedding
 from .pixel_encoder import PixelEncoder
 from .waypoints import WaypointHead, action_reference, shift_positions
 
-TRAINING_ONLY_PREFIXES = ("dense.", "waypoint_head.")
-
 
 class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
     def __init__(self, config: ModelConfig):
@@ -49,7 +47,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         Dv, Da = cfg.video_dim, cfg.action_dim_model
         # Inputs. The patch embedding is a linear map of p x p latent patches (Wan: Conv3d (1, 2, 2)).
         self.patch_embed = nn.Linear(C * p * p, Dv)
-        # Optionally a trained pixel pathway: keypoint context tokens of the current frame (ours).
+        # Optionally a trained pixel pathway: keypoint context tokens of the current frame, and
+        # the waypoint head on its keypoints (ours).
         self.pixel_encoder = PixelEncoder(cfg) if cfg.pixel_widths else None
         # The state as a context token at the text width (reference code: its proprio encoder) or
         # as a current-frame token at the video width (ModelConfig.state_input).
@@ -71,10 +70,6 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         self.video_head = FinalLayer(Dv, C * p * p) if cfg.loss.rgb > 0 else None
         geo, sem = cfg.loss.geo > 0, cfg.loss.sem > 0
         self.dense = DenseHeads(cfg, geometry=geo, semantic=sem) if (geo or sem) else None
-        # The pathway's waypoint head (model/network/waypoints.py; ours): training only like the dense heads,
-        # unless its prediction is an input (pixel_waypoint_input: the pathway holds it).
-        training_head = cfg.pixel_waypoints and not cfg.pixel_waypoint_input
-        self.waypoint_head = WaypointHead(len(cfg.cameras) * 2 * cfg.pixel_keypoints) if training_head else None
         self._build_positions()
         self.initialize_weights()
 
@@ -86,10 +81,6 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         t, i, j = torch.meshgrid(torch.arange(frames), torch.arange(gh), torch.arange(gw), indexing="ij")
         video_pos = torch.stack([t, i, j], -1).reshape(-1, 3)  # (F*gh*gw, 3) frame-major like patchify
         state_pos = torch.tensor([[-1, 0, 0]])
-        # Pixel-pathway tokens in CUR (pixel_input "token"): frame 0, at the centre of their cell
-        # in video-token units, so each lies where the latent tokens of the same image region do.
-        self.register_buffer("rope_pixels", rope_3d(self._pixel_positions(), cfg.head_dim, cfg.rope_theta),
-                             persistent=False)
         # Angles (not rotation tables) as buffers so that .double() / .to() convert them; the
         # rotations are built once per forward. Non-persistent: derived from the config.
         self.register_buffer("rope_video", rope_3d(video_pos, cfg.head_dim, cfg.rope_theta), persistent=False)
@@ -97,19 +88,6 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         self.register_buffer(
             "rope_action", rope_1d(torch.arange(cfg.chunk_size), cfg.head_dim, cfg.rope_theta), persistent=False
         )
-
-    def _pixel_positions(self) -> torch.Tensor:
-        """(n_pixel_tokens, 3) float (t, h, w) positions of the pathway's tokens in mosaic order."""
-        cfg = self.config
-        if not cfg.pixel_widths:
-            return torch.zeros(0, 3)
-        gh, gw = cfg.token_grid
-        per = gw / len(cfg.cameras)  # token columns per camera
-        ph, pw = cfg.pixel_cells
-        i, j = torch.meshgrid(torch.arange(ph, dtype=torch.float64), torch.arange(pw, dtype=torch.float64), indexing="ij")
-        rows = ((i + 0.5) * gh / ph - 0.5).flatten()
-        cols = ((j + 0.5) * per / pw - 0.5).flatten()
-        return torch.cat([torch.stack([torch.zeros_like(rows), rows, cols + c * per], -1) for c in range(len(cfg.cameras))])
 
     def initialize_weights(self):
         # Linear layers: Xavier uniform, zero bias (DiT / Wan init).
@@ -159,26 +137,31 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         per = self.config.token_grid[1] // len(self.config.cameras)
         return {c: slice(i * per, (i + 1) * per) for i, c in enumerate(self.config.cameras)}
 
+    @property
+    def training_only_prefixes(self) -> tuple[str, ...]:
+        """State-dict prefixes of the heads only training uses, dropped from the deployed model:
+        the dense heads, and the pathway's waypoint head unless its prediction is an input."""
+        return ("dense.",) if self.config.pixel_waypoint_input else ("dense.", "pixel_encoder.waypoint_head.")
+
     def inference_state_dict(self) -> dict[str, torch.Tensor]:
         """The tensors of the deployable model: everything but the training-only heads."""
-        return {k: v for k, v in self.state_dict().items() if not k.startswith(TRAINING_ONLY_PREFIXES)}
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(self.training_only_prefixes)}
 
     def load_inference_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Load an exported (dense-head-free) state dict; dense heads, if any, keep their values."""
+        """Load an exported (head-free) state dict; the training-only heads, if any, keep their values."""
         missing, unexpected = self.load_state_dict(state, strict=False)
-        missing = [k for k in missing if not k.startswith(TRAINING_ONLY_PREFIXES)]
+        missing = [k for k in missing if not k.startswith(self.training_only_prefixes)]
         if missing or unexpected:
             raise KeyError(f"state dict does not match the model: missing {missing[:5]}, unexpected {unexpected[:5]}")
 
     def num_parameters(self, inference_only: bool = False) -> int:
-        return sum(
-            p.numel() for n, p in self.named_parameters() if not (inference_only and n.startswith(TRAINING_ONLY_PREFIXES))
-        )
+        drop = self.training_only_prefixes
+        return sum(p.numel() for n, p in self.named_parameters() if not (inference_only and n.startswith(drop)))
 
     # Token construction ---------------------------------------------------------------------
-    def _video_parts(self, video_latents, state, s_video, pixel_tokens=None) -> list[Part]:
-        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0 + state + the pathway's
-        `pixel_tokens`, each when it is an input there)] + [FUT] if F > 1."""
+    def _video_parts(self, video_latents, state, s_video) -> list[Part]:
+        """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0, + the state token
+        with state_input "token")] + [FUT] if F > 1."""
         cfg = self.config
         B, Fr = video_latents.shape[:2]
         N = cfg.tokens_per_frame
@@ -187,11 +170,6 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         if cfg.state_input == "token":
             cur = torch.cat([cur, self.state_embed(state)[:, None]], dim=1)  # (B, N + 1, Dv)
             ang = torch.cat([ang, self.rope_state])  # (N + 1, hd/2)
-        if self.pixel_encoder is not None and cfg.pixel_input == "token":
-            if pixel_tokens is None:
-                raise ValueError("this model has a pixel pathway (pixel_widths): pass its tokens of the current frame")
-            cur = torch.cat([cur, pixel_tokens.to(x.dtype)], dim=1)  # (B, N (+1) + P, Dv)
-            ang = torch.cat([ang, self.rope_pixels])
         zero = torch.zeros(B, 1, device=x.device, dtype=x.dtype)
         if Fr == 1:
             _, mod = self.video_time(zero)  # (B, 1, 6, Dv)
@@ -231,7 +209,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         if self.pixel_encoder is not None and pixel_tokens is None:
             pixel_tokens = self.pixel_encoder(pixels, instruction=self.instruction_vector(text, text_mask))
         ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixel_tokens)
-        video = self._video_parts(video_latents, state, s_video, pixel_tokens)
+        video = self._video_parts(video_latents, state, s_video)
         action, emb_a = self._action_part(actions_noisy, s_action)
         tapped, last = {}, len(self.blocks) - 1
         for i, (blk, ckv) in enumerate(zip(self.blocks, self._context_kv(ctx_v, ctx_a))):
@@ -329,13 +307,15 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             out["loss"] = out["loss"] + cfg.pixel_waypoints * out["way"]
         return out
 
-    def waypoints(self) -> nn.Module | None:  # the waypoint head, wherever it is (or None)
-        return self.waypoint_head if self.waypoint_head is not None else getattr(self.pixel_encoder, "waypoint_head", None)
+    def waypoints(self) -> nn.Module | None:
+        """The pathway's waypoint head (model/network/waypoints.py), or None without one."""
+        return None if self.pixel_encoder is None else self.pixel_encoder.waypoint_head
 
     def _waypoint_prediction(self, keypoints, way):
-        """The waypoint head's (B, 6) prediction: the pathway's own (`way`, from `encode`), else the
-        training-only head's on the keypoints, else None (no head)."""
-        return way if way is not None or self.waypoint_head is None else self.waypoint_head(keypoints)
+        """The waypoint head's (B, 6) prediction: the one `encode` made (`way`, the head as an
+        input), else the training-only head's on the keypoints, else None (no head)."""
+        head = self.waypoints()
+        return way if way is not None or head is None else head(keypoints)
 
     @torch.no_grad()
     def predict_waypoints(self, pixels, instruction=None) -> torch.Tensor:
@@ -386,7 +366,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
                           if self.pixel_encoder is not None else (None,) * 3)
         context = self._with_observation(context, state, tokens)
         tmask = context["text_mask"]
-        (cur,) = self._video_parts(latent0[:, None], state, None, tokens)
+        (cur,) = self._video_parts(latent0[:, None], state, None)
         kvs, outputs, last = [], {}, len(self.blocks) - 1
         for i, (blk, ckv) in enumerate(zip(self.blocks, context["kv"])):
             # CUR attends to CUR only; after the last block only its K/V are needed (unless collected)

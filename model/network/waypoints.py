@@ -8,7 +8,7 @@
 Why. The action loss teaches the pathway where the object is only through the few windows whose
 chunk heads for it from a pose that does not already say so (the reach from the home pose is
 1-2% of the windows), and the policies trained on it reach for where objects usually are
-(docs/first-runs.md). The same conv encoder and spatial softmax, regressing the grasp point
+(docs/history.md). The same conv encoder and spatial softmax, regressing the grasp point
 directly, localise the object to about 2 cm on held-out layouts within minutes of CPU
 (`bench/object_position_probe.py --net keypoints --shift 2`). So the pathway's keypoints are
 also asked, at every window, for the episode's next two waypoints: the TCP position of the next
@@ -16,9 +16,9 @@ gripper close (the grasp) and of the release that follows (the place), read from
 demonstration's own actions, each for as long as it lies ahead. No simulator label is involved:
 every variant has its actions, so `rgb` and `plain` can use it as much as `geosem`.
 
-Like the dense heads of the paper, the head is training only (`GeoSemWAM.waypoint_head`, under
-TRAINING_ONLY_PREFIXES in model/network/wam.py), unless `pixel_waypoint_input` makes its prediction an
-input: it then lives in the pathway (`pixel_encoder.waypoint_head`) and is deployed.
+The head lives in the pathway (`pixel_encoder.waypoint_head`, whatever the other flags). Like
+the dense heads of the paper it is training only (`GeoSemWAM.training_only_prefixes`), unless
+`pixel_waypoint_input` makes its prediction an input: it is then deployed.
 
 `pixel_relative` goes one step further: the action chunk's positions become offsets from the
 predicted waypoint (`action_reference`: the grasp point while the gripper is open, the place

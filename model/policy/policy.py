@@ -39,7 +39,7 @@ from model.training.data import NormStats
 from model.network.dpt import dense_predictions
 from model.network.preprocess import observation_mosaic
 from model.network.text import TextEncoder
-from model.network.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
+from model.network.wam import GeoSemWAM
 
 class WAMPolicy:
     modalities = ("rgb",)  # what act() reads of the images (geosem_common/policy.py): the cameras' RGB
@@ -191,7 +191,7 @@ def _build_model(cfg, state_dict: dict, folder: Path):
     model = GeoSemWAM(cfg)
     has_aux = any(k.startswith("dense.") for k in state_dict)  # the dense heads (not the waypoint head)
     result = model.load_state_dict(state_dict, strict=False)
-    missing = [k for k in result.missing_keys if not k.startswith(TRAINING_ONLY_PREFIXES)]
+    missing = [k for k in result.missing_keys if not k.startswith(model.training_only_prefixes)]
     if missing or result.unexpected_keys:
         raise ckpt.CheckpointError(
             f"{folder}/model.safetensors does not fit its config ({len(missing)} missing, "

@@ -8,6 +8,8 @@
 
 A step folder is written under a temporary name and renamed when complete, and `last` is
 replaced atomically afterwards, so an interrupted save never leaves a folder that looks complete.
+`load` gives the weights under this version's tensor names (`rename_tensors`), whatever layout
+wrote them.
 """
 
 from __future__ import annotations
@@ -32,6 +34,25 @@ STATS = "stats.json"
 TRAINING_STATE = "training_state.pt"
 LAST = "last"
 REQUIRED = (CONFIG, MODEL, AUTOENCODER, STATS)
+
+
+# Tensor-name prefixes of an earlier layout and their names now. The training-only waypoint
+# head (pixel_waypoints without pixel_waypoint_input) was the WAM's own `waypoint_head`; the
+# pixel pathway holds every waypoint head, so its names no longer depend on the flags.
+RENAMED = {"waypoint_head.": "pixel_encoder.waypoint_head."}
+
+
+def _renamed(name: str) -> str:
+    for old, new in RENAMED.items():
+        if name.startswith(old):
+            return new + name[len(old):]
+    return name
+
+
+def rename_tensors(state: dict) -> dict:
+    """A model state dict with every tensor name of an earlier layout (RENAMED) renamed to this
+    version's, in the same order; a state dict of this layout comes back equal."""
+    return {_renamed(name): tensor for name, tensor in state.items()}
 
 
 class CheckpointError(SchemaError):
@@ -243,17 +264,26 @@ def load(path: Path, map_location: str = "cpu") -> Checkpoint:
         ae_sd = load_file(str(folder / AUTOENCODER), device=map_location)
     except Exception as e:  # safetensors raises its own error types for truncated headers
         raise CheckpointError(f"checkpoint {folder} has damaged weights ({type(e).__name__}: {e})") from None
-    return Checkpoint(folder, config, model_sd, ae_sd, stats, (folder / TRAINING_STATE).is_file())
+    return Checkpoint(folder, config, rename_tensors(model_sd), ae_sd, stats, (folder / TRAINING_STATE).is_file())
 
 
 def load_training_state(folder: Path) -> dict:
+    """training_state.pt of a step folder. One written with tensors under RENAMED's old names is
+    refused: its optimizer state lists the parameters in that layout's order, which this model's
+    order does not follow (its weights still load through `load`)."""
     path = Path(folder) / TRAINING_STATE
     if not path.is_file():
         raise CheckpointError(f"{folder} has no {TRAINING_STATE}: an export cannot be resumed")
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:
         raise CheckpointError(f"{path} is damaged ({type(e).__name__})") from None
+    old = [name for name in state.get("model", {}) if name.startswith(tuple(RENAMED))]
+    if old:
+        raise CheckpointError(f"{path} keeps the training-only waypoint head under its earlier name ({old[0]}), "
+                              "so its optimizer state does not fit this version and the run cannot be resumed; "
+                              "its checkpoints still load for eval, probe and export")
+    return state
 
 
 def read_config(folder: Path) -> dict:

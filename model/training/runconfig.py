@@ -1,14 +1,16 @@
 """The configuration of a training run: the network (ModelConfig), its optimization
 (TrainConfig) and its data (paths and their Layout), as nested dataclasses.
 
-    cfg = resolve_run_config(["demos.hdf5"], "geosem", "tiny", file_config, {"lr": 3e-4, "depth": 6})
+    cfg = resolve_run_config(["demos.hdf5"], "geosem", "tiny", file_config, {"lr": 3e-4, "depth": 6},
+                             recipe="pathway")          # a named recipe (model/training/recipes.py)
     cfg = add_layout(cfg)                                # check the datasets, record their layout
     cfg.to_dict()                                        # RUN_DIR/config.json
     cfg = resolve_for_resume(run_dir, [], None, None, {}, {"steps": 8000})   # the run's own config
 
 Resolution order: the preset (model.network.config.PRESETS: network sizes and training defaults), the
-variant's loss weights, the `model` and `train` sections of a config file, then `key=value`
-overrides (`lr` and `depth` find their section; `autoencoder.latent_channels` goes deeper).
+variant's loss weights, the recipe's overrides (model.training.recipes.RECIPES; none without a
+recipe), the `model` and `train` sections of a config file, then `key=value` overrides (`lr` and
+`depth` find their section; `autoencoder.latent_channels` goes deeper).
 Values are type-checked against the dataclass annotations (model/training/overrides.py), then the
 dataclasses' own __post_init__ checks run once on the whole config.
 """
@@ -22,11 +24,15 @@ from pathlib import Path
 
 from geosem_common import schema
 from model.training import data as D
-from model.network.config import GRAD_SURGERIES, PRESETS, ModelConfig, make_config
+from model.network.config import GRAD_SURGERIES, PRESETS, ModelConfig, drop_removed, make_config
 from model.training.overrides import ConfigError, check_section, leaves, set_path
+from model.training.recipes import recipe_overrides
 
 
 AE_WEIGHTS = ("none", "median", "objects")
+# TrainConfig options a config.json of an earlier run may still hold, with the one value this
+# version implements (model.network.config.drop_removed drops them on load, refuses other values).
+REMOVED_TRAIN_OPTIONS = {"pathway_clip": 0.0}
 
 
 @dataclass
@@ -54,10 +60,6 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup_frac: float = 0.05
     grad_clip: float = 1.0
-    # > 0 (ours): the pixel pathway's gradient (with pixel_detach, the waypoint loss's alone) is
-    # clipped to this norm on its own and the rest of the network's to grad_clip, so that the
-    # dense and video losses' large gradients do not scale down the pathway's steps; 0: one clip.
-    pathway_clip: float = 0.0
     # > 0 (ours): the pixel pathway's lr (its waypoint head included), under the same warmup and
     # cosine; 0: the pathway trains at `lr` like the rest (model/training/schedule.py).
     pathway_lr: float = 0.0
@@ -117,8 +119,8 @@ class TrainConfig:
             raise ValueError(f"betas ({self.betas}) must be two numbers in [0, 1)")
         if self.pathway_lr < 0:
             raise ValueError(f"pathway_lr ({self.pathway_lr}) must be >= 0 (0 trains the pathway at lr)")
-        if self.grad_clip <= 0 or self.pathway_clip < 0:
-            raise ValueError(f"grad_clip ({self.grad_clip}) must be > 0 and pathway_clip ({self.pathway_clip}) >= 0")
+        if self.grad_clip <= 0:
+            raise ValueError(f"grad_clip ({self.grad_clip}) must be > 0")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay ({self.ema_decay}) must be in [0, 1)")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -160,6 +162,10 @@ class RunConfig:
     model: ModelConfig
     train: TrainConfig
     layout: Layout | None = None
+    # The recipe the run was resolved with (model/training/recipes.py). None: no recipe, the
+    # config's keys alone say what it trains (a library call without one, a config written
+    # before recipes); such a config.json has no "recipe" key.
+    recipe: str | None = None
 
     @classmethod
     def defaults(cls, data_paths, variant: str, preset: str) -> RunConfig:
@@ -173,8 +179,10 @@ class RunConfig:
 
     def to_dict(self) -> dict:
         """The JSON layout of RUN_DIR/config.json (the key order too)."""
-        out = {"variant": self.variant, "preset": self.preset, "data": list(self.data),
-               "model": self.model.to_dict(), "train": asdict(self.train)}
+        out = {"variant": self.variant, "preset": self.preset}
+        if self.recipe is not None:
+            out["recipe"] = self.recipe
+        out.update({"data": list(self.data), "model": self.model.to_dict(), "train": asdict(self.train)})
         if self.layout is not None:
             layout = asdict(self.layout)
             if layout["image_resize"] is None:  # a config written before the field keeps its keys
@@ -189,19 +197,22 @@ class RunConfig:
             check_section(d["model"], ModelConfig, "model")
             check_section(d["train"], TrainConfig, "train")
             model = ModelConfig.from_dict(d["model"])
-            unknown = sorted(set(d["train"]) - {f.name for f in fields(TrainConfig)})
+            section = drop_removed(d["train"], REMOVED_TRAIN_OPTIONS, "train")
+            unknown = sorted(set(section) - {f.name for f in fields(TrainConfig)})
             if unknown:
                 raise ValueError(f"train config has unknown fields {unknown}")
-            train = TrainConfig(**d["train"])
+            train = TrainConfig(**section)
+            recipe = d.get("recipe")
+            if recipe is not None and not isinstance(recipe, str):
+                raise ValueError(f"recipe={recipe!r} must be a recipe's name or null")
             objectives = model.loss.objectives
             if train.grad_surgery != "none" and len(objectives) < 2:
                 raise ValueError(f"grad_surgery {train.grad_surgery!r} needs two or more objectives, but variant "
                                  f"{d['variant']} trains {', '.join(objectives)} alone")
-            for name in ("pathway_clip", "pathway_lr"):
-                if getattr(train, name) > 0 and not model.pixel_widths:
-                    raise ValueError(f"{name} needs the pixel pathway (pixel_widths)")
+            if train.pathway_lr > 0 and not model.pixel_widths:
+                raise ValueError("pathway_lr needs the pixel pathway (pixel_widths)")
             layout = Layout(**d["layout"]) if d.get("layout") else None
-            return cls(d["variant"], d["preset"], list(d["data"]), model, train, layout)
+            return cls(d["variant"], d["preset"], list(d["data"]), model, train, layout, recipe)
         except KeyError as e:
             raise ConfigError(f"the run config has no {e.args[0]!r} entry") from None
         except (TypeError, ValueError) as e:
@@ -226,10 +237,17 @@ def qualify_key(key: str) -> list[str]:
     return [section] + rest
 
 
-def _apply(tree: dict, file_config: dict | None, overrides: dict | None) -> dict:
-    """The `model` and `train` sections of a config file merged field by field into the config
-    dict, then the overrides (dotted keys) set; other sections of the file are not read."""
+def _apply(tree: dict, file_config: dict | None, overrides: dict | None, recipe: str | None = None) -> dict:
+    """The recipe's overrides set into the config dict (dotted keys), then the `model` and
+    `train` sections of a config file merged field by field, then the overrides set; other
+    sections of the file are not read."""
     tree = json.loads(json.dumps(tree))  # a copy: overrides never edit the caller's dicts
+    try:
+        layer = recipe_overrides(recipe)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    for key, value in layer.items():
+        set_path(tree, RunConfig, qualify_key(key), value, key)
     for section in ("model", "train"):
         part = (file_config or {}).get(section, {})
         if not isinstance(part, dict):
@@ -242,11 +260,12 @@ def _apply(tree: dict, file_config: dict | None, overrides: dict | None) -> dict
 
 
 def resolve_run_config(data_paths, variant: str, preset: str, file_config: dict | None = None,
-                       overrides: dict | None = None) -> RunConfig:
+                       overrides: dict | None = None, recipe: str | None = None) -> RunConfig:
     """The validated config of a new run (without its data layout): preset and variant, then the
-    file's sections, then the overrides."""
-    return RunConfig.from_dict(_apply(RunConfig.defaults(data_paths, variant, preset).to_dict(), file_config,
-                                      overrides))
+    recipe's overrides (None: no recipe layer, the dataclasses' and the preset's defaults), then
+    the file's sections, then the overrides. The config records the recipe's name."""
+    tree = {**RunConfig.defaults(data_paths, variant, preset).to_dict(), "recipe": recipe}
+    return RunConfig.from_dict(_apply(tree, file_config, overrides, recipe))
 
 
 # Config keys a resume may change: they extend or re-pace the run without changing what it learns
@@ -264,8 +283,10 @@ def config_differences(old: dict, new: dict, ignore=RESUMABLE_KEYS) -> list[str]
 
 
 def resolve_for_resume(run_dir: Path, data_paths=(), variant: str | None = None, preset: str | None = None,
-                       file_config: dict | None = None, overrides: dict | None = None) -> RunConfig:
-    """The run's own config with the new options applied; refuse changes that alter what it learns."""
+                       file_config: dict | None = None, overrides: dict | None = None,
+                       recipe: str | None = None) -> RunConfig:
+    """The run's own config (its recipe's overrides already in it) with the new options applied;
+    refuse changes that alter what it learns, and another recipe than the run's."""
     saved_path = Path(run_dir) / "config.json"
     if not saved_path.is_file():
         raise ConfigError(f"nothing to resume: {run_dir} has no config.json")
@@ -276,6 +297,9 @@ def resolve_for_resume(run_dir: Path, data_paths=(), variant: str | None = None,
     for name, value in (("variant", variant), ("preset", preset)):
         if value is not None and value != saved[name]:
             raise ConfigError(f"--resume with {name} {value!r}, but the run was trained with {saved[name]!r}")
+    if recipe is not None and recipe != saved.get("recipe"):
+        trained = f"recipe {saved['recipe']!r}" if saved.get("recipe") is not None else "no recipe"
+        raise ConfigError(f"--resume with recipe {recipe!r}, but the run was trained with {trained}")
     new = RunConfig.from_dict({**_apply(saved, file_config, overrides), "layout": saved.get("layout", {})})
     # a config written before a field existed holds that field's default (which keeps the old behaviour)
     saved_full = RunConfig.from_dict({**saved, "layout": saved.get("layout", {})}).to_dict()

@@ -9,11 +9,13 @@
              measured, and PCGrad (model/training/gradconflict.py)
 
     summary = run(run_dir, add_layout(resolve_run_config(...)))       # the library call
-    summary = train(out, data_paths, variant=..., overrides=...)     # `geosem train`: folder rules too
+    summary = train(out, data_paths, variant=..., recipe="paper", overrides=...)   # `geosem train`: folder rules too
 
 Defaults of the optimizer and schedule are the reference design's (Fast-WAM:
 AdamW lr 1e-4, betas (0.9, 0.95), weight decay 0.01, cosine with 5 % warmup, clip 1.0); the
 `tiny` preset's step counts, batch size and learning rate are measured (docs/training.md).
+`train` resolves a new run with a named recipe (model/training/recipes.py, DEFAULT_RECIPE unless
+told otherwise) as `geosem train` does; `resolve_run_config` applies one only when named.
 """
 
 from __future__ import annotations
@@ -42,9 +44,10 @@ from model.training.overrides import ConfigError
 from model.training.rng import seed_everything, set_rng_state
 from model.training.runconfig import RunConfig, TrainConfig, add_layout, resolve_for_resume, resolve_run_config
 from model.training.runlog import MetricsLog, NonFiniteLoss
-from model.training.schedule import lr_at, make_optimizer, split_pathway
+from model.training.recipes import DEFAULT_RECIPE
+from model.training.schedule import lr_at, make_optimizer
 from model.training.validation import LOSS_KEYS, loss_terms, validate
-from model.network.wam import TRAINING_ONLY_PREFIXES, GeoSemWAM
+from model.network.wam import GeoSemWAM
 from model.training.wam_data import WAMData, prepare_data, to_torch
 
 
@@ -208,14 +211,8 @@ def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, d
 
 
 def clip_gradients(wam: GeoSemWAM, cfg: TrainConfig) -> float:
-    """Clip the gradient to cfg.grad_clip, the pixel pathway's on its own to cfg.pathway_clip when
-    that is > 0; returns the norm of the whole gradient before clipping."""
-    if cfg.pathway_clip <= 0:
-        return float(torch.nn.utils.clip_grad_norm_(wam.parameters(), cfg.grad_clip, foreach=True))
-    rest_params, pathway = split_pathway(wam)
-    rest = torch.nn.utils.clip_grad_norm_(rest_params, cfg.grad_clip, foreach=True)
-    own = torch.nn.utils.clip_grad_norm_(pathway, cfg.pathway_clip, foreach=True)
-    return float(torch.hypot(rest, own))
+    """Clip the whole gradient to cfg.grad_clip; returns its norm before clipping."""
+    return float(torch.nn.utils.clip_grad_norm_(wam.parameters(), cfg.grad_clip, foreach=True))
 
 
 def _log_step(t: _Training, gnorm: float, dist: Dist, log: MetricsLog, bar) -> None:
@@ -338,7 +335,7 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
 
     exported = None
     if export and t.step >= cfg.steps and dist.main and t.folder is not None:
-        exported = ckpt.export(t.folder, run_dir / "export", TRAINING_ONLY_PREFIXES)
+        exported = ckpt.export(t.folder, run_dir / "export", t.wam.training_only_prefixes)
     wall = time.perf_counter() - t_start
     summary = TrainSummary(run_dir, t.step, ae_psnr, t.terms, t.last_val, t.samples_per_s(), wall, t.folder,
                            exported, t.curve, config, dist.main, cost)
@@ -378,10 +375,13 @@ def looks_like_run(path: Path) -> bool:
 
 def train(out: Path, data_paths=(), variant: str | None = None, preset: str | None = None,
           file_config: dict | None = None, overrides: dict | None = None, resume: bool = False,
-          overwrite: bool = False, progress: bool = True, time_limit_s: float | None = None) -> TrainSummary:
+          overwrite: bool = False, progress: bool = True, time_limit_s: float | None = None,
+          recipe: str | None = None) -> TrainSummary:
     """`geosem train`: a new run in `out` (refusing to replace what is there unless `overwrite`,
     and only a run folder) or the continuation of the run in `out`; then `run`, given time_limit_s.
 
+    A new run resolves preset -> recipe (None: DEFAULT_RECIPE) -> file_config -> overrides; a
+    resume keeps the run's own config and recipe, and refuses another recipe.
     Raises ConfigError for a config or folder the user can fix, NonFiniteLoss when training diverges.
     """
     out = Path(out)
@@ -389,7 +389,7 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
     _check_device(overrides.get("train.device", "cpu"))  # before anything is created in `out`
     dist = init_distributed(overrides.get("train.device", "cpu"))
     if resume:
-        config = resolve_for_resume(out, data_paths, variant, preset, file_config, overrides)
+        config = resolve_for_resume(out, data_paths, variant, preset, file_config, overrides, recipe)
     else:
         if out.exists() and any(out.iterdir()):
             if not overwrite:
@@ -399,7 +399,7 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
         if not data_paths:
             raise ConfigError("no dataset given: pass at least one .hdf5 file written by `geosem collect`")
         config = add_layout(resolve_run_config(data_paths, variant or DEFAULT_VARIANT, preset or DEFAULT_PRESET,
-                                               file_config, overrides))
+                                               file_config, overrides, recipe or DEFAULT_RECIPE))
         _check_device(config.train.device)  # also a device from --config
         if config.train.autoencoder_from is not None:
             check_reusable(Path(config.train.autoencoder_from), config.model)

@@ -1,0 +1,77 @@
+"""Named training recipes: the overrides of a run that does one known thing, under one name.
+
+    RECIPES["pathway"].overrides       # {"train.steps": 3200, ..., "model.pixel_relative": True}
+    resolve_run_config(data, "geosem", "tiny", recipe="pathway")   # model/training/runconfig.py
+
+A recipe sits between the size preset and the user's own settings: preset -> recipe -> the
+`--config` file -> `key=value` overrides and flags, so `--steps`, `--batch-size` and any
+override still apply on top of it. Its keys are the dotted keys the override machinery resolves
+(model/training/overrides.py), fully qualified. The variant is not part of a recipe: it keeps
+its own flag and default. A run records its recipe's name in RUN_DIR/config.json; a config
+written without one (a run from before recipes, or a library call without a recipe) records
+None, and its keys alone say what it trains.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A named set of config overrides and the line `geosem train --help` shows for it."""
+
+    name: str
+    summary: str
+    overrides: dict[str, object]
+
+
+# Named recipes. Measured runs (scripts/demo.sh's command on 200 easy-pick demos at 64 px,
+# tiny geosem, seed 0, 2 CPU cores; docs/history.md, "3200 steps, inside 45 minutes"):
+RECIPES: dict[str, Recipe] = {
+    # The policy that works: the frame also enters through the pixel pathway: 64 px images,
+    # three stride-2 stages to 32 spatial-softmax keypoints per camera (shifted by up to 2 px in
+    # training), trained by the waypoint loss alone (detached) at its own lr 2e-3; the predicted
+    # grasp and place points are an input, and the action chunk's positions are relative to them;
+    # a quarter of each batch carries the future frames. 3200 steps at batch 64 (205k samples),
+    # about 33 min stage 1 included: easy-pick base 45/50 = 90% [79, 96].
+    "pathway": Recipe(
+        "pathway",
+        "the frame also through a keypoint pathway that predicts grasp and place (90% on easy-pick)",
+        {
+            "train.steps": 3200,
+            "train.batch_size": 64,
+            "model.image_size": (64, 64),
+            "model.aux_size": (32, 64),
+            "model.pixel_widths": (32, 64, 64),
+            "model.pixel_shift": 2,
+            "model.pixel_waypoints": 1,
+            "model.pixel_detach": True,
+            "model.pixel_waypoint_input": True,
+            "model.pixel_relative": True,
+            "model.loss.future_fraction": 0.25,
+            "train.pathway_lr": 2e-3,
+        },
+    ),
+    # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
+    # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
+    # usually are, and stay near 0% on easy-pick.
+    "paper": Recipe(
+        "paper",
+        "the paper's path: the frame only as the frozen latent (near 0% on easy-pick)",
+        {},
+    ),
+}
+
+
+DEFAULT_RECIPE = "pathway"
+
+
+def recipe_overrides(name: str | None) -> dict[str, object]:
+    """The overrides of the recipe `name` (none for None); an unknown name is a ValueError that
+    lists the known ones."""
+    if name is None:
+        return {}
+    if name not in RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; expected one of {', '.join(RECIPES)}")
+    return dict(RECIPES[name].overrides)
