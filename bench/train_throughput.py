@@ -29,7 +29,7 @@ from model.training.wam_data import prepare_data, to_torch  # noqa: E402
 
 
 # The figure the throughput work started from: tiny geosem at 64 px, batch 32, 2 threads, 770 ms
-# per step (docs/results.md, Table D, of the study run before it).
+# per step (docs/study.md, Table D, of the study run before it).
 BEFORE = {"samples_per_s": 41.6, "batch_size": 32, "source": "tiny geosem, 64 px, batch 32, 2 threads"}
 
 
