@@ -5,7 +5,7 @@
 #   docs/history.md) -> probe -> evaluate in closed loop,
 #   printing the success table last.
 # Each stage is skipped when its output is complete; an interrupted training run resumes.
-# Measured on 2 cores (2026-12-18): training 33.4 min, stage 1 included (109 samples/s, 205k
+# Measured on 2 cores: training 33.4 min, stage 1 included (109 samples/s, 205k
 # samples); easy-pick base 45/50 = 90% [79, 96] (docs/results.md). STEPS=4000 gave 86% [74, 93].
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -20,7 +20,8 @@ STAGES = ("collect", "train", "eval", "probe", "report")  # in the order they ru
 TASKS = tuple(TASK_REGISTRY)  # every task of the suite
 MODEL_VARIANTS = ("plain", "rgb", "geo", "sem", "geosem")  # the order of the report's columns
 STUDY_VARIANTS = ("rgb", "geo", "sem", "geosem")  # the paper's ablation (Table 3)
-# The default budget (about 2 hours on 2 CPU cores; see docs/study.md for the measured stages):
+# The default budget (sized to about 2 hours on 2 CPU cores on the paper's path; docs/study.md has
+# the measured stages):
 # 64 px demos and model input, 1000 WAM steps of 32 windows, 8 episodes per evaluation cell.
 DEFAULT_OVERRIDES = ("image_size=64", "aux_size=[32,64]")
 DEFAULT_DEMOS = 50
