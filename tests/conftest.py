@@ -4,6 +4,8 @@
 per test session; training and probe tests read it like any user dataset.
 `tiny_dataset_factory(task=..., episodes=..., resolution=..., scene=..., seed=...)` collects
 (and caches for the session) other small datasets.
+`tiny_run` is the tests' tiny model (tests/fakes.py) trained 6 steps on `tiny_dataset`, once per
+session: (run folder, TrainSummary), for tests that read a trained run and leave it as it is.
 """
 
 from __future__ import annotations
@@ -39,3 +41,16 @@ def tiny_dataset_factory(tmp_path_factory):
 def tiny_dataset(tiny_dataset_factory):
     """Path of a 4-episode easy-pick dataset at 48x48 (base scene, seed 0)."""
     return tiny_dataset_factory()
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_dataset, tmp_path_factory):
+    import torch
+
+    from fakes import tiny_config
+    from model.training import train as T
+
+    torch.set_num_threads(1)
+    run_dir = tmp_path_factory.mktemp("tiny_run") / "run"
+    summary = T.run(run_dir, tiny_config(tiny_dataset, steps=6, ckpt_every=6), progress=False)
+    return run_dir, summary

@@ -1,6 +1,11 @@
 """Small real files made without the simulator or training: a dataset written by the project's
 own writer from synthetic episodes, and an untrained checkpoint in the real checkpoint layout.
-Both take a fraction of a second, for tests of what reads them (the CLI's refusals above all)."""
+Both take a fraction of a second, for tests of what reads them (the CLI's refusals above all).
+
+Also the tests' tiny model and training config, and stand-ins that make a test deterministic: a
+clock that moves a known amount per reading, an environment that skips rendering for tests of
+what reads the simulator state alone, and a policy that holds its episodes until told to go on.
+"""
 
 from __future__ import annotations
 
@@ -20,6 +25,18 @@ TINY_MODEL = {
     "autoencoder": {"latent_channels": 4, "downsample": 8, "widths": [8, 8, 8]},
     "dense": {"features": 8, "reassemble_channels": [4, 4]},
 }
+
+TINY_TRAIN = {"steps": 12, "ae_steps": 10, "batch_size": 8, "ae_batch_size": 8, "log_every": 1, "val_every": 1000,
+              "ckpt_every": 6, "val_windows": 16, "lr": 1e-3, "ae_lr": 2e-3, "num_threads": 1}
+
+
+def tiny_config(data, variant="geosem", **train):
+    """The run config of TINY_MODEL trained on `data` with TINY_TRAIN, updated by `train`."""
+    from model.training.runconfig import add_layout, resolve_run_config
+
+    overrides = {f"model.{k}": v for k, v in TINY_MODEL.items()}
+    overrides.update({f"train.{k}": v for k, v in {**TINY_TRAIN, **train}.items()})
+    return add_layout(resolve_run_config([data], variant, "tiny", None, overrides))
 
 
 def synthetic_episode(index: int, length: int, res: int, rng):
@@ -87,3 +104,70 @@ def write_checkpoint(run_dir: Path, data: Path, step: int = 1, seed: int = 0) ->
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
     ckpt.save_step(run_dir, step, cfg.to_dict(), wam.state_dict(), ae.state_dict(), stats, {"step": step})
     return run_dir
+
+
+class Ticks:
+    """A stand-in for time.perf_counter: every reading moves it on by `tick` seconds, so a
+    duration measured between two readings is a known multiple of the tick on any machine."""
+
+    def __init__(self, tick: float = 0.25, start: float = 100.0):
+        self.tick, self.now, self.readings = tick, start, 0
+
+    def __call__(self) -> float:
+        self.now += self.tick
+        self.readings += 1
+        return self.now
+
+    def perf_counter(self) -> float:  # a module's `time` can be replaced by the clock itself
+        return self()
+
+
+def state_only_env(task: str, scene: str = "base"):
+    """An environment at 16 px whose cameras return a black frame without rendering: for tests of
+    what reads the simulator state alone (the experts, the failure classifier), where rendering
+    was half the time of an episode."""
+    from sim.env import make_env
+
+    env = make_env(task, scene, 16, cameras=("third",), modalities=("rgb",))
+    black = np.zeros((16, 16, 3), np.uint8)
+    env.rig.render = lambda data, name, rgb=True, maps=True: {"rgb": black.copy()}
+    return env
+
+
+class GatedHold:
+    """Keeps the TCP where it is and notes each episode it starts (a file per seed in `folder`):
+    the episodes of `free` seeds run through, the others wait at their first action until
+    `folder/open` exists. An evaluation of it stops in a known state on any machine: the free
+    episodes finished, every worker inside a waiting one. Picklable (workers build it)."""
+
+    def __init__(self, folder: str, free: tuple[int, ...] = ()):
+        self.folder, self.free, self.seed = Path(folder), set(free), None
+
+    def reset(self, seed=None):
+        self.seed = seed
+        (self.folder / f"started-{seed}").touch()
+
+    def act(self, obs):
+        import time
+
+        while self.seed not in self.free and not (self.folder / "open").exists():
+            time.sleep(0.05)
+        return np.concatenate([obs["ee_pos"], obs["ee_rot6d"], [0.0]]).astype(np.float32)[None]
+
+
+def started_seeds(folder: Path) -> set[int]:
+    """The seeds of the episodes GatedHold started, from its notes in `folder`."""
+    return {int(p.name.split("-", 1)[1]) for p in Path(folder).glob("started-*")}
+
+
+def wait_until(predicate, bound_s: float, period_s: float = 0.05) -> bool:
+    """Poll `predicate` until it holds; False after `bound_s` seconds, a bound for a state that
+    should come, never a measure of how fast it comes."""
+    import time
+
+    end = time.monotonic() + bound_s
+    while not predicate():
+        if time.monotonic() > end:
+            return False
+        time.sleep(period_s)
+    return True

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fakes import Ticks
 from geosem_common.policy import EXPERT
 from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES
 from sim.deploy import DeployLogger, run_deploy
@@ -53,6 +54,26 @@ class ReachPolicy:
         return chunk
 
 
+class TimedReachPolicy(ReachPolicy):
+    """ReachPolicy in a server process whose clock is a FakeClock (below) that only its act moves,
+    by `cost` seconds: what the server measures inside the policy is then known exactly."""
+
+    cost = 0.25
+
+    def __init__(self):
+        super().__init__()
+        from types import SimpleNamespace
+
+        from sim import policy_server
+
+        self.clock = FakeClock()
+        policy_server.time = SimpleNamespace(perf_counter=self.clock)  # the process is the server's alone
+
+    def act(self, obs):
+        self.clock.now += self.cost
+        return super().act(obs)
+
+
 class BrokenFactory:
     def __call__(self):
         raise ValueError("checkpoint /nowhere does not exist")
@@ -66,18 +87,23 @@ def _observation(seed_index: int = 0, resolution: int = 32):
 
 
 @pytest.mark.slow
-def test_server_and_client_agree_on_a_chunk():
+def test_server_and_client_agree_on_a_chunk(monkeypatch):
+    from sim import policy_server
+
     obs = _observation()
     direct = ReachPolicy().act(obs)
-    with PolicyServer(ReachPolicy) as server:
+    with PolicyServer(TimedReachPolicy) as server:
         client = server.client(timeout_s=60)
-        assert client.info["class"] == "ReachPolicy" and client.info["chunk_size"] == 12
+        assert client.info["class"] == "TimedReachPolicy" and client.info["chunk_size"] == 12
         client.reset(seed=7)
+        monkeypatch.setattr(policy_server, "time", Ticks(tick=0.5))  # the client's clock, in this process
         served = client.act(obs)
         assert served.dtype == np.float32 and served.shape == (12, ACTION_DIM)  # the whole chunk
         np.testing.assert_array_equal(served, direct)
         assert client.last_aux["depth"].shape == (2, 32, 32)
-        assert 0 < client.last_latency_s <= client.last_roundtrip_s
+        # the reply's latency is the server's time inside the policy; the round trip, the client's
+        # own clock from the request sent to the reply read
+        assert client.last_latency_s == TimedReachPolicy.cost and client.last_roundtrip_s == 0.5
         # The server keeps the policy's state between requests, like an in-process policy.
         np.testing.assert_array_equal(client.act(obs)[:, 9], np.zeros(12))  # second call: calls % 2 == 0
         other = client.act(_observation(1))
@@ -119,14 +145,16 @@ def _entities(path):
 def test_deploy_recording_has_the_expected_entities(tmp_path):
     rrd = tmp_path / "deploy.rrd"
     logger = DeployLogger(str(rrd))
+    clock = Ticks(tick=0.01)
     with PolicyServer(ReachPolicy) as server:
         client = server.client(timeout_s=60)
         report = run_deploy(TASK, "base", episode_seed(0, 0, "eval"), client, n_action_steps=4,
-                            logger=logger, resolution=32, max_steps=6, realtime=False)
+                            logger=logger, resolution=32, max_steps=6, realtime=False, clock=clock)
     logger.close()
     assert report.steps == 6 and not report.success and report.failure == "step limit (6) reached"
     assert len(report.roundtrip_s) == 2  # 4 + 2 actions: two requests (the warm-up not counted)
-    assert report.warmup_s is not None and report.warmup_s > 0
+    # the warm-up request, timed by the loop's clock: one reading before it, one after
+    assert report.warmup_s == pytest.approx(0.01) and report.roundtrip_s == pytest.approx([0.01, 0.01])
 
     rows, columns, chunks = _entities(rrd)
     for cam in CAMERAS:
@@ -244,7 +272,8 @@ def test_ctrl_c_is_left_to_the_parent_and_a_server_dies_with_it():
     import signal
     import subprocess
     import sys
-    import time
+
+    from fakes import wait_until
 
     with PolicyServer(ReachPolicy) as server:
         os.kill(server.process.pid, signal.SIGINT)
@@ -257,13 +286,12 @@ def test_ctrl_c_is_left_to_the_parent_and_a_server_dies_with_it():
     child = int(parent.stdout.readline())
     parent.kill()
     parent.wait()
-    deadline = time.monotonic() + 5.0
-    while os.path.exists(f"/proc/{child}") and time.monotonic() < deadline:
-        time.sleep(0.1)
+
+    def state() -> str:
         try:
-            os.waitpid(child, os.WNOHANG)
-        except ChildProcessError:
-            pass
-    state = open(f"/proc/{child}/stat").read().rsplit(")", 1)[1].split()[0] if os.path.exists(f"/proc/{child}") else "gone"
-    assert state in ("gone", "Z")
+            return open(f"/proc/{child}/stat").read().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            return "gone"
+
+    assert wait_until(lambda: state() in ("gone", "Z"), 60), state()  # exited (60 s: a bound, not a pace)
     assert b"Traceback" not in parent.stderr.read()

@@ -159,19 +159,30 @@ def _outcome(records):
 
 
 @pytest.mark.slow
-def test_interrupted_evaluation_continues_where_it_stopped(tmp_path):
+def test_interrupted_evaluation_continues_where_it_stopped(tmp_path, monkeypatch):
+    from sim.evaluation.pool import EpisodeRunner
+
+    ran = []  # (scene, seed) of every episode the runner really runs
+    real_run = EpisodeRunner.run
+
+    def run(self, job):
+        ran.append((job.scene, job.seed))
+        return real_run(self, job)
+
+    monkeypatch.setattr(EpisodeRunner, "run", run)
     config = _short()
     first = evaluate(config, {EXPERT: EXPERT}, tmp_path / "a", progress=False, max_new_episodes=3)
-    assert first.interrupted and len(first.records) == 3
+    assert first.interrupted and len(first.records) == 3 and len(ran) == 3
     saved = json.loads((tmp_path / "a" / "eval_info.json").read_text())
-    assert len(saved["episodes"]) == 3
-    kept = {(r["variant"], r["seed"]): r["wall_s"] for r in saved["episodes"]}  # the file's name for the scene
+    kept = {(r["variant"], r["seed"]): r for r in saved["episodes"]}  # the file's name for the scene
+    assert set(kept) == set(ran)
 
+    ran.clear()
     second = evaluate(config, {EXPERT: EXPERT}, tmp_path / "a", progress=False)
     assert not second.interrupted and len(second.records) == 4
-    # The three finished episodes were not run again (their timings are the stored ones) ...
-    again = {(r.scene, r.seed): r.wall_s for r in second.records}
-    assert all(again[k] == v for k, v in kept.items())
+    # Only the missing episode ran; the three finished ones are the stored records ...
+    assert len(ran) == 1 and ran[0] not in kept
+    assert all(r.to_json() == kept[r.scene, r.seed] for r in second.records if (r.scene, r.seed) in kept)
     # ... and the result equals an uninterrupted evaluation.
     whole = evaluate(config, {EXPERT: EXPERT}, tmp_path / "b", progress=False)
     assert _outcome(second.records) == _outcome(whole.records)
@@ -382,40 +393,71 @@ def test_cli_eval_expert_writes_records(tmp_path):
         assert set(e) >= {"policy", "task", "variant", "seed", "success", "steps", "latency_ms_median", "failure"}
 
 
+# `geosem eval` itself, its expert stood in for by fakes.GatedHold (under the expert's name): the
+# command, its workers and its signal handling are the real ones.
+GATED_EVAL = """
+import functools, sys
+sys.path.insert(0, {tests!r})  # spawned workers get this path too, so they can build the policy
+import fakes
+from geosem_cli import eval as cli
+real = cli.evaluate
+cli.evaluate = lambda config, policies, out, **kw: real(
+    config, {{label: functools.partial(fakes.GatedHold, {gate!r}, {free!r}) for label in policies}}, out, **kw)
+from geosem_cli.main import app
+app()
+"""
+
+
 @pytest.mark.slow
 def test_ctrl_c_keeps_finished_episodes_and_a_rerun_completes(tmp_path):
-    """A real SIGINT to `geosem eval` with two workers: the file stays complete and resumable."""
+    """A real SIGINT to `geosem eval` with two workers: the file stays complete and resumable.
+    The first two episodes finish and the next ones wait (fakes.GatedHold) until the signal, so
+    the command is interrupted at the same point on any machine."""
     import os
     import signal
     import subprocess
     import sys
-    import time
+    from pathlib import Path
 
-    out = tmp_path / "ev"
-    cmd = [sys.executable, "-m", "geosem_cli.main", "eval", "--policy", "expert", "--task", TASK,
-           "--episodes", "12", "--max-steps", "4", "--resolution", "32", "--workers", "2",
-           "--out", str(out), "--no-progress"]
+    from fakes import started_seeds, wait_until
+
+    out, info = tmp_path / "ev", tmp_path / "ev" / "eval_info.json"
+    seeds = [episode_seed(0, i, "eval") for i in range(12)]  # the command's, in its order
+
+    def command(gate, free=()):
+        gate.mkdir()
+        code = GATED_EVAL.format(tests=str(Path(__file__).parent), gate=str(gate), free=tuple(free))
+        return [sys.executable, "-c", code, "eval", "--policy", "expert", "--task", TASK, "--episodes", "12",
+                "--max-steps", "4", "--resolution", "32", "--workers", "2", "--out", str(out), "--no-progress"]
+
+    def episodes():
+        return json.loads(info.read_text())["episodes"] if info.exists() else []
+
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)  # its own group: the signal reaches it and its workers only
-    info = out / "eval_info.json"
-    deadline = time.monotonic() + 240
-    while not info.exists() and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert proc.poll() is None, "the evaluation ended before it could be interrupted"
+    first = tmp_path / "first"
+    proc = subprocess.Popen(command(first, seeds[:2]), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)  # its own group: the signal reaches it and its workers only
+    # both free episodes through, and each worker waiting inside one of the next (300 s: a bound, not a pace)
+    waiting = wait_until(lambda: proc.poll() is not None
+                         or (len(episodes()) == 2 and len(started_seeds(first) - set(seeds[:2])) == 2), 300)
+    assert proc.poll() is None, f"the evaluation ended before the signal: {proc.communicate()[1]}"
+    assert waiting, f"the evaluation never reached its waiting episodes: {episodes()}, {started_seeds(first)}"
     os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does
     _, err = proc.communicate(timeout=120)
-    kept = json.loads(info.read_text())["episodes"]
-    if proc.returncode == 0:
-        pytest.skip("the machine ran all 12 episodes before the signal arrived")
-    assert proc.returncode == 130 and "interrupted" in err
-    assert 1 <= len(kept) < 12
+    assert proc.returncode == 130 and "interrupted" in err, err
+    kept = episodes()
+    assert sorted(e["seed"] for e in kept) == sorted(seeds[:2])  # the finished ones, in a complete file
 
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    again = tmp_path / "again"
+    rerun = command(again)
+    (again / "open").touch()  # nothing waits now
+    res = subprocess.run(rerun, env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
-    episodes = json.loads(info.read_text())["episodes"]
-    assert len(episodes) == 12 and len({e["seed"] for e in episodes}) == 12
-    assert {e["seed"]: e["wall_s"] for e in kept}.items() <= {e["seed"]: e["wall_s"] for e in episodes}.items()
+    final = episodes()
+    assert sorted(e["seed"] for e in final) == sorted(seeds)
+    # the rerun played the ten missing episodes alone and kept the finished ones as they were
+    assert started_seeds(again) == set(seeds[2:])
+    assert all(e in final for e in kept)
 
 
 def test_millions_of_episodes_are_planned_as_they_run(tmp_path):

@@ -95,17 +95,26 @@ def test_served_checkpoint_matches_the_direct_call_and_drives_deploy(run_dir, po
         assert client.info["chunk_size"] == 16 and client.info["resolution"] == policy.resolution
         client.reset(seed=9)
         served = client.act(obs)
-        np.testing.assert_allclose(served, direct, rtol=0, atol=1e-6)  # the whole chunk comes back
+        # the whole chunk comes back, equal but for the rounding of the server's own thread count
+        np.testing.assert_allclose(served, direct, rtol=1e-5, atol=1e-6)
         # A step folder still has its training heads: their future depth and classes come along.
         aux = client.last_aux
         assert aux is not None and aux["depth"].ndim == 3 and aux["seg"].shape == aux["depth"].shape
 
         logger = DeployLogger(str(rrd))
+        reported = []  # the server's latency of each request, as its reply carried it
+
+        def act(observation, real=client.act):
+            chunk = real(observation)
+            reported.append(client.last_latency_s)
+            return chunk
+
+        client.act = act
         report = run_deploy(TASK, "base", episode_seed(0, 0, "eval"), client, logger=logger,
                             resolution=policy.resolution, max_steps=7, realtime=False, label=str(run_dir))
         logger.close()
     assert report.steps == 7 and len(report.roundtrip_s) == 2  # 5 + 2 actions
-    assert all(r >= i for r, i in zip(report.roundtrip_s, report.inference_s))
+    assert report.inference_s == reported[1:]  # the server's own latencies (the warm-up request first)
 
     from rerun.chunk import RrdReader
 
@@ -135,7 +144,10 @@ def test_cli_compares_a_checkpoint_and_the_expert_on_identical_seeds(run_dir, tm
     seeds = {label: sorted(e["seed"] for e in info["episodes"] if e["policy"] == label) for label in ("expert", str(run_dir))}
     assert seeds["expert"] == seeds[str(run_dir)] and len(seeds["expert"]) == 2
     ck = [e for e in info["episodes"] if e["policy"] == str(run_dir)]
-    assert all(e["inferences"] == 2 and e["latency_ms_median"] > 0 for e in ck)
+    # the latencies are those of the two calls, whose sum is the time inside the policy
+    for e in ck:
+        assert e["inferences"] == 2 and e["latency_ms_mean"] == pytest.approx(1e3 * e["policy_s"] / 2)
+        assert e["latency_ms_median"] == pytest.approx(e["latency_ms_mean"])  # of two values, their mean
     assert info["policies"][str(run_dir)]["chunk_size"] == 16
     assert info["policies"][str(run_dir)]["n_action_steps"] == 5  # what ran of each chunk, as the file has always said
     assert info["config"]["resolution"] == 48  # taken from the checkpoint, not the default 96

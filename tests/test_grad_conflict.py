@@ -11,6 +11,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from fakes import Ticks
 from geosem_cli.main import app
 from model.training import checkpoint as ckpt
 from model.training import gradconflict as GC
@@ -61,13 +62,16 @@ def cos(x, y) -> float:
     return float(x @ y / (x.norm() * y.norm()))
 
 
-def test_the_logged_cosines_and_norms_are_the_analytic_ones():
+def test_the_logged_cosines_and_norms_are_the_analytic_ones(monkeypatch):
     m = TwoBlocks()
     gc = GC.GradConflict(m, WEIGHTS, every=3, surgery="none", seed=0, dist=Dist())
     g_act, g_rgb = analytic(m)
     assert gc.measures(3) and gc.measures(6) and not gc.measures(4)
+    monkeypatch.setattr(GC, "time", Ticks(tick=0.25))
     record = gc.backward(losses(m), step=3)
-    assert record["objectives"] == ["act", "rgb"] and record["step"] == 3 and record["seconds"] >= 0
+    assert record["objectives"] == ["act", "rgb"] and record["step"] == 3
+    # the measurement's seconds: the clock read before the gradients and after the statistics
+    assert record["seconds"] == 0.25 and gc.seconds == 0.25
     for b in range(2):
         assert record["blocks"][b]["cos"]["act-rgb"] == pytest.approx(cos(g_act[b], g_rgb[b]), abs=1e-12)
         assert record["blocks"][b]["norm"]["rgb"] == pytest.approx(float(g_rgb[b].norm()), abs=1e-12)
@@ -163,10 +167,15 @@ def _records(run_dir, stage):
 
 @pytest.fixture(scope="module")
 def runs(data, tmp_path_factory):
+    """4 steps without and with the measurement on every step, on a clock that moves 0.25 s per
+    reading (the trainer's and the measurement's): the measurement's seconds are known exactly."""
     root = tmp_path_factory.mktemp("runs")
-    return {name: (root / name, _run(root / name, data, **kw)) for name, kw in
-            (("off", {}), ("measured", {"grad_conflict_every": 1}),
-             ("defaults", {"grad_conflict_every": 0, "grad_surgery": "none"}))}
+    with pytest.MonkeyPatch.context() as patch:
+        clock = Ticks(tick=0.25)
+        patch.setattr(T, "time", clock)
+        patch.setattr(GC, "time", clock)
+        return {name: (root / name, _run(root / name, data, **kw)) for name, kw in
+                (("off", {}), ("measured", {"grad_conflict_every": 1}))}
 
 
 def _state(run_dir):
@@ -200,16 +209,20 @@ def test_measuring_every_step_changes_no_weight_no_optimizer_state_and_no_random
     assert set(last["trunk"]["cos"]) == set(GC.pair_names(last["objectives"]))
     assert all(c is None or -1 <= c <= 1 for r in recs for c in r["trunk"]["cos"].values())
     assert all(last["trunk"]["norm"][k] > 0 for k in last["objectives"])  # all four reach the trunk by step 4
-    assert 0 < last["fraction"] < 1 and last["total_s"] == pytest.approx(sum(r["seconds"] for r in recs))
+    # each measurement lies between two readings of the clock; the loop's time holds them all
+    assert [r["seconds"] for r in recs] == [0.25] * 4 and last["total_s"] == 1.0 and 0 < last["fraction"] < 1
     assert summary.grad_conflict["measurements"] == 4
     final = _records(measured, "summary")[-1]
-    assert final["grad_conflict_seconds"] == pytest.approx(last["total_s"])
+    assert final["grad_conflict_seconds"] == 1.0
     assert not _records(off, "grad_conflict") and "grad_conflict_seconds" not in _records(off, "summary")[-1]
 
 
 def test_without_either_option_training_never_reaches_the_gradient_conflict_code(runs, data, tmp_path, monkeypatch):
-    (off, _), (defaults, _) = runs["off"], runs["defaults"]
-    assert _equal(_state(off)[0], _state(defaults)[0])  # the options at their defaults: the same weights
+    off, _ = runs["off"]
+    # the options at their defaults: the run "off" is the very run they would give (its config,
+    # hence its weights: "again" below shows such a run bit-identical)
+    explicit = tiny_config(data, steps=4, ae_steps=2, ckpt_every=4, grad_conflict_every=0, grad_surgery="none")
+    assert json.loads((off / "config.json").read_text())["train"] == json.loads(json.dumps(explicit.to_dict()["train"]))
 
     def reached(*a, **k):
         raise AssertionError("the gradient-conflict code ran")

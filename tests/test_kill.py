@@ -122,13 +122,18 @@ def test_a_worker_exits_when_its_parent_dies():
     assert wait_until(lambda: not alive({child}), GRACE_S)
 
 
-def test_one_random_kill_per_long_job_leaves_no_process_and_no_corrupt_output(tmp_path):
+def test_one_random_kill_per_long_job_leaves_no_process_and_no_corrupt_output(tmp_path, tiny_dataset, tiny_run,
+                                                                             monkeypatch):
     """The light version of bench/kill_points.py (10 points per job there): train, eval and
-    deploy-sim each killed once at a random point, then checked and continued."""
+    deploy-sim each killed once at a random point, then checked and continued. The dataset train
+    reads and the checkpoint deploy-sim serves are the session's (tests/conftest.py), not
+    collected and trained again by the script."""
     sys.path.insert(0, str(Path(__file__).parent.parent / "bench"))
-    from kill_points import main
+    import kill_points
 
-    figures = main(["--points", "1", "--jobs", "train,eval,deploy-sim", "--seed", "1", "--workdir", str(tmp_path)])
+    monkeypatch.setattr(kill_points, "prepare", lambda work, needed: {"data": tiny_dataset, "checkpoint": tiny_run[0]})
+    figures = kill_points.main(["--points", "1", "--jobs", "train,eval,deploy-sim", "--seed", "1",
+                                "--workdir", str(tmp_path)])
     assert set(figures) == {"train", "eval", "deploy-sim"}
     for name, t in figures.items():
         assert t["surviving"] == 0 and t["corrupt"] == 0, (name, t)

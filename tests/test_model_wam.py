@@ -580,25 +580,29 @@ def _loss_and_grads(model, batch):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
-def test_the_compiled_blocks_equal_eager(backend):
+def test_the_compiled_blocks_equal_eager():
     """train.compile (model/training/train.py compile_blocks): the same loss and gradients as eager, from
-    the same noise draws (they stay eager). aot_eager traces the graphs as inductor does (the
-    real-arithmetic RoPE included) without generating code; inductor also generates it. About a
-    minute each on this small model."""
+    the same noise draws (they stay eager). aot_eager captures the forward and backward graphs as
+    inductor does (the real-arithmetic RoPE included) without generating code: what the compile
+    changes in the step is tested here, inductor's code generation on the policy's graphs
+    (test_train_policy.py). Two blocks, the first and the last, which compile to different graphs."""
     import copy
 
     from model.training.train import compile_blocks
 
     torch._dynamo.reset()
-    cfg = small_cfg("geosem")
+    torch._dynamo.utils.counters.clear()
+    cfg = small_cfg("geosem", depth=2, dense=dict(features=8, reassemble_channels=(4, 4)))
+    torch.manual_seed(0)
     model = randomize(GeoSemWAM(cfg))
     batch = make_batch(cfg)
     compiled = copy.deepcopy(model)
-    compile_blocks(compiled, backend=backend)
+    compile_blocks(compiled, backend="aot_eager")
     loss, grads = _loss_and_grads(model, batch)
     c_loss, c_grads = _loss_and_grads(compiled, batch)
-    assert c_loss == pytest.approx(loss, abs=1e-5)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 2  # both blocks really ran compiled
+    # float32 rounding of another summation order: a few units in the last place of the loss
+    assert c_loss == pytest.approx(loss, rel=1e-6, abs=1e-6)
     assert grads.keys() == c_grads.keys()
     for name in grads:
         torch.testing.assert_close(c_grads[name], grads[name], atol=1e-5, rtol=1e-4, msg=name)

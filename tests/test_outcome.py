@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.env import make_env
+from fakes import state_only_env
 from sim.experts import ScriptedExpert, pick_and_place, script_pick_place
 from sim.loop import run_loop
 from sim.outcome import Reason
@@ -12,8 +12,8 @@ from sim.seeds import episode_seed
 
 
 def small_env(task):
-    # the classifier reads object poses and contacts, not pixels: the smallest images keep this fast
-    return make_env(task, "base", 16, cameras=("third",), modalities=("rgb",))
+    # the classifier reads object poses and contacts, not pixels: no rendering keeps this fast
+    return state_only_env(task)
 
 
 class Scripted:

@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow  # minutes of multi-process or trained-checkpoint 
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tiny_dataset, tmp_path_factory):
+def preset_run(tiny_dataset, tmp_path_factory):
     """A tiny-preset run trained for a handful of steps at the dataset's 48 px (a real checkpoint
     with the real loader, autoencoder and video expert; the numbers it gives are not meaningful)."""
     from model.training import train as T
@@ -42,10 +42,10 @@ def cfg(**kw):
     return P.ProbeConfig(**(base | kw))
 
 
-def test_real_checkpoint_tokens_cached_and_better_than_noise(tiny_run, tiny_dataset, tmp_path):
+def test_real_checkpoint_tokens_cached_and_better_than_noise(preset_run, tiny_dataset, tmp_path):
     cache = tmp_path / "cache"
     quiet = dict(progress=False, log=lambda m: None)
-    first = P.run_probe([tiny_run], tiny_dataset, tmp_path / "a", cfg(), cache_dir=cache, **quiet)
+    first = P.run_probe([preset_run], tiny_dataset, tmp_path / "a", cfg(), cache_dir=cache, **quiet)
     ck = first["checkpoints"][0]
     assert ck["num_layers"] == 4 and ck["figure_layer"] == 2
     assert ck["token_grid"] == [3, 6]  # 48 x 96 mosaic / (8 x 2)
@@ -55,7 +55,7 @@ def test_real_checkpoint_tokens_cached_and_better_than_noise(tiny_run, tiny_data
     assert entry["cluster"]["tokens_kept"] > 0
 
     # A second probe of the same checkpoint reads the cache, and the recipe reproduces itself.
-    second = P.run_probe([tiny_run], tiny_dataset, tmp_path / "b", cfg(), cache_dir=cache, **quiet)
+    second = P.run_probe([preset_run], tiny_dataset, tmp_path / "b", cfg(), cache_dir=cache, **quiet)
     assert not second["checkpoints"][0]["extracted"]
     assert second["checkpoints"][0]["layers"] == ck["layers"]
 
@@ -73,11 +73,11 @@ def test_real_checkpoint_tokens_cached_and_better_than_noise(tiny_run, tiny_data
     assert real_m["abs_rel"] < noise_m["abs_rel"], (real_m, noise_m)
 
 
-def test_cli_on_real_checkpoint(tiny_run, tiny_dataset, tmp_path):
+def test_cli_on_real_checkpoint(preset_run, tiny_dataset, tmp_path):
     from geosem_cli.main import app
 
     runner = CliRunner()
-    base = ["probe", str(tiny_run), "--data", str(tiny_dataset), "--out", str(tmp_path / "o"), "--samples", "24",
+    base = ["probe", str(preset_run), "--data", str(tiny_dataset), "--out", str(tmp_path / "o"), "--samples", "24",
             "--steps", "20", "--depth-height", "24", "--cache", str(tmp_path / "cache"), "--no-progress"]
     r = runner.invoke(app, base + ["--layer", "9"])
     assert r.exit_code == 2 and "0..3" in r.output, r.output
@@ -89,14 +89,14 @@ def test_cli_on_real_checkpoint(tiny_run, tiny_dataset, tmp_path):
     assert (tmp_path / "o" / "probe_depth.png").is_file() and (tmp_path / "o" / "probe_clusters.png").is_file()
 
 
-def test_batched_extraction_equals_one_observation_at_a_time(tiny_run, tiny_dataset):
+def test_batched_extraction_equals_one_observation_at_a_time(preset_run, tiny_dataset):
     """Batching (and padding instructions of different lengths) must not change a token: each
     must be what the deployed policy computes for that observation alone."""
     info = schema.validate(tiny_dataset)
     samples = P.select_samples(info, 6, 0.5, 0)
     obs = P.read_observations(info.path, samples, info.cameras)
     obs[0] = dict(obs[0], instruction="pick up the cube and lift it well above the table, slowly")
-    ex = P.TokenExtractor(tiny_run)
+    ex = P.TokenExtractor(preset_run)
     batched, grid = ex.extract(obs, [1, 3], batch=6)
     single, _ = ex.extract(obs, [1, 3], batch=1)
     assert grid == (3, 6) and batched[1].shape == (6, 18, 128)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sim.env import make_env
+from fakes import state_only_env
 from sim.seeds import episode_seed
 
 
@@ -20,8 +20,8 @@ def run(env, policy, seed):
 
 
 def small_env(task, scene):
-    # The experts read the simulator state, not pixels: the smallest images keep this fast.
-    return make_env(task, scene, 16, cameras=("third",), modalities=("rgb",))
+    # The experts read the simulator state, not pixels: no rendering keeps this fast.
+    return state_only_env(task, scene)
 
 
 @pytest.mark.parametrize(

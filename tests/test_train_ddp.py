@@ -43,26 +43,41 @@ def _setup(cfg, path, dist):
 
 
 def _worker(rank, world, port, cfg, path, out):
+    """One rank of the pair that serves every test here (starting the processes is the slow
+    part): the step's gradient, the gradient-conflict workload, the time-limit answers."""
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
                       LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
     dist = init_distributed("cpu")
+    results = {"grads": _step_gradient(rank, cfg, path, dist), "conflict": _conflict_workload(rank, cfg, path, dist),
+               "time_limit": _time_limit_answers(rank, dist)}
+    torch.save(results, out / f"rank{rank}.pt")
+    torch.distributed.destroy_process_group()
+
+
+@pytest.fixture(scope="module")
+def gloo(tmp_path_factory):
+    """(config, dataset, {rank: what _worker returned}) of two gloo processes, started once."""
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("ddp")
+    path = write_synthetic(out / "d.hdf5", episodes=5)
+    cfg = tiny_config(path, ae_steps=0)
+    mp.start_processes(_worker, args=(2, _free_port(), cfg, path, out), nprocs=2, join=True, start_method="spawn")
+    return cfg, path, {rank: torch.load(out / f"rank{rank}.pt") for rank in range(2)}
+
+
+def _step_gradient(rank, cfg, path, dist):
+    """The gradient of one DDP step from the seeded initialization."""
     data, wam, opt, sampler = _setup(cfg, path, dist)
     model = wrap_ddp(wam, dist, "cpu")
     torch.manual_seed(SEED * 1000 + 1 + rank)  # as T.run seeds each rank's noise
     T.forward_backward(model, opt, to_torch(data.batch(sampler.next()), "cpu"), dist)
-    if rank == 0:
-        torch.save({n: p.grad for n, p in wam.named_parameters() if p.grad is not None}, out)
-    torch.distributed.destroy_process_group()
+    return {n: p.grad for n, p in wam.named_parameters() if p.grad is not None}
 
 
-def test_two_gloo_processes_match_the_single_process_gradient(tmp_path):
-    torch.set_num_threads(1)
-    path = write_synthetic(tmp_path / "d.hdf5", episodes=5)
-    cfg = tiny_config(path, ae_steps=0)
-    out = tmp_path / "ddp_grads.pt"
-    mp.start_processes(_worker, args=(2, _free_port(), cfg, path, out), nprocs=2, join=True, start_method="spawn")
-    ddp = torch.load(out)
+def test_two_gloo_processes_match_the_single_process_gradient(gloo):
+    cfg, path, ranks = gloo
+    ddp = ranks[0]["grads"]
 
     # One process, the same global batch, each half with the noise stream of the rank that owns it
     data, wam, opt, sampler = _setup(cfg, path, Dist())
@@ -95,13 +110,10 @@ def _perturb(wam):
             p.add_(0.05 * torch.randn(p.shape, generator=g))
 
 
-def _conflict_worker(rank, world, port, cfg, path, out):
+def _conflict_workload(rank, cfg, path, dist):
+    """The gradients and records of one step plain, measured and with PCGrad, from perturbed weights."""
     from model.training.gradconflict import GradConflict
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
-                      LOCAL_RANK=str(rank))
-    torch.set_num_threads(1)
-    dist = init_distributed("cpu")
     data, wam, opt, sampler = _setup(cfg, path, dist)
     _perturb(wam)
     model = wrap_ddp(wam, dist, "cpu")
@@ -116,21 +128,14 @@ def _conflict_worker(rank, world, port, cfg, path, out):
         o = T.forward_backward(wam if name == "pcgrad" else model, opt, batch, dist, conflict=conflict, step=1)
         result[name] = o.get("grad_conflict")
         grads[name] = {n: p.grad.clone() for n, p in wam.named_parameters() if p.grad is not None}
-    if rank == 0:
-        torch.save({"grads": grads, "records": result}, out)
-    torch.distributed.destroy_process_group()
+    return {"grads": grads, "records": result}
 
 
-def test_pcgrad_and_the_measurement_under_two_gloo_processes_equal_one_process(tmp_path):
+def test_pcgrad_and_the_measurement_under_two_gloo_processes_equal_one_process(gloo):
     from model.training.gradconflict import GradConflict, conflict_stats, objective_gradients, pcgrad, surgery_generator
 
-    torch.set_num_threads(1)
-    path = write_synthetic(tmp_path / "d.hdf5", episodes=5)
-    cfg = tiny_config(path, ae_steps=0)
-    out = tmp_path / "ddp_conflict.pt"
-    mp.start_processes(_conflict_worker, args=(2, _free_port(), cfg, path, out), nprocs=2, join=True,
-                       start_method="spawn")
-    ddp = torch.load(out)
+    cfg, path, ranks = gloo
+    ddp = ranks[0]["conflict"]
 
     # One process: each half with its rank's noise, each objective's gradient averaged over the halves
     data, wam, opt, sampler = _setup(cfg, path, Dist())
@@ -187,18 +192,13 @@ def test_pcgrad_and_the_measurement_under_two_gloo_processes_equal_one_process(t
 # --- `geosem train --for-minutes` under DDP (model/training/train.py _out_of_time)
 
 
-def _clock_worker(rank, world, port, out):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
-                      LOCAL_RANK=str(rank))
-    dist = init_distributed("cpu")
+def _time_limit_answers(rank, dist):
     # rank 0's deadline has passed, rank 1's never will: rank 0 decides, at multiples of `every` only
     deadline = 0.0 if rank == 0 else float("inf")
-    answers = [T._out_of_time(deadline, dist, "cpu", step, every=5) for step in (3, 5, 7, 10)]
-    torch.save(answers, out / f"rank{rank}.pt")
-    torch.distributed.destroy_process_group()
+    return [T._out_of_time(deadline, dist, "cpu", step, every=5) for step in (3, 5, 7, 10)]
 
 
-def test_under_ddp_the_ranks_agree_on_the_time_limit_and_ask_every_log_every_steps(tmp_path):
-    mp.start_processes(_clock_worker, args=(2, _free_port(), tmp_path), nprocs=2, join=True, start_method="spawn")
+def test_under_ddp_the_ranks_agree_on_the_time_limit_and_ask_every_log_every_steps(gloo):
+    _, _, ranks = gloo
     for rank in range(2):
-        assert torch.load(tmp_path / f"rank{rank}.pt") == [False, True, False, True]
+        assert ranks[rank]["time_limit"] == [False, True, False, True]

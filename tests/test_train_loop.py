@@ -8,27 +8,18 @@ import math
 import numpy as np
 import pytest
 import torch
-from fakes import TINY_MODEL
+from fakes import TINY_MODEL, TINY_TRAIN, tiny_config
 from test_data_pipeline import write_synthetic
 
 from geosem_common import schema
 from model.training import checkpoint as ckpt
 from model.training import train as T
 from model.training.distributed import Dist
-from model.training.runconfig import RunConfig, add_layout, resolve_run_config
+from model.training.runconfig import RunConfig
 from model.network.wam import GeoSemWAM
 from model.training.wam_data import prepare_data, to_torch
 
 torch.set_num_threads(1)
-
-TINY_TRAIN = {"steps": 12, "ae_steps": 10, "batch_size": 8, "ae_batch_size": 8, "log_every": 1, "val_every": 1000,
-              "ckpt_every": 6, "val_windows": 16, "lr": 1e-3, "ae_lr": 2e-3, "num_threads": 1}
-
-
-def tiny_config(data, variant="geosem", **train):
-    overrides = {f"model.{k}": v for k, v in TINY_MODEL.items()}
-    overrides.update({f"train.{k}": v for k, v in {**TINY_TRAIN, **train}.items()})
-    return add_layout(resolve_run_config([data], variant, "tiny", None, overrides))
 
 
 def wam_records(run_dir, split=None):
@@ -70,10 +61,10 @@ def test_training_lowers_every_loss_term(geosem_run):
     assert all({"rgb", "geo", "sem", "act", "lr", "samples_per_s"} <= set(r) for r in train)
 
 
-def test_run_folder_layout_and_stats(geosem_run):
-    run_dir, summary = geosem_run
+def test_run_folder_layout_and_stats(tiny_run):
+    run_dir, summary = tiny_run
     last = ckpt.last_step_folder(run_dir)
-    assert last.name == "step_0000040" and summary.checkpoint == last
+    assert last.name == "step_0000006" and summary.checkpoint == last
     for name in ckpt.REQUIRED + (ckpt.TRAINING_STATE,):
         assert (last / name).is_file()
     stats = json.loads((last / ckpt.STATS).read_text())
@@ -81,7 +72,7 @@ def test_run_folder_layout_and_stats(geosem_run):
     assert len(stats["latent_mean"]) == TINY_MODEL["autoencoder"]["latent_channels"]
     assert set(stats["split"]["train"]).isdisjoint(stats["split"]["val"]) and stats["split"]["val"]
     saved = json.loads((run_dir / "config.json").read_text())
-    assert saved["layout"]["cameras"] == list(schema.CAMERAS) and saved["train"]["steps"] == 40
+    assert saved["layout"]["cameras"] == list(schema.CAMERAS) and saved["train"]["steps"] == 6
     # the file says how the 48 px data meets the 32 px network
     assert saved["layout"]["image_resize"] == "downsampled (area) from the data's 48x48 to model.image_size 32x32 per camera"
     assert (run_dir / "export" / ckpt.MODEL).is_file() and not (run_dir / "export" / ckpt.TRAINING_STATE).exists()
@@ -225,10 +216,17 @@ def test_plain_loss_does_not_depend_on_future_frames_but_trains_the_video_expert
     assert any(n.startswith("blocks.0.video.") and g.abs().sum() > 0 for n, g in grads.items())
 
 
-def test_a_reused_autoencoder_gives_bit_identical_latents(data, tmp_path):
+@pytest.fixture(scope="module")
+def rgb_run(data, tmp_path_factory):
+    """A 2-step rgb run whose stage 1 the next runs reuse (`--autoencoder RUN`)."""
+    run_dir = tmp_path_factory.mktemp("rgb") / "rgb"
+    T.run(run_dir, tiny_config(data, "rgb", steps=2, ckpt_every=2), progress=False)
+    return run_dir
+
+
+def test_a_reused_autoencoder_gives_bit_identical_latents(data, rgb_run, tmp_path):
     """`--autoencoder RUN`: stage 1 of another run, with its latent statistics, not a new one."""
-    first = tmp_path / "rgb"
-    T.run(first, tiny_config(data, "rgb", steps=2, ckpt_every=2), progress=False)
+    first = rgb_run
     second = tmp_path / "geosem"
     T.run(second, tiny_config(data, "geosem", steps=2, ckpt_every=2, ae_steps=0, autoencoder_from=str(first)),
           progress=False)
@@ -247,12 +245,10 @@ def test_a_reused_autoencoder_gives_bit_identical_latents(data, tmp_path):
     assert np.array_equal(a, np.load(second / "cache" / "latents.npy"))
 
 
-def test_an_autoencoder_for_other_images_is_refused(data, tmp_path):
+def test_an_autoencoder_for_other_images_is_refused(data, rgb_run, tmp_path):
     from model.training.overrides import ConfigError
 
-    first = tmp_path / "rgb"
-    T.run(first, tiny_config(data, "rgb", steps=1, ckpt_every=1), progress=False)
-    other = tiny_config(data, "rgb", steps=1, autoencoder_from=str(first))
+    other = tiny_config(data, "rgb", steps=1, autoencoder_from=str(rgb_run))
     other.model.image_size = (48, 48)
     with pytest.raises(ConfigError, match=r"trained with image_size \[32, 32\], but this run has \[48, 48\]"):
         T.run(tmp_path / "other", other, progress=False)

@@ -8,24 +8,23 @@ import numpy as np
 import pytest
 import torch
 
+from fakes import Ticks
 from geosem_common import schema
 from geosem_common.policy import Policy
+from model.policy import policy as policy_module
 from model.training import checkpoint as ckpt
-from model.training import train as T
 from model.training.distributed import Dist
 from model.policy.policy import WAMPolicy
 from model.training.runconfig import RunConfig
 from model.training.wam_data import prepare_data
-from test_train_loop import tiny_config
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def trained(tiny_dataset, tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("policy") / "run"
-    T.run(run_dir, tiny_config(tiny_dataset, steps=6, ckpt_every=6), progress=False)
-    return run_dir, tiny_dataset
+def trained(tiny_run, tiny_dataset):
+    """The session's tiny run (tests/conftest.py: 6 steps on 4 collected easy-pick episodes)."""
+    return tiny_run[0], tiny_dataset
 
 
 def observation(path, demo="demo_0", t=3):
@@ -36,18 +35,22 @@ def observation(path, demo="demo_0", t=3):
         return obs, g["actions"][t]
 
 
-def test_policy_loads_every_checkpoint_form_and_follows_the_protocol(trained):
+def test_policy_loads_every_checkpoint_form_and_follows_the_protocol(trained, monkeypatch):
     run_dir, data = trained
     obs, _ = observation(data)
     for path in (run_dir, ckpt.last_step_folder(run_dir), run_dir / "export"):
         policy = WAMPolicy(path)
-        assert isinstance(policy, Policy)
+        assert isinstance(policy, Policy) and policy.last_latency_s is None
         policy.reset()
+        clock = Ticks(tick=0.25)
+        monkeypatch.setattr(policy_module, "time", clock)
         chunk = policy.act(obs)
         # the whole chunk: how much of it runs is the episode loop's choice
         assert chunk.shape == (policy.chunk_size, schema.ACTION_DIM) == (8, schema.ACTION_DIM)
         assert chunk.dtype == np.float32
-        assert policy.last_latency_s > 0
+        # the latency is the clock's time across the whole call: one reading before, one after
+        assert clock.readings == 2 and policy.last_latency_s == 0.25
+        monkeypatch.undo()
 
 
 def test_inference_inputs_equal_the_training_inputs(trained):
@@ -84,18 +87,23 @@ def test_predicted_chunk_is_the_unnormalized_model_output_for_the_same_noise(tra
 
 @pytest.mark.slow
 def test_the_compiled_policy_gives_eager_chunks_for_every_instruction_length(trained):
-    # inductor compiles the tiny run's graphs once (about two minutes on a fresh cache), with the
-    # instruction's length symbolic: instructions of other lengths reuse them
+    """The suite's one inductor test: the policy's own compile options (the C++ wrapper), its code
+    generated and run. inductor compiles the tiny run's graphs once, with the instruction's length
+    symbolic: instructions of other lengths reuse them. Two sampling steps, not the default ten:
+    the loop is unrolled into the graph, and ten took over two minutes to compile on a fresh cache
+    (two: under one), for the same code."""
     run_dir, data = trained
     torch._dynamo.reset()
     torch._dynamo.utils.counters.clear()
-    eager, compiled = WAMPolicy(run_dir), WAMPolicy(run_dir, compile=True)
-    assert compiled.compile_s > 0 and compiled.last_latency_s is None
+    eager, compiled = WAMPolicy(run_dir, steps=2), WAMPolicy(run_dir, steps=2, compile=True)
+    assert compiled.compile_s is not None and eager.compile_s is None
+    assert compiled.last_latency_s is None  # the compiling call on a blank observation is no chunk
     obs, _ = observation(data)
     for instruction in ("pick up the red cube and put it in the bowl", "pick up the ball", obs["instruction"]):
         obs["instruction"] = instruction
         noise = torch.randn(1, 8, schema.ACTION_DIM)
-        np.testing.assert_allclose(compiled.predict_chunk(obs, noise), eager.predict_chunk(obs, noise), atol=1e-5)
+        np.testing.assert_allclose(compiled.predict_chunk(obs, noise), eager.predict_chunk(obs, noise),
+                                   rtol=1e-5, atol=1e-5)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     assert graphs == 2  # the encoder and the sampling loop, each compiled once
 

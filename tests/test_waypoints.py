@@ -64,7 +64,8 @@ def test_the_waypoint_loss_trains_the_pathway_and_needs_the_pathway():
     batch = {**make_batch(cfg, B=2), "pixels": x["pixels"], "waypoints": torch.rand(2, 6) * 2 - 1,
              "waypoints_ahead": ahead}
     out = model(batch)
-    assert out["way"] > 0
+    error = (model.waypoints()(model.pixel_encoder.encode(x["pixels"])[1]) - batch["waypoints"]) ** 2  # (B, 6)
+    assert out["way"].item() == pytest.approx(error.view(2, 2, 3).mean(-1)[ahead].mean().item(), rel=1e-6)  # 3 ahead
     # the loss averages the waypoints still ahead: what lies behind changes nothing
     moved = {**batch, "waypoints": batch["waypoints"].clone()}
     moved["waypoints"][1, :3] += 5.0  # sample 1's grasp is behind it
