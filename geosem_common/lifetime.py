@@ -3,6 +3,8 @@
     with sigterm_as_interrupt():          # `kill PID` unwinds like Ctrl-C: finally blocks run
         for ...:
             raise_if_interrupted()        # once per iteration of a long loop (see below)
+    with interrupts_deferred():           # a loop that waits inside a library's locks
+        while ...: raise_if_interrupted(); wait(timeout)
     watch_parent(parent_pid)              # in a worker: exit as soon as the parent is gone
     tmp = partial_path(out)               # .out.partial-<pid>, renamed into place when complete
     remove_stale_partials(out)            # partial files of writers that no longer run
@@ -47,6 +49,31 @@ def raise_if_interrupted() -> None:
     if _pending.is_set():
         _pending.clear()
         raise KeyboardInterrupt
+
+
+def _defer_interrupt(signum, frame):
+    _pending.set()
+
+
+@contextlib.contextmanager
+def interrupts_deferred():
+    """Within the block, Ctrl-C and SIGTERM only mark an interrupt as pending, and the block's
+    loop raises it with raise_if_interrupted() (a loop that waits with a timeout).
+
+    For a loop that waits inside a library's locks, as multiprocessing.Pool's result iterator
+    does: a KeyboardInterrupt raised in there can leave a lock held, and the pool's terminate()
+    then waits on it forever. Outside the main thread the block runs unchanged.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, _defer_interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    raise_if_interrupted()  # one that came after the loop's last look
 
 
 def interrupt_handled() -> None:

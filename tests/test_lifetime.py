@@ -1,4 +1,5 @@
-"""SIGTERM handled like Ctrl-C, even when Python drops the interrupt it raises."""
+"""SIGTERM handled like Ctrl-C, even when Python drops the interrupt it raises; interrupts held
+back while a loop waits inside a library's locks."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import weakref
 
 import pytest
 
-from geosem_common.lifetime import interrupt_handled, raise_if_interrupted, sigterm_as_interrupt
+from geosem_common.lifetime import interrupt_handled, interrupts_deferred, raise_if_interrupted, sigterm_as_interrupt
 
 
 class _Thing:
@@ -56,3 +57,27 @@ def test_nothing_is_pending_after_the_block():
                 pass
     raise_if_interrupted()
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_deferred_interrupt_waits_for_the_loops_check(signum):
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts_deferred():
+            os.kill(os.getpid(), signum)
+            for _ in range(10_000):  # the handler has run by now, and raised nothing
+                pass
+            reached = True
+            raise_if_interrupted()
+            reached_after = True
+    assert reached and "reached_after" not in locals()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are restored
+    raise_if_interrupted()  # nothing left pending
+
+
+def test_an_interrupt_after_the_loops_last_check_is_raised_when_the_block_ends():
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(10_000):
+                pass
+    raise_if_interrupted()

@@ -366,10 +366,10 @@ def fake_geosem(tmp_path, monkeypatch):
 def test_a_sitting_ends_at_its_hours_and_the_same_command_continues(tmp_path, monkeypatch, fake_geosem):
     calls, terminated = fake_geosem
     out = tmp_path / "study"
-    a = _parse(["--out", str(out), "--hours", str(1.0 / 3600)])  # one second
-    s = runner.Study(a)
-    s.run("eval", ["eval", "0"])  # done within the second
+    runner.Study(_parse(["--out", str(out)])).run("eval", ["eval", "0"])  # an earlier sitting, no limit
     assert json.loads((out / "stages.json").read_text())["eval"]["commands"] == ["geosem eval 0"]
+    s = runner.Study(_parse(["--out", str(out), "--hours", str(1.0 / 3600)]))  # one second
+    assert s.stages["eval"]["commands"] == ["geosem eval 0"]  # this sitting continues the bookkeeping
     with pytest.raises(runner.PartOver):
         s.run("eval", ["eval", "60"])  # stopped by SIGTERM when the second is up
     assert terminated() == [["eval", "60"]] and calls() == [["eval", "0"], ["eval", "60"]]

@@ -13,7 +13,7 @@ import signal
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from geosem_common.lifetime import raise_if_interrupted, watch_parent
+from geosem_common.lifetime import interrupts_deferred, raise_if_interrupted, watch_parent
 from geosem_common.policy import EXPERT, RENDERED_MODALITIES, is_expert, observation_modalities
 from sim.env import CONTROL_HZ, make_env
 from sim.evaluation.config import EpisodeJob, EvalConfig
@@ -75,7 +75,7 @@ class EpisodeRunner:
 
 
 _RUNNER: EpisodeRunner | None = None
-POLL_S = 0.25  # how often the waiting parent looks for a lost interrupt (s)
+POLL_S = 0.25  # how often the waiting parent looks for an interrupt (s)
 
 
 def _worker_init(blob: bytes, threads: int, parent_pid: int | None = None) -> None:
@@ -109,16 +109,17 @@ def run_pool(jobs: Iterable[EpisodeJob], n_jobs: int, policies: dict, config: Ev
     ctx = mp.get_context("spawn")
     pool = ctx.Pool(workers, initializer=_worker_init, initargs=(blob, threads, os.getpid()))
     try:
-        results = pool.imap_unordered(_worker_run, jobs)
-        while True:
-            raise_if_interrupted()
-            try:
-                record = results.next(timeout=POLL_S)
-            except StopIteration:
-                break
-            except mp.TimeoutError:
-                continue
-            finished(record)
+        with interrupts_deferred():  # Ctrl-C is taken here, between waits, never inside the pool's locks
+            results = pool.imap_unordered(_worker_run, jobs)
+            while True:
+                raise_if_interrupted()
+                try:
+                    record = results.next(timeout=POLL_S)
+                except StopIteration:
+                    break
+                except mp.TimeoutError:
+                    continue
+                finished(record)
         pool.close()
     except BaseException:
         pool.terminate()
