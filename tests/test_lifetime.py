@@ -61,6 +61,7 @@ def test_nothing_is_pending_after_the_block():
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_a_deferred_interrupt_waits_for_the_loops_check(signum):
+    before = signal.getsignal(signum)  # the default, or SIG_IGN under a shell's background job
     with pytest.raises(KeyboardInterrupt):
         with interrupts_deferred():
             os.kill(os.getpid(), signum)
@@ -70,7 +71,7 @@ def test_a_deferred_interrupt_waits_for_the_loops_check(signum):
             raise_if_interrupted()
             reached_after = True
     assert reached and "reached_after" not in locals()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are restored
+    assert signal.getsignal(signum) == before  # the handlers are restored
     raise_if_interrupted()  # nothing left pending
 
 
