@@ -89,13 +89,13 @@ def test_predicted_chunk_is_the_unnormalized_model_output_for_the_same_noise(tra
 def test_the_compiled_policy_gives_eager_chunks_for_every_instruction_length(trained):
     """The suite's one inductor test: the policy's own compile options (the C++ wrapper), its code
     generated and run. inductor compiles the tiny run's graphs once, with the instruction's length
-    symbolic: instructions of other lengths reuse them. Two sampling steps, not the default ten:
+    symbolic: instructions of other lengths reuse them. One sampling step, not the default ten:
     the loop is unrolled into the graph, and ten took over two minutes to compile on a fresh cache
-    (two: under one), for the same code."""
+    (one: well under one), for the same code."""
     run_dir, data = trained
     torch._dynamo.reset()
     torch._dynamo.utils.counters.clear()
-    eager, compiled = WAMPolicy(run_dir, steps=2), WAMPolicy(run_dir, steps=2, compile=True)
+    eager, compiled = WAMPolicy(run_dir, steps=1), WAMPolicy(run_dir, steps=1, compile=True)
     assert compiled.compile_s is not None and eager.compile_s is None
     assert compiled.last_latency_s is None  # the compiling call on a blank observation is no chunk
     obs, _ = observation(data)
