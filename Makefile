@@ -14,7 +14,7 @@ setup: $(PY)
 test: $(PY)
 	$(PY) -m pytest tests
 
-test-fast: $(PY)  # the tier to run while working: everything not marked slow (about a minute)
+test-fast: $(PY)  # the tier to run while working: everything not marked slow (about 90 s)
 	$(PY) -m pytest tests -m "not slow"
 
 # The suite on the newest versions pyproject.toml allows (no constraints), in its own venv, so that
