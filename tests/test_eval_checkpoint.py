@@ -79,7 +79,6 @@ def test_checkpoint_episode_replays_identically(policy):
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
 
 
-@pytest.mark.slow  # a real server process; test_deploy.py's server-client test is the fast tier's
 def test_served_checkpoint_matches_the_direct_call_and_drives_deploy(run_dir, policy, tmp_path):
     """One server for both checks: starting one (torch import, checkpoint load) is the slow part."""
     from model.policy.policy import WAMPolicy
