@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from model.training import data as D  # noqa: E402
+from model.training.augment import AugmentSpec, augment_pixels  # noqa: E402
 from model.training.autoencoder_stage import mosaic_to_tensor  # noqa: E402
 from model.network.config import make_config  # noqa: E402
 from model.training.overrides import parse_overrides  # noqa: E402
@@ -51,10 +52,14 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=5e-4, help="AdamW's learning rate (the tiny preset's 5e-4)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a ModelConfig field")
+    ap.add_argument("--augment-color", type=float, default=0.0, help="train.augment_color (model/training/augment.py)")
+    ap.add_argument("--augment-color-share", type=float, default=1.0, help="train.augment_color_share")
+    ap.add_argument("--augment-conv", type=float, default=0.0, help="train.augment_conv")
     ap.add_argument("--eval", action="append", default=[], type=Path, metavar="DATA",
                     help="also report the error on every grasp-ahead frame of this dataset; repeatable")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    spec = AugmentSpec(args.augment_color, args.augment_color_share, args.augment_conv)
     torch.manual_seed(args.seed)
     cfg = make_config("tiny", "geosem", **{**PATHWAY, **parse_overrides(args.set)})
 
@@ -98,11 +103,12 @@ def main() -> None:
     opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, betas=(0.9, 0.95), weight_decay=0.01)
     rng = np.random.default_rng(args.seed)
     print(f"{len(train_eps)} training / {len(val_eps)} held-out episodes, {len(train)} / {len(val)} frames; "
-          f"lr {args.lr:g}, overrides {args.set or 'none'}")
+          f"lr {args.lr:g}, overrides {args.set or 'none'}, {spec}")
     t0 = time.perf_counter()
     for step in range(1, args.steps + 1):
         enc.train()
         pixels, vec, target, mask = batch(rng.choice(train, args.batch_size))
+        pixels = augment_pixels(pixels, spec, args.seed, step, len(cfg.cameras))
         loss = WaypointHead.prediction_loss(enc.encode(pixels, instruction=vec)[2], target, mask)
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -49,8 +49,19 @@ COLORS = {
 }
 
 # Mats per scene: the base mat is a muted grey-green; b1 a uniform yellow; b2 a blue-yellow
-# checker texture; d keeps the base mat on a raised table.
-MAT_RGBA = {"base": "0.36 0.42 0.38 1", "b1": "0.92 0.8 0.12 1", "d": "0.36 0.42 0.38 1"}
+# checker texture; d keeps the base mat on a raised table. The selection scenes (sim.tasks
+# SELECTION_SCENES), never evaluated in the reports: v1 a uniform mauve mat, v2 a dark mat with
+# light speckles, for choosing a lever's strength without looking at b1, b2 or d.
+MAT_RGBA = {"base": "0.36 0.42 0.38 1", "b1": "0.92 0.8 0.12 1", "d": "0.36 0.42 0.38 1",
+            "v1": "0.55 0.3 0.6 1"}
+MAT_TEXTURE = {
+    "b2": ('<texture name="mat_tex" type="2d" builtin="checker" width="256" height="256" '
+           'rgb1="0.12 0.25 0.8" rgb2="0.93 0.8 0.12"/>'
+           '<material name="mat_mat" texture="mat_tex" texrepeat="6 9"/>'),
+    "v2": ('<texture name="mat_tex" type="2d" builtin="flat" width="20" height="20" rgb1="0.3 0.22 0.15" '
+           'mark="random" random="0.35" markrgb="0.85 0.85 0.8"/>'
+           '<material name="mat_mat" texture="mat_tex" texrepeat="2 3"/>'),
+}
 
 
 @dataclass
@@ -181,10 +192,8 @@ def scene_mjcf(layout: EpisodeLayout) -> str:
     """The complete MJCF of one episode."""
     assets, robot_body, robot_extra = robot_mjcf(WRIST_CAMERA)
     top = layout.table_top
-    if layout.scene == "b2":
-        mat_material = ('<texture name="mat_tex" type="2d" builtin="checker" width="256" height="256" '
-                        'rgb1="0.12 0.25 0.8" rgb2="0.93 0.8 0.12"/>'
-                        '<material name="mat_mat" texture="mat_tex" texrepeat="6 9"/>')
+    if layout.scene in MAT_TEXTURE:
+        mat_material = MAT_TEXTURE[layout.scene]
         mat_attr = 'material="mat_mat"'
     else:
         mat_material = ""

@@ -20,6 +20,8 @@ from sim import scene as S
 from sim.scene import EpisodeLayout, ObjectSpec
 
 SCENES = ("base", "b1", "b2", "d")
+# Shifts for choosing a lever's strength (sim/scene.py), kept apart from the evaluated SCENES.
+SELECTION_SCENES = ("v1", "v2")
 
 PICKABLE = ("cube", "cylinder")
 OBJECT_COLORS = ("red", "green", "blue", "purple", "orange", "pink", "cyan")
@@ -186,8 +188,8 @@ def check_task(name: str) -> str:
 
 def check_scene(name: str) -> str:
     """The scene name itself, or a ValueError that names the scenes there are."""
-    if name not in SCENES:
-        raise ValueError(f"unknown scene {name!r}; expected one of {', '.join(SCENES)}")
+    if name not in SCENES + SELECTION_SCENES:
+        raise ValueError(f"unknown scene {name!r}; expected one of {', '.join(SCENES + SELECTION_SCENES)}")
     return name
 
 

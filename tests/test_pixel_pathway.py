@@ -71,11 +71,12 @@ def test_each_camera_gives_its_own_token_and_the_actions_follow_the_pixels():
     assert not torch.allclose(predict(model, x, x["pixels"]), predict(model, x, changed))
 
 
-def test_the_cached_path_equals_the_joint_pass_with_pixels():
-    """prefill's cache (the context K/V with the observation's tokens) gives the joint pass's
-    action velocity."""
+@pytest.mark.parametrize("fuse", ["none", "add", "replace"])
+def test_the_cached_path_equals_the_joint_pass_with_pixels(fuse):
+    """prefill's cache (the context K/V with the observation's tokens, and with pixel_fuse the
+    pathway's current-frame tokens) gives the joint pass's action velocity."""
     torch.manual_seed(0)
-    model = GeoSemWAM(config(pixel_widths=WIDTHS)).double()
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_fuse=fuse)).double()
     for p in model.parameters():
         p.data.add_(torch.randn_like(p) * 0.05)
     x = {k: (v.double() if v.is_floating_point() else v) for k, v in inputs(model.config).items()}
@@ -164,3 +165,56 @@ def test_training_reaches_the_pathway_and_the_policy_feeds_it_the_training_pixel
     # the training mosaic is kept as uint8: rounding is the only difference
     np.testing.assert_allclose(live.numpy(), batch["pixels"].numpy(), atol=1.01 / 255)
     assert policy.act(obs).shape == (policy.chunk_size, 10)
+
+
+def _training_batch(cfg, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    C, (h, w) = cfg.autoencoder.latent_channels, cfg.latent_size
+    H, W = cfg.mosaic_size
+    Ho, Wo = cfg.aux_size
+    K = cfg.future_frames
+    x = inputs(cfg, B, seed)
+    return {"latents": torch.randn(B, 1 + K, C, h, w, generator=g), "actions": torch.rand(B, cfg.chunk_size, cfg.action_dim, generator=g) * 2 - 1,
+            "state": x["state"], "text": x["text"], "text_mask": x["text_mask"], "pixels": x["pixels"],
+            "depth": torch.rand(B, K, Ho, Wo, generator=g) + 0.5,
+            "seg": torch.randint(0, cfg.num_classes, (B, K, Ho, Wo), generator=g),
+            "waypoints": torch.rand(B, 6, generator=g) * 2 - 1, "waypoints_ahead": torch.ones(B, 2, dtype=torch.bool)}
+
+
+@pytest.mark.parametrize("fuse", ["none", "add", "replace"])
+def test_the_world_model_losses_reach_the_pathway_convolutions_only_through_the_fuse(fuse):
+    """With pixel_detach the experts read the keypoints without their gradient; pixel_fuse is the
+    route by which the future video, depth and segmentation losses train the convolutions."""
+    torch.manual_seed(0)
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True, pixel_fuse=fuse))
+    for p in model.parameters():  # past the zero-initialised gates and maps
+        p.data.add_(torch.randn_like(p) * 0.05)
+    conv = model.pixel_encoder.encoders[0].features[0].weight
+    out = model(_training_batch(model.config))
+    for term in ("rgb", "geo", "sem"):
+        model.zero_grad(set_to_none=True)
+        out[term].backward(retain_graph=True)
+        reached = conv.grad is not None and conv.grad.abs().sum() > 0
+        assert reached == (fuse != "none"), term
+
+
+def test_no_dense_head_runs_at_inference_with_the_fuse(monkeypatch):
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_fuse="replace")).eval()
+    assert model.dense is not None and model.video_head is not None
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a training-only head ran at inference")
+
+    monkeypatch.setattr(model.dense, "forward", forbidden)
+    monkeypatch.setattr(model.dense, "losses", forbidden)
+    monkeypatch.setattr(model.video_head, "forward", forbidden)
+    x = inputs(model.config)
+    assert predict(model, x, x["pixels"]).shape == (2, model.config.chunk_size, model.config.action_dim)
+    assert not any(k.startswith("dense.") for k in model.inference_state_dict())
+
+
+def test_pixel_fuse_is_checked():
+    with pytest.raises(ValueError, match="pixel_fuse"):
+        config(pixel_widths=WIDTHS, pixel_fuse="concat")
+    with pytest.raises(ValueError, match="pixel_fuse needs the pixel pathway"):
+        config(pixel_fuse="add")

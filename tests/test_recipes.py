@@ -29,6 +29,9 @@ FROZEN = Path(__file__).parent / "data" / "paper_config.json"  # `geosem train`'
 # The options removed since that config was written, at the value every run then had.
 REMOVED = {"model.pixel_tokens": "keypoints", "model.pixel_input": "context", "model.pixel_jitter": 0.0,
            "train.pathway_clip": 0.0}
+# The options added since, at the default that trains as before they existed (tests/test_augment.py).
+ADDED = {"model.pixel_backbone": "conv", "model.pixel_fuse": "none", "train.augment_color": 0.0,
+         "train.augment_color_share": 1.0, "train.augment_conv": 0.0}
 # scripts/demo.sh's training command before the recipe named it (its --seed and --out apart).
 DEMO_ARGS = ["--steps", "3200", "--batch-size", "64", "image_size=[64,64]", "aux_size=[32,64]",
              "pixel_widths=[32,64,64]", "pixel_shift=2", "pixel_waypoints=1", "pixel_detach=true",
@@ -91,6 +94,7 @@ def test_the_paper_recipe_is_the_config_without_overrides_key_for_key(cli, data)
     frozen = dict(leaves(json.loads(FROZEN.read_text())))
     assert {k: frozen[k] for k in REMOVED} == REMOVED
     got = dict(leaves({k: saved[k] for k in ("variant", "preset", "model", "train")}))
+    assert {k: got.pop(k) for k in ADDED} == ADDED
     assert got == {k: v for k, v in frozen.items() if k not in REMOVED}
     # the library without a recipe layer: the same config, which records no recipe
     plain = _as_json(resolve_run_config([data], "geosem", "tiny").to_dict())
@@ -160,7 +164,8 @@ def test_a_config_written_before_recipes_loads_as_no_recipe_and_resumes_as_it_wa
     (run_dir / "config.json").write_text(json.dumps(old))
     cfg = resolve_for_resume(run_dir, overrides={"train.steps": 4000})
     assert cfg.recipe is None and "recipe" not in cfg.to_dict() and cfg.train.steps == 4000
-    assert dict(leaves(_as_json(cfg.to_dict()))) == {**{k: v for k, v in leaves(old) if k not in REMOVED}, "train.steps": 4000}
+    assert dict(leaves(_as_json(cfg.to_dict()))) == {**{k: v for k, v in leaves(old) if k not in REMOVED}, **ADDED,
+                                                     "train.steps": 4000}
     with pytest.raises(ConfigError, match="^--resume with recipe 'pathway', but the run was trained with no recipe$"):
         resolve_for_resume(run_dir, recipe="pathway")
 

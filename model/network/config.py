@@ -142,6 +142,8 @@ STATE_INPUTS = ("context", "token", "none")
 # Options a config.json of an earlier run may still hold, each with the one value this version
 # implements (what every run that left the option alone has): ModelConfig.from_dict drops such
 # a key and refuses any other value (docs/model.md, Inputs: "measured and not kept").
+PIXEL_FUSE = ("none", "add", "replace")
+PIXEL_BACKBONES = ("conv", "efficientnet-lite0", "efficientnet-lite0-frozen")
 REMOVED_MODEL_OPTIONS = {"pixel_tokens": "keypoints", "pixel_input": "context", "pixel_jitter": 0.0}
 
 
@@ -250,6 +252,16 @@ class ModelConfig:
     # Whether the pathway's convolutions are FiLM-conditioned on the instruction (ours), so that
     # its keypoints can find the object it names among others (model/network/pixel_encoder.py).
     pixel_film: bool = False
+    # A route from the world model into the pathway (ours): the pathway's last feature maps,
+    # pooled to the token grid, are added to the video expert's current-frame tokens ("add", a
+    # zero-initialised map) or replace the frozen latent's there ("replace"). The future video,
+    # depth and segmentation losses then train the convolutions the keypoints read; inference is
+    # still one cached pass. "none": the two meet only in the experts' cross-attention.
+    pixel_fuse: str = "none"
+    # The pathway's per-camera features (ours): "conv", its own stride-2 convolutions
+    # (pixel_widths); "efficientnet-lite0", the early ImageNet stages of EfficientNet-Lite0 from a
+    # registry package, fine-tuned, or "-frozen" (model/network/pretrained.py).
+    pixel_backbone: str = "conv"
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -293,6 +305,14 @@ class ModelConfig:
                              f"{', '.join(STATE_KEYS)}")
         if self.state_keys != STATE_KEYS and self.state_input == "none":
             raise ValueError("state_keys needs a state input (state_input is 'none')")
+        if self.pixel_fuse not in PIXEL_FUSE:
+            raise ValueError(f"pixel_fuse ({self.pixel_fuse!r}) must be one of {', '.join(PIXEL_FUSE)}")
+        if self.pixel_backbone not in PIXEL_BACKBONES:
+            raise ValueError(f"pixel_backbone ({self.pixel_backbone!r}) must be one of {', '.join(PIXEL_BACKBONES)}")
+        if self.pixel_backbone != "conv" and self.pixel_film:
+            raise ValueError("pixel_film conditions the pathway's own convolutions: it needs pixel_backbone 'conv'")
+        if self.pixel_fuse != "none" and not self.pixel_widths:
+            raise ValueError("pixel_fuse needs the pixel pathway (pixel_widths)")
         if self.pixel_shift < 0:
             raise ValueError(f"pixel_shift ({self.pixel_shift}) must be >= 0")
         self.pixel_waypoints = float(self.pixel_waypoints)

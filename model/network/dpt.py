@@ -194,14 +194,15 @@ class DenseHeads(nn.Module):
 
 
 @torch.no_grad()
-def dense_predictions(model, latent0, future, state, text, text_mask, pixels=None) -> dict[str, torch.Tensor]:
+def dense_predictions(model, latent0, future, state, text, text_mask, pixels=None, s_video=None) -> dict[str, torch.Tensor]:
     """A GeoSemWAM's heads on given future latents, in the dataset's units:
     {"depth": (B, K, Ho, Wo) m, "seg": (B, K, Ho, Wo) class ids}.
 
-    The future latents enter clean (noise level 0, the end point of denoising): validation feeds
-    the demonstration's, the policy its imagined ones. Empty when the model has no dense heads.
+    The future latents enter at noise level s_video (B,) (default 0: clean, the end point of
+    denoising, which training rarely samples); the caller noises them. Empty when the model has no
+    dense heads.
     """
-    pred = model.predict_dense(latent0, future, state, text, text_mask, pixels=pixels)
+    pred = model.predict_dense(latent0, future, state, text, text_mask, s_video=s_video, pixels=pixels)
     out = {}
     if "depth" in pred:
         out["depth"] = denormalize_depth(pred["depth"])  # (B, K, Ho, Wo) m

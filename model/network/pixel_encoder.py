@@ -34,6 +34,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import ModelConfig
+from .pretrained import CHANNELS as PRETRAINED_CHANNELS
+from .pretrained import EfficientNetLite0Stages
 from .waypoints import WaypointHead
 
 
@@ -120,16 +122,31 @@ class CameraEncoder(nn.Module):
     """(B, 3, H, W) in [0, 1] (and the instruction vector (B, text_dim) with FiLM) -> (B, 2K)
     keypoint coordinates of one camera."""
 
-    def __init__(self, widths: tuple[int, ...], keypoints: int, text_dim: int = 0):
+    def __init__(self, widths: tuple[int, ...], keypoints: int, text_dim: int = 0, backbone: str = "conv"):
         super().__init__()
-        self.features = conv_features(widths)
-        self.film = film_projection(widths, text_dim)
-        self.keypoints = nn.Conv2d(widths[-1], keypoints, 1)
+        self.pretrained = backbone != "conv"
+        if self.pretrained:  # ImageNet stages in place of the convolutions (model/network/pretrained.py)
+            self.features = EfficientNetLite0Stages(frozen=backbone.endswith("-frozen"))
+            self.film = None
+        else:
+            self.features = conv_features(widths)
+            self.film = film_projection(widths, text_dim)
+        self.keypoints = nn.Conv2d(feature_channels(widths, backbone), keypoints, 1)
         self.softmax = SpatialSoftmax()
 
-    def forward(self, x: torch.Tensor, instruction: torch.Tensor | None = None) -> torch.Tensor:
-        f = run_features(self.features, with_coords(x), _film(self.film, instruction))
+    def forward(self, x: torch.Tensor, instruction: torch.Tensor | None = None,
+                maps: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """maps: a list that the last stage's feature maps (B, widths[-1], h, w) are appended to."""
+        f = (self.features(x) if self.pretrained
+             else run_features(self.features, with_coords(x), _film(self.film, instruction)))
+        if maps is not None:
+            maps.append(f)
         return self.softmax(self.keypoints(f)).flatten(1)  # (B, 2K)
+
+
+def feature_channels(widths: tuple[int, ...], backbone: str) -> int:
+    """Channels of a camera encoder's last feature maps."""
+    return widths[-1] if backbone == "conv" else PRETRAINED_CHANNELS
 
 
 def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
@@ -157,12 +174,21 @@ class PixelEncoder(nn.Module):
         k, dim, film = cfg.pixel_keypoints, cfg.text_dim, cfg.text_dim if cfg.pixel_film else 0
         # Construction order is init order (PyTorch's default init draws module by module from the
         # global generator): encoders, token maps, head, head token map, so a seed's weights stay put.
-        self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k, film) for _ in cfg.cameras)
+        self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k, film, cfg.pixel_backbone) for _ in cfg.cameras)
         self.proj = nn.ModuleList(nn.Linear(2 * k, dim) for _ in cfg.cameras)
         # The waypoint head (model/network/waypoints.py): training only, unless pixel_waypoint_input
         # makes its prediction one more token (through waypoint_proj).
         self.waypoint_head = WaypointHead(len(cfg.cameras) * 2 * k) if cfg.pixel_waypoints else None
         self.waypoint_proj = nn.Linear(6, dim) if cfg.pixel_waypoint_input else None
+        # pixel_fuse: the last stage's feature maps, pooled to the video expert's token grid, become
+        # (or are added to) its current-frame tokens, so that the world model's losses train the
+        # convolutions the keypoints read (model/network/wam.py _video_parts).
+        self.fuse = cfg.pixel_fuse
+        self.grid = cfg.token_grid
+        self.fuse_proj = nn.Linear(feature_channels(cfg.pixel_widths, cfg.pixel_backbone), cfg.video_dim) if cfg.pixel_fuse != "none" else None
+        if cfg.pixel_fuse == "add":  # starts as the latent's tokens alone
+            nn.init.zeros_(self.fuse_proj.weight)
+            nn.init.zeros_(self.fuse_proj.bias)
 
     def forward(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None) -> torch.Tensor:
         """pixels (B, 3, H, n*W) -> (B, n (+ 1), Dt): one token per camera in mosaic order (and
@@ -171,9 +197,10 @@ class PixelEncoder(nn.Module):
         return self.encode(pixels, dtype, instruction)[0]
 
     def encode(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """(the tokens of `forward`, the keypoint coordinates (B, n * 2K) of every camera, the
-        waypoint head's prediction (B, 6) with pixel_waypoint_input, else None). The prediction
+        waypoint head's prediction (B, 6) with pixel_waypoint_input, else None, the current-frame
+        tokens (B, gh * gw, Dv) at the video width with pixel_fuse, else None). The prediction
         keeps its gradient (for the waypoint loss); the token that maps it is detached with
         pixel_detach. A training-only head is not run here: the WAM's loss runs it on the
         keypoints (GeoSemWAM._waypoint_prediction)."""
@@ -182,11 +209,21 @@ class PixelEncoder(nn.Module):
         views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
         if self.training and self.shift > 0:
             views = [random_shift(v, self.shift) for v in views]
-        points = [enc(v, instruction) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
+        grids = [] if self.fuse_proj is not None else None
+        points = [enc(v, instruction, grids) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
         read = [k.detach() for k in points] if self.detach else points
         tokens, keypoints = torch.stack([p(k) for p, k in zip(self.proj, read)], dim=1), torch.cat(points, dim=1)
         way = None
         if self.waypoint_input:
             way = self.waypoint_head(keypoints)  # (B, 6); the waypoint loss trains the pathway through it
             tokens = torch.cat([tokens, self.waypoint_proj(way.detach() if self.detach else way)[:, None]], dim=1)
-        return tokens, keypoints, way
+        return tokens, keypoints, way, self._grid_tokens(grids)
+
+    def _grid_tokens(self, grids: list[torch.Tensor] | None) -> torch.Tensor | None:
+        """n x (B, c, h, w) last-stage maps -> (B, gh * gw, Dv): each camera's pooled to its
+        (gh, gw / n) columns of the token grid, side by side as in the mosaic, row-major."""
+        if grids is None:
+            return None
+        gh, gw = self.grid
+        pooled = torch.cat([F.adaptive_avg_pool2d(g, (gh, gw // self.cameras)) for g in grids], dim=-1)
+        return self.fuse_proj(pooled.flatten(2).transpose(1, 2))

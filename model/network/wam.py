@@ -159,14 +159,19 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         return sum(p.numel() for n, p in self.named_parameters() if not (inference_only and n.startswith(drop)))
 
     # Token construction ---------------------------------------------------------------------
-    def _video_parts(self, video_latents, state, s_video) -> list[Part]:
+    def _video_parts(self, video_latents, state, s_video, grid=None) -> list[Part]:
         """video_latents (B, F, C, h, w) with frame 0 clean -> [CUR (frame 0, + the state token
-        with state_input "token")] + [FUT] if F > 1."""
+        with state_input "token")] + [FUT] if F > 1. grid: the pathway's current-frame tokens
+        (B, N, Dv) with pixel_fuse, added to frame 0's ("add") or in their place ("replace")."""
         cfg = self.config
         B, Fr = video_latents.shape[:2]
         N = cfg.tokens_per_frame
         x = self.patch_embed(patchify(video_latents, cfg.patch_size))  # (B, F*N, Dv)
         cur, ang = x[:, :N], self.rope_video[:N]  # (B, N, Dv), (N, hd/2)
+        if cfg.pixel_fuse != "none":
+            if grid is None:
+                raise ValueError("this model fuses the pixel pathway into its current frame (pixel_fuse): pass the pixels")
+            cur = cur + grid if cfg.pixel_fuse == "add" else grid.to(cur.dtype)
         if cfg.state_input == "token":
             cur = torch.cat([cur, self.state_embed(state)[:, None]], dim=1)  # (B, N + 1, Dv)
             ang = torch.cat([ang, self.rope_state])  # (N + 1, hd/2)
@@ -206,10 +211,13 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         emb, video time emb of FUT, {tap: (B, K*N, Dv)}).
         """
         Fr = video_latents.shape[1]
+        grid = None
         if self.pixel_encoder is not None and pixel_tokens is None:
-            pixel_tokens = self.pixel_encoder(pixels, instruction=self.instruction_vector(text, text_mask))
+            pixel_tokens, _, _, grid = self.pixel_encoder.encode(pixels, instruction=self.instruction_vector(text, text_mask))
+        elif isinstance(pixel_tokens, tuple):  # (tokens, grid), as `forward` computed them
+            pixel_tokens, grid = pixel_tokens
         ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixel_tokens)
-        video = self._video_parts(video_latents, state, s_video)
+        video = self._video_parts(video_latents, state, s_video, grid)
         action, emb_a = self._action_part(actions_noisy, s_action)
         tapped, last = {}, len(self.blocks) - 1
         for i, (blk, ckv) in enumerate(zip(self.blocks, self._context_kv(ctx_v, ctx_a))):
@@ -256,9 +264,9 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         zero = lat.new_zeros(())
         out = {"rgb": zero, "geo": zero, "sem": zero}
         # The pathway runs once: its tokens feed the experts, its keypoints the waypoint head.
-        pixel_tokens, keypoints, way = (self.pixel_encoder.encode(
+        pixel_tokens, keypoints, way, grid = (self.pixel_encoder.encode(
             batch.get("pixels"), instruction=self.instruction_vector(batch["text"], batch["text_mask"]))
-            if self.pixel_encoder is not None else (None,) * 3)
+            if self.pixel_encoder is not None else (None,) * 4)
         way = self._waypoint_prediction(keypoints, way)
         reference = self._reference(batch["state"], way)
         if reference is not None:  # pixel_relative: the experts learn offsets from the predicted waypoint
@@ -282,7 +290,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             s_v, video = None, lat[:, :1]
         taps = cfg.dense_taps if self.dense is not None else ()
         xv, xa, emb_a, emb_v, tapped = self._joint(video, s_v, a_noisy, s_a, batch["state"], batch["text"],
-                                                   batch["text_mask"], taps, batch.get("pixels"), pixel_tokens)
+                                                   batch["text_mask"], taps, batch.get("pixels"),
+                                                   None if pixel_tokens is None else (pixel_tokens, grid))
         # Action flow loss: MSE per step, padded steps masked, optionally the bell weight per sample.
         err_a = (self.action_head(xa, emb_a) - flow.velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
         per, valid = masked_mean(err_a, batch.get("action_mask"))
@@ -321,7 +330,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
     def predict_waypoints(self, pixels, instruction=None) -> torch.Tensor:
         """(B, 6) the waypoint head's normalized grasp and place positions for the current frames
         (`instruction`: the `instruction_vector`, needed with pixel_film)."""
-        return self._waypoint_prediction(*self.pixel_encoder.encode(pixels, instruction=instruction)[1:])
+        return self._waypoint_prediction(*self.pixel_encoder.encode(pixels, instruction=instruction)[1:3])
 
     def _reference(self, state, way) -> torch.Tensor | None:
         """pixel_relative: (B, 3) the predicted waypoint (`way`, the head's (B, 6)) the chunk's
@@ -362,11 +371,11 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         outputs = {layer: (B, N+1, Dv)} for `collect`.
         """
         context = context if context is not None else self.instruction_context(text, text_mask)
-        tokens, _, way = (self.pixel_encoder.encode(pixels, state.dtype, context.get("instruction"))
-                          if self.pixel_encoder is not None else (None,) * 3)
+        tokens, _, way, grid = (self.pixel_encoder.encode(pixels, state.dtype, context.get("instruction"))
+                                if self.pixel_encoder is not None else (None,) * 4)
         context = self._with_observation(context, state, tokens)
         tmask = context["text_mask"]
-        (cur,) = self._video_parts(latent0[:, None], state, None)
+        (cur,) = self._video_parts(latent0[:, None], state, None, grid)
         kvs, outputs, last = [], {}, len(self.blocks) - 1
         for i, (blk, ckv) in enumerate(zip(self.blocks, context["kv"])):
             # CUR attends to CUR only; after the last block only its K/V are needed (unless collected)

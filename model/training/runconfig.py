@@ -24,6 +24,7 @@ from pathlib import Path
 
 from geosem_common import schema
 from model.training import data as D
+from model.training.augment import AugmentSpec
 from model.network.config import GRAD_SURGERIES, PRESETS, ModelConfig, drop_removed, make_config
 from model.training.overrides import ConfigError, check_section, leaves, set_path
 from model.training.recipes import recipe_overrides
@@ -63,6 +64,12 @@ class TrainConfig:
     # > 0 (ours): the pixel pathway's lr (its waypoint head included), under the same warmup and
     # cosine; 0: the pathway trains at `lr` like the rest (model/training/schedule.py).
     pathway_lr: float = 0.0
+    # Label-free augmentation of the current frame's pixels (model/training/augment.py; ours): colour
+    # jitter of strength augment_color on a share augment_color_share of each batch, and a random
+    # convolution on a share augment_conv; drawn from (seed, step), so the same for every variant.
+    augment_color: float = 0.0
+    augment_color_share: float = 1.0
+    augment_conv: float = 0.0
     ema_decay: float = 0.999
     seed: int = 0
     val_fraction: float = 0.1
@@ -89,6 +96,11 @@ class TrainConfig:
     # the study uses 50); "pcgrad" projects conflicting gradients every step (Yu et al. 2020).
     grad_conflict_every: int = 0
     grad_surgery: str = "none"
+
+    @property
+    def augment(self) -> AugmentSpec:
+        """The augmentation of the pixels (model/training/augment.py)."""
+        return AugmentSpec(self.augment_color, self.augment_color_share, self.augment_conv)
 
     def __post_init__(self):
         self.betas = tuple(float(b) for b in self.betas)
@@ -119,6 +131,7 @@ class TrainConfig:
             raise ValueError(f"betas ({self.betas}) must be two numbers in [0, 1)")
         if self.pathway_lr < 0:
             raise ValueError(f"pathway_lr ({self.pathway_lr}) must be >= 0 (0 trains the pathway at lr)")
+        self.augment  # validates the augmentation's fields
         if self.grad_clip <= 0:
             raise ValueError(f"grad_clip ({self.grad_clip}) must be > 0")
         if not 0.0 <= self.ema_decay < 1.0:

@@ -36,6 +36,7 @@ from model.training import data as D
 from model.network.config import DEFAULT_PRESET, DEFAULT_VARIANT
 from model.training.autoencoder_stage import (AUTOENCODER_FILE, check_reusable, load_autoencoder, reuse_autoencoder,
                                      save_autoencoder)
+from model.training.augment import augment_pixels
 from model.training.device import check_device
 from model.training.distributed import Dist, all_finite, barrier, gather_rng, init_distributed, mean_over_ranks, wrap_ddp
 from model.training.ema import EMA
@@ -195,6 +196,8 @@ def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, d
     """One step on the next batch; returns the gradient norm before clipping and, on a step the
     gradient conflict is measured, its record."""
     batch = to_torch(data.batch(t.sampler.next()), device)
+    if "pixels" in batch and cfg.augment.active:  # the same draws for every variant (model/training/augment.py)
+        batch["pixels"] = augment_pixels(batch["pixels"], cfg.augment, cfg.seed, t.step + 1, len(t.wam.config.cameras))
     out = forward_backward(t.model, t.opt, batch, dist, cfg.amp, t.conflict, t.step + 1)
     if out is None:
         where = f"the last good checkpoint is {t.folder}" if t.folder else "no checkpoint was written yet"

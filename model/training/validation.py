@@ -2,6 +2,14 @@
 against the demonstration, and the heads' depth AbsRel and segmentation accuracy / mIoU.
 
     metrics = validate(ema_model, data, train_cfg, device)   # {"val_loss": ..., "val_depth_absrel": ...}
+
+The heads are scored as they are trained: on the future latents noised to level DENSE_LEVEL (the
+training levels are shifted-uniform, median 0.83; clean latents, s = 0, are almost never
+sampled, and there the heads are off their training distribution), with depth AbsRel on valid
+pixels (model/probe: strictly inside the clip range), pooled and per camera
+(`val_depth_absrel_<camera>`), beside the per-pixel mean-depth prior of the training windows
+(`val_depth_prior_absrel_<camera>`, model.probe.depth_prior): a head that does not beat it has not
+learnt where things are.
 """
 
 from __future__ import annotations
@@ -10,10 +18,15 @@ import numpy as np
 import torch
 
 from geosem_common import schema
+from model.network import flow
 from model.network.dpt import dense_predictions
+from model.probe.depth import depth_prior
+from model.probe.samples import valid_depth
 from model.training.wam_data import WAMData, to_torch
 
 LOSS_KEYS = ("rgb", "geo", "sem", "act")
+DENSE_LEVEL = 0.5  # the video noise level the dense heads are validated at
+PRIOR_WINDOWS = 1024  # training windows the mean-depth prior is taken over
 
 
 def loss_terms(out: dict) -> dict[str, float]:
@@ -35,7 +48,10 @@ def validate(model, data: WAMData, cfg, device) -> dict:
     sums: dict[str, float] = {}
     pos_err, rot_err, grip_err, grip_acc, n_act = 0.0, 0.0, 0.0, 0.0, 0
     seg_hits = seg_total = 0
-    absrel_sum = absrel_n = 0.0
+    cams = model.config.cameras
+    absrel = {c: [0.0, 0] for c in ("all",) + tuple(cams)}
+    prior_absrel = {c: [0.0, 0] for c in cams}
+    prior = _depth_prior(data, cfg.seed) if model.dense is not None and data.with_depth else None
     grasp_err, place_err = [], []
     n_cls = len(schema.CLASS_NAMES)
     inter, union = np.zeros(n_cls), np.zeros(n_cls)
@@ -61,13 +77,17 @@ def validate(model, data: WAMData, cfg, device) -> dict:
                 g, p = _waypoint_errors(model, b, data)
                 grasp_err.append(g)
                 place_err.append(p)
-            heads = dense_predictions(model, b["latents"][:, 0], b["latents"][:, 1:], b["state"], b["text"],
-                                      b["text_mask"], pixels=b.get("pixels"))
+            fut = b["latents"][:, 1:]
+            level = torch.full((len(s),), DENSE_LEVEL, device=fut.device, dtype=fut.dtype)
+            noisy = flow.interpolate(fut, torch.randn_like(fut), level)
+            heads = dense_predictions(model, b["latents"][:, 0], noisy, b["state"], b["text"],
+                                      b["text_mask"], pixels=b.get("pixels"), s_video=level)
             fm = b["frame_mask"].cpu().numpy()  # (B, K)
             if "depth" in heads and "depth" in b:
                 dp, dt = heads["depth"].float().cpu().numpy()[fm], b["depth"].cpu().numpy()[fm]  # (n, Ho, Wo)
-                absrel_sum += float((np.abs(dp - dt) / np.maximum(dt, schema.DEPTH_RANGE[0])).sum())
-                absrel_n += dt.size
+                _add_absrel(absrel, dp, dt, cams)
+                if prior is not None:
+                    _add_absrel(prior_absrel, np.broadcast_to(prior, dt.shape), dt, cams)
             if "seg" in heads and "seg" in b:
                 sp, st = heads["seg"].cpu().numpy()[fm], b["seg"].cpu().numpy()[fm]
                 seg_hits += int((sp == st).sum())
@@ -88,13 +108,42 @@ def validate(model, data: WAMData, cfg, device) -> dict:
         for name, errs in (("grasp", np.concatenate(grasp_err)), ("place", np.concatenate(place_err))):
             if len(errs):
                 metrics[f"val_waypoint_{name}_err_m"] = float(np.median(errs))
-    if absrel_n:
-        metrics["val_depth_absrel"] = float(absrel_sum / absrel_n)
+    for name, (total, count) in absrel.items():
+        if count:
+            metrics["val_depth_absrel" if name == "all" else f"val_depth_absrel_{name}"] = float(total / count)
+    for name, (total, count) in prior_absrel.items():
+        if count:
+            metrics[f"val_depth_prior_absrel_{name}"] = float(total / count)
     if seg_total:
         present = union > 0
         metrics["val_seg_pixel_acc"] = float(seg_hits / seg_total)
         metrics["val_seg_miou"] = float((inter[present] / union[present]).mean())
     return metrics
+
+
+def _add_absrel(acc: dict, pred: np.ndarray, gt: np.ndarray, cameras) -> None:
+    """Add |d - d*| / d* over the valid pixels of (n, Ho, Wo) maps to acc[camera] (the mosaic's
+    width splits evenly among the cameras) and to acc["all"] when it has one."""
+    W, n = gt.shape[-1], len(cameras)
+    for i, cam in enumerate(cameras):
+        d, g = pred[..., i * W // n: (i + 1) * W // n], gt[..., i * W // n: (i + 1) * W // n]
+        m = valid_depth(g)
+        err = float((np.abs(np.clip(d[m], *schema.DEPTH_RANGE) - g[m]) / g[m]).sum())
+        for key in (cam, "all"):
+            if key in acc:
+                acc[key][0] += err
+                acc[key][1] += int(m.sum())
+
+
+def _depth_prior(data: WAMData, seed: int) -> np.ndarray:
+    """The per-pixel mean-depth prior (Ho, Wo) of the future depth maps of a fixed sample of
+    training windows, computed once per dataset."""
+    if getattr(data, "_depth_prior", None) is None:
+        frames = data.store.frames_of(data.train_eps)
+        pick = np.random.default_rng(seed).choice(frames, min(PRIOR_WINDOWS, len(frames)), replace=False)
+        b = data.batch(np.sort(pick))
+        data._depth_prior = depth_prior(b["depth"][b["frame_mask"]])
+    return data._depth_prior
 
 
 def _waypoint_errors(model, b: dict, data: WAMData) -> tuple[np.ndarray, np.ndarray]:

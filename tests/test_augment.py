@@ -1,0 +1,106 @@
+"""Label-free augmentation (model/training/augment.py): deterministic under a seed, the same for
+every variant, off by default, and training with it off is bit-identical to before it existed."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from fakes import TINY_MODEL, TINY_TRAIN
+from test_data_pipeline import write_synthetic
+
+from model.training import train as T
+from model.training.augment import AugmentSpec, augment_pixels, photometric, random_conv
+from model.training.runconfig import TrainConfig, add_layout, resolve_run_config
+
+torch.set_num_threads(1)
+
+PATHWAY = {"pixel_widths": [8, 8], "pixel_waypoints": 1.0, "pixel_detach": True, "pixel_waypoint_input": True,
+           "pixel_relative": True, "pixel_shift": 1}
+# The training loss of the 12 steps below, recorded before the augmentation (and pixel_fuse,
+# pixel_backbone) existed: with them off, training must not change.
+BEFORE = [6.325984477996826, 5.791201114654541, 5.5189032554626465, 5.528524875640869, 5.940363883972168,
+          5.465386390686035, 5.728604793548584, 6.504696369171143, 5.397767066955566, 6.429145812988281,
+          5.6253814697265625, 5.997493743896484]
+
+
+def mosaic(B=4, seed=0):
+    return torch.rand(B, 3, 16, 32, generator=torch.Generator().manual_seed(seed))
+
+
+def test_the_same_seed_and_step_give_the_same_augmentation_whatever_the_global_generator():
+    spec, x = AugmentSpec(color=0.4, color_share=0.5, conv=0.5), mosaic()
+    torch.manual_seed(1)
+    a = augment_pixels(x, spec, seed=3, step=7)
+    torch.manual_seed(2)
+    torch.rand(100)  # a variant that draws more from the global generator
+    b = augment_pixels(x, spec, seed=3, step=7)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, augment_pixels(x, spec, seed=3, step=8))
+    assert not torch.equal(a, augment_pixels(x, spec, seed=4, step=7))
+    assert a.shape == x.shape and a.min() >= 0 and a.max() <= 1
+    assert torch.equal(x, mosaic())  # the input is untouched
+
+
+def test_off_by_default_and_the_shares_pick_whole_images():
+    x = mosaic(8)
+    assert augment_pixels(x, AugmentSpec(), 0, 1) is x and not TrainConfig().augment.active
+    out = augment_pixels(x, AugmentSpec(conv=0.5), 0, 1)
+    views, orig = (t.reshape(8, 3, 16, 2, 16).permute(0, 3, 1, 2, 4).reshape(16, 3, 16, 16) for t in (out, x))
+    changed = [not torch.equal(v, o) for v, o in zip(views, orig)]
+    assert 0 < sum(changed) < 16  # per image of each camera: some convolved, the others exact
+
+
+def test_photometric_keeps_grey_grey_at_zero_saturation_change_and_random_conv_is_a_sigmoid():
+    g = torch.Generator().manual_seed(0)
+    grey = torch.full((5, 3, 4, 4), 0.5)
+    out = photometric(grey, 0.4, g)
+    assert torch.allclose(out[:, 0], out[:, 1], atol=1e-5) and torch.allclose(out[:, 1], out[:, 2], atol=1e-5)
+    conv = random_conv(mosaic(2)[..., :16], torch.Generator().manual_seed(0))
+    assert conv.shape == (2, 3, 16, 16) and 0 < conv.min() and conv.max() < 1
+
+
+@pytest.mark.parametrize("field,value", [("augment_color", 1.0), ("augment_color", -0.1),
+                                         ("augment_conv", 1.5), ("augment_color_share", float("nan"))])
+def test_out_of_range_strengths_are_refused(field, value):
+    with pytest.raises(ValueError, match=field):
+        TrainConfig(**{field: value})
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("data") / "synth.hdf5", episodes=6, length=14)
+
+
+def pathway_config(data, variant="geosem", **train):
+    overrides = {f"model.{k}": v for k, v in {**TINY_MODEL, **PATHWAY}.items()}
+    overrides.update({f"train.{k}": v for k, v in {**TINY_TRAIN, "pathway_lr": 2e-3, **train}.items()})
+    return add_layout(resolve_run_config([data], variant, "tiny", None, overrides))
+
+
+def wam_losses(run_dir):
+    recs = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [r["loss"] for r in recs if r.get("stage") == "wam" and r.get("split") is None]
+
+
+def test_with_the_new_options_off_training_is_unchanged(data, tmp_path):
+    T.run(tmp_path / "run", pathway_config(data), progress=False)
+    assert wam_losses(tmp_path / "run") == pytest.approx(BEFORE, rel=1e-6, abs=0)
+
+
+def test_every_variant_sees_the_same_augmented_pixels(data, tmp_path, monkeypatch):
+    seen: dict[str, list] = {}
+    real = T.augment_pixels
+
+    def spy(pixels, spec, seed, step, cameras):
+        out = real(pixels, spec, seed, step, cameras)
+        seen.setdefault(variant, []).append(out.clone())
+        return out
+
+    monkeypatch.setattr(T, "augment_pixels", spy)
+    for variant in ("geosem", "plain"):
+        cfg = pathway_config(data, variant, steps=3, ae_steps=2, augment_color=0.4, augment_conv=0.5)
+        T.run(tmp_path / variant, cfg, progress=False)
+    assert len(seen["geosem"]) == len(seen["plain"]) == 3
+    assert all(torch.equal(a, b) for a, b in zip(seen["geosem"], seen["plain"]))
