@@ -55,19 +55,23 @@ def main() -> None:
     ap.add_argument("--augment-color", type=float, default=0.0, help="train.augment_color (model/training/augment.py)")
     ap.add_argument("--augment-color-share", type=float, default=1.0, help="train.augment_color_share")
     ap.add_argument("--augment-conv", type=float, default=0.0, help="train.augment_conv")
+    ap.add_argument("--augment-background", type=float, default=0.0,
+                    help="train.augment_background (reads the recorded segmentation)")
+    ap.add_argument("--augment-background-cells", type=int, default=16, help="train.augment_background_cells")
     ap.add_argument("--eval", action="append", default=[], type=Path, metavar="DATA",
                     help="also report the error on every grasp-ahead frame of this dataset; repeatable")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    spec = AugmentSpec(args.augment_color, args.augment_color_share, args.augment_conv)
+    spec = AugmentSpec(args.augment_color, args.augment_color_share, args.augment_conv, args.augment_background,
+                       args.augment_background_cells)
     torch.manual_seed(args.seed)
     cfg = make_config("tiny", "geosem", **{**PATHWAY, **parse_overrides(args.set)})
 
-    def load(path):
+    def load(path, background=False):
         return D.load_frames([path], require=(), image_size=cfg.image_size, aux_size=cfg.aux_size,
-                             load_depth=False, load_seg=False, load_objects=False)
+                             load_depth=False, load_seg=False, load_objects=False, load_background=background)
 
-    store = load(args.data)
+    store = load(args.data, spec.background > 0)
     train_eps, val_eps = D.split_episodes(store.num_episodes, 0.1, 0)
     norm = D.compute_stats(store, train_eps)
     half = norm.action_center_half()[1][:3]
@@ -84,13 +88,14 @@ def main() -> None:
         vec = (instruction_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]))
                if cfg.pixel_film else None)  # what the FiLM-conditioned pathway reads
         pixels = mosaic_to_tensor(st.rgb[frames], "cpu")
-        return pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames])
+        back = torch.from_numpy(st.background[frames]) if st.background is not None else None
+        return pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames]), back
 
     def grasp_errors(frames, source=None):
         errs = []
         with torch.no_grad():
             for i in range(0, len(frames), 256):
-                pixels, vec, target, _ = batch(frames[i: i + 256], source)
+                pixels, vec, target, _, _ = batch(frames[i: i + 256], source)
                 pred = enc.encode(pixels, instruction=vec)[2]
                 errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
         return np.concatenate(errs)
@@ -107,8 +112,8 @@ def main() -> None:
     t0 = time.perf_counter()
     for step in range(1, args.steps + 1):
         enc.train()
-        pixels, vec, target, mask = batch(rng.choice(train, args.batch_size))
-        pixels = augment_pixels(pixels, spec, args.seed, step, len(cfg.cameras))
+        pixels, vec, target, mask, back = batch(rng.choice(train, args.batch_size))
+        pixels = augment_pixels(pixels, spec, args.seed, step, len(cfg.cameras), back)
         loss = WaypointHead.prediction_loss(enc.encode(pixels, instruction=vec)[2], target, mask)
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -68,6 +68,8 @@ CLASS_NAMES: tuple[str, ...] = (
 CLASS_IDS = {name: i for i, name in enumerate(CLASS_NAMES)}
 # The classes a task manipulates: what the policy must see to act (small next to the scene).
 OBJECT_CLASSES = ("cube", "cylinder", "ball", "cup")
+# The scene behind the task: what a new table, mat or room changes (the background augmentation).
+BACKGROUND_CLASSES = ("background", "table", "mat")
 
 # Depth clip range (m): the far value is what an empty background pixel reads.
 DEPTH_RANGE = (0.01, 3.0)

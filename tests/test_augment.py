@@ -93,14 +93,39 @@ def test_every_variant_sees_the_same_augmented_pixels(data, tmp_path, monkeypatc
     seen: dict[str, list] = {}
     real = T.augment_pixels
 
-    def spy(pixels, spec, seed, step, cameras):
-        out = real(pixels, spec, seed, step, cameras)
+    def spy(pixels, spec, seed, step, cameras, background=None):
+        out = real(pixels, spec, seed, step, cameras, background)
         seen.setdefault(variant, []).append(out.clone())
         return out
 
     monkeypatch.setattr(T, "augment_pixels", spy)
     for variant in ("geosem", "plain"):
-        cfg = pathway_config(data, variant, steps=3, ae_steps=2, augment_color=0.4, augment_conv=0.5)
+        cfg = pathway_config(data, variant, steps=3, ae_steps=2, augment_color=0.4, augment_conv=0.5,
+                             augment_background=0.5)
         T.run(tmp_path / variant, cfg, progress=False)
     assert len(seen["geosem"]) == len(seen["plain"]) == 3
     assert all(torch.equal(a, b) for a, b in zip(seen["geosem"], seen["plain"]))
+
+
+def test_the_background_augmentation_replaces_only_the_masked_pixels_of_the_chosen_images():
+    x = mosaic(6)
+    background = torch.zeros(6, 16, 32, dtype=torch.bool)
+    background[:, :8] = True  # the top half of every camera is "background"
+    out = augment_pixels(x, AugmentSpec(background=1.0), 0, 1, 2, background)
+    assert torch.equal(out[:, :, 8:], x[:, :, 8:])  # the rest untouched
+    assert (out[:, :, :8] != x[:, :, :8]).flatten(1).any(1).all()
+    some = augment_pixels(x, AugmentSpec(background=0.5), 0, 1, 2, background)
+    changed = (some != x).flatten(1).any(1)
+    assert torch.equal(some[~changed], x[~changed])
+    with pytest.raises(ValueError, match="background masks"):
+        augment_pixels(x, AugmentSpec(background=0.5), 0, 1, 2)
+
+
+def test_background_masks_are_the_scene_classes_of_the_recorded_segmentation(tiny_dataset):
+    from geosem_common import schema
+    from model.training import data as D
+
+    store = D.load_frames([tiny_dataset], load_background=True, load_objects=True)
+    assert store.background.shape == store.rgb.shape[:3] and store.background.dtype == bool
+    assert store.background.any() and not (store.background & store.objects).any()
+    assert set(schema.BACKGROUND_CLASSES) == {"background", "table", "mat"}

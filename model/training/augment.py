@@ -2,8 +2,9 @@
 
     pixels = augment_pixels(batch["pixels"], AugmentSpec(color=0.4, conv=0.25), seed=0, step=17)
 
-Two kinds, each per sample and per camera of the mosaic, applied to the pixels the model reads
-(the pixel pathway's input), never to the targets (future latents, depth, segmentation, actions):
+Two label-free kinds, each per sample and per camera of the mosaic, applied to the pixels the
+model reads (the pixel pathway's input), never to the targets (future latents, depth,
+segmentation, actions):
 
 - **photometric** (`color` = s): brightness and contrast scaled by factors in [1 - s, 1 + s],
   saturation by a factor in [max(0, 1 - 2s), 1 + 2s], and the hue turned about the grey axis by up
@@ -13,6 +14,13 @@ Two kinds, each per sample and per camera of the mosaic, applied to the pixels t
 - **random convolution** (`conv` = share of each batch): a 3x3 convolution from 3 to 3 channels
   with weights drawn from N(0, 1) and a sigmoid (SODA / SVEA's random conv, Lee et al. 2020), one
   kernel per sample and camera: colours and local textures the demos never had.
+
+And one that uses a label rgb alone would not have, a separate arm (GreenAug, arXiv 2407.07868;
+GenAug): **background** (= share of each batch) replaces the pixels of the scene behind the task
+(schema.BACKGROUND_CLASSES: empty background, table, mat; from the recorded segmentation) by a
+random texture: two colours drawn uniformly from the RGB cube, blended by uniform noise on a grid
+of 1 to `background_cells` cells per side, upsampled bilinearly or by nearest neighbour. Nothing of it is drawn
+from the evaluation scenes' mats. It runs first, so the jitter and the convolution apply on top.
 
 The draws come from their own generator, seeded by (training seed, step): the same step of two
 runs with the same seed sees the same augmentation whatever the variant, the model's own draws
@@ -37,18 +45,22 @@ class AugmentSpec:
     color: float = 0.0  # photometric strength s in [0, 1); 0 = off
     color_share: float = 1.0  # share of each batch that is colour-jittered
     conv: float = 0.0  # share of each batch through a random convolution; 0 = off
+    background: float = 0.0  # share of each batch with the background replaced (uses the segmentation)
+    background_cells: int = 16  # the random textures' finest grid, cells per side
 
     def __post_init__(self):
         if not (math.isfinite(self.color) and 0.0 <= self.color < 1.0):
             raise ValueError(f"augment_color ({self.color}) must be in [0, 1)")
-        for name in ("color_share", "conv"):
+        if not 1 <= self.background_cells <= 256:
+            raise ValueError(f"augment_background_cells ({self.background_cells}) must be in [1, 256]")
+        for name in ("color_share", "conv", "background"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"augment_{name} ({v}) must be in [0, 1]")
 
     @property
     def active(self) -> bool:
-        return (self.color > 0 and self.color_share > 0) or self.conv > 0
+        return (self.color > 0 and self.color_share > 0) or self.conv > 0 or self.background > 0
 
 
 def generator(seed: int, step: int) -> torch.Generator:
@@ -97,20 +109,48 @@ def random_conv(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
     return torch.sigmoid(y.reshape(n, c, h, w))
 
 
+def random_textures(n: int, h: int, w: int, g: torch.Generator, max_cells: int = 16) -> torch.Tensor:
+    """(n, 3, h, w) in [0, 1]: per image two uniform colours blended by upsampled uniform noise on a
+    grid of 1 to max_cells cells per side (uniform; bilinear or nearest, at random)."""
+    colors = torch.rand(n, 2, 3, generator=g)
+    cells = torch.randint(1, max_cells + 1, (n, 2), generator=g)
+    nearest = torch.rand(n, generator=g) < 0.5
+    out = []
+    for i in range(n):
+        grid = torch.rand(1, 1, int(cells[i, 0]), int(cells[i, 1]), generator=g)
+        mode = "nearest" if nearest[i] else "bilinear"
+        t = F.interpolate(grid, size=(h, w), mode=mode, **({} if nearest[i] else {"align_corners": False}))[0]
+        out.append(colors[i, 0, :, None, None] + (colors[i, 1] - colors[i, 0])[:, None, None] * t)
+    return torch.stack(out)
+
+
 def _chosen(n: int, share: float, g: torch.Generator) -> torch.Tensor:
     """(n,) bool: which samples a share applies to (each independently with that probability)."""
     return torch.rand(n, generator=g) < share
 
 
-def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int, cameras: int = 2) -> torch.Tensor:
+def _views(x: torch.Tensor, cameras: int) -> torch.Tensor:
+    """(B, C, H, cameras * W) mosaic -> (B * cameras, C, H, W), sample-major."""
+    B, C, H, W = x.shape
+    return x.reshape(B, C, H, cameras, W // cameras).permute(0, 3, 1, 2, 4).reshape(B * cameras, C, H, W // cameras)
+
+
+def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int, cameras: int = 2,
+                   background: torch.Tensor | None = None) -> torch.Tensor:
     """(B, 3, H, cameras * W) mosaic in [0, 1] -> the augmented mosaic (a new tensor; the input
-    is untouched). Deterministic in (spec, seed, step, the pixels)."""
+    is untouched). background: (B, H, cameras * W) bool, the pixels the background augmentation
+    may replace (needed when it is on). Deterministic in (spec, seed, step, the inputs)."""
     if not spec.active:
         return pixels
     g = generator(seed, step)
     B, C, H, W = pixels.shape
-    views = pixels.reshape(B, C, H, cameras, W // cameras).permute(0, 3, 1, 2, 4).reshape(B * cameras, C, H, W // cameras)
-    out = views.clone()
+    out = _views(pixels, cameras).clone()
+    if spec.background > 0:
+        if background is None:
+            raise ValueError("the background augmentation needs the background masks of the frames")
+        pick = _chosen(len(out), spec.background, g)
+        mask = _views(background[:, None].to(torch.bool), cameras) & pick.to(out.device)[:, None, None, None]
+        out = torch.where(mask, random_textures(len(out), H, W // cameras, g, spec.background_cells).to(out), out)
     if spec.color > 0 and spec.color_share > 0:
         pick = _chosen(len(out), spec.color_share, g)
         jittered = photometric(out, spec.color, g)  # drawn for every image: the draws stay aligned

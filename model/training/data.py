@@ -49,6 +49,9 @@ class FrameStore:
     seg:     (N, Ho, Wo) uint8      semantic class mosaic at the auxiliary resolution, or None
     objects: (N, Hm, Wm) bool       pixels of the manipulated objects (schema.OBJECT_CLASSES) at the
                                     mosaic's resolution, or None (only stage 1 may read it)
+    background: (N, Hm, Wm) bool    pixels of the scene behind the task (schema.BACKGROUND_CLASSES:
+                                    empty background, table, mat) at the mosaic's resolution, or
+                                    None (only the background augmentation reads it)
     state:   (N, S) float32         schema.state_vector order
     actions: (N, A) float32         schema action convention
     """
@@ -66,6 +69,7 @@ class FrameStore:
     cameras: tuple[str, ...]
     control_hz: float
     objects: np.ndarray | None = None
+    background: np.ndarray | None = None
 
     @property
     def num_episodes(self) -> int:
@@ -116,22 +120,26 @@ def load_frames(
     load_depth: bool = True,
     load_seg: bool = True,
     load_objects: bool = False,
+    load_background: bool = False,
 ) -> FrameStore:
     """Read every episode of every file into one FrameStore.
 
     image_size: per-camera (H, W) the autoencoder sees, None keeps the dataset resolution;
     aux_size: (Ho, Wo) of the whole depth/seg mosaic the auxiliary heads predict. Depth and
     segmentation are only read when the caller asks (a variant without heads never pays for them);
-    load_objects adds the object masks at the mosaic's resolution, for stage 1's object weighting.
+    load_objects adds the object masks at the mosaic's resolution, for stage 1's object weighting;
+    load_background the background masks there, for the background augmentation (model/training/augment.py).
     Mosaics come from model.network.preprocess, the same code the policy runs on live observations.
     """
-    infos = validate_datasets([Path(p) for p in paths], require=tuple(require) + (("seg",) if load_objects else ()))
+    infos = validate_datasets([Path(p) for p in paths],
+                              require=tuple(require) + (("seg",) if load_objects or load_background else ()))
     cameras = infos[0].cameras
     with_depth = load_depth and all(i.has_depth for i in infos)
     with_seg = load_seg and all(i.has_seg for i in infos)
     map_size = aux_map_size(aux_size, len(cameras)) if aux_size is not None else None
-    rgb, depth, seg, state, actions, objects = [], [], [], [], [], []
+    rgb, depth, seg, state, actions, objects, background = [], [], [], [], [], [], []
     object_ids = [schema.CLASS_IDS[c] for c in schema.OBJECT_CLASSES]
+    background_ids = [schema.CLASS_IDS[c] for c in schema.BACKGROUND_CLASSES]
     starts, lengths, instr_ids, names = [], [], [], []
     instructions: list[str] = []
     offset = 0
@@ -152,10 +160,13 @@ def load_frames(
                     if with_seg:
                         s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], map_size, "seg", cameras)
                         seg.append(s.numpy().astype(np.uint8))  # (T, Ho, Wo) class ids
-                    if load_objects:
+                    if load_objects or load_background:
                         size = (m.shape[-2], m.shape[-1] // len(cameras))  # per camera, as the images
-                        s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], size, "seg", cameras)
-                        objects.append(np.isin(s.numpy(), object_ids))  # (T, H, n*W)
+                        s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], size, "seg", cameras).numpy()
+                        if load_objects:
+                            objects.append(np.isin(s, object_ids))  # (T, H, n*W)
+                        if load_background:
+                            background.append(np.isin(s, background_ids))  # (T, H, n*W)
                     state.append(schema.state_vector({k: obs[k][()] for k in schema.STATE_KEYS}))
                     actions.append(np.asarray(g["actions"][()], np.float32))
                     text = str(g.attrs["instruction"])
@@ -180,6 +191,7 @@ def load_frames(
         cameras=tuple(cameras),
         control_hz=infos[0].control_hz,
         objects=np.concatenate(objects) if load_objects else None,
+        background=np.concatenate(background) if load_background else None,
     )
 
 
@@ -346,11 +358,12 @@ def assemble_batch(
     with_seg: bool,
     with_pixels: bool = False,
     waypoints: tuple[np.ndarray, np.ndarray] | None = None,
+    with_background: bool = False,
 ) -> dict[str, np.ndarray]:
     """The batch of docs/architecture.md for windows starting at `starts`, as numpy arrays;
     with_pixels adds the current frame's mosaic (the pixel pathway's input), `waypoints` (the
     per-frame positions (N, 6) and whether each is ahead (N, 2), model/network/waypoints.py) the current
-    frame's rows."""
+    frame's rows, with_background the current frame's background mask (B, H, nW) bool."""
     w = window_index(store, starts, spec)
     cur = np.asarray(starts, np.int64)[:, None]  # (B, 1)
     frames = np.concatenate([cur, w["frames"]], axis=1)  # (B, 1+K)
@@ -370,6 +383,8 @@ def assemble_batch(
         batch["seg"] = store.seg[w["frames"]].astype(np.int64)  # (B, K, Ho, Wo)
     if with_pixels:  # as the autoencoder's input: (B, 3, H, nW) float in [0, 1]
         batch["pixels"] = store.rgb[cur[:, 0]].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
+    if with_background:
+        batch["background"] = store.background[cur[:, 0]]  # (B, H, nW) bool
     if waypoints is not None:
         batch["waypoints"], batch["waypoints_ahead"] = waypoints[0][cur[:, 0]], waypoints[1][cur[:, 0]]  # (B, 6), (B, 2)
     return batch

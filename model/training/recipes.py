@@ -26,6 +26,21 @@ class Recipe:
     overrides: dict[str, object]
 
 
+PATHWAY: dict[str, object] = {
+    "train.steps": 3200,
+    "train.batch_size": 64,
+    "model.image_size": (64, 64),
+    "model.aux_size": (32, 64),
+    "model.pixel_widths": (32, 64, 64),
+    "model.pixel_shift": 2,
+    "model.pixel_waypoints": 1,
+    "model.pixel_detach": True,
+    "model.pixel_waypoint_input": True,
+    "model.pixel_relative": True,
+    "model.loss.future_fraction": 0.25,
+    "train.pathway_lr": 2e-3,
+}
+
 # Named recipes. Measured runs (scripts/demo.sh's command on 200 easy-pick demos at 64 px,
 # tiny geosem, seed 0, 2 CPU cores; docs/history.md, "3200 steps, inside 45 minutes"):
 RECIPES: dict[str, Recipe] = {
@@ -38,19 +53,23 @@ RECIPES: dict[str, Recipe] = {
     "pathway": Recipe(
         "pathway",
         "the frame also through a keypoint pathway that predicts grasp and place (90% on easy-pick)",
+        PATHWAY,
+    ),
+    # The pathway recipe made to hold up under scene shifts (docs/results.md, "Scene shifts"): the
+    # pathway's last feature maps replace the frozen latent as the video expert's current-frame
+    # tokens (pixel_fuse), so the world model's future video, depth and segmentation losses train
+    # the convolutions the keypoints read; each batch's current frames are augmented, the same
+    # for every variant (model/training/augment.py): half of them with the background (empty
+    # background, table, mat; from the recorded segmentation, so a labelled arm) replaced by a
+    # random texture of up to 64 cells per side (chosen on the selection scenes v1 and v2).
+    "robust": Recipe(
+        "robust",
+        "the pathway recipe, augmented and fused into the world model's current frame (scene shifts)",
         {
-            "train.steps": 3200,
-            "train.batch_size": 64,
-            "model.image_size": (64, 64),
-            "model.aux_size": (32, 64),
-            "model.pixel_widths": (32, 64, 64),
-            "model.pixel_shift": 2,
-            "model.pixel_waypoints": 1,
-            "model.pixel_detach": True,
-            "model.pixel_waypoint_input": True,
-            "model.pixel_relative": True,
-            "model.loss.future_fraction": 0.25,
-            "train.pathway_lr": 2e-3,
+            **PATHWAY,
+            "model.pixel_fuse": "replace",
+            "train.augment_background": 0.5,
+            "train.augment_background_cells": 64,
         },
     ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the

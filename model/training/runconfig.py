@@ -70,6 +70,10 @@ class TrainConfig:
     augment_color: float = 0.0
     augment_color_share: float = 1.0
     augment_conv: float = 0.0
+    # A separate arm, since it reads the recorded segmentation: the share of each batch whose
+    # background (empty background, table, mat) is replaced by a random texture.
+    augment_background: float = 0.0
+    augment_background_cells: int = 16  # the random textures' finest grid, cells per side
     ema_decay: float = 0.999
     seed: int = 0
     val_fraction: float = 0.1
@@ -100,7 +104,8 @@ class TrainConfig:
     @property
     def augment(self) -> AugmentSpec:
         """The augmentation of the pixels (model/training/augment.py)."""
-        return AugmentSpec(self.augment_color, self.augment_color_share, self.augment_conv)
+        return AugmentSpec(self.augment_color, self.augment_color_share, self.augment_conv, self.augment_background,
+                           self.augment_background_cells)
 
     def __post_init__(self):
         self.betas = tuple(float(b) for b in self.betas)

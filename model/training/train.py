@@ -197,7 +197,8 @@ def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, d
     gradient conflict is measured, its record."""
     batch = to_torch(data.batch(t.sampler.next()), device)
     if "pixels" in batch and cfg.augment.active:  # the same draws for every variant (model/training/augment.py)
-        batch["pixels"] = augment_pixels(batch["pixels"], cfg.augment, cfg.seed, t.step + 1, len(t.wam.config.cameras))
+        batch["pixels"] = augment_pixels(batch["pixels"], cfg.augment, cfg.seed, t.step + 1, len(t.wam.config.cameras),
+                                         batch.pop("background", None))
     out = forward_backward(t.model, t.opt, batch, dist, cfg.amp, t.conflict, t.step + 1)
     if out is None:
         where = f"the last good checkpoint is {t.folder}" if t.folder else "no checkpoint was written yet"

@@ -44,6 +44,7 @@ class WAMData:
     # ((N, 6) normalized grasp and place positions, (N, 2) whether each is ahead) per frame
     # (model/network/waypoints.py), or None
     waypoints: tuple[np.ndarray, np.ndarray] | None = None
+    with_background: bool = False  # batches carry the current frame's background mask (augmentation)
 
     def stats_dict(self) -> dict:
         """stats.json: normalization of actions, state and latents, and the split."""
@@ -59,7 +60,7 @@ class WAMData:
 
     def batch(self, starts) -> dict[str, np.ndarray]:
         return D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
-                                self.with_depth, self.with_seg, self.with_pixels, self.waypoints)
+                                self.with_depth, self.with_seg, self.with_pixels, self.waypoints, self.with_background)
 
     def val_starts(self, n: int) -> np.ndarray:
         """A fixed, evenly spaced set of held-out window starts (the same at every validation)."""
@@ -137,6 +138,7 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
         load_depth=need_depth,
         load_seg=need_seg,
         load_objects=cfg.ae_weight == "objects" and ae is None,  # only stage 1 reads them
+        load_background=cfg.augment.background > 0 and bool(model_cfg.pixel_widths),
     )
     train_eps, val_eps = D.split_episodes(store.num_episodes, cfg.val_fraction, cfg.seed)
     norm = D.NormStats.from_dict(stats) if stats else D.compute_stats(store, train_eps)
@@ -160,5 +162,6 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
         points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length)
         waypoints = (normalize_waypoints(points, *norm.action_center_half()), ahead)
     data = WAMData(store, spec, norm, latents, text, train_eps, val_eps, need_depth, need_seg,
-                   lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths), waypoints=waypoints)
+                   lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths), waypoints=waypoints,
+                   with_background=store.background is not None)
     return data, ae, ae_psnr
