@@ -91,6 +91,7 @@ class TokenExtractor:
 
     def __init__(self, path: Path, device: str = "cpu"):
         self.folder = ck.resolve(Path(path))
+        ck.verify_checksums(self.folder, (ck.MODEL, ck.AUTOENCODER))  # a damaged file fails before any sample is read
         self.name = str(path)
         self.device = device
         self.fingerprint = checkpoint_fingerprint(self.folder)

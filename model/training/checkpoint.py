@@ -1,13 +1,18 @@
 """Checkpoint layout, atomic writes, the `last` pointer, export and loading (docs/architecture.md).
 
     RUN_DIR/checkpoints/step_NNNNNNN/   config.json, model.safetensors (EMA, incl. aux heads),
-                                        autoencoder.safetensors, stats.json, training_state.pt
+                                        autoencoder.safetensors, stats.json, training_state.pt,
+                                        checksums.json
     RUN_DIR/checkpoints/last            text file naming the newest complete step folder
     RUN_DIR/export/                     config.json, model.safetensors (no aux heads),
-                                        autoencoder.safetensors, stats.json
+                                        autoencoder.safetensors, stats.json, checksums.json
 
 A step folder is written under a temporary name and renamed when complete, and `last` is
 replaced atomically afterwards, so an interrupted save never leaves a folder that looks complete.
+checksums.json, written inside the folder before that rename, holds the SHA-256 of each tensor
+file (the weights and the training state); `load`, `summary` and `load_training_state` compare
+them, so a flipped bit is refused instead of evaluated. A folder written before checksums existed
+has no checksums.json and loads unverified.
 `load` gives the weights under this version's tensor names (`rename_tensors`), whatever layout
 wrote them.
 """
@@ -32,8 +37,13 @@ MODEL = "model.safetensors"
 AUTOENCODER = "autoencoder.safetensors"
 STATS = "stats.json"
 TRAINING_STATE = "training_state.pt"
+CHECKSUMS = "checksums.json"
 LAST = "last"
 REQUIRED = (CONFIG, MODEL, AUTOENCODER, STATS)
+# The files checksums.json covers: the binary ones, which hold nearly every byte of a checkpoint
+# and which nothing else checks (the JSON beside them is the folder's readable description:
+# a damaged one fails to parse, and an edited one is the user's to make).
+CHECKSUMMED = (MODEL, AUTOENCODER, TRAINING_STATE)
 
 
 # Tensor-name prefixes of an earlier layout and their names now. The training-only waypoint
@@ -86,7 +96,7 @@ def save_tensors(tensors: dict, path: Path) -> None:
 
 
 def _save_folder(folder: Path, config: dict, model_sd: dict, ae_sd: dict, stats: dict, extra=None) -> None:
-    """Write a complete checkpoint folder atomically (temp folder + rename)."""
+    """Write a complete checkpoint folder atomically (temp folder + rename), its checksums last."""
     folder = Path(folder)
     tmp = folder.with_name(folder.name + ".partial")
     if tmp.exists():
@@ -98,6 +108,7 @@ def _save_folder(folder: Path, config: dict, model_sd: dict, ae_sd: dict, stats:
     save_tensors(ae_sd, tmp / AUTOENCODER)
     if extra is not None:
         torch.save(extra, tmp / TRAINING_STATE)
+    write_checksums(tmp)
     if folder.exists():
         shutil.rmtree(folder)
     tmp.rename(folder)
@@ -124,6 +135,61 @@ def save_step(
         if old != folder:
             shutil.rmtree(old, ignore_errors=True)
     return folder
+
+
+# --------------------------------------------------------------------------------------------
+# Checksums
+
+
+def sha256_file(path: Path) -> str:
+    """The SHA-256 of a file's bytes (hex), read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_checksums(folder: Path) -> None:
+    """checksums.json of a checkpoint folder being written: the SHA-256 of each CHECKSUMMED file in it."""
+    folder = Path(folder)
+    sums = {name: sha256_file(folder / name) for name in CHECKSUMMED if (folder / name).is_file()}
+    (folder / CHECKSUMS).write_text(json.dumps({"sha256": sums}, indent=2))
+
+
+def _recorded_checksums(folder: Path) -> dict[str, str] | None:
+    """name -> SHA-256 from checksums.json; None for a folder written before checksums existed."""
+    path = Path(folder) / CHECKSUMS
+    if not path.is_file():
+        return None
+    try:
+        sums = json.loads(path.read_text())["sha256"]
+        if not isinstance(sums, dict):
+            raise TypeError
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
+        raise CheckpointError(f"checkpoint {folder} has a damaged {CHECKSUMS}, so its weights cannot be verified; "
+                              f"delete that file to load them unverified, or use another step folder") from None
+    return sums
+
+
+def verify_checksums(folder: Path, names=CHECKSUMMED) -> None:
+    """Compare the files `names` of a checkpoint folder with checksums.json (a folder without one
+    passes: it was written before checksums existed); a difference is a one-sentence CheckpointError."""
+    folder = Path(folder)
+    sums = _recorded_checksums(folder)
+    if sums is None:
+        return
+    for name in names:
+        if name not in sums or not (folder / name).is_file():
+            continue  # a file the folder lacks is refused by whoever needs it
+        if sha256_file(folder / name) != sums[name]:
+            if name == TRAINING_STATE:  # read by a resume, which starts from checkpoints/last
+                what = "training state"
+                fix = f"to resume from an earlier step folder, write its name into {folder.parent / LAST}"
+            else:
+                what, fix = "weights", "use another step folder or copy the checkpoint again from its source"
+            raise CheckpointError(f"checkpoint {folder} has damaged {what}: {name} does not match the SHA-256 that "
+                                  f"{CHECKSUMS} recorded when it was saved; {fix}")
 
 
 def export(step_folder: Path, out: Path, drop_prefixes: tuple[str, ...]) -> Path:
@@ -188,11 +254,7 @@ def file_fingerprint(path: Path, full_hash_below: int = 512 << 20) -> str:
     weights would take a minute to hash on every call)."""
     st = Path(path).stat()
     if st.st_size <= full_hash_below:
-        h = hashlib.sha256()
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-        return h.hexdigest()
+        return sha256_file(path)
     return f"{st.st_size}:{st.st_mtime_ns}"
 
 
@@ -230,6 +292,7 @@ def step_of(folder: Path) -> int | None:
 def summary(path: Path) -> Summary:
     """A checkpoint's fingerprint and the settings a harness must match, without its weights."""
     folder = resolve(path)
+    verify_checksums(folder, (MODEL, AUTOENCODER))
     config = read_config(folder)
     cfg = model_config(config, folder)
     check_layout(config, cfg.cameras, ACTION_DIM, STATE_DIM)
@@ -259,6 +322,7 @@ def load(path: Path, map_location: str = "cpu") -> Checkpoint:
         stats = json.loads((folder / STATS).read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"checkpoint {folder} has an unreadable JSON file ({e.msg})") from None
+    verify_checksums(folder, (MODEL, AUTOENCODER))
     try:
         model_sd = load_file(str(folder / MODEL), device=map_location)
         ae_sd = load_file(str(folder / AUTOENCODER), device=map_location)
@@ -274,6 +338,7 @@ def load_training_state(folder: Path) -> dict:
     path = Path(folder) / TRAINING_STATE
     if not path.is_file():
         raise CheckpointError(f"{folder} has no {TRAINING_STATE}: an export cannot be resumed")
+    verify_checksums(folder, (TRAINING_STATE,))
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:

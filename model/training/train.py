@@ -156,7 +156,14 @@ def _resume_point(run_dir: Path) -> tuple[Path | None, dict | None, dict | None]
     last = ckpt.last_step_folder(run_dir)
     if last is None:
         return None, None, None
-    return last, ckpt.load_training_state(last), json.loads((last / ckpt.STATS).read_text())
+    state = ckpt.load_training_state(last)
+    try:
+        stats = json.loads((last / ckpt.STATS).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ckpt.CheckpointError(f"{last / ckpt.STATS} cannot be read ({type(e).__name__}), so the run cannot "
+                                   f"resume from it; to resume from an earlier step folder, write its name into "
+                                   f"{last.parent / ckpt.LAST}") from None
+    return last, state, stats
 
 
 def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, dist: Dist,
