@@ -140,24 +140,28 @@ def load_frames(
             with h5py.File(info.path, "r") as f:
                 for name, T in zip(info.episodes, info.lengths):
                     g = f["data"][name]
-                    obs = g["obs"]
-                    views = [obs[f"{c}_rgb"][()] for c in cameras]
-                    m = mosaic_images(views, size=image_size, cameras=cameras)  # (T, 3, H, n*W) in [0, 1]
-                    # kept as uint8 HWC: exact when the dataset is already at image_size
-                    rgb.append((m * 255).round_().to(torch.uint8).permute(0, 2, 3, 1).numpy())  # (T, H, n*W, 3)
-                    if with_depth:
-                        d = mosaic_maps([schema.depth_frames(obs[f"{c}_depth"][()]) for c in cameras], map_size,
-                                        "depth", cameras)
-                        depth.append(d.numpy().astype(np.float32))  # (T, Ho, Wo) m
-                    if with_seg:
-                        s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], map_size, "seg", cameras)
-                        seg.append(s.numpy().astype(np.uint8))  # (T, Ho, Wo) class ids
-                    if load_objects:
-                        size = (m.shape[-2], m.shape[-1] // len(cameras))  # per camera, as the images
-                        s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], size, "seg", cameras)
-                        objects.append(np.isin(s.numpy(), object_ids))  # (T, H, n*W)
-                    state.append(schema.state_vector({k: obs[k][()] for k in schema.STATE_KEYS}))
-                    actions.append(np.asarray(g["actions"][()], np.float32))
+                    try:  # h5py's error for a chunk that fails to decompress or its checksum
+                        obs = g["obs"]
+                        views = [obs[f"{c}_rgb"][()] for c in cameras]
+                        m = mosaic_images(views, size=image_size, cameras=cameras)  # (T, 3, H, n*W) in [0, 1]
+                        # kept as uint8 HWC: exact when the dataset is already at image_size
+                        rgb.append((m * 255).round_().to(torch.uint8).permute(0, 2, 3, 1).numpy())  # (T, H, n*W, 3)
+                        if with_depth:
+                            d = mosaic_maps([schema.depth_frames(obs[f"{c}_depth"][()]) for c in cameras], map_size,
+                                            "depth", cameras)
+                            depth.append(d.numpy().astype(np.float32))  # (T, Ho, Wo) m
+                        if with_seg:
+                            s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], map_size, "seg", cameras)
+                            seg.append(s.numpy().astype(np.uint8))  # (T, Ho, Wo) class ids
+                        if load_objects:
+                            size = (m.shape[-2], m.shape[-1] // len(cameras))  # per camera, as the images
+                            s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], size, "seg", cameras)
+                            objects.append(np.isin(s.numpy(), object_ids))  # (T, H, n*W)
+                        state.append(schema.state_vector({k: obs[k][()] for k in schema.STATE_KEYS}))
+                        actions.append(np.asarray(g["actions"][()], np.float32))
+                    except OSError as e:
+                        raise schema.SchemaError(f"{info.path}: {name} cannot be read ({e}); `geosem dataset check "
+                                                 f"{info.path}` lists the damaged chunks") from None
                     text = str(g.attrs["instruction"])
                     if text not in instructions:
                         instructions.append(text)

@@ -295,6 +295,33 @@ def config_differences(old: dict, new: dict, ignore=RESUMABLE_KEYS) -> list[str]
     return sorted(k for k in set(a) | set(b) if k not in ignore and a.get(k) != b.get(k))
 
 
+def read_run_config(path: Path) -> dict:
+    """RUN_DIR/config.json as a dict; a damaged one is a one-sentence ConfigError that says where
+    the run keeps a copy of it (each checkpoint holds the config it was saved with)."""
+    path = Path(path)
+    try:
+        saved = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        where = (f" ({e.msg}: line {e.lineno} column {e.colno})" if isinstance(e, json.JSONDecodeError)
+                 else " (not UTF-8 text)")
+        raise ConfigError(f"{path} is damaged{where}, so the run cannot be resumed; {_config_copy(path)}") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read {path} ({e.strerror or e}), so the run cannot be resumed") from None
+    if not isinstance(saved, dict) or not all(k in saved for k in ("variant", "preset", "data", "model", "train")):
+        raise ConfigError(f"{path} does not hold a run config (variant, preset, data, model and train), so the run "
+                          f"cannot be resumed; {_config_copy(path)}")
+    return saved
+
+
+def _config_copy(path: Path) -> str:
+    """What to do about a damaged RUN_DIR/config.json: copy the newest checkpoint's over it."""
+    copies = sorted(path.parent.glob("checkpoints/step_*/config.json"))
+    copies = [c for c in copies if not c.parent.name.endswith(".partial")]
+    if not copies:
+        return "the run has no checkpoint that keeps a copy, so start it again with --overwrite"
+    return f"copy the one its newest checkpoint keeps ({copies[-1]}) over it and resume again"
+
+
 def resolve_for_resume(run_dir: Path, data_paths=(), variant: str | None = None, preset: str | None = None,
                        file_config: dict | None = None, overrides: dict | None = None,
                        recipe: str | None = None) -> RunConfig:
@@ -303,7 +330,7 @@ def resolve_for_resume(run_dir: Path, data_paths=(), variant: str | None = None,
     saved_path = Path(run_dir) / "config.json"
     if not saved_path.is_file():
         raise ConfigError(f"nothing to resume: {run_dir} has no config.json")
-    saved = json.loads(saved_path.read_text())
+    saved = read_run_config(saved_path)
     if data_paths and [str(Path(p).resolve()) for p in data_paths] != saved["data"]:
         raise ConfigError(f"--resume with other datasets ({list(data_paths)}) than the run was trained on "
                           f"({saved['data']})")

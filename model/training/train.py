@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from geosem_common import schema
 from geosem_common.lifetime import raise_if_interrupted
 from model.training import checkpoint as ckpt
 from model.training import data as D
@@ -417,4 +418,27 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
         if overwrite and dist.main and out.exists():
             shutil.rmtree(out)
     barrier(dist)
-    return run(out, config, resume=resume, progress=progress, time_limit_s=time_limit_s)
+    existed = out.is_dir()  # for a new run: an empty folder, or none (--overwrite removed it above)
+    try:
+        return run(out, config, resume=resume, progress=progress, time_limit_s=time_limit_s)
+    except schema.SchemaError:
+        # a dataset that validates but cannot be read (a damaged chunk) fails while the frames
+        # load, before any training: the new run's folder would only make the next plain run refuse
+        if not resume and dist.main:
+            _remove_unstarted_run(out, existed)
+        raise
+
+
+def _remove_unstarted_run(out: Path, existed: bool) -> None:
+    """Remove what a new run wrote into `out` before it failed, unless it already holds a
+    checkpoint or a finished stage 1 (work to keep); an empty folder the user made is kept."""
+    if not out.is_dir() or (out / "checkpoints").exists() or (out / AUTOENCODER_FILE).exists():
+        return
+    if not existed:
+        shutil.rmtree(out, ignore_errors=True)
+        return
+    for p in out.iterdir():
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
