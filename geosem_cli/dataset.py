@@ -31,6 +31,11 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"cameras {', '.join(s['cameras'])} at {s['resolution'][0]}x{s['resolution'][1]}, "
                        f"{s['control_hz']:g} Hz")
             typer.echo("tasks: " + ", ".join(f"{k} ({v})" for k, v in s["tasks"].items()))
+            if s["splits"]:
+                typer.echo("split (/mask): " + ", ".join(f"{n} {key}" for key, n in s["splits"].items()))
+            for key, names in s["splits_missing"].items():
+                typer.echo(f"  /mask/{key} also lists {_names(names)}, which the file does not hold (not counted; "
+                           f"`geosem dataset check {path}` refuses the file)")
             texts = sorted(s["instructions"].items(), key=lambda kv: -kv[1])
             typer.echo(f"instructions ({len(texts)} distinct):")
             for text, n in texts[:instructions]:
@@ -55,6 +60,11 @@ def register(app: typer.Typer) -> None:
                 more = f" and {len(damaged) - 3} more" if len(damaged) > 3 else ""
                 raise UserError(f"{path} has {len(damaged)} damaged chunk{'s' if len(damaged) > 1 else ''} of "
                                 f"{r['chunks']}: {where}{more} ({damaged[0][2]})")
+            if r["masks_missing"]:
+                key, names = next(iter(r["masks_missing"].items()))
+                raise UserError(f"{path}: /mask/{key} lists {_names(names)}, which the file does not hold (removed "
+                                "after collection?), so robomimic's split would fail on it; restore the episode, or "
+                                "delete the file's /mask group (robomimic then trains on every episode)")
             typer.echo(f"{path}: all {r['chunks']} chunks of {r['arrays']} arrays read "
                        f"({r['bytes'] / 2**20:.1f} MiB decompressed), no damage found")
 
@@ -66,7 +76,19 @@ def register(app: typer.Typer) -> None:
         with user_errors():
             check_output_file(rrd, "--rrd", suffix=".rrd")
             info = validate(path)
-            if not 0 <= episode < len(info.episodes):
-                raise UserError(f"--episode must be between 0 and {len(info.episodes) - 1} for {path}, got {episode}")
-            steps = write_dataset_episode(info, episode, rrd)
-            typer.echo(f"wrote {info.episodes[episode]} ({steps} steps) to {rrd}; open it with `rerun {rrd}`")
+            # --episode I is demo_I, whatever is missing before it (episodes are sorted by index)
+            last = int(info.episodes[-1].split("_")[1])
+            if not 0 <= episode <= last:
+                raise UserError(f"--episode must be between 0 and {last} for {path}, got {episode}")
+            name = f"demo_{episode}"
+            if name not in info.episodes:
+                raise UserError(f"{path} has no {name} (removed after collection?); its episodes are "
+                                f"{_names(info.episodes)}")
+            steps = write_dataset_episode(info, info.episodes.index(name), rrd)
+            typer.echo(f"wrote {name} ({steps} steps) to {rrd}; open it with `rerun {rrd}`")
+
+
+def _names(names, most: int = 5) -> str:
+    """demo_0, demo_2 and 3 more."""
+    shown = ", ".join(names[:most])
+    return shown + (f" and {len(names) - most} more" if len(names) > most else "")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geosem_common.schema import CLASS_NAMES, SchemaError, validate
+from geosem_common.schema import CLASS_NAMES, SchemaError, masks_without_episode, read_masks, validate
 
 
 def summarize(path: Path, max_frames: int = 2000) -> dict:
@@ -44,6 +44,12 @@ def summarize(path: Path, max_frames: int = 2000) -> dict:
                                           f"`geosem dataset check {path}` lists the damaged chunks") from None
                     counts += np.bincount(seg.reshape(-1), minlength=len(CLASS_NAMES))[: len(CLASS_NAMES)]
         attrs = dict(f["data"].attrs)
+        try:
+            masks = read_masks(f)
+        except OSError as e:
+            raise SchemaError(f"{path}: /mask cannot be read ({e}); `geosem dataset check {path}` lists the damaged "
+                              "chunks") from None
+    present = set(info.episodes)
     share = counts / max(counts.sum(), 1)
     return {
         "path": str(path),
@@ -59,20 +65,25 @@ def summarize(path: Path, max_frames: int = 2000) -> dict:
         "class_share": {n: float(s) for n, s in zip(CLASS_NAMES, share)} if info.has_seg else None,
         "action_convention": str(attrs.get("action_convention", "")),
         "intrinsics": json.loads(attrs["intrinsics"]),
+        # the episodes each filter key (/mask/train, /mask/valid) lists that the file holds, and
+        # those it lists that it does not (an episode deleted after collection)
+        "splits": {key: sum(n in present for n in names) for key, names in masks.items()},
+        "splits_missing": masks_without_episode(masks, info.episodes),
     }
 
 
 def check_chunks(path: Path) -> dict:
     """Read every chunk of every array of a dataset file; what `geosem dataset check` reports.
 
-    Returns {"arrays": n, "chunks": n, "bytes": n, "damaged": [(array, chunk index, error)]}.
+    Returns {"arrays": n, "chunks": n, "bytes": n, "damaged": [(array, chunk index, error)],
+    "masks_missing": {filter key: names it lists that are not episodes of the file}}.
     A chunk is damaged when it cannot be decompressed or fails its checksum (files written by
     `geosem collect` carry one per chunk; older files only fail when decompression does).
     """
     import h5py
 
-    validate(path)
-    report = {"arrays": 0, "chunks": 0, "bytes": 0, "damaged": []}
+    info = validate(path)
+    report = {"arrays": 0, "chunks": 0, "bytes": 0, "damaged": [], "masks_missing": {}}
 
     def read(name: str, obj) -> None:
         if not isinstance(obj, h5py.Dataset):
@@ -88,4 +99,8 @@ def check_chunks(path: Path) -> dict:
 
     with h5py.File(path, "r") as f:
         f.visititems(read)
+        try:
+            report["masks_missing"] = masks_without_episode(read_masks(f), info.episodes)
+        except OSError:
+            pass  # a damaged mask is one of the damaged chunks, reported as such
     return report

@@ -164,6 +164,23 @@ class SchemaError(ValueError):
     """A dataset file does not match the schema; the message says what differs."""
 
 
+def read_masks(f) -> dict[str, list[str]]:
+    """The filter keys of an open dataset file: {"train": [demo names], "valid": [...], ...} from
+    /mask (robomimic's split; none in a version 1 file). Raises OSError for a damaged mask."""
+    masks = f.get("mask")
+    if masks is None:
+        return {}
+    return {key: [n.decode() if isinstance(n, bytes) else str(n) for n in masks[key][()]]
+            for key in masks if hasattr(masks[key], "shape")}
+
+
+def masks_without_episode(masks: dict[str, list[str]], episodes) -> dict[str, list[str]]:
+    """{filter key: the names it lists that are not episodes of the file} (keys that list none left out)."""
+    present = set(episodes)
+    missing = {key: [n for n in names if n not in present] for key, names in masks.items()}
+    return {key: names for key, names in missing.items() if names}
+
+
 @dataclass(frozen=True)
 class DatasetInfo:
     path: Path

@@ -113,6 +113,15 @@ class DatasetWriter:
                 raise schema.SchemaError(
                     f"{self.path} has resolution {list(info.resolution)} and cameras {list(info.cameras)}, "
                     f"but this collection records {list(self.resolution)} and {list(self.cameras)}")
+            # new episodes are numbered on from the count (demo_<count>), and /mask is rewritten for
+            # demo_0 .. demo_<count - 1>: both need the names without a gap
+            gaps = sorted(set(f"demo_{i}" for i in range(len(info.episodes))) - set(info.episodes),
+                          key=lambda n: int(n.split("_")[1]))
+            if gaps:
+                raise schema.SchemaError(
+                    f"{self.path} lacks {', '.join(gaps[:3])}{' and more' if len(gaps) > 3 else ''} among its "
+                    f"episodes (removed after collection?), and appended episodes are numbered on from the count; "
+                    "collect into a new file")
             shutil.copyfile(self.path, self.tmp)
             self.file = h5py.File(self.tmp, "a")
             self.count = len(info.episodes)

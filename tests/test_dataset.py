@@ -109,3 +109,62 @@ def test_a_version_1_file_with_depth_without_a_channel_axis_still_reads(tiny_dat
     result = CliRunner().invoke(__import__("geosem_cli.main", fromlist=["app"]).app,
                                 ["collect", "easy-pick", "-n", "1", "--out", str(old), "--append"])
     assert result.exit_code == 2 and "schema version 1" in result.stderr
+
+
+def _with_episode_removed(tmp_path, name: str, lengths=(4, 5, 6)):
+    """A small dataset whose episodes have distinct lengths, with one of them deleted afterwards
+    (its name stays in /mask, as robomimic's filter keys are left by an edit with h5py)."""
+    from fakes import synthetic_episode
+
+    path = tmp_path / f"without-{name or 'none'}.hdf5"
+    rng = np.random.default_rng(0)
+    with DatasetWriter(path, 16, CAMERAS) as w:
+        for i, length in enumerate(lengths):
+            w.add(synthetic_episode(i, length, 16, rng))
+        w.close()
+    if name:
+        with h5py.File(path, "a") as f:
+            del f[f"data/{name}"]
+    return path
+
+
+def test_check_and_info_hold_the_masks_against_the_episodes(tmp_path):
+    from geosem_cli.main import app
+
+    runner = CliRunner()
+    whole = _with_episode_removed(tmp_path, "")
+    result = runner.invoke(app, ["dataset", "check", str(whole)])
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["dataset", "info", str(whole)])
+    assert result.exit_code == 0 and "split (/mask): 2 train, 1 valid" in result.stdout, result.output
+
+    edited = _with_episode_removed(tmp_path, "demo_1")  # /mask/train lists demo_0 and demo_1 (split_masks(3))
+    result = runner.invoke(app, ["dataset", "check", str(edited)])
+    assert result.exit_code == 2 and result.stdout == "", result.output
+    assert result.stderr.strip().splitlines() == [
+        f"error: {edited}: /mask/train lists demo_1, which the file does not hold (removed after collection?), so "
+        "robomimic's split would fail on it; restore the episode, or delete the file's /mask group (robomimic then "
+        "trains on every episode)"]
+    result = runner.invoke(app, ["dataset", "info", str(edited)])
+    assert result.exit_code == 0, result.output
+    assert "2 episodes, 10 steps" in result.stdout and "split (/mask): 1 train, 1 valid" in result.stdout
+    assert "/mask/train also lists demo_1, which the file does not hold (not counted" in result.stdout
+
+
+def test_view_shows_the_episode_asked_for_or_says_it_is_missing(tmp_path):
+    """--episode I is demo_I: with demo_1 deleted, 1 is refused (it used to show demo_2, the
+    second episode left) and 2 shows demo_2 (its 6 steps, not demo_1's 5)."""
+    from geosem_cli.main import app
+
+    runner = CliRunner()
+    edited = _with_episode_removed(tmp_path, "demo_1")
+    rrd = tmp_path / "ep.rrd"
+    result = runner.invoke(app, ["dataset", "view", str(edited), "--episode", "1", "--rrd", str(rrd)])
+    assert result.exit_code == 2 and not rrd.exists()
+    assert result.stderr.strip() == (f"error: {edited} has no demo_1 (removed after collection?); its episodes are "
+                                     "demo_0, demo_2")
+    result = runner.invoke(app, ["dataset", "view", str(edited), "--episode", "2", "--rrd", str(rrd)])
+    assert result.exit_code == 0, result.output
+    assert f"wrote demo_2 (6 steps) to {rrd}" in result.stdout and rrd.stat().st_size > 0
+    result = runner.invoke(app, ["dataset", "view", str(edited), "--episode", "3", "--rrd", str(rrd)])
+    assert result.exit_code == 2 and "--episode must be between 0 and 2" in result.stderr
