@@ -196,6 +196,9 @@ class DeployReport:
     periods_s: list = field(default_factory=list)  # per tick, time since the previous tick
     overruns: int = 0  # ticks that started late by more than a whole period
     warmup_s: float | None = None  # the discarded first request (lazy loading), if any
+    # False: the loop ran unpaced (realtime=False), so its ticks have no schedule to keep and
+    # there is no jitter or overrun to report, only how long the ticks took
+    paced: bool = True
 
     def summary(self) -> dict:
         def stats_ms(xs):
@@ -213,8 +216,11 @@ class DeployReport:
             "requests": len(self.roundtrip_s),
             "end_to_end_ms": stats_ms(self.roundtrip_s),
             "inference_ms": stats_ms(self.inference_s),
-            "period_jitter_ms": stats_ms(jitter),
-            "overruns": self.overruns,
+            "paced": self.paced,
+            # against the control period: only a paced loop has one to keep
+            "period_jitter_ms": stats_ms(jitter) if self.paced else None,
+            "overruns": self.overruns if self.paced else None,
+            "tick_ms": stats_ms(self.periods_s),  # time from one tick's start to the next
             "warmup_s": self.warmup_s,
         }
 
@@ -233,6 +239,11 @@ class DeployReport:
                 f"  loop at {self.control_hz:g} Hz: period jitter median {j['median']:.1f} ms, p95 {j['p95']:.1f} ms, "
                 f"{self.overruns} overrun ticks"
             )
+        elif not self.paced:
+            t = s["tick_ms"]
+            took = f"ticks took median {t['median']:.1f} ms, p95 {t['p95']:.1f} ms; " if t else ""
+            lines.append(f"  loop not paced (--no-realtime): {took}no period jitter or overruns to report "
+                         f"against {self.control_hz:g} Hz")
         return "\n".join(lines)
 
 
@@ -288,15 +299,16 @@ class _ControlLoop(LoopHooks):
             self.logger.observation(step, hz, obs)
         # Keep the schedule: sleep to the next tick; after an overrun, restart the schedule from
         # now instead of firing a burst of late ticks (a robot would see that burst as a jump).
+        if not self.realtime:  # no schedule: the next tick starts now
+            self.next_tick = self.clock()
+            return
         self.next_tick += self.period
         now = self.clock()
         if now > self.next_tick + self.period:
             self.report.overruns += 1
             self.next_tick = now
-        elif self.realtime and self.next_tick > now:
+        elif self.next_tick > now:
             self.sleep(self.next_tick - now)
-        if not self.realtime:
-            self.next_tick = self.clock()
 
 
 def run_deploy(
@@ -319,13 +331,14 @@ def run_deploy(
 
     policy: a PolicyClient (or any policy; EXPERT for the scripted expert, which reads the
     simulator's privileged state and so runs in this process). realtime=False skips the sleeps
-    (the same actions, as fast as the machine allows; for tests). warmup: send one discarded
+    (the same actions, as fast as the machine allows; for tests), and the report has no jitter
+    or overruns, which only a paced loop has. warmup: send one discarded
     request before the loop so that lazy loading does not count as control latency.
     clock, sleep: the time source and the wait of the control loop (a test passes a fake pair).
     """
     env = make_env(task, scene=scene, resolution=resolution)
     hz = float(getattr(env, "control_hz", CONTROL_HZ))
-    report = DeployReport(task, scene, int(seed), False, 0, None, hz)
+    report = DeployReport(task, scene, int(seed), False, 0, None, hz, paced=realtime)
     hooks = _ControlLoop(report, logger, int(seed), label, env, warmup, realtime, clock, sleep)
     result = run_loop(env, seed, policy, n_action_steps, max_steps=max_steps, hooks=hooks, clock=clock)
     report.success, report.steps, report.failure = result.success, result.steps, result.message

@@ -241,6 +241,23 @@ def test_deploy_without_realtime_never_sleeps():
     assert report.steps == 4 and clock.sleeps == [] and report.overruns == 0
 
 
+def test_an_unpaced_loop_reports_its_tick_times_and_no_jitter_or_overruns():
+    """The policy that overran the schedule twice above, unpaced: its 0.25 s ticks are what the
+    loop took, not lateness against 10 Hz, so the report gives them as such."""
+    clock = FakeClock()
+    report = run_deploy(TASK, "base", episode_seed(0, 2, "eval"), SlowPolicy(clock, 0.25), n_action_steps=4,
+                        resolution=32, max_steps=5, warmup=False, realtime=False, clock=clock, sleep=clock.sleep)
+    assert clock.sleeps == [] and report.overruns == 0 and not report.paced
+    assert report.periods_s == pytest.approx([0.25, 0.0, 0.0, 0.0])
+    s = report.summary()
+    assert s["paced"] is False and s["period_jitter_ms"] is None and s["overruns"] is None
+    assert s["tick_ms"]["max"] == pytest.approx(250.0)
+    text = report.format()
+    assert "jitter median" not in text and "overrun ticks" not in text
+    assert ("  loop not paced (--no-realtime): ticks took median 0.0 ms, p95 212.5 ms; no period jitter or "
+            "overruns to report against 10 Hz") in text.splitlines()
+
+
 def test_cli_deploy_sim_expert_writes_a_recording(tmp_path):
     from typer.testing import CliRunner
 
@@ -251,6 +268,7 @@ def test_cli_deploy_sim_expert_writes_a_recording(tmp_path):
                                    "--resolution", "32", "--no-realtime", "--rrd", str(rrd)])
     assert res.exit_code == 0, res.output
     assert "after 3 steps" in res.output and "latency" in res.output and rrd.stat().st_size > 0
+    assert "loop not paced (--no-realtime)" in res.output and "jitter median" not in res.output
     rows, _, _ = _entities(rrd)
     assert rows["/world/third/rgb"] == 4
 
