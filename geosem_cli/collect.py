@@ -9,7 +9,8 @@ import typer
 from tqdm import tqdm
 
 from geosem_cli.errors import UserError, as_user_error, user_errors
-from geosem_cli.paths import check_output_file
+from geosem_cli.limits import cap_workers
+from geosem_cli.paths import check_output_file, check_path_length
 from geosem_common.schema import DEFAULT_RESOLUTION, SchemaError, validate
 from sim.collect import CollectConfig, collect
 from sim.tasks import SCENES, TASKS
@@ -19,6 +20,7 @@ def _check_output(out: Path, overwrite: bool, append: bool) -> str:
     """The writer mode for `out`; refuses an existing file unless asked, and unwritable places."""
     if overwrite and append:
         raise UserError("--overwrite and --append exclude each other; choose one")
+    check_path_length(out, "--out")
     if out.is_dir():
         raise UserError(f"--out {out} is a directory; expected a file path such as {out / 'dataset.hdf5'}")
     check_output_file(out, "--out")
@@ -68,6 +70,7 @@ def register(app: typer.Typer) -> None:
             mode = _check_output(out, overwrite, append)
             with as_user_error():
                 config = CollectConfig(task, episodes, out, scene, workers, seed, resolution, mode)
+            config.workers = cap_workers(config.workers)
             summary = _run(config)
             typer.echo(
                 f"kept {summary.kept} episodes ({summary.steps} steps), discarded {summary.failed} expert "

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import errno
+import os
 import sys
 
 import typer
@@ -29,7 +31,8 @@ class UserError(Exception):
 
 @contextlib.contextmanager
 def user_errors():
-    """Turn UserError and the libraries' own input errors into `error: <sentence>` and exit 2.
+    """Turn UserError, the libraries' own input errors and a path too long for the file system
+    into `error: <sentence>` and exit 2.
 
     SIGTERM (`kill PID`) is handled like Ctrl-C: the command unwinds, removes what it had not
     finished writing, and exits 130.
@@ -40,10 +43,33 @@ def user_errors():
     except (UserError, SchemaError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
+    except OSError as e:
+        if e.errno != errno.ENAMETOOLONG:
+            raise
+        # a path the user gave (or one made from it) that the file system cannot even look up;
+        # the output checks refuse such an output before any work, this is every other path
+        typer.echo(f"error: {too_long(e.filename)}", err=True)
+        raise typer.Exit(2) from None
     except KeyboardInterrupt:
         interrupt_handled()
         typer.echo("interrupted", err=True)
         raise typer.Exit(130) from None
+
+
+def too_long(path) -> str:
+    """The sentence for a path over the file system's limits (ENAMETOOLONG)."""
+    if path is None:
+        return "a path given is too long for the file system; choose a shorter one"
+    text = os.fsdecode(path)
+    shown = text if len(text) <= 60 else f"{text[:28]}...{text[-28:]}"
+    longest = max((len(os.fsencode(p)) for p in text.split(os.sep)), default=0)
+    try:
+        path_max, name_max = os.pathconf("/", "PC_PATH_MAX"), os.pathconf("/", "PC_NAME_MAX")
+        limits = f"; the limits here are {path_max} for a path, {name_max} for a name"
+    except (OSError, ValueError):
+        limits = ""
+    return (f"the path {shown} is too long for the file system ({len(os.fsencode(text))} bytes, its longest name "
+            f"{longest}{limits}); choose a shorter one")
 
 
 @contextlib.contextmanager

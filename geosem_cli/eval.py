@@ -9,6 +9,7 @@ import numpy as np
 import typer
 
 from geosem_cli.errors import UserError, as_user_error, user_errors
+from geosem_cli.limits import cap_workers
 from geosem_cli.paths import check_output_dir
 from geosem_common.policy import EXPERT, Prebuilt, check_n_action_steps, default_n_action_steps
 from geosem_common.schema import DEFAULT_RESOLUTION
@@ -142,8 +143,9 @@ def eval_command(
             # In this process (workers=1) at once; workers get it through EvalConfig.threads. On a
             # loaded machine fewer threads than cores is much faster (oversubscribed OpenMP spins).
             torch.set_num_threads(threads)
+        config.workers = cap_workers(config.workers)
         factories: dict[str, object] = {EXPERT: EXPERT} if policy == EXPERT else {}
-        factories.update(load_policies(summaries, device, workers, compile))
+        factories.update(load_policies(summaries, device, config.workers, compile))
 
         try:
             result = evaluate(config, factories, out, policy_info=info, progress=progress, rerun=rerun)

@@ -19,11 +19,14 @@ from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEFAULT_RESOL
 
 from .presets import DEFAULT_PRESET, PRESETS
 
+MAX_SIDE = 4096  # of image_size and aux_size: 8x the largest image the renderer makes (schema.MAX_RESOLUTION)
 
-def _pair(v) -> tuple[int, int]:
-    if isinstance(v, int):
-        return (v, v)
-    return (int(v[0]), int(v[1]))
+
+def _pair(v, name: str) -> tuple[int, int]:
+    pair = (v, v) if isinstance(v, int) else (int(v[0]), int(v[1]))
+    if not all(1 <= n <= MAX_SIDE for n in pair):  # 100000 would ask for 10^10 pixels per camera
+        raise ValueError(f"{name} {pair} must be between 1 and {MAX_SIDE} pixels per side")
+    return pair
 
 
 @dataclass
@@ -280,8 +283,8 @@ class ModelConfig:
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
-        self.image_size = _pair(self.image_size)
-        self.aux_size = _pair(self.aux_size)
+        self.image_size = _pair(self.image_size, "image_size")
+        self.aux_size = _pair(self.aux_size, "aux_size")
         if isinstance(self.autoencoder, dict):
             self.autoencoder = AutoencoderConfig(**self.autoencoder)
         if isinstance(self.dense, dict):
@@ -334,23 +337,19 @@ class ModelConfig:
             raise ValueError(f"state_input ({self.state_input!r}) must be one of {', '.join(STATE_INPUTS)}")
         if not self.cameras:
             raise ValueError("cameras () must name at least one camera")
+        for name in ("depth", "video_dim", "video_ffn", "action_dim_model", "action_ffn", "heads", "patch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} ({getattr(self, name)}) must be positive")
         total = self.autoencoder.downsample * self.patch_size
         h, w = self.image_size
         if h % total or w % total:
-            raise ValueError(
-                f"image_size {self.image_size} must be divisible by autoencoder downsample x patch_size "
-                f"({self.autoencoder.downsample} x {self.patch_size} = {total})"
-            )
+            raise ValueError(f"image_size {self.image_size} must be divisible by autoencoder downsample x patch_size "
+                             f"({self.autoencoder.downsample} x {self.patch_size} = {total})")
         if self.head_dim % 2 or self.head_dim // 6 < 1:
             raise ValueError(f"head_dim ({self.head_dim}) must be even and >= 6 for the 3D RoPE split")
-        for name in ("depth", "video_dim", "video_ffn", "action_dim_model", "action_ffn", "heads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} ({getattr(self, name)}) must be positive")
         if self.chunk_size < 1 or self.future_frames < 1 or self.frame_stride < 1:
-            raise ValueError(
-                f"chunk_size ({self.chunk_size}), future_frames ({self.future_frames}) and "
-                f"frame_stride ({self.frame_stride}) must be >= 1"
-            )
+            raise ValueError(f"chunk_size ({self.chunk_size}), future_frames ({self.future_frames}) and "
+                             f"frame_stride ({self.frame_stride}) must be >= 1")
         taps = self.dense_taps
         if any(t < 0 or t >= self.depth for t in taps):
             raise ValueError(f"dense taps {taps} must be block indices in [0, {self.depth})")

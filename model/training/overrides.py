@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import types
 import typing
 
@@ -102,12 +103,35 @@ def describe(hint) -> str:
     return _NOUNS.get(hint, (getattr(hint, "__name__", str(hint)), ""))[0]
 
 
+# numpy and torch take integers of at most 64 bits: a larger option fails where they first meet
+# it (an OverflowError, ValueError or TypeError), after the run folder exists. No setting is
+# that large.
+INT_LIMIT = 2**63
+
+
+def _numbers(value):
+    """Every number in a value (a list's items too), for the bounds every field has."""
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            yield from _numbers(v)
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        yield value
+
+
 def check_value(key: str, value, hint) -> None:
-    """Refuse a value that does not fit a field's annotation, quoting both."""
+    """Refuse a value that does not fit a field's annotation, quoting both; a number must also
+    be finite (JSON's 1e999 is inf, and an inf passes every `> 0` check) and fit 64 bits."""
     if not _fits(value, hint):
         raise ConfigError(f"{key}={value!r} must be {describe(hint)}")
     if dataclasses.is_dataclass(hint):
         check_section(value, hint, key)
+        return
+    many = isinstance(value, (list, tuple))
+    for v in _numbers(value):
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"{key}={value!r} must {'hold finite numbers' if many else 'be a finite number'}")
+        if isinstance(v, int) and not -INT_LIMIT < v < INT_LIMIT:
+            raise ConfigError(f"{key}={value!r} is out of range: a number must be below 2**63 in size")
 
 
 def check_section(section: dict, cls: type, prefix: str) -> None:

@@ -138,6 +138,16 @@ class TrainConfig:
             raise ValueError(f"ema_decay ({self.ema_decay}) must be in [0, 1)")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction ({self.val_fraction}) must be in [0, 1)")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay ({self.weight_decay}) must be >= 0")
+        if self.val_windows < 1:
+            raise ValueError(f"val_windows ({self.val_windows}) must be >= 1")
+        if self.keep_checkpoints < 0:
+            raise ValueError(f"keep_checkpoints ({self.keep_checkpoints}) must be >= 0 (0 keeps every checkpoint)")
+        if self.num_threads < 0:
+            raise ValueError(f"num_threads ({self.num_threads}) must be >= 0 (0 keeps torch's choice)")
+        if not 0 <= self.seed < 2**32:  # numpy's seeds (the split's generator refuses a negative one)
+            raise ValueError(f"seed ({self.seed}) must be in [0, 2**32)")
 
 
 @dataclass
