@@ -230,6 +230,81 @@ CASES = [
     ("deploy-sim {run} --task easy-pick --resolution 24", "--resolution 24 differs from the checkpoint's 16"),
     ("deploy-sim {run} --task easy-pick --n-action-steps 999", "999"),
     ("deploy-sim {dir} --task easy-pick", "is neither a run folder"),
+    # ==== integrity and bounds (issue 38, items 4 and 5): every file these read is made by
+    # integrity_files() below, so this block stands on its own ====
+    # --- a checkpoint whose weights differ from the checksums saved with them ---
+    ("eval {flipped} --task easy-pick", "has damaged weights: model.safetensors does not match the SHA-256"),
+    ("eval {flippedexport} --task easy-pick", "has damaged weights: model.safetensors does not match"),
+    ("eval {flippedae} --task easy-pick", "has damaged weights: autoencoder.safetensors does not match"),
+    ("eval {badsums} --task easy-pick", "has a damaged checksums.json"),
+    ("deploy-sim {flipped} --task easy-pick", "has damaged weights: model.safetensors does not match"),
+    ("deploy-sim {flippedexport} --task easy-pick", "has damaged weights: model.safetensors"),
+    ("probe {flipped} --data {data} --out p", "has damaged weights: model.safetensors does not match"),
+    ("probe {run} {flippedexport} --data {data} --out p", "has damaged weights: model.safetensors"),
+    # --- masks that list an episode the file does not hold; --episode I is demo_I ---
+    ("dataset check {dangling}", "/mask/train lists demo_1, which the file does not hold"),
+    ("dataset check {danglingvalid}", "/mask/valid lists demo_2, which the file does not hold"),
+    ("dataset view {dangling} --episode 1 --rrd a.rrd", "has no demo_1 (removed after collection?)"),
+    ("dataset view {dangling} --episode 3 --rrd a.rrd", "--episode must be between 0 and 2"),
+    ("dataset view {danglingvalid} --episode 2 --rrd a.rrd", "--episode must be between 0 and 1"),
+    ("collect easy-pick --out {dangling} --append --resolution 16", "lacks demo_1 among its episodes (removed after"),
+    # --- a run folder whose config.json is damaged ---
+    ("train --out {truncconfig} --resume", "config.json is damaged (Unterminated string starting at: line 3"),
+    ("train {data} --out {truncconfig} --resume", "so the run cannot be resumed; copy the one its newest checkpoint"),
+    ("train --out {truncnockpt} --resume", "the run has no checkpoint that keeps a copy"),
+    ("train --out {listconfig} --resume", "does not hold a run config"),
+    ("train --out {binconfig} --resume", "is damaged (not UTF-8 text)"),
+    # --- numeric overrides: finite, in range ---
+    ("train {data} --out r lr=1e999", "lr=inf must be a finite number"),
+    ("train {data} --out r lr=Infinity", "lr=inf must be a finite number"),
+    ("train {data} --out r lr=-Infinity", "lr=-inf must be a finite number"),
+    ("train {data} --out r train.lr=NaN", "train.lr=nan must be a finite number"),
+    ("train {data} --out r ae_lr=1e999", "ae_lr=inf must be a finite number"),
+    ("train {data} --out r weight_decay=1e400", "weight_decay=inf must be a finite number"),
+    ("train {data} --out r weight_decay=-0.1", "weight_decay (-0.1) must be >= 0"),
+    ("train {data} --out r grad_clip=Infinity", "grad_clip=inf must be a finite number"),
+    ("train {data} --out r betas=[0.9,1e999]", "betas=[0.9, inf] must hold finite numbers"),
+    ("train {data} --out r ae_weight_gain=1e999", "ae_weight_gain=inf must be a finite number"),
+    ("train {data} --out r loss.rgb=1e999", "loss.rgb=inf must be a finite number"),
+    ("train {data} --out r flow.video_shift=Infinity", "flow.video_shift=inf must be a finite number"),
+    ("train {data} --out r pixel_waypoints=1e999", "pixel_waypoints=inf must be a finite number"),
+    ("train {data} --out r steps=100000000000000000000", "steps=100000000000000000000 is out of range"),
+    ("train {data} --out r batch_size=100000000000000000000", "batch_size=100000000000000000000 is out of range"),
+    ("train {data} --out r image_size=[64,100000000000000000000]", "is out of range"),
+    ("train {data} --out r seed=-1", "seed (-1) must be in [0, 2**32)"),
+    ("train {data} --out r --seed 4294967296", "seed (4294967296) must be in [0, 2**32)"),
+    ("train {data} --out r val_windows=0", "val_windows (0) must be >= 1"),
+    ("train {data} --out r keep_checkpoints=-1", "keep_checkpoints (-1) must be >= 0"),
+    ("train {data} --out r num_threads=-2", "num_threads (-2) must be >= 0"),
+    ("train {data} --out r patch_size=0", "patch_size (0) must be positive"),
+    ("train {data} --out r image_size=100000", "image_size (100000, 100000) must be between 1 and 4096 pixels"),
+    ("train {data} --out r --recipe paper image_size=0", "image_size (0, 0) must be between 1 and 4096"),
+    ("train {data} --out r aux_size=[0,0]", "aux_size (0, 0) must be between 1 and"),
+    ("train {data} --out r --config {infconfig}", "train.lr=inf must be a finite number"),
+    # --- paths over the file system's limits: one sentence, nothing created ---
+    ("collect easy-pick --out {longname}.hdf5", "bytes long, more than the 231 a name may have"),
+    ("collect easy-pick --out {longpath}/x.hdf5", "bytes long, over this system's limit of 4096"),
+    ("collect easy-pick --out {longname}.hdf5 --append", "bytes long, more than the 231"),
+    ("train {data} --out {longname}", "--out: the name aaaaaaaaaaaaaaaaaaaaaaaa...aaaaaaaa"),
+    ("train {data} --out {longpath}", "with 128 more for the files written inside it"),
+    ("train {data} --out r/{longname}/x", "the name aaaaaaaaaaaaaaaaaaaaaaaa"),
+    ("eval --policy expert --task easy-pick --out {longname}", "bytes long, more than the 231"),
+    ("eval --policy expert --task easy-pick --out {longpath}", "over this system's limit of 4096"),
+    ("probe {run} --data {data} --out {longname}", "bytes long, more than the 231"),
+    ("probe {run} --data {data} --out p --cache {longpath}", "over this system's limit of 4096"),
+    ("dataset view {data} --rrd {longname}.rrd", "bytes long, more than the 231"),
+    ("deploy-sim --policy expert --task easy-pick --rrd {longname}.rrd", "bytes long, more than the 231"),
+    ("inspect {gcrun} --out {longname}.png", "bytes long, more than the 231"),
+    ("dataset info {longname}.hdf5", "is too long for the file system (305 bytes, its longest name 305"),
+    ("dataset check {longpath}/x.hdf5", "is too long for the file system"),
+    ("train {longname}.hdf5 --out r", "is too long for the file system"),
+    ("train {data} --out r --autoencoder {longname}", "is too long for the file system"),
+    ("train --out {longname} --resume", "bytes long, more than the 231"),
+    ("eval {longname} --task easy-pick", "is too long for the file system"),
+    ("probe {longname} --data {data} --out p", "is too long for the file system"),
+    ("probe {run} --data {longname}.hdf5 --out p", "is too long for the file system"),
+    ("deploy-sim {longname} --task easy-pick", "is too long for the file system"),
+    ("inspect {longname}", "is too long for the file system"),
 ]
 
 
@@ -344,9 +419,54 @@ def workspace(tmp_path_factory):
         files[name].mkdir()
         (files[name] / "config.json").write_text("{}")
         (files[name] / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    files.update(integrity_files(ws, data, files["run"]))
     cwd = ws / "cwd"
     cwd.mkdir()
-    return ws, cwd, {k: str(v) for k, v in files.items()}
+    files = {k: str(v) for k, v in files.items()}
+    files["longname"] = "a" * 300  # over NAME_MAX (255) as one name
+    files["longpath"] = "/".join(["b" * 200] * 25)  # over PATH_MAX (4096) in names that fit
+    return ws, cwd, files
+
+
+def integrity_files(ws: Path, data: Path, run: Path) -> dict[str, Path]:
+    """The files of the integrity-and-bounds block: checkpoints with a flipped byte, masks that
+    list a removed episode, run folders with a damaged config.json."""
+    import shutil
+
+    from model.training import checkpoint as ckpt
+
+    def flip_byte(path: Path) -> None:
+        raw = bytearray(path.read_bytes())
+        raw[len(raw) // 2] ^= 0x01  # inside the tensor data, past the header: safetensors reads it
+        path.write_bytes(bytes(raw))
+
+    files = {}
+    step = ckpt.last_step_folder(run).name
+    for name, weights in (("flipped", ckpt.MODEL), ("flippedae", ckpt.AUTOENCODER)):
+        files[name] = ws / name
+        shutil.copytree(run, files[name])
+        flip_byte(files[name] / "checkpoints" / step / weights)
+    files["flippedexport"] = ckpt.export(run / "checkpoints" / step, ws / "flippedexport", ())
+    flip_byte(files["flippedexport"] / ckpt.MODEL)
+    files["badsums"] = ws / "badsums"
+    shutil.copytree(run / "checkpoints" / step, files["badsums"])
+    (files["badsums"] / ckpt.CHECKSUMS).write_text('{"sha256": ')
+    # /mask/train lists demo_0 and demo_1, /mask/valid demo_2 (schema.split_masks(3))
+    files["dangling"] = _edit(data, ws / "dangling.hdf5", lambda f: f["data"].__delitem__("demo_1"))
+    files["danglingvalid"] = _edit(data, ws / "danglingvalid.hdf5", lambda f: f["data"].__delitem__("demo_2"))
+    text = (run / "config.json").read_text()
+    cut = text[: text.index('"preset"') + 3]  # cut short inside a string
+    for name, content in (("truncconfig", cut), ("listconfig", "[1, 2]"),
+                          ("binconfig", b"\xff\xfe{"), ("truncnockpt", cut)):
+        files[name] = ws / name
+        if name == "truncnockpt":
+            files[name].mkdir()
+        else:
+            shutil.copytree(run, files[name])
+        (files[name] / "config.json").write_bytes(content if isinstance(content, bytes) else content.encode())
+    files["infconfig"] = ws / "inf.json"
+    files["infconfig"].write_text('{"train": {"lr": Infinity}}')  # what Python's json writes for inf
+    return files
 
 
 def _tree(root: Path) -> set[str]:
@@ -358,7 +478,7 @@ def _tree(root: Path) -> set[str]:
 
 
 def test_the_table_is_large_and_its_cases_distinct():
-    assert len(CASES) >= 120
+    assert len(CASES) >= 160
     assert len({c for c, _ in CASES}) == len(CASES)
 
 
@@ -397,3 +517,58 @@ def test_bad_input_is_one_line_exit_2_and_leaves_nothing(workspace, monkeypatch,
     assert len(err_lines) == 1 and err_lines[0].startswith("error: "), result.stderr
     assert expected in err_lines[0], err_lines[0]
     assert _tree(ws) == before, _tree(ws) ^ before
+
+
+# --- faults found after the work starts, and bounds that warn instead of refusing ---
+
+
+def test_a_damaged_dataset_chunk_stops_train_in_one_sentence_and_leaves_no_folder(workspace, monkeypatch):
+    """The chunk `dataset check` names fails while train loads the frames (the file validates):
+    one sentence naming the file and the episode, and the new run's folder is gone again, so the
+    next plain run is not refused; a folder the user made is kept, empty as it was."""
+    ws, cwd, files = workspace
+    monkeypatch.chdir(cwd)
+    (cwd / "mine").mkdir()
+    before = _tree(ws)
+    for out in ("r", "mine"):
+        result = CliRunner().invoke(app, ["train", files["flip"], "--out", out, "--no-progress"])
+        err_lines = result.stderr.strip().splitlines()
+        assert result.exit_code == 2, (result.stdout, result.stderr, result.exception)
+        assert len(err_lines) == 1 and "Traceback" not in result.stdout + result.stderr, result.stderr
+        assert err_lines[0].startswith(f"error: {files['flip']}: demo_1 cannot be read"), err_lines[0]
+        assert f"`geosem dataset check {files['flip']}` lists the damaged chunks" in err_lines[0]
+        assert _tree(ws) == before, _tree(ws) ^ before
+    (cwd / "mine").rmdir()
+
+
+def test_workers_beyond_the_cores_are_capped_with_a_one_line_warning(workspace, monkeypatch):
+    from types import SimpleNamespace
+
+    import geosem_cli.collect
+    import geosem_cli.eval
+    import geosem_cli.limits
+
+    ws, cwd, files = workspace
+    monkeypatch.chdir(cwd)
+    monkeypatch.setattr(geosem_cli.limits, "available_cores", lambda: 2)
+    ran = []
+
+    def collect_run(config):
+        ran.append(config.workers)
+        return SimpleNamespace(kept=1, steps=6, failed=0, episodes_per_s=1.0, frames_per_s=6.0, path=config.out)
+
+    def evaluate(config, factories, out, **kwargs):
+        ran.append(config.workers)
+        return SimpleNamespace(table="table", records=[], path=None, interrupted=False)
+
+    monkeypatch.setattr(geosem_cli.collect, "_run", collect_run)
+    monkeypatch.setattr(geosem_cli.eval, "evaluate", evaluate)
+    for line, warned in (("collect easy-pick -n 1 --out x.hdf5 --workers 999", True),
+                         ("collect easy-pick -n 1 --out x.hdf5 --workers 2", False),
+                         ("eval --policy expert --task easy-pick --episodes 1 --workers 999", True),
+                         ("eval --policy expert --task easy-pick --episodes 1 --workers 2", False)):
+        result = CliRunner().invoke(app, shlex.split(line))
+        assert result.exit_code == 0, (line, result.stdout, result.stderr, result.exception)
+        assert ran.pop() == 2, line
+        warning = "warning: --workers 999 is more than the 2 cores this process may run on; running 2 workers"
+        assert result.stderr.strip().splitlines() == ([warning] if warned else []), (line, result.stderr)
