@@ -143,6 +143,16 @@ class TrainConfig:
             raise ValueError(f"ema_decay ({self.ema_decay}) must be in [0, 1)")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction ({self.val_fraction}) must be in [0, 1)")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay ({self.weight_decay}) must be >= 0")
+        if self.val_windows < 1:
+            raise ValueError(f"val_windows ({self.val_windows}) must be >= 1")
+        if self.keep_checkpoints < 0:
+            raise ValueError(f"keep_checkpoints ({self.keep_checkpoints}) must be >= 0 (0 keeps every checkpoint)")
+        if self.num_threads < 0:
+            raise ValueError(f"num_threads ({self.num_threads}) must be >= 0 (0 keeps torch's choice)")
+        if not 0 <= self.seed < 2**32:  # numpy's seeds (the split's generator refuses a negative one)
+            raise ValueError(f"seed ({self.seed}) must be in [0, 2**32)")
 
 
 @dataclass
@@ -300,6 +310,33 @@ def config_differences(old: dict, new: dict, ignore=RESUMABLE_KEYS) -> list[str]
     return sorted(k for k in set(a) | set(b) if k not in ignore and a.get(k) != b.get(k))
 
 
+def read_run_config(path: Path) -> dict:
+    """RUN_DIR/config.json as a dict; a damaged one is a one-sentence ConfigError that says where
+    the run keeps a copy of it (each checkpoint holds the config it was saved with)."""
+    path = Path(path)
+    try:
+        saved = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        where = (f" ({e.msg}: line {e.lineno} column {e.colno})" if isinstance(e, json.JSONDecodeError)
+                 else " (not UTF-8 text)")
+        raise ConfigError(f"{path} is damaged{where}, so the run cannot be resumed; {_config_copy(path)}") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read {path} ({e.strerror or e}), so the run cannot be resumed") from None
+    if not isinstance(saved, dict) or not all(k in saved for k in ("variant", "preset", "data", "model", "train")):
+        raise ConfigError(f"{path} does not hold a run config (variant, preset, data, model and train), so the run "
+                          f"cannot be resumed; {_config_copy(path)}")
+    return saved
+
+
+def _config_copy(path: Path) -> str:
+    """What to do about a damaged RUN_DIR/config.json: copy the newest checkpoint's over it."""
+    copies = sorted(path.parent.glob("checkpoints/step_*/config.json"))
+    copies = [c for c in copies if not c.parent.name.endswith(".partial")]
+    if not copies:
+        return "the run has no checkpoint that keeps a copy, so start it again with --overwrite"
+    return f"copy the one its newest checkpoint keeps ({copies[-1]}) over it and resume again"
+
+
 def resolve_for_resume(run_dir: Path, data_paths=(), variant: str | None = None, preset: str | None = None,
                        file_config: dict | None = None, overrides: dict | None = None,
                        recipe: str | None = None) -> RunConfig:
@@ -308,7 +345,7 @@ def resolve_for_resume(run_dir: Path, data_paths=(), variant: str | None = None,
     saved_path = Path(run_dir) / "config.json"
     if not saved_path.is_file():
         raise ConfigError(f"nothing to resume: {run_dir} has no config.json")
-    saved = json.loads(saved_path.read_text())
+    saved = read_run_config(saved_path)
     if data_paths and [str(Path(p).resolve()) for p in data_paths] != saved["data"]:
         raise ConfigError(f"--resume with other datasets ({list(data_paths)}) than the run was trained on "
                           f"({saved['data']})")
