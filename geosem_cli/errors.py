@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import sys
 
 import typer
@@ -20,6 +21,7 @@ ClickError = _base("ClickException")
 UsageError = _base("UsageError")
 
 from geosem_common.lifetime import interrupt_handled, sigterm_as_interrupt
+from geosem_common.outputs import DiskFull, OutputBusy, full_disk_errno
 from geosem_common.schema import SchemaError
 
 
@@ -32,13 +34,23 @@ def user_errors():
     """Turn UserError and the libraries' own input errors into `error: <sentence>` and exit 2.
 
     SIGTERM (`kill PID`) is handled like Ctrl-C: the command unwinds, removes what it had not
-    finished writing, and exits 130.
+    finished writing, and exits 130. A full disk and an output that another process writes are
+    one sentence too (the writers remove what they had not finished first); so is a write that
+    found no space where no writer said more (an OSError with ENOSPC or EDQUOT, named by its path).
     """
     try:
         with sigterm_as_interrupt():
             yield
-    except (UserError, SchemaError) as e:
+    except (UserError, SchemaError, DiskFull, OutputBusy) as e:
         typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    except OSError as e:
+        code = full_disk_errno(e)
+        if code is None:
+            raise
+        full = DiskFull(e.filename or "an output", quota=code == errno.EDQUOT,
+                        kept="free some space and run the command again")
+        typer.echo(f"error: {full}", err=True)
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
         interrupt_handled()

@@ -8,6 +8,7 @@
     watch_parent(parent_pid)              # in a worker: exit as soon as the parent is gone
     tmp = partial_path(out)               # .out.partial-<pid>, renamed into place when complete
     remove_stale_partials(out)            # partial files of writers that no longer run
+    remove_stale_partials_in(folder)      # the same for every output in a folder
 
 A worker blocked on its task queue never notices that its parent was killed (it holds its own
 copy of the queue's write end, so it never reads end-of-file), and a writer killed with SIGKILL
@@ -25,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import glob
 import os
+import re
 import shutil
 import signal
 import threading
@@ -158,3 +160,28 @@ def remove_stale_partials(path: str | Path) -> list[Path]:
             pass  # another cleaner was faster
     return removed
 
+
+_PARTIAL_PID = re.compile(r"\.partial-(\d+)")
+
+
+def remove_stale_partials_in(folder: str | Path) -> list[Path]:
+    """Remove every file of `folder` named .partial-PID (anywhere in its name, as a video's
+    .NAME.partial-PID.mp4) whose writer process is gone; returns what was removed."""
+    removed = []
+    try:
+        candidates = list(Path(folder).iterdir())
+    except OSError:
+        return removed
+    for p in candidates:
+        m = _PARTIAL_PID.search(p.name)
+        if m is None or int(m.group(1)) == os.getpid() or _alive(int(m.group(1))):
+            continue
+        try:
+            if p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            removed.append(p)
+        except FileNotFoundError:
+            pass
+    return removed
