@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Callable
 
 from geosem_common.lifetime import raise_if_interrupted, watch_parent
+from geosem_common.outputs import DiskFull, free_space, human_bytes
 from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
 from sim.env import check_resolution, make_env
 from sim.recording import DatasetWriter, EpisodeRecord, record_episode
@@ -232,31 +233,44 @@ def collect(cfg: CollectConfig, progress: Callable[[int, int], None] | None = No
     """Collect cfg.episodes successful expert episodes into cfg.out.
 
     progress(kept, failed) is called after every episode (the CLI draws its bar with it).
+    A full disk raises DiskFull with the space the whole collection needs (estimated from the
+    episodes written) and leaves cfg.out as it was; a second collection into cfg.out while this
+    one runs is refused with OutputBusy.
     """
     t0 = time.perf_counter()
     kept = failed = steps = 0
-    with DatasetWriter(cfg.out, cfg.resolution, CAMERAS, mode=cfg.mode) as writer:
-        done_before = writer.existing_indices(cfg.task, cfg.scene, cfg.seed)
-        start = max(done_before) + 1 if done_before else 0
-        records = _records(cfg, start)
-        try:
-            for index, rec in records:
-                raise_if_interrupted()
-                if rec.success:
-                    writer.add(rec)
-                    kept += 1
-                    steps += rec.num_samples
-                else:
-                    failed += 1
-                if progress is not None:
-                    progress(kept, failed)
-                if kept >= cfg.episodes:
-                    break
-                if kept + failed >= cfg.max_attempts:
-                    raise RuntimeError(
-                        f"the expert succeeded in only {kept} of {kept + failed} episodes of "
-                        f"{cfg.task}/{cfg.scene}; stopping before {cfg.episodes} were collected")
-        finally:
-            records.close()
-        path = writer.close()
+    opened: list[DatasetWriter] = []
+    try:
+        with DatasetWriter(cfg.out, cfg.resolution, CAMERAS, mode=cfg.mode) as writer:
+            opened.append(writer)
+            done_before = writer.existing_indices(cfg.task, cfg.scene, cfg.seed)
+            start = max(done_before) + 1 if done_before else 0
+            records = _records(cfg, start)
+            try:
+                for index, rec in records:
+                    raise_if_interrupted()
+                    if rec.success:
+                        writer.add(rec)
+                        kept += 1
+                        steps += rec.num_samples
+                    else:
+                        failed += 1
+                    if progress is not None:
+                        progress(kept, failed)
+                    if kept >= cfg.episodes:
+                        break
+                    if kept + failed >= cfg.max_attempts:
+                        raise RuntimeError(
+                            f"the expert succeeded in only {kept} of {kept + failed} episodes of "
+                            f"{cfg.task}/{cfg.scene}; stopping before {cfg.episodes} were collected")
+            finally:
+                records.close()
+            path = writer.close()
+    except DiskFull as e:  # the writer has removed its file: what is free now is what the user has
+        per_episode = opened[0].bytes_per_episode() if opened else None
+        if per_episode is None:
+            raise e.replace(free=free_space(cfg.out)) from None
+        needed = int(opened[0].start_size + per_episode * cfg.episodes)
+        raise e.replace(needed=needed, free=free_space(cfg.out),
+                        what=f"{cfg.episodes} episodes of about {human_bytes(per_episode)}") from None
     return CollectSummary(path, kept, failed, steps, time.perf_counter() - t0)

@@ -8,6 +8,7 @@ reading a random window decompresses only the frames it needs.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -18,6 +19,7 @@ import numpy as np
 
 from geosem_common import schema
 from geosem_common.lifetime import partial_path, remove_stale_partials
+from geosem_common.outputs import DiskFull, OutputLock, disk_writes, full_disk_errno
 from geosem_common.policy import EXPERT
 from sim.env import CONTROL_HZ
 from sim.loop import LoopHooks, run_loop
@@ -86,24 +88,115 @@ def _chunks(shape: tuple[int, ...], image: bool) -> tuple[int, ...]:
     return tuple(shape)  # state and actions: one chunk per episode (a few KB)
 
 
+class _SpaceGuard:
+    """The file object h5py writes a dataset through: at the first write that finds the disk full
+    (ENOSPC, EDQUOT) it stops passing writes to the disk and keeps them, and the rest, in memory,
+    so the HDF5 library never sees a failed write.
+
+    HDF5 reports a failed write from inside its caches' evictions, where h5py can only print it
+    (one traceback per object closed), carries on, and crashes in the next flush (measured: exit
+    139 on a full tmpfs). Here it sees a file that takes every write and reads back what it
+    wrote; the writer looks at `error` after each episode and gives up with DiskFull.
+    """
+
+    def __init__(self, path: Path, create: bool):
+        flags = os.O_RDWR | (os.O_CREAT | os.O_TRUNC if create else 0)
+        self.fd = os.open(path, flags, 0o666)
+        self.pos = 0
+        self.size = os.fstat(self.fd).st_size  # as HDF5 sees it, the writes kept in memory included
+        self.error: OSError | None = None
+        self.held: list[tuple[int, bytes]] = []  # (offset, bytes) of the writes since the disk filled
+
+    def seek(self, pos: int, whence: int = 0) -> int:
+        self.pos = pos if whence == 0 else self.pos + pos if whence == 1 else self.size + pos
+        return self.pos
+
+    def tell(self) -> int:
+        return self.pos
+
+    def readinto(self, buf) -> int:
+        view = memoryview(buf).cast("B")
+        n = max(0, min(len(view), self.size - self.pos))
+        got = 0
+        while got < n:
+            k = os.preadv(self.fd, [view[got:n]], self.pos + got)
+            if k == 0:
+                break
+            got += k
+        view[got:n] = bytes(n - got)  # beyond the disk's end: only what is held below
+        for offset, data in self.held:
+            lo, hi = max(offset, self.pos), min(offset + len(data), self.pos + n)
+            if lo < hi:
+                view[lo - self.pos:hi - self.pos] = data[lo - offset:hi - offset]
+        self.pos += n
+        return n
+
+    def read(self, n: int = -1) -> bytes:
+        buf = bytearray(max(0, self.size - self.pos if n < 0 else n))
+        return bytes(buf[:self.readinto(buf)])
+
+    def write(self, data) -> int:
+        data = bytes(data)
+        done = 0
+        while self.error is None and done < len(data):
+            try:
+                done += os.pwrite(self.fd, data[done:], self.pos + done)
+            except OSError as e:
+                if full_disk_errno(e) is None:
+                    raise
+                self.error = e
+        if done < len(data):
+            self.held.append((self.pos + done, data[done:]))
+        self.pos += len(data)
+        self.size = max(self.size, self.pos)
+        return len(data)
+
+    def truncate(self, size: int | None = None) -> int:
+        size = self.pos if size is None else size
+        if self.error is None:
+            os.ftruncate(self.fd, size)
+        self.size = size
+        return size
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
 class DatasetWriter:
     """Writes episodes to PATH via a temporary file; `close()` renames it into place.
 
     mode "w" starts a new file (an existing PATH is replaced at close), mode "a" copies PATH and
     appends after its episodes. Use as a context manager: an exception removes the temporary file.
+    PATH is locked while the writer is open (a second writer is refused with OutputBusy); a full
+    disk raises DiskFull, with the temporary file removed and PATH as it was.
     """
 
     def __init__(self, path: str | Path, resolution: int, cameras: tuple[str, ...], mode: str = "w"):
-        import h5py  # heavy, loaded where used (as geosem_common.schema does) so the CLI starts fast
-
         if mode not in ("w", "a"):
             raise ValueError(f"mode must be 'w' or 'a', got {mode!r}")
         self.path = Path(path)
-        remove_stale_partials(self.path)  # what killed collections into this path left behind
-        self.tmp = partial_path(self.path)
-        self.resolution = (int(resolution), int(resolution))
-        self.cameras = tuple(cameras)
-        if mode == "a":
+        self.mode = mode
+        self.lock = OutputLock(self.path, "geosem collect").acquire()
+        self.guard = self.file = None
+        try:
+            remove_stale_partials(self.path)  # what killed collections into this path left behind
+            self.tmp = partial_path(self.path)
+            self._open(int(resolution), tuple(cameras))
+        except BaseException:
+            self.abort()
+            raise
+
+    def _open(self, resolution: int, cameras: tuple[str, ...]) -> None:
+        import h5py  # heavy, loaded where used (as geosem_common.schema does) so the CLI starts fast
+
+        self.resolution = (resolution, resolution)
+        self.cameras = cameras
+        if self.mode == "a":
             info = schema.validate(self.path)
             if info.schema_version != schema.SCHEMA_VERSION:
                 raise schema.SchemaError(
@@ -113,21 +206,42 @@ class DatasetWriter:
                 raise schema.SchemaError(
                     f"{self.path} has resolution {list(info.resolution)} and cameras {list(info.cameras)}, "
                     f"but this collection records {list(self.resolution)} and {list(self.cameras)}")
-            shutil.copyfile(self.path, self.tmp)
-            self.file = h5py.File(self.tmp, "a")
+            size = self.path.stat().st_size
+            with disk_writes(self.path, needed=size, what="a copy to append to", kept=self._kept(),
+                             partial=self.tmp):
+                shutil.copyfile(self.path, self.tmp)
+            self.guard = _SpaceGuard(self.tmp, create=False)
+            self.file = h5py.File(self.guard, "a")
             self.count = len(info.episodes)
             self.total_steps = int(sum(info.lengths))
             self._intrinsics = info.intrinsics
         else:
-            self.file = h5py.File(self.tmp, "w")
+            self.guard = _SpaceGuard(self.tmp, create=True)
+            self.file = h5py.File(self.guard, "w")
             self.file.create_group("data")
             self.count = 0
             self.total_steps = 0
             self._intrinsics = None
+        self.start_size, self.start_count = self.guard.size, self.count
         self.data = self.file["data"]
         # total_steps is the last attribute written: a file without it reads as incomplete.
         if "total_steps" in self.data.attrs:
             del self.data.attrs["total_steps"]
+
+    def _kept(self) -> str:
+        if self.mode == "a":
+            return f"{self.path} is unchanged (free some space and run it again)"
+        return "nothing was written (free some space, or collect to another disk)"
+
+    def check_space(self) -> None:
+        """Raise DiskFull if a write so far found the disk full."""
+        if self.guard is not None and self.guard.error is not None:
+            raise DiskFull(self.path, kept=self._kept(), quota=self.guard.error.errno == errno.EDQUOT)
+
+    def bytes_per_episode(self) -> float | None:
+        """What an episode of this collection took in the file so far (None before the first)."""
+        added = self.count - self.start_count
+        return (self.guard.size - self.start_size) / added if added > 0 else None
 
     def existing_indices(self, task: str, scene: str, base_seed: int) -> list[int]:
         """Episode indices already in the file for this task, scene and base seed."""
@@ -172,6 +286,7 @@ class DatasetWriter:
                                shuffle=key.endswith("_depth"), fletcher32=True)
         self.count += 1
         self.total_steps += T
+        self.check_space()
 
     def close(self) -> Path:
         """Write the dataset attributes, flush, and move the file into place."""
@@ -192,7 +307,11 @@ class DatasetWriter:
         self._write_masks()
         a["total_steps"] = int(self.total_steps)
         self.file.close()
+        self.file = None
+        self.check_space()
+        self.guard.close()
         os.replace(self.tmp, self.path)
+        self.lock.release()
         return self.path
 
     def _write_masks(self) -> None:
@@ -203,11 +322,18 @@ class DatasetWriter:
             mask.create_dataset(name, data=np.array(demos, dtype="S"))
 
     def abort(self) -> None:
+        """Remove the temporary file (PATH stays as it was) and release PATH."""
         try:
-            self.file.close()
+            if self.file is not None:
+                self.file.close()
         except Exception:  # noqa: BLE001 - the file may be half-written; removing it is the point
             pass
-        self.tmp.unlink(missing_ok=True)
+        self.file = None
+        if self.guard is not None:
+            self.guard.close()
+        if getattr(self, "tmp", None) is not None:
+            self.tmp.unlink(missing_ok=True)
+        self.lock.release()
 
     def __enter__(self):
         return self
