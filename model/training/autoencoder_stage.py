@@ -18,6 +18,8 @@ import torch
 from safetensors.torch import load_file
 from tqdm import tqdm
 
+from geosem_common.lifetime import partial_path
+from geosem_common.outputs import disk_writes
 from model.training import checkpoint as ckpt
 from model.training import data as D
 from model.network.autoencoder import ImageAutoencoder, psnr
@@ -147,9 +149,12 @@ def autoencoder_psnr(ae, store: D.FrameStore, frames: np.ndarray, device, max_fr
 
 def save_autoencoder(run_dir: Path, ae) -> None:
     """RUN_DIR/autoencoder.safetensors, written once stage 1 is complete (resume skips stage 1)."""
-    tmp = run_dir / (AUTOENCODER_FILE + ".tmp")
-    ckpt.save_tensors(ae.state_dict(), tmp)
-    tmp.replace(run_dir / AUTOENCODER_FILE)
+    path = run_dir / AUTOENCODER_FILE
+    tmp = partial_path(path)
+    state = ae.state_dict()
+    with disk_writes(path, needed=lambda: ckpt.state_nbytes(state), partial=tmp):
+        ckpt.save_tensors(state, tmp)
+        tmp.replace(path)
 
 
 def load_autoencoder(run_dir: Path, model_cfg, device) -> ImageAutoencoder | None:

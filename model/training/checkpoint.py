@@ -6,8 +6,9 @@
     RUN_DIR/export/                     config.json, model.safetensors (no aux heads),
                                         autoencoder.safetensors, stats.json
 
-A step folder is written under a temporary name and renamed when complete, and `last` is
-replaced atomically afterwards, so an interrupted save never leaves a folder that looks complete.
+A step folder is written under a temporary name (step_NNNNNNN.partial-PID) and renamed when
+complete, and `last` is replaced atomically afterwards, so an interrupted save never leaves a
+folder that looks complete; a save that finds the disk full removes its temporary folder.
 `load` gives the weights under this version's tensor names (`rename_tensors`), whatever layout
 wrote them.
 """
@@ -17,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +26,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from geosem_common.outputs import disk_writes, remove_quietly, write_atomic
 from geosem_common.schema import ACTION_DIM, STATE_DIM, SchemaError
 from model.network.config import ModelConfig
 
@@ -66,10 +69,21 @@ def step_dir_name(step: int) -> str:
     return f"step_{step:07d}"
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+def is_partial(name: str) -> bool:
+    """A folder or file a save fills before its rename: NAME.partial-PID or a partial_path
+    .NAME.partial-PID (NAME.partial, NAME.tmp and NAME.tmp.npy of earlier versions)."""
+    return re.search(r"\.partial(-\d+)?$|\.tmp(\.npy)?$|\.partial-\d+", name) is not None
+
+
+def state_nbytes(obj) -> int:
+    """The bytes of the tensors in a (nested) state dict: about the space saving it takes."""
+    if torch.is_tensor(obj):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, dict):
+        return sum(state_nbytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(state_nbytes(v) for v in obj)
+    return 0
 
 
 def _file_mode() -> int:
@@ -80,27 +94,30 @@ def _file_mode() -> int:
 
 
 def save_tensors(tensors: dict, path: Path) -> None:
+    """A safetensors file (its full disk is a SafetensorError that `full_disk_errno` reads)."""
     save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(path))
     # safetensors creates its files 0600; the weights are as readable as the JSON beside them
     os.chmod(path, _file_mode())
 
 
 def _save_folder(folder: Path, config: dict, model_sd: dict, ae_sd: dict, stats: dict, extra=None) -> None:
-    """Write a complete checkpoint folder atomically (temp folder + rename)."""
+    """Write a complete checkpoint folder atomically (temp folder + rename); a full disk raises
+    DiskFull with the folder's size and leaves no temp folder."""
     folder = Path(folder)
-    tmp = folder.with_name(folder.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    (tmp / CONFIG).write_text(json.dumps(config, indent=2))
-    (tmp / STATS).write_text(json.dumps(stats, indent=2))
-    save_tensors(model_sd, tmp / MODEL)
-    save_tensors(ae_sd, tmp / AUTOENCODER)
-    if extra is not None:
-        torch.save(extra, tmp / TRAINING_STATE)
-    if folder.exists():
-        shutil.rmtree(folder)
-    tmp.rename(folder)
+    tmp = folder.with_name(f"{folder.name}.partial-{os.getpid()}")
+    remove_quietly(tmp)
+    with disk_writes(folder, needed=lambda: state_nbytes([model_sd, ae_sd, extra]), partial=tmp):
+        tmp.mkdir(parents=True)
+        (tmp / CONFIG).write_text(json.dumps(config, indent=2))
+        (tmp / STATS).write_text(json.dumps(stats, indent=2))
+        save_tensors(model_sd, tmp / MODEL)
+        save_tensors(ae_sd, tmp / AUTOENCODER)
+        if extra is not None:
+            with open(tmp / TRAINING_STATE, "wb") as f:  # to a path, torch reports a full disk as a bare RuntimeError
+                torch.save(extra, f)
+        if folder.exists():
+            shutil.rmtree(folder)
+        tmp.rename(folder)
 
 
 def save_step(
@@ -118,8 +135,8 @@ def save_step(
     root.mkdir(parents=True, exist_ok=True)
     folder = root / step_dir_name(step)
     _save_folder(folder, config, model_sd, ae_sd, stats, extra=training_state)
-    _write_text_atomic(root / LAST, folder.name + "\n")
-    steps = sorted(p for p in root.glob("step_*") if p.is_dir() and not p.name.endswith(".partial"))
+    write_atomic(root / LAST, folder.name + "\n")
+    steps = sorted(p for p in root.glob("step_*") if p.is_dir() and not is_partial(p.name))
     for old in steps[:-keep] if keep > 0 else []:
         if old != folder:
             shutil.rmtree(old, ignore_errors=True)
@@ -137,16 +154,14 @@ def export(step_folder: Path, out: Path, drop_prefixes: tuple[str, ...]) -> Path
 
 
 def remove_partial_folders(run_dir: Path) -> list[Path]:
-    """Remove what saves interrupted by a kill left in a run folder (step_N.partial, export.partial,
-    half-written .tmp files); a resume calls it before it writes anything."""
+    """Remove what saves interrupted by a kill left in a run folder (step_N.partial-PID,
+    export.partial-PID, .NAME.partial-PID files, the .partial and .tmp names of earlier versions);
+    a resume calls it, holding the run folder's lock, before it writes anything."""
     run_dir = Path(run_dir)
-    found = [*run_dir.glob("checkpoints/*.partial"), *run_dir.glob("*.partial"),
-             *run_dir.glob("checkpoints/*.tmp"), *run_dir.glob("*.tmp")]
+    found = [p for folder in (run_dir, run_dir / "checkpoints", run_dir / "cache") if folder.is_dir()
+             for p in folder.iterdir() if is_partial(p.name)]
     for p in found:
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
+        remove_quietly(p)
     return found
 
 
@@ -166,7 +181,7 @@ def resolve(path: Path) -> Path:
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
-    if path.name.endswith(".partial"):
+    if is_partial(path.name):
         raise CheckpointError(f"{path} is a checkpoint whose save was cut short; give the run folder or a "
                               "complete step folder")
     if not path.is_dir():

@@ -29,6 +29,8 @@ import numpy as np
 import torch
 
 from geosem_common import schema
+from geosem_common.lifetime import partial_path
+from geosem_common.outputs import disk_writes, write_atomic
 from model.network.preprocess import aux_map_size, mosaic_images, mosaic_maps
 
 # A dimension whose range over the training data is below this is treated as constant: it
@@ -310,9 +312,11 @@ class LatentCache:
 
     def save(self, path: Path) -> None:
         path = Path(path)
-        tmp = path.with_suffix(".tmp.npy")
-        np.save(tmp, self.latents)
-        tmp.replace(path)
+        tmp = partial_path(path)  # np.save is given a file: to a name it would add ".npy"
+        with disk_writes(path, needed=self.latents.nbytes, partial=tmp):
+            with open(tmp, "wb") as f:
+                np.save(f, self.latents)
+            tmp.replace(path)
 
     @classmethod
     def load(cls, path: Path, num_frames: int) -> "LatentCache | None":
@@ -436,7 +440,4 @@ class EpochSampler:
 
 
 def save_json_atomic(path: Path, obj) -> None:
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    tmp.replace(path)
+    write_atomic(path, json.dumps(obj, indent=2))

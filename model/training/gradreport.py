@@ -11,8 +11,12 @@ function (Agg backend, as model/probe/plots.py).
 from __future__ import annotations
 
 import json
+import os
 import statistics
 from pathlib import Path
+
+from geosem_common.lifetime import partial_path
+from geosem_common.outputs import disk_writes
 
 RECORD_STAGE = "grad_conflict"
 
@@ -159,7 +163,10 @@ def conflict_figure(records: list[dict], path, title: str) -> Path:
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    tmp = partial_path(path)
+    with disk_writes(path, partial=tmp):  # whole or not at all, and a full disk in one sentence
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, path)
     plt.close(fig)
     return path
 

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from geosem_common.outputs import disk_writes, write_all, write_atomic
 
 
 class NonFiniteLoss(RuntimeError):
@@ -22,10 +25,22 @@ class MetricsLog:
     t0: float = field(default_factory=time.time)
 
     def write(self, record: dict) -> None:
+        """Append one line, whole or not at all: a full disk raises DiskFull and leaves the file
+        as it was before the line (cut back to its size before)."""
         if self.path is None:
             return
-        with open(self.path, "a") as f:
-            f.write(json.dumps({**record, "elapsed_s": round(time.time() - self.t0, 3)}) + "\n")
+        line = (json.dumps({**record, "elapsed_s": round(time.time() - self.t0, 3)}) + "\n").encode()
+        with disk_writes(self.path, needed=len(line)):
+            fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+            try:
+                start = os.fstat(fd).st_size
+                try:
+                    write_all(fd, line)
+                except OSError:
+                    os.ftruncate(fd, start)
+                    raise
+            finally:
+                os.close(fd)
 
     def rewind(self, resumed_step: int | None, stage1_done: bool) -> int:
         """Before a resume: keep only the records of what the resume does not redo; returns
@@ -49,9 +64,7 @@ class MetricsLog:
             else:
                 dropped += 1
         if dropped:
-            tmp = self.path.with_name(self.path.name + ".tmp")
-            tmp.write_text("".join(line + "\n" for line in kept))
-            tmp.replace(self.path)
+            write_atomic(self.path, "".join(line + "\n" for line in kept))
         return dropped
 
 

@@ -31,6 +31,7 @@ import torch
 from tqdm import tqdm
 
 from geosem_common.lifetime import raise_if_interrupted
+from geosem_common.outputs import DiskFull
 from model.training import checkpoint as ckpt
 from model.training import data as D
 from model.network.config import DEFAULT_PRESET, DEFAULT_VARIANT
@@ -44,6 +45,7 @@ from model.training.gradconflict import GradConflict, make_grad_conflict
 from model.training.overrides import ConfigError
 from model.training.rng import seed_everything, set_rng_state
 from model.training.runconfig import RunConfig, TrainConfig, add_layout, resolve_for_resume, resolve_run_config
+from model.training.runfolder import after_full_disk, hold_run_folder
 from model.training.runlog import MetricsLog, NonFiniteLoss
 from model.training.recipes import DEFAULT_RECIPE
 from model.training.schedule import lr_at, make_optimizer
@@ -273,7 +275,19 @@ def run(run_dir: Path, config: RunConfig, resume: bool = False, progress: bool =
     time_limit_s: leave the loop at the first step boundary this many seconds after the call
     began, with a checkpoint of that step (a sitting's share of a long run; `--resume` continues
     it as if it had never stopped). The run is exported only once it reaches its last step.
+    run_dir is locked while the run writes it (OutputBusy for a second writer). A full disk
+    raises DiskFull saying what is kept: the complete checkpoints and the finished stage 1.
     """
+    dist = init_distributed(config.train.device)
+    with hold_run_folder(Path(run_dir), dist):
+        try:
+            return _run(run_dir, config, resume, progress, stop_after, export, time_limit_s)
+        except DiskFull as e:
+            raise after_full_disk(e, Path(run_dir), fresh=False) from None
+
+
+def _run(run_dir: Path, config: RunConfig, resume: bool, progress: bool, stop_after: int | None, export: bool,
+         time_limit_s: float | None) -> TrainSummary:
     t_start = time.perf_counter()
     run_dir = Path(run_dir)
     cfg, dist, device = _setup_process(config.train)
@@ -385,29 +399,35 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
 
     A new run resolves preset -> recipe (None: DEFAULT_RECIPE) -> file_config -> overrides; a
     resume keeps the run's own config and recipe, and refuses another recipe.
-    Raises ConfigError for a config or folder the user can fix, NonFiniteLoss when training diverges.
+    Raises ConfigError for a config or folder the user can fix, NonFiniteLoss when training diverges,
+    OutputBusy when another process writes `out`, DiskFull when the disk fills (a new run that
+    finished nothing is removed).
     """
     out = Path(out)
     overrides = dict(overrides or {})
     _check_device(overrides.get("train.device", "cpu"))  # before anything is created in `out`
     dist = init_distributed(overrides.get("train.device", "cpu"))
-    if resume:
-        config = resolve_for_resume(out, data_paths, variant, preset, file_config, overrides, recipe)
-    else:
-        if out.exists() and any(out.iterdir()):
-            if not overwrite:
-                raise ConfigError(f"run folder {out} already exists; use --resume to continue it or --overwrite to replace it")
-            if not looks_like_run(out):
-                raise ConfigError(f"{out} is not a geosem run folder, so --overwrite will not delete it")
-        if not data_paths:
-            raise ConfigError("no dataset given: pass at least one .hdf5 file written by `geosem collect`")
-        config = add_layout(resolve_run_config(data_paths, variant or DEFAULT_VARIANT, preset or DEFAULT_PRESET,
-                                               file_config, overrides, recipe or DEFAULT_RECIPE))
-        _check_device(config.train.device)  # also a device from --config
-        if config.train.autoencoder_from is not None:
-            check_reusable(Path(config.train.autoencoder_from), config.model)
-        barrier(dist)  # every rank has checked the folder before rank 0 replaces it
-        if overwrite and dist.main and out.exists():
-            shutil.rmtree(out)
-    barrier(dist)
-    return run(out, config, resume=resume, progress=progress, time_limit_s=time_limit_s)
+    with hold_run_folder(out, dist):  # before the folder checks: two runs started together meet here
+        if resume:
+            config = resolve_for_resume(out, data_paths, variant, preset, file_config, overrides, recipe)
+        else:
+            if out.exists() and any(out.iterdir()):
+                if not overwrite:
+                    raise ConfigError(f"run folder {out} already exists; use --resume to continue it or --overwrite to replace it")
+                if not looks_like_run(out):
+                    raise ConfigError(f"{out} is not a geosem run folder, so --overwrite will not delete it")
+            if not data_paths:
+                raise ConfigError("no dataset given: pass at least one .hdf5 file written by `geosem collect`")
+            config = add_layout(resolve_run_config(data_paths, variant or DEFAULT_VARIANT, preset or DEFAULT_PRESET,
+                                                   file_config, overrides, recipe or DEFAULT_RECIPE))
+            _check_device(config.train.device)  # also a device from --config
+            if config.train.autoencoder_from is not None:
+                check_reusable(Path(config.train.autoencoder_from), config.model)
+            barrier(dist)  # every rank has checked the folder before rank 0 replaces it
+            if overwrite and dist.main and out.exists():
+                shutil.rmtree(out)
+        barrier(dist)
+        try:
+            return run(out, config, resume=resume, progress=progress, time_limit_s=time_limit_s)
+        except DiskFull as e:  # a new run that finished nothing leaves no folder
+            raise after_full_disk(e, out, fresh=not resume) from None
