@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import typer
 
 from geosem_cli.errors import UserError, as_user_error, user_errors
 from geosem_cli.paths import check_output_dir
+from geosem_common.outputs import OutputLock
 from geosem_common.policy import EXPERT, Prebuilt, check_n_action_steps, default_n_action_steps
 from geosem_common.schema import DEFAULT_RESOLUTION
 from sim.evaluation.config import EvalConfig
@@ -91,7 +93,7 @@ def eval_command(
     compile: bool = typer.Option(False, "--compile", help="Run inference through torch.compile (same actions, faster; compiles once per process, minutes the first time)."),
 ) -> None:
     """Evaluate policies in closed loop and print a success table with 95% intervals."""
-    with user_errors():
+    with user_errors(), contextlib.ExitStack() as held:
         paths = list(checkpoints or [])
         if policy is not None and policy != EXPERT:
             raise UserError(f"--policy must be 'expert', got {policy!r}")
@@ -101,6 +103,7 @@ def eval_command(
             raise UserError("--videos needs --out, the folder the videos are written to")
         if out is not None:
             check_output_dir(out, "--out")
+            held.enter_context(OutputLock(out, "geosem eval"))  # a second writer is refused before any work
         if threads is not None and threads < 1:
             raise UserError(f"--threads must be >= 1, got {threads}")
 

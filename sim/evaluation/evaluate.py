@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
-from geosem_common.lifetime import interrupt_handled
+from geosem_common.lifetime import interrupt_handled, remove_stale_partials_in
+from geosem_common.outputs import DiskFull, OutputLock
 from geosem_common.policy import PolicyFactory
 from sim.evaluation.config import EvalConfig, count_jobs, iter_jobs
 from sim.evaluation.episode import EpisodeRecord
-from sim.evaluation.log import EvalLog, record_order
+from sim.evaluation.log import EVAL_INFO, EvalLog, record_order
 from sim.evaluation.pool import EpisodeRunner, run_pool, slug
 from sim.evaluation.stats import summarize
 from sim.evaluation.table import format_table
@@ -51,11 +53,27 @@ def evaluate(
     max_new_episodes: stop after this many newly run episodes (a deterministic interruption,
     used by tests and for a quick look); the result is marked interrupted.
     KeyboardInterrupt stops the workers; finished episodes stay in eval_info.json and the result
-    comes back marked interrupted.
+    comes back marked interrupted. `out` is locked while the evaluation writes it (OutputBusy
+    for a second writer); a full disk raises DiskFull, with eval_info.json as last written.
     """
     out = Path(out) if out is not None else None
+    with OutputLock(out, "geosem eval") if out is not None else contextlib.nullcontext():
+        try:
+            return _evaluate(config, policies, out, policy_info, progress, max_new_episodes, rerun)
+        except DiskFull as e:
+            if out is not None:
+                remove_stale_partials_in(out / "videos")  # the videos the stopped workers were writing
+            if out is not None and e.path != out / EVAL_INFO:  # a video: eval_info.json holds what finished
+                e = e.replace(kept=f"the episodes recorded before are kept in {out / EVAL_INFO}")
+            raise e.replace(kept=f"{e.kept}; free some space and run it again with the same output folder "
+                                 "to continue") from None
+
+
+def _evaluate(config: EvalConfig, policies: dict, out: Path | None, policy_info: dict | None, progress: bool,
+              max_new_episodes: int | None, rerun: bool) -> EvalResult:
     labels = list(policies)
     log = EvalLog(out, config, policy_info or {k: {} for k in labels}, rerun=rerun)
+    log.remove_leftovers()
     done = log.selected(config, labels)
     n_pending = count_jobs(config, labels) - len(done)
     n_jobs = n_pending if max_new_episodes is None else min(n_pending, max_new_episodes)
@@ -88,7 +106,7 @@ def evaluate(
         interrupted = True
     finally:
         bar.close()
-        log.write()
+    log.write()  # (every record was written as it came; this writes a folder that had none to run)
 
     records = log.selected(config, labels)
     summary = summarize(records)

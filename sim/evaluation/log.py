@@ -9,11 +9,12 @@ checkpoint whose content changed since its episodes were recorded (unless asked 
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterable
 from dataclasses import asdict
 from pathlib import Path
 
+from geosem_common.lifetime import remove_stale_partials, remove_stale_partials_in
+from geosem_common.outputs import write_atomic
 from sim.evaluation.config import EpisodeJob, EvalConfig, is_planned
 from sim.evaluation.episode import EpisodeRecord
 from sim.evaluation.stats import summarize
@@ -74,10 +75,20 @@ class EvalLog:
         self.rerun = rerun
         self.ids = {label: identity(label, info) for label, info in self.policy_info.items()}
         self.records: dict[tuple, EpisodeRecord] = {}
+        self.flushed = 0  # how many records eval_info.json holds
         if self.out is not None and (self.out / EVAL_INFO).exists():
             self._load()
-        if self.out is not None:
-            (self.out / (EVAL_INFO + ".tmp")).unlink(missing_ok=True)  # a write cut short by a kill
+            self.flushed = len(self.records)
+
+    def remove_leftovers(self) -> None:
+        """Remove what writes cut short by a kill left (the writer of the folder calls it, holding
+        its lock): eval_info.json's partial files, and the videos' of workers that are gone."""
+        if self.out is None:
+            return
+        remove_stale_partials(self.path)
+        (self.out / (EVAL_INFO + ".tmp")).unlink(missing_ok=True)  # the name of earlier versions
+        if (self.out / "videos").is_dir():
+            remove_stale_partials_in(self.out / "videos")
 
     @property
     def path(self) -> Path | None:
@@ -160,12 +171,12 @@ class EvalLog:
             "aggregates": summarize(self.records.values()),
             "episodes": [r.to_json() for r in sorted(self.records.values(), key=record_order)],
         }
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)  # atomic on POSIX: readers see the old or the new file
+        # atomic on POSIX: readers see the old or the new file, and so does a full disk
+        n = self.flushed
+        kept = (f"the {n} episode{'s' * (n != 1)} recorded before {'are' if n != 1 else 'is'} kept in it" if n
+                else "no episode was recorded")
+        write_atomic(self.path, json.dumps(data, indent=1), fsync=True, kept=kept)
+        self.flushed = len(self.records)
 
     def selected(self, config: EvalConfig, labels: Iterable[str]) -> list[EpisodeRecord]:
         """The records this call asked for (a folder may also hold earlier, wider evaluations)."""
