@@ -10,6 +10,7 @@ import typer
 
 from geosem_cli.errors import UserError, as_user_error, user_errors
 from geosem_cli.paths import check_output_file
+from geosem_common.outputs import DiskFull
 from geosem_common.policy import EXPERT, check_n_action_steps
 from geosem_common.schema import DEFAULT_RESOLUTION
 from sim.deploy import DeployLogger, limit_simulation_threads, run_deploy, split_cores
@@ -59,6 +60,7 @@ def deploy_command(
 
         logger = None
         server = None
+        unwritten = None  # a recording the disk had no room for: reported after the episode's report
         try:
             if policy == EXPERT:
                 actor, label, res = EXPERT, EXPERT, resolution or DEFAULT_RESOLUTION
@@ -91,11 +93,17 @@ def deploy_command(
                 logger=logger, resolution=res, max_steps=max_steps, realtime=realtime, label=label,
             )
         finally:
-            if logger is not None:
-                logger.close()
-            if server is not None:
-                server.stop()
+            try:
+                if logger is not None:
+                    logger.close()
+            except DiskFull as e:
+                unwritten = e
+            finally:
+                if server is not None:
+                    server.stop()
         typer.echo(report.format())
+        if unwritten is not None:
+            raise unwritten
         if rrd is not None:
             typer.echo(f"recording: {rrd}")
 

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from geosem_common.lifetime import partial_path, remove_stale_partials
+from geosem_common.lifetime import remove_stale_partials
+from geosem_common.outputs import write_atomic
 from geosem_common.policy import reset_policy
 from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
 from sim.env import CONTROL_HZ, make_env
@@ -62,11 +63,13 @@ class DeployLogger:
         self.rec = rr.RecordingStream(application_id)
         sinks = []
         self.rrd = Path(rrd) if rrd is not None else None
-        self._tmp = None
+        self._stream = None
         if rrd is not None:
-            remove_stale_partials(self.rrd)  # what killed deployments to this path left behind
-            self._tmp = partial_path(self.rrd)  # renamed to rrd by close(): a killed run leaves no .rrd
-            sinks.append(rr.FileSink(str(self._tmp)))
+            remove_stale_partials(self.rrd)  # what killed deployments to this path (earlier versions) left
+            # Held in memory and written by close(): a killed run leaves no .rrd, and a full disk is
+            # an OSError here (rerun's FileSink only logs it, and its flush then waits forever).
+            self._stream = self.rec.binary_stream()
+            sinks.append(self._stream)
         if spawn:
             rr.spawn(connect=False)  # start a viewer; a GrpcSink then streams to it
             sinks.append(rr.GrpcSink())
@@ -137,13 +140,16 @@ class DeployLogger:
 
     def close(self) -> None:
         """Flush and end the recording; the .rrd appears only now, complete (also after an
-        interrupted episode, whose steps so far it holds)."""
+        interrupted episode, whose steps so far it holds), or not at all: a full disk raises
+        DiskFull and leaves no file."""
         if self.enabled:
             self.rec.flush()
+            data = self._stream.read(flush=True) if self._stream is not None else None
             self.rec.disconnect()
             self.enabled = False
-            if self._tmp is not None and self._tmp.exists():
-                os.replace(self._tmp, self.rrd)
+            if data:
+                write_atomic(self.rrd, data, kept="the episode ran, but its recording was not written "
+                                                  "(free some space and run it again)")
 
 
 # --------------------------------------------------------------------------------------------

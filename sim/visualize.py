@@ -11,12 +11,12 @@ Shared by `geosem dataset view` (a recorded episode) and the deploy loop (a live
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
-from geosem_common.lifetime import partial_path, remove_stale_partials
+from geosem_common.lifetime import remove_stale_partials
+from geosem_common.outputs import write_atomic
 from geosem_common.schema import CAMERAS, CLASS_NAMES, STATE_KEYS, DatasetInfo, SchemaError, depth_frames
 
 # rerun (about a second to import) and h5py load inside the functions that use them: importing
@@ -117,22 +117,21 @@ def write_dataset_episode(info: DatasetInfo, index: int, rrd: str | Path) -> int
     import rerun as rr
 
     rrd = Path(rrd)
-    remove_stale_partials(rrd)  # what killed writers of this recording left behind
-    tmp = partial_path(rrd)  # renamed to rrd when complete: a failed or killed run leaves no .rrd
+    remove_stale_partials(rrd)  # what killed writers of this recording (earlier versions) left behind
     rec = rr.RecordingStream("geosem-dataset")
-    rec.save(str(tmp))
+    # held in memory, then written whole or not at all: a failed, killed or full-disk run leaves
+    # no .rrd (rerun's own file sink only logs a full disk, and its flush then waits forever)
+    stream = rec.binary_stream()
     name = info.episodes[index]
     try:
         with h5py.File(info.path, "r") as f:
             steps = log_episode(rec, f["data"][name], info.intrinsics, info.resolution, info.cameras)
         rec.flush()
+        data = stream.read(flush=True)
+    except OSError as e:  # h5py's error for a chunk that fails to decompress or its checksum
+        raise SchemaError(f"{info.path}: {name} cannot be read ({e}); `geosem dataset check {info.path}` "
+                          "lists the damaged chunks") from None
+    finally:
         rec.disconnect()
-    except BaseException as e:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
-        if isinstance(e, OSError):  # h5py's error for a chunk that fails to decompress or its checksum
-            raise SchemaError(f"{info.path}: {name} cannot be read ({e}); `geosem dataset check {info.path}` "
-                              "lists the damaged chunks") from None
-        raise
-    os.replace(tmp, rrd)
+    write_atomic(rrd, data or b"", kept="nothing was written (free some space and run it again)")
     return steps

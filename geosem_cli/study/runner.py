@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from geosem_cli.study.layout import StudyFolder
+from geosem_common.outputs import write_atomic
 from geosem_cli.study.options import StudyOptions, alt_label, arm_variant
 
 PART_OVER_EXIT = 75  # EX_TEMPFAIL: not done yet, try again
@@ -84,9 +85,7 @@ class Study(StudyFolder):
         entry["wall_s"] += wall_s
         if line not in entry["commands"]:
             entry["commands"].append(line)
-        tmp = self.stages_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.stages, indent=2))
-        tmp.replace(self.stages_file)
+        write_atomic(self.stages_file, json.dumps(self.stages, indent=2))
 
     # -- stages --------------------------------------------------------------------------------
     def collect(self) -> None:

@@ -219,5 +219,5 @@ def plot_embeddings(panels: list[tuple[str, np.ndarray, np.ndarray]], class_name
     fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 9), fontsize=8, markerscale=2)
     fig.suptitle(f"video tokens, {method.upper()} embedding, coloured by class", fontsize=10)
     fig.tight_layout(rect=(0, 0.08, 1, 0.95))
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")  # the path may be a partial name, without .png
     plt.close(fig)

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from geosem_common.lifetime import partial_path
+from geosem_common.outputs import disk_writes
 from model.training import checkpoint as ck
 from model.policy.policy import WAMPolicy
 from model.probe.samples import SampleSet
@@ -69,9 +71,12 @@ class FeatureCache:
     def save(self, ckpt: str, samples_key: str, layer: int, tokens, grid, num_layers) -> None:
         p = self._path(ckpt, samples_key, layer)
         p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_name(p.stem + ".tmp.npz")
-        np.savez(tmp, tokens=tokens, grid=np.asarray(grid), num_layers=np.asarray(num_layers))
-        tmp.replace(p)
+        tmp = partial_path(p)  # np.savez is given a file: to a name it would add ".npz"
+        with disk_writes(p, needed=np.asarray(tokens).nbytes, kept="nothing was written to the feature cache "
+                         "(free some space there, or pass --no-cache)", partial=tmp):
+            with open(tmp, "wb") as f:
+                np.savez(f, tokens=tokens, grid=np.asarray(grid), num_layers=np.asarray(num_layers))
+            tmp.replace(p)
 
 
 def default_cache_dir() -> Path:

@@ -42,7 +42,7 @@ def plot_depth(rgb: np.ndarray, preds: list[np.ndarray], gt: np.ndarray, names: 
             ax.axis("off")
     fig.suptitle("depth probe on frozen video tokens, held-out episodes", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")  # the path may be a partial name, without .png
     plt.close(fig)
 
 
@@ -66,5 +66,5 @@ def plot_layer_curves(results: list, path: Path):
         ax.set_xlabel("video block")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")  # the path may be a partial name, without .png
     plt.close(fig)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -14,6 +15,8 @@ import torch
 from tqdm.auto import tqdm
 
 from geosem_common import schema
+from geosem_common.lifetime import partial_path
+from geosem_common.outputs import disk_writes, remove_quietly
 from model.probe.clustering import plot_embeddings
 from model.training.device import check_device
 from model.probe.clusters import probe_clusters
@@ -112,23 +115,27 @@ def _probe_checkpoint(ex, layers: list[int], run: _Shared) -> CheckpointResult:
     return res
 
 
+FIGURES = {"depth": "probe_depth.png", "clusters": "probe_clusters.png", "layers": "probe_layers.png"}
+
+
 def _draw_figures(out: Path, results: list[CheckpointResult], run: _Shared) -> dict:
-    """probe_depth.png (held-out rows), probe_clusters.png, probe_layers.png (several layers)."""
+    """probe_depth.png (held-out rows), probe_clusters.png, probe_layers.png (several layers),
+    each drawn to its partial_path; run_probe renames them with probe.json."""
     targets, cfg = run.targets, run.cfg
     names = {}
     held = run.samples.heldout_idx
     if targets.depth is not None:
         rows = held[np.linspace(0, len(held) - 1, min(cfg.figure_rows, len(held))).round().astype(int)]
         pos = np.searchsorted(held, rows)
-        names["depth"] = "probe_depth.png"
+        names["depth"] = FIGURES["depth"]
         plot_depth(targets.rgb[rows], [p[pos] for p in run.depth_preds], targets.depth[rows],
-                   [f"{r.name} L{r.figure_layer}" for r in results], out / names["depth"])
+                   [f"{r.name} L{r.figure_layer}" for r in results], partial_path(out / names["depth"]))
     if targets.seg is not None:
-        names["clusters"] = "probe_clusters.png"
-        plot_embeddings(run.panels, schema.CLASS_NAMES, out / names["clusters"], cfg.cluster.embed)
+        names["clusters"] = FIGURES["clusters"]
+        plot_embeddings(run.panels, schema.CLASS_NAMES, partial_path(out / names["clusters"]), cfg.cluster.embed)
     if any(len(r.layers) > 1 for r in results):
-        names["layers"] = "probe_layers.png"
-        plot_layer_curves(results, out / names["layers"])
+        names["layers"] = FIGURES["layers"]
+        plot_layer_curves(results, partial_path(out / names["layers"]))
     return names
 
 
@@ -187,21 +194,34 @@ def run_probe(
                   FeatureCache(cache_dir) if cache_dir is not None else None, bar)
     results = [_probe_checkpoint(ex, layers, run) for ex, layers in zip(extractors, plan)]
 
+    made = not out.exists()
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused input leaves no folder behind
-    drawn = _draw_figures(out, results, run)
-    report = {
-        "dataset": str(info.path),
-        "config": asdict(cfg),
-        "samples": samples.to_dict() | {"num_train": int(len(samples.train_idx)),
-                                        "num_heldout": int(len(samples.heldout_idx))},
-        "depth_resolution": list(targets.depth.shape[1:]) if targets.depth is not None else None,
-        "skipped": skipped,
-        "depth_prior": _prior_row(targets, samples, info.cameras),
-        "checkpoints": [_result_dict(r) for r in results],
-        "figures": drawn,
-        "seconds": round(time.perf_counter() - t0, 2),
-    }
-    (out / "probe.json").write_text(json.dumps(_nan_to_none(report), indent=2, default=_json_default))
+    staged = [partial_path(out / name) for name in ("probe.json", *FIGURES.values())]
+    try:
+        with disk_writes(out, kept="nothing was written (free some space and run it again)"):
+            drawn = _draw_figures(out, results, run)
+            report = {
+                "dataset": str(info.path),
+                "config": asdict(cfg),
+                "samples": samples.to_dict() | {"num_train": int(len(samples.train_idx)),
+                                                "num_heldout": int(len(samples.heldout_idx))},
+                "depth_resolution": list(targets.depth.shape[1:]) if targets.depth is not None else None,
+                "skipped": skipped,
+                "depth_prior": _prior_row(targets, samples, info.cameras),
+                "checkpoints": [_result_dict(r) for r in results],
+                "figures": drawn,
+                "seconds": round(time.perf_counter() - t0, 2),
+            }
+            staged[0].write_text(json.dumps(_nan_to_none(report), indent=2, default=_json_default))
+        for name in drawn.values():  # all or nothing: renames take no space
+            os.replace(partial_path(out / name), out / name)
+        os.replace(staged[0], out / "probe.json")
+    except BaseException:
+        for p in staged:
+            remove_quietly(p)
+        if made and not any(out.iterdir()):
+            out.rmdir()
+        raise
     return report
 
 
