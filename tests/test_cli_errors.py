@@ -230,6 +230,11 @@ CASES = [
     ("deploy-sim {run} --task easy-pick --resolution 24", "--resolution 24 differs from the checkpoint's 16"),
     ("deploy-sim {run} --task easy-pick --n-action-steps 999", "999"),
     ("deploy-sim {dir} --task easy-pick", "is neither a run folder"),
+    # --- disk/locks: an output another process is writing (its lock held, see `busy_outputs`) ---
+    ("collect easy-pick --out {busydata}", "busy.hdf5 is being written by geosem collect (PID "),
+    ("train {data} --out {busyrun}", "busyrun is being written by geosem train (PID "),
+    ("train --out {busyrun} --resume", "busyrun is being written by geosem train (PID "),
+    ("eval --policy expert --task easy-pick --out {busyeval}", "busyeval is being written by geosem eval (PID "),
 ]
 
 
@@ -347,6 +352,32 @@ def workspace(tmp_path_factory):
     cwd = ws / "cwd"
     cwd.mkdir()
     return ws, cwd, {k: str(v) for k, v in files.items()}
+
+
+# --- disk/locks ---
+HOLD = ("import sys; from geosem_common.outputs import OutputLock\n"
+        "for path, command in zip(sys.argv[1::2], sys.argv[2::2]): OutputLock(path, command).acquire()\n"
+        "print('held', flush=True); sys.stdin.read()")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def busy_outputs(workspace):
+    """Outputs of the workspace whose locks another live process holds, as a running collect,
+    train and eval would (tests/test_faults_disk_locks.py runs the real two-writer cases)."""
+    import subprocess
+    import sys
+
+    ws, _, files = workspace
+    files.update(busydata=str(ws / "busy.hdf5"), busyrun=str(ws / "busyrun"), busyeval=str(ws / "busyeval"))
+    args = [files["busydata"], "geosem collect", files["busyrun"], "geosem train", files["busyeval"], "geosem eval"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]),
+                                                        os.environ.get("PYTHONPATH", "")])}
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              env=env)
+    assert holder.stdout.readline().strip() == b"held"
+    yield holder
+    holder.stdin.close()
+    holder.wait(10)
 
 
 def _tree(root: Path) -> set[str]:
