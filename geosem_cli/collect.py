@@ -13,7 +13,7 @@ from geosem_cli.limits import cap_workers
 from geosem_cli.paths import check_output_file, check_path_length
 from geosem_common.schema import DEFAULT_RESOLUTION, SchemaError, validate
 from sim.collect import CollectConfig, collect
-from sim.tasks import SCENES, TASKS
+from sim.tasks import SCENES, SELECTION_SCENES, TASKS
 
 
 def _check_output(out: Path, overwrite: bool, append: bool) -> str:
@@ -41,6 +41,8 @@ def list_tasks() -> str:
         lines.append(f"  {name:<11} {spec.description} (at most {spec.max_steps} steps)")
     lines.append("scenes: " + ", ".join(SCENES) + "  (base: training mat; b1 yellow mat; "
                  "b2 blue-yellow checker mat; d table raised 4 cm)")
+    lines.append("selection scenes: " + ", ".join(SELECTION_SCENES) + "  (v1 mauve mat; v2 speckled mat; for "
+                 "choosing a lever, never evaluated)")
     return "\n".join(lines)
 
 
