@@ -55,19 +55,16 @@ RECIPES: dict[str, Recipe] = {
         "the frame also through a keypoint pathway that predicts grasp and place (90% on easy-pick)",
         PATHWAY,
     ),
-    # The pathway recipe made to hold up under scene shifts (docs/results.md, "Scene shifts"): the
-    # pathway's last feature maps replace the frozen latent as the video expert's current-frame
-    # tokens (pixel_fuse), so the world model's future video, depth and segmentation losses train
-    # the convolutions the keypoints read; each batch's current frames are augmented, the same
-    # for every variant (model/training/augment.py): half of them with the background (empty
-    # background, table, mat; from the recorded segmentation, so a labelled arm) replaced by a
-    # random texture of up to 64 cells per side (chosen on the selection scenes v1 and v2).
+    # The pathway recipe made to hold up under new mats (docs/results.md, "Scene shifts"): half of
+    # each batch's current frames have their background (empty background, table, mat; from the
+    # recorded segmentation, so a labelled arm) replaced by a random two-colour texture of up to
+    # 64 cells per side, the same draws for every variant (model/training/augment.py; the strength
+    # chosen on the selection scenes v1 and v2, docs/history.md).
     "robust": Recipe(
         "robust",
-        "the pathway recipe, augmented and fused into the world model's current frame (scene shifts)",
+        "the pathway recipe with random backgrounds from the recorded segmentation (new mats)",
         {
             **PATHWAY,
-            "model.pixel_fuse": "replace",
             "train.augment_background": 0.5,
             "train.augment_background_cells": 64,
         },
