@@ -266,7 +266,7 @@ def test_every_new_run_trains_the_recipe_with_the_studys_knobs_on_top(tmp_path, 
             cfg = _through_geosem_train(cmd)
             assert cfg.recipe == recipe and cfg.train.steps == 1000 and cfg.train.batch_size == 32  # the study's win
             assert tuple(cfg.model.image_size) == (64, 64) and cfg.train.grad_conflict_every == 50
-            assert cfg.model.pixel_relative == (recipe == "pathway")  # the recipe's own choices stay
+            assert cfg.model.pixel_relative == (recipe != "paper")  # the recipe's own choices stay
         assert f" --preset tiny --recipe {recipe} " in O.reproduce_command(a)
         assert _parse(O.reproduce_command(a).split()[2:]).recipe == recipe
     (out / "runs" / "geosem-s0" / "checkpoints" / "last").mkdir(parents=True)  # begun: resumed with its own config

@@ -204,7 +204,7 @@ def test_the_predicted_waypoints_as_an_input_are_deployed_and_cached_like_the_ot
     assert model.waypoints() is model.pixel_encoder.waypoint_head
     assert any(k.startswith("pixel_encoder.waypoint_head.") for k in model.inference_state_dict())
     x = inputs(cfg)
-    tokens, keypoints, _ = model.pixel_encoder.encode(x["pixels"])
+    tokens, keypoints, _, _ = model.pixel_encoder.encode(x["pixels"])
     assert tokens.shape == (2, len(cfg.cameras) + 1, cfg.text_dim)  # one per camera, then the waypoints
     torch.testing.assert_close(tokens[:, -1], model.pixel_encoder.waypoint_proj(model.waypoints()(keypoints)))
     # the cached path (prefill) reads the same tokens as the joint pass

@@ -69,3 +69,18 @@ def after_full_disk(e: DiskFull, run_dir: Path, fresh: bool) -> DiskFull:
         shutil.rmtree(run_dir, ignore_errors=True)
         return e.replace(kept=f"nothing was finished, so {run_dir} is removed; free some space and run it again")
     return e.replace(kept=f"no checkpoint was written yet; {again}")
+
+
+def remove_unstarted_run(out: Path, existed: bool) -> None:
+    """Remove what a new run wrote into `out` before it failed, unless it already holds a
+    checkpoint or a finished stage 1 (work to keep); an empty folder the user made is kept."""
+    if not out.is_dir() or (out / "checkpoints").exists() or (out / AUTOENCODER_FILE).exists():
+        return
+    if not existed:
+        shutil.rmtree(out, ignore_errors=True)
+        return
+    for p in out.iterdir():
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)

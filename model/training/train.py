@@ -46,7 +46,7 @@ from model.training.gradconflict import GradConflict, make_grad_conflict
 from model.training.overrides import ConfigError
 from model.training.rng import seed_everything, set_rng_state
 from model.training.runconfig import RunConfig, TrainConfig, add_layout, resolve_for_resume, resolve_run_config
-from model.training.runfolder import after_full_disk, hold_run_folder
+from model.training.runfolder import after_full_disk, hold_run_folder, remove_unstarted_run
 from model.training.runlog import MetricsLog, NonFiniteLoss
 from model.training.recipes import DEFAULT_RECIPE
 from model.training.schedule import lr_at, make_optimizer
@@ -445,21 +445,6 @@ def train(out: Path, data_paths=(), variant: str | None = None, preset: str | No
             # a dataset that validates but cannot be read (a damaged chunk) fails while the frames
             # load, before any training: the new run's folder would only make the next plain run refuse
             if not resume and dist.main:
-                _remove_unstarted_run(out, existed)
+                remove_unstarted_run(out, existed)
             raise
-
-
-def _remove_unstarted_run(out: Path, existed: bool) -> None:
-    """Remove what a new run wrote into `out` before it failed, unless it already holds a
-    checkpoint or a finished stage 1 (work to keep); an empty folder the user made is kept."""
-    if not out.is_dir() or (out / "checkpoints").exists() or (out / AUTOENCODER_FILE).exists():
-        return
-    if not existed:
-        shutil.rmtree(out, ignore_errors=True)
-        return
-    for p in out.iterdir():
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
 
