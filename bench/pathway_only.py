@@ -58,6 +58,8 @@ def main() -> None:
     ap.add_argument("--augment-background", type=float, default=0.0,
                     help="train.augment_background (reads the recorded segmentation)")
     ap.add_argument("--augment-background-cells", type=int, default=16, help="train.augment_background_cells")
+    ap.add_argument("--from-run", type=Path, metavar="RUN",
+                    help="measure the pathway of a trained run (its EMA weights; --set and --steps ignored)")
     ap.add_argument("--eval", action="append", default=[], type=Path, metavar="DATA",
                     help="also report the error on every grasp-ahead frame of this dataset; repeatable")
     args = ap.parse_args()
@@ -65,7 +67,14 @@ def main() -> None:
     spec = AugmentSpec(args.augment_color, args.augment_color_share, args.augment_conv, args.augment_background,
                        args.augment_background_cells)
     torch.manual_seed(args.seed)
-    cfg = make_config("tiny", "geosem", **{**PATHWAY, **parse_overrides(args.set)})
+    if args.from_run:
+        from model.training import checkpoint as ckpt
+
+        trained = ckpt.load(args.from_run)
+        cfg = ckpt.model_config(trained.config, trained.folder)
+        args.steps = 0
+    else:
+        cfg = make_config("tiny", "geosem", **{**PATHWAY, **parse_overrides(args.set)})
 
     def load(path, background=False):
         return D.load_frames([path], require=(), image_size=cfg.image_size, aux_size=cfg.aux_size,
@@ -105,11 +114,25 @@ def main() -> None:
     others = [(path.stem, frames_of(load(path))) for path in args.eval]
     train, val = (f[ahead[f, 0]] for f in (store.frames_of(train_eps), store.frames_of(val_eps)))
     enc = PixelEncoder(cfg)
+    if args.from_run:
+        prefix = "pixel_encoder."
+        enc.load_state_dict({k[len(prefix):]: v for k, v in trained.model.items() if k.startswith(prefix)})
     opt = torch.optim.AdamW(enc.parameters(), lr=args.lr, betas=(0.9, 0.95), weight_decay=0.01)
     rng = np.random.default_rng(args.seed)
     print(f"{len(train_eps)} training / {len(val_eps)} held-out episodes, {len(train)} / {len(val)} frames; "
           f"lr {args.lr:g}, overrides {args.set or 'none'}, {spec}")
     t0 = time.perf_counter()
+    def report(val):
+        enc.eval()
+        e = grasp_errors(val)
+        line = f"held-out grasp error median {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}% within 3 cm"
+        for name, source in others:
+            e = grasp_errors(np.flatnonzero(source[-1][:, 0]), source)
+            line += f"; {name} {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}%"
+        return line
+
+    if args.from_run:
+        print(f"{args.from_run}: {report(val)}", flush=True)
     for step in range(1, args.steps + 1):
         enc.train()
         pixels, vec, target, mask, back = batch(rng.choice(train, args.batch_size))
@@ -120,14 +143,8 @@ def main() -> None:
         torch.nn.utils.clip_grad_norm_(enc.parameters(), 1.0)
         opt.step()
         if step % 500 == 0 or step == args.steps:
-            enc.eval()
-            e = grasp_errors(val)
-            line = (f"step {step}: training loss {loss.item():.4f}, held-out grasp error median {100 * np.median(e):.2f} cm, "
-                    f"{100 * np.mean(e < 0.03):.0f}% within 3 cm")
-            for name, source in others:
-                e = grasp_errors(np.flatnonzero(source[-1][:, 0]), source)
-                line += f"; {name} {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}%"
-            print(f"{line} ({time.perf_counter() - t0:.0f} s)", flush=True)
+            print(f"step {step}: training loss {loss.item():.4f}, {report(val)} ({time.perf_counter() - t0:.0f} s)",
+                  flush=True)
 
 
 if __name__ == "__main__":

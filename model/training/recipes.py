@@ -55,20 +55,6 @@ RECIPES: dict[str, Recipe] = {
         "the frame also through a keypoint pathway that predicts grasp and place (90% on easy-pick)",
         PATHWAY,
     ),
-    # The pathway recipe made to hold up under new mats (docs/results.md, "Scene shifts"): half of
-    # each batch's current frames have their background (empty background, table, mat; from the
-    # recorded segmentation, so a labelled arm) replaced by a random two-colour texture of up to
-    # 64 cells per side, the same draws for every variant (model/training/augment.py; the strength
-    # chosen on the selection scenes v1 and v2, docs/history.md).
-    "robust": Recipe(
-        "robust",
-        "the pathway recipe with random backgrounds from the recorded segmentation (new mats)",
-        {
-            **PATHWAY,
-            "train.augment_background": 0.5,
-            "train.augment_background_cells": 64,
-        },
-    ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
     # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
     # usually are, and stay near 0% on easy-pick.
