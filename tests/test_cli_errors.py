@@ -230,7 +230,7 @@ CASES = [
     ("deploy-sim {run} --task easy-pick --resolution 24", "--resolution 24 differs from the checkpoint's 16"),
     ("deploy-sim {run} --task easy-pick --n-action-steps 999", "999"),
     ("deploy-sim {dir} --task easy-pick", "is neither a run folder"),
-    # ==== integrity and bounds (issue 38, items 4 and 5): every file these read is made by
+    # ==== integrity and bounds: every file these read is made by
     # integrity_files() below, so this block stands on its own ====
     # --- a checkpoint whose weights differ from the checksums saved with them ---
     ("eval {flipped} --task easy-pick", "has damaged weights: model.safetensors does not match the SHA-256"),
