@@ -123,7 +123,8 @@ def partial_path(path: str | Path, pid: int | None = None) -> Path:
     return path.with_name(f".{path.name}.partial-{os.getpid() if pid is None else pid}")
 
 
-def _alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether a process with this PID exists (under any user)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -148,17 +149,24 @@ def remove_stale_partials(path: str | Path) -> list[Path]:
         return removed
     for p in candidates:
         pid = p.name[len(prefix):]
-        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
-            continue
-        try:
-            if p.is_dir():
-                shutil.rmtree(p)
-            else:
-                p.unlink()
-            removed.append(p)
-        except FileNotFoundError:
-            pass  # another cleaner was faster
+        if pid.isdigit():
+            _remove_if_orphaned(p, int(pid), removed)
     return removed
+
+
+def _remove_if_orphaned(p: Path, pid: int, removed: list[Path]) -> None:
+    """Remove the partial file or folder `p` written by `pid` when that process is gone (and is
+    not this one), appending it to `removed`."""
+    if pid == os.getpid() or process_alive(pid):
+        return
+    try:
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+        removed.append(p)
+    except FileNotFoundError:
+        pass  # another cleaner was faster
 
 
 _PARTIAL_PID = re.compile(r"\.partial-(\d+)")
@@ -174,14 +182,6 @@ def remove_stale_partials_in(folder: str | Path) -> list[Path]:
         return removed
     for p in candidates:
         m = _PARTIAL_PID.search(p.name)
-        if m is None or int(m.group(1)) == os.getpid() or _alive(int(m.group(1))):
-            continue
-        try:
-            if p.is_dir():
-                shutil.rmtree(p)
-            else:
-                p.unlink()
-            removed.append(p)
-        except FileNotFoundError:
-            pass
+        if m is not None:
+            _remove_if_orphaned(p, int(m.group(1)), removed)
     return removed

@@ -22,7 +22,7 @@ import shutil
 import time
 from pathlib import Path
 
-from geosem_common.lifetime import partial_path
+from geosem_common.lifetime import partial_path, process_alive
 
 try:
     import fcntl
@@ -189,16 +189,6 @@ def lock_path(path: str | Path) -> Path:
     return p.with_name(f".{p.name}.lock")
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True  # it exists, under another user
-    return True
-
-
 def _read_holder(fd: int, wait_s: float = 1.0) -> tuple[int | None, str | None]:
     """(PID, command) from a lock file; its holder writes them just after it takes the lock."""
     end = time.monotonic() + wait_s
@@ -274,7 +264,7 @@ class OutputLock:
             except OSError:
                 pass
         pid, _ = _read_holder(fd, wait_s=0.0)
-        return pid is None or pid == os.getpid() or not _alive(pid)
+        return pid is None or pid == os.getpid() or not process_alive(pid)
 
     def release(self) -> None:
         if not self._holding:
