@@ -203,19 +203,18 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
 
     # Joint pass (training, imagine) ---------------------------------------------------------
     def _joint(self, video_latents, s_video, actions_noisy, s_action, state, text, text_mask, taps=(), pixels=None,
-               pixel_tokens=None):
-        """Full MoT pass. video_latents (B, 1+K, C, h, w) with frame 0 clean. `pixel_tokens`: the
-        pathway's output for `pixels`, when the caller has it already (the waypoint loss).
+               pixel_tokens=None, pixel_grid=None):
+        """Full MoT pass. video_latents (B, 1+K, C, h, w) with frame 0 clean. `pixel_tokens` (and
+        `pixel_grid`, with pixel_fuse): the pathway's output for `pixels`, when the caller has it
+        already (the waypoint loss).
 
         Returns (video out (B, K*N, Dv) future tokens or None, action out (B, H, Da), action time
         emb, video time emb of FUT, {tap: (B, K*N, Dv)}).
         """
         Fr = video_latents.shape[1]
-        grid = None
+        grid = pixel_grid
         if self.pixel_encoder is not None and pixel_tokens is None:
             pixel_tokens, _, _, grid = self.pixel_encoder.encode(pixels, instruction=self.instruction_vector(text, text_mask))
-        elif isinstance(pixel_tokens, tuple):  # (tokens, grid), as `forward` computed them
-            pixel_tokens, grid = pixel_tokens
         ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixel_tokens)
         video = self._video_parts(video_latents, state, s_video, grid)
         action, emb_a = self._action_part(actions_noisy, s_action)
@@ -290,8 +289,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             s_v, video = None, lat[:, :1]
         taps = cfg.dense_taps if self.dense is not None else ()
         xv, xa, emb_a, emb_v, tapped = self._joint(video, s_v, a_noisy, s_a, batch["state"], batch["text"],
-                                                   batch["text_mask"], taps, batch.get("pixels"),
-                                                   None if pixel_tokens is None else (pixel_tokens, grid))
+                                                   batch["text_mask"], taps, batch.get("pixels"), pixel_tokens, grid)
         # Action flow loss: MSE per step, padded steps masked, optionally the bell weight per sample.
         err_a = (self.action_head(xa, emb_a) - flow.velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
         per, valid = masked_mean(err_a, batch.get("action_mask"))
