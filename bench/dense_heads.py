@@ -27,7 +27,7 @@ from geosem_common import schema  # noqa: E402
 from model.network import flow  # noqa: E402
 from model.network.dpt import denormalize_depth  # noqa: E402
 from model.network.wam import GeoSemWAM  # noqa: E402
-from model.probe.depth import depth_metrics, depth_prior  # noqa: E402
+from model.probe.depth import camera_metrics, depth_prior  # noqa: E402
 from model.training import checkpoint as ckpt  # noqa: E402
 from model.training.autoencoder_stage import load_autoencoder  # noqa: E402
 from model.training.distributed import Dist  # noqa: E402
@@ -36,9 +36,7 @@ from model.training.wam_data import prepare_data, to_torch  # noqa: E402
 
 
 def per_camera(pred: np.ndarray, gt: np.ndarray, cameras) -> dict[str, float]:
-    W, n = gt.shape[-1], len(cameras)
-    return {c: depth_metrics(pred[..., i * W // n: (i + 1) * W // n], gt[..., i * W // n: (i + 1) * W // n])["abs_rel"]
-            for i, c in enumerate(cameras)}
+    return {c: m["abs_rel"] for c, m in camera_metrics(pred, gt, cameras).items()}
 
 
 def miou(pred: np.ndarray, gt: np.ndarray) -> float:
