@@ -35,6 +35,7 @@ from model.training.augment import AugmentSpec, augment_pixels  # noqa: E402
 from model.training.autoencoder_stage import mosaic_to_tensor  # noqa: E402
 from model.network.config import make_config  # noqa: E402
 from model.training.overrides import parse_overrides  # noqa: E402
+from model.network.cameras import calibration_from_dataset  # noqa: E402
 from model.network.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
 from model.training.wam_data import encode_text  # noqa: E402
 from model.network.waypoints import WaypointHead, normalize_waypoints, waypoint_targets  # noqa: E402
@@ -58,6 +59,8 @@ def main() -> None:
     ap.add_argument("--augment-background", type=float, default=0.0,
                     help="train.augment_background (reads the recorded segmentation)")
     ap.add_argument("--augment-background-cells", type=int, default=16, help="train.augment_background_cells")
+    ap.add_argument("--augment-stream", action="store_true",
+                    help="train.augment_stream: the augmented copy beside the clean batch, the mean of both losses")
     ap.add_argument("--from-run", type=Path, metavar="RUN",
                     help="measure the pathway of a trained run (its EMA weights; --set and --steps ignored)")
     ap.add_argument("--eval", action="append", default=[], type=Path, metavar="DATA",
@@ -65,7 +68,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     spec = AugmentSpec(args.augment_color, args.augment_color_share, args.augment_conv, args.augment_background,
-                       args.augment_background_cells)
+                       args.augment_background_cells, args.augment_stream)
     torch.manual_seed(args.seed)
     if args.from_run:
         from model.training import checkpoint as ckpt
@@ -98,14 +101,15 @@ def main() -> None:
                if cfg.pixel_film else None)  # what the FiLM-conditioned pathway reads
         pixels = mosaic_to_tensor(st.rgb[frames], "cpu")
         back = torch.from_numpy(st.background[frames]) if st.background is not None else None
-        return pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames]), back
+        state = torch.from_numpy(norm.normalize_state(st.state[frames]))  # what pixel_waypoint_rays reads
+        return pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames]), back, state
 
     def grasp_errors(frames, source=None):
         errs = []
         with torch.no_grad():
             for i in range(0, len(frames), 256):
-                pixels, vec, target, _, _ = batch(frames[i: i + 256], source)
-                pred = enc.encode(pixels, instruction=vec)[2]
+                pixels, vec, target, _, _, state = batch(frames[i: i + 256], source)
+                pred = enc.encode(pixels, instruction=vec, state=state)[2]
                 errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
         return np.concatenate(errs)
 
@@ -114,6 +118,10 @@ def main() -> None:
     others = [(path.stem, frames_of(load(path))) for path in args.eval]
     train, val = (f[ahead[f, 0]] for f in (store.frames_of(train_eps), store.frames_of(val_eps)))
     enc = PixelEncoder(cfg)
+    if enc.rig is not None:  # pixel_waypoint_rays: calibrated as `geosem train` does (model/training/wam_data.py)
+        enc.rig.calibrate(**calibration_from_dataset(args.data, cfg.cameras, cfg.image_size), **dict(zip(
+            ("state_center", "state_half"), norm.state_center_half())), position_center=norm.action_center_half()[0][:3],
+            position_half=norm.action_center_half()[1][:3])
     if args.from_run:
         prefix = "pixel_encoder."
         enc.load_state_dict({k[len(prefix):]: v for k, v in trained.model.items() if k.startswith(prefix)})
@@ -135,9 +143,12 @@ def main() -> None:
         print(f"{args.from_run}: {report(val)}", flush=True)
     for step in range(1, args.steps + 1):
         enc.train()
-        pixels, vec, target, mask, back = batch(rng.choice(train, args.batch_size))
-        pixels = augment_pixels(pixels, spec, args.seed, step, len(cfg.cameras), back)
-        loss = WaypointHead.prediction_loss(enc.encode(pixels, instruction=vec)[2], target, mask)
+        pixels, vec, target, mask, back, state = batch(rng.choice(train, args.batch_size))
+        aug = augment_pixels(pixels, spec, args.seed, step, len(cfg.cameras), back)
+        loss = WaypointHead.prediction_loss(enc.encode(aug, instruction=vec, state=state)[2], target, mask)
+        if spec.stream:  # the clean batch beside its augmented copy (SVEA)
+            clean = enc.encode(pixels, instruction=vec, state=state)[2]
+            loss = 0.5 * (loss + WaypointHead.prediction_loss(clean, target, mask))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(enc.parameters(), 1.0)

@@ -41,7 +41,7 @@ class _HeadAtClose(LoopHooks):
     def _grasp_point(self, obs) -> np.ndarray:
         inputs = self.policy.encode_observation(obs)
         with torch.inference_mode():
-            way = self.policy.model.predict_waypoints(inputs["pixels"], inputs["context"]["instruction"])[0].float().cpu().numpy()
+            way = self.policy.model.predict_waypoints(inputs["pixels"], inputs["context"]["instruction"], inputs["state"])[0].float().cpu().numpy()
         centre, half = self.policy.stats.action_center_half()
         return way[:3] * half[:3] + centre[:3]
 

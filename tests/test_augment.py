@@ -10,6 +10,7 @@ import torch
 from fakes import TINY_MODEL, TINY_TRAIN
 from test_data_pipeline import write_synthetic
 
+from model.training import augment as A
 from model.training import train as T
 from model.training.augment import AugmentSpec, augment_pixels, photometric, random_conv
 from model.training.runconfig import TrainConfig, add_layout, resolve_run_config
@@ -91,14 +92,14 @@ def test_with_the_new_options_off_training_is_unchanged(data, tmp_path):
 
 def test_every_variant_sees_the_same_augmented_pixels(data, tmp_path, monkeypatch):
     seen: dict[str, list] = {}
-    real = T.augment_pixels
+    real = A.augment_pixels
 
     def spy(pixels, spec, seed, step, cameras, background=None):
         out = real(pixels, spec, seed, step, cameras, background)
         seen.setdefault(variant, []).append(out.clone())
         return out
 
-    monkeypatch.setattr(T, "augment_pixels", spy)
+    monkeypatch.setattr(A, "augment_pixels", spy)
     for variant in ("geosem", "plain"):
         cfg = pathway_config(data, variant, steps=3, ae_steps=2, augment_color=0.4, augment_conv=0.5,
                              augment_background=0.5)

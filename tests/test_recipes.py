@@ -32,7 +32,8 @@ REMOVED = {"model.pixel_tokens": "keypoints", "model.pixel_input": "context", "m
 # The options added since, at the default that trains as before they existed (tests/test_augment.py).
 ADDED = {"model.pixel_backbone": "conv", "model.pixel_fuse": "none", "train.augment_color": 0.0,
          "train.augment_color_share": 1.0, "train.augment_conv": 0.0,
-         "train.augment_background": 0.0, "train.augment_background_cells": 16}
+         "train.augment_background": 0.0, "train.augment_background_cells": 16, "train.augment_stream": False,
+         "model.pixel_waypoint_rays": False}
 # scripts/demo.sh's training command before the recipe named it (its --seed and --out apart).
 DEMO_ARGS = ["--steps", "3200", "--batch-size", "64", "image_size=[64,64]", "aux_size=[32,64]",
              "pixel_widths=[32,64,64]", "pixel_shift=2", "pixel_waypoints=1", "pixel_detach=true",
@@ -121,7 +122,7 @@ def test_an_unknown_recipe_is_refused_in_one_sentence_that_lists_the_names(cli, 
     lines = [line for line in text.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ")
     assert "'fast' is not one of " + ", ".join(repr(n) for n in RECIPES) in lines[0]
-    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, paper$"):
+    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, robust, paper$"):
         resolve_run_config([data], "geosem", "tiny", recipe="fast")
 
 

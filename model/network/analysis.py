@@ -41,7 +41,7 @@ class AnalysisMixin:
             z, a = z + ds * v_vid, a + ds * v_act
         if cfg.pixel_relative:  # the denoised positions are offsets from the predicted waypoint
             a = shift_positions(a, self._reference(state, self.pixel_encoder.encode(
-                pixels, state.dtype, self.instruction_vector(text, text_mask))[2]), 1.0)
+                pixels, state.dtype, self.instruction_vector(text, text_mask), state)[2]), 1.0)
         return {"actions": a, "latents": z}
 
     @torch.no_grad()

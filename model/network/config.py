@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEFAULT_RESOLUTION, STATE_DIM, STATE_DIMS, STATE_KEYS
 
+from .pixel_options import PIXEL_BACKBONES, PIXEL_FUSE, check_pixel_pathway  # noqa: F401 (re-exported)
 from .presets import DEFAULT_PRESET, PRESETS
 
 MAX_SIDE = 4096  # of image_size and aux_size: 8x the largest image the renderer makes (schema.MAX_RESOLUTION)
@@ -145,8 +146,6 @@ STATE_INPUTS = ("context", "token", "none")
 # Options a config.json of an earlier run may still hold, each with the one value this version
 # implements (what every run that left the option alone has): ModelConfig.from_dict drops such
 # a key and refuses any other value (docs/model.md, Inputs: "measured and not kept").
-PIXEL_FUSE = ("none", "add", "replace")
-PIXEL_BACKBONES = ("conv", "efficientnet-lite0", "efficientnet-lite0-frozen")
 REMOVED_MODEL_OPTIONS = {"pixel_tokens": "keypoints", "pixel_input": "context", "pixel_jitter": 0.0}
 
 
@@ -265,6 +264,10 @@ class ModelConfig:
     # (pixel_widths); "efficientnet-lite0", the early ImageNet stages of EfficientNet-Lite0 from a
     # registry package, fine-tuned, or "-frozen" (model/network/pretrained.py).
     pixel_backbone: str = "conv"
+    # Whether the grasp point is triangulated (ours): each camera's keypoints give where it sees
+    # the point, and the calibrated cameras' rays through them meet at it (model/network/cameras.py).
+    # Needs pixel_waypoint_input and the TCP pose in the state.
+    pixel_waypoint_rays: bool = False
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -294,9 +297,6 @@ class ModelConfig:
         if isinstance(self.loss, dict):
             self.loss = LossWeights(**self.loss)
         self.pixel_widths = tuple(int(c) for c in self.pixel_widths)
-        if self.pixel_widths and (min(self.pixel_widths) < 1 or 2 ** len(self.pixel_widths) > min(self.image_size)):
-            raise ValueError(f"pixel_widths {self.pixel_widths} must be positive, at most one stride-2 stage "
-                             f"per factor 2 of image_size {self.image_size}")
         if not 0.0 <= self.state_dropout < 1.0:
             raise ValueError(f"state_dropout ({self.state_dropout}) must be in [0, 1)")
         if self.state_dropout > 0 and self.state_input == "none":
@@ -308,31 +308,7 @@ class ModelConfig:
                              f"{', '.join(STATE_KEYS)}")
         if self.state_keys != STATE_KEYS and self.state_input == "none":
             raise ValueError("state_keys needs a state input (state_input is 'none')")
-        if self.pixel_fuse not in PIXEL_FUSE:
-            raise ValueError(f"pixel_fuse ({self.pixel_fuse!r}) must be one of {', '.join(PIXEL_FUSE)}")
-        if self.pixel_backbone not in PIXEL_BACKBONES:
-            raise ValueError(f"pixel_backbone ({self.pixel_backbone!r}) must be one of {', '.join(PIXEL_BACKBONES)}")
-        if self.pixel_backbone != "conv" and self.pixel_film:
-            raise ValueError("pixel_film conditions the pathway's own convolutions: it needs pixel_backbone 'conv'")
-        if self.pixel_fuse != "none" and not self.pixel_widths:
-            raise ValueError("pixel_fuse needs the pixel pathway (pixel_widths)")
-        if self.pixel_shift < 0:
-            raise ValueError(f"pixel_shift ({self.pixel_shift}) must be >= 0")
-        self.pixel_waypoints = float(self.pixel_waypoints)
-        if self.pixel_waypoints < 0:
-            raise ValueError(f"pixel_waypoints ({self.pixel_waypoints}) must be >= 0")
-        if self.pixel_waypoints > 0 and not self.pixel_widths:
-            raise ValueError("pixel_waypoints needs the pixel pathway (pixel_widths)")
-        if self.pixel_detach and self.pixel_waypoints <= 0:
-            raise ValueError("pixel_detach needs pixel_waypoints > 0: nothing else would train the pathway")
-        if self.pixel_waypoint_input and self.pixel_waypoints <= 0:
-            raise ValueError("pixel_waypoint_input needs pixel_waypoints > 0 (the waypoint head)")
-        if self.pixel_relative and not self.pixel_waypoint_input:
-            raise ValueError("pixel_relative needs pixel_waypoint_input (the deployed waypoint head)")
-        if self.pixel_film and not self.pixel_widths:
-            raise ValueError("pixel_film needs the pixel pathway (pixel_widths)")
-        if self.pixel_keypoints < 1:
-            raise ValueError(f"pixel_keypoints ({self.pixel_keypoints}) must be positive")
+        check_pixel_pathway(self)
         if self.state_input not in STATE_INPUTS:
             raise ValueError(f"state_input ({self.state_input!r}) must be one of {', '.join(STATE_INPUTS)}")
         if not self.cameras:
@@ -384,6 +360,12 @@ class ModelConfig:
             spans[k] = range(start, start + STATE_DIMS[k])
             start += STATE_DIMS[k]
         return tuple(c for k in self.state_keys for c in spans[k])
+
+    @property
+    def tcp_columns(self) -> tuple[int, ...]:
+        """Indices of ee_pos then ee_rot6d in the state vector (pixel_waypoint_rays reads them)."""
+        names = [k for k in STATE_KEYS for _ in range(STATE_DIMS[k])]
+        return tuple(i for key in ("ee_pos", "ee_rot6d") for i, k in enumerate(names) if k == key)
 
     @property
     def gripper_column(self) -> int:

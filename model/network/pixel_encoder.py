@@ -33,6 +33,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .cameras import CameraRig
 from .config import ModelConfig
 from .pretrained import CHANNELS as PRETRAINED_CHANNELS
 from .pretrained import EfficientNetLite0Stages
@@ -152,13 +153,21 @@ def feature_channels(widths: tuple[int, ...], backbone: str) -> int:
 def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
     """(B, C, H, W) -> the same images shifted by a random integer offset in [-pad, pad] per sample
     and axis, edges replicated (DrQ). Draws from torch's global generator."""
+    return shift_with_offset(x, pad)[0]
+
+
+def shift_with_offset(x: torch.Tensor, pad: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """`random_shift`, and (B, 2) how far each image's content moved, in image coordinates
+    ([-1, 1] across the pixel centres, x then y): what a point seen in the shifted image must be
+    moved back by to lie where the camera saw it."""
     B, _, H, W = x.shape
     padded = F.pad(x, (pad, pad, pad, pad), mode="replicate")
     offset = torch.randint(0, 2 * pad + 1, (B, 2), device=x.device)  # (dx, dy) into the padded image
     ys = torch.arange(H, device=x.device)[None, :] + offset[:, 1:2]  # (B, H)
     xs = torch.arange(W, device=x.device)[None, :] + offset[:, 0:1]  # (B, W)
     rows = padded.gather(2, ys[:, None, :, None].expand(B, x.shape[1], H, padded.shape[-1]))
-    return rows.gather(3, xs[:, None, None, :].expand(B, x.shape[1], H, W))
+    moved = (pad - offset).to(x.dtype) * 2 / torch.tensor([max(W - 1, 1), max(H - 1, 1)], dtype=x.dtype, device=x.device)
+    return rows.gather(3, xs[:, None, None, :].expand(B, x.shape[1], H, W)), moved
 
 
 class PixelEncoder(nn.Module):
@@ -178,7 +187,8 @@ class PixelEncoder(nn.Module):
         self.proj = nn.ModuleList(nn.Linear(2 * k, dim) for _ in cfg.cameras)
         # The waypoint head (model/network/waypoints.py): training only, unless pixel_waypoint_input
         # makes its prediction one more token (through waypoint_proj).
-        self.waypoint_head = WaypointHead(len(cfg.cameras) * 2 * k) if cfg.pixel_waypoints else None
+        self.waypoint_head = (WaypointHead(len(cfg.cameras) * 2 * k, rays=len(cfg.cameras) if cfg.pixel_waypoint_rays else 0)
+                              if cfg.pixel_waypoints else None)
         self.waypoint_proj = nn.Linear(6, dim) if cfg.pixel_waypoint_input else None
         # pixel_fuse: the last stage's feature maps, pooled to the video expert's token grid, become
         # (or are added to) its current-frame tokens, so that the world model's losses train the
@@ -189,15 +199,19 @@ class PixelEncoder(nn.Module):
         if cfg.pixel_fuse == "add":  # starts as the latent's tokens alone
             nn.init.zeros_(self.fuse_proj.weight)
             nn.init.zeros_(self.fuse_proj.bias)
+        # pixel_waypoint_rays: the cameras' rays for the state's arm pose (model/network/cameras.py)
+        self.rig = CameraRig(len(cfg.cameras), cfg.state_dim, cfg.tcp_columns) if cfg.pixel_waypoint_rays else None
 
-    def forward(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None,
+                state: torch.Tensor | None = None) -> torch.Tensor:
         """pixels (B, 3, H, n*W) -> (B, n (+ 1), Dt): one token per camera in mosaic order (and
         the predicted waypoints' with pixel_waypoint_input), at the text width. instruction: the
-        sentence vector (B, text_dim) of `instruction_vector`, needed with pixel_film only."""
-        return self.encode(pixels, dtype, instruction)[0]
+        sentence vector (B, text_dim) of `instruction_vector`, needed with pixel_film only; state:
+        the normalized robot state (B, S), needed with pixel_waypoint_rays only."""
+        return self.encode(pixels, dtype, instruction, state)[0]
 
-    def encode(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    def encode(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None,
+               state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """(the tokens of `forward`, the keypoint coordinates (B, n * 2K) of every camera, the
         waypoint head's prediction (B, 6) with pixel_waypoint_input, else None, the current-frame
         tokens (B, gh * gw, Dv) at the video width with pixel_fuse, else None). The prediction
@@ -207,15 +221,18 @@ class PixelEncoder(nn.Module):
         if pixels is None:
             raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
         views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
+        moved = None  # (B, n, 2): how far the random shift moved each view's content
         if self.training and self.shift > 0:
-            views = [random_shift(v, self.shift) for v in views]
+            views, moved = zip(*(shift_with_offset(v, self.shift) for v in views))
+            moved = torch.stack(moved, dim=1)
         grids = [] if self.fuse_proj is not None else None
         points = [enc(v, instruction, grids) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
         read = [k.detach() for k in points] if self.detach else points
         tokens, keypoints = torch.stack([p(k) for p, k in zip(self.proj, read)], dim=1), torch.cat(points, dim=1)
         way = None
         if self.waypoint_input:
-            way = self.waypoint_head(keypoints)  # (B, 6); the waypoint loss trains the pathway through it
+            cameras = self.rig(state) if self.rig is not None else None
+            way = self.waypoint_head(keypoints, cameras, moved)  # (B, 6); the waypoint loss trains the pathway through it
             tokens = torch.cat([tokens, self.waypoint_proj(way.detach() if self.detach else way)[:, None]], dim=1)
         return tokens, keypoints, way, self._grid_tokens(grids)
 

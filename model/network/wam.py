@@ -214,7 +214,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         Fr = video_latents.shape[1]
         grid = pixel_grid
         if self.pixel_encoder is not None and pixel_tokens is None:
-            pixel_tokens, _, _, grid = self.pixel_encoder.encode(pixels, instruction=self.instruction_vector(text, text_mask))
+            pixel_tokens, _, _, grid = self.pixel_encoder.encode(pixels, instruction=self.instruction_vector(text, text_mask),
+                                                                  state=state)
         ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixel_tokens)
         video = self._video_parts(video_latents, state, s_video, grid)
         action, emb_a = self._action_part(actions_noisy, s_action)
@@ -264,7 +265,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         out = {"rgb": zero, "geo": zero, "sem": zero}
         # The pathway runs once: its tokens feed the experts, its keypoints the waypoint head.
         pixel_tokens, keypoints, way, grid = (self.pixel_encoder.encode(
-            batch.get("pixels"), instruction=self.instruction_vector(batch["text"], batch["text_mask"]))
+            batch.get("pixels"), instruction=self.instruction_vector(batch["text"], batch["text_mask"]),
+            state=batch["state"])
             if self.pixel_encoder is not None else (None,) * 4)
         way = self._waypoint_prediction(keypoints, way)
         reference = self._reference(batch["state"], way)
@@ -311,8 +313,16 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         out["loss"] = w.rgb * out["rgb"] + w.geo * out["geo"] + w.sem * out["sem"] + w.act * out["act"]
         if cfg.pixel_waypoints:
             out["way"] = WaypointHead.prediction_loss(way, batch["waypoints"], batch["waypoints_ahead"])
+            if batch.get("pixels_aug") is not None:  # the augmented second stream (model/training/augment.py)
+                out["way"] = 0.5 * (out["way"] + self._augmented_waypoint_loss(batch))
             out["loss"] = out["loss"] + cfg.pixel_waypoints * out["way"]
         return out
+
+    def _augmented_waypoint_loss(self, batch: dict) -> torch.Tensor:
+        """The waypoint loss of the pathway's prediction from the augmented copy of the frame."""
+        _, _, way, _ = self.pixel_encoder.encode(batch["pixels_aug"], state=batch["state"],
+                                                 instruction=self.instruction_vector(batch["text"], batch["text_mask"]))
+        return WaypointHead.prediction_loss(way, batch["waypoints"], batch["waypoints_ahead"])
 
     def waypoints(self) -> nn.Module | None:
         """The pathway's waypoint head (model/network/waypoints.py), or None without one."""
@@ -325,10 +335,11 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         return way if way is not None or head is None else head(keypoints)
 
     @torch.no_grad()
-    def predict_waypoints(self, pixels, instruction=None) -> torch.Tensor:
+    def predict_waypoints(self, pixels, instruction=None, state=None) -> torch.Tensor:
         """(B, 6) the waypoint head's normalized grasp and place positions for the current frames
-        (`instruction`: the `instruction_vector`, needed with pixel_film)."""
-        return self._waypoint_prediction(*self.pixel_encoder.encode(pixels, instruction=instruction)[1:3])
+        (`instruction`: the `instruction_vector`, needed with pixel_film; `state`, the normalized
+        robot state, with pixel_waypoint_rays)."""
+        return self._waypoint_prediction(*self.pixel_encoder.encode(pixels, instruction=instruction, state=state)[1:3])
 
     def _reference(self, state, way) -> torch.Tensor | None:
         """pixel_relative: (B, 3) the predicted waypoint (`way`, the head's (B, 6)) the chunk's
@@ -369,7 +380,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         outputs = {layer: (B, N+1, Dv)} for `collect`.
         """
         context = context if context is not None else self.instruction_context(text, text_mask)
-        tokens, _, way, grid = (self.pixel_encoder.encode(pixels, state.dtype, context.get("instruction"))
+        tokens, _, way, grid = (self.pixel_encoder.encode(pixels, state.dtype, context.get("instruction"), state)
                                 if self.pixel_encoder is not None else (None,) * 4)
         context = self._with_observation(context, state, tokens)
         tmask = context["text_mask"]

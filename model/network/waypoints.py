@@ -33,6 +33,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from .cameras import triangulate
+
 # The gripper command (action dim 9, schema convention: 0 open, 1 closed) counts as closed at or above this.
 GRIPPER_CLOSED = 0.5
 GRIPPER_DIM = 9
@@ -88,16 +90,40 @@ def shift_positions(actions: torch.Tensor, reference: torch.Tensor, sign: float)
     return torch.cat([pos, actions[..., 3:]], dim=-1)
 
 
+def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
+                         nn.Linear(hidden, out_dim))
+
+
 class WaypointHead(nn.Module):
-    """(B, n_cameras * 2K) keypoint coordinates -> (B, 6) normalized grasp and place positions."""
+    """(B, n_cameras * 2K) keypoint coordinates -> (B, 6) normalized grasp and place positions.
 
-    def __init__(self, in_dim: int, hidden: int = 256):
+    With `rays` (the number of cameras, pixel_waypoint_rays), each camera's keypoints also give
+    the image coordinates at which that camera sees the grasp point, and the grasp point is where
+    the cameras' rays through them meet (model/network/cameras.py): a position the geometry
+    carries to any table height, where the regression has only seen one. The place point is
+    still regressed: while the object is carried it lies beside or behind the wrist camera."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, rays: int = 0):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
-                                 nn.Linear(hidden, 6))
+        self.net = _mlp(in_dim, hidden, 6)
+        self.rays = nn.ModuleList(_mlp(in_dim // rays, hidden, 2) for _ in range(rays)) if rays else None
 
-    def forward(self, keypoints: torch.Tensor) -> torch.Tensor:
-        return self.net(keypoints)
+    def forward(self, keypoints: torch.Tensor, cameras: torch.Tensor | None = None,
+                moved: torch.Tensor | None = None) -> torch.Tensor:
+        """cameras (B, n, 3, 4) (CameraRig) and moved (B, n, 2) (the random shift's, or None):
+        needed with rays only."""
+        out = self.net(keypoints)
+        if self.rays is None:
+            return out
+        if cameras is None:
+            raise ValueError("this waypoint head triangulates the grasp point: pass the cameras")
+        return torch.cat([triangulate(self.image_points(keypoints, moved)[:, :, None], cameras)[:, 0], out[:, 3:]], -1)
+
+    def image_points(self, keypoints: torch.Tensor, moved: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, n * 2K) -> (B, n, 2) where each camera sees the grasp point, in the unshifted image."""
+        uv = torch.stack([ray(k) for ray, k in zip(self.rays, keypoints.chunk(len(self.rays), dim=-1))], dim=1)
+        return uv if moved is None else uv - moved.to(uv.dtype)
 
     def loss(self, keypoints: torch.Tensor, target: torch.Tensor, ahead: torch.Tensor) -> torch.Tensor:
         """`prediction_loss` of this head's prediction from `keypoints`."""

@@ -26,6 +26,11 @@ The draws come from their own generator, seeded by (training seed, step): the sa
 runs with the same seed sees the same augmentation whatever the variant, the model's own draws
 (noise levels, dropout) are untouched, and a resumed run repeats them. Geometric augmentation is
 the pathway's own random shift (`pixel_shift`, model/network/pixel_encoder.py).
+
+With `stream` the augmented copy does not replace the batch's pixels: it is a second stream beside
+them (SVEA, Hansen et al. 2021), `batch["pixels_aug"]`, that only the pixel pathway's waypoint loss
+reads (GeoSemWAM.loss: the mean of the clean and the augmented images' losses). The experts and
+the world model's losses see the clean frame, and learning on it keeps its full weight.
 """
 
 from __future__ import annotations
@@ -47,6 +52,9 @@ class AugmentSpec:
     conv: float = 0.0  # share of each batch through a random convolution; 0 = off
     background: float = 0.0  # share of each batch with the background replaced (uses the segmentation)
     background_cells: int = 16  # the random textures' finest grid, cells per side
+    # True: the augmented copy is a second stream beside the clean batch (SVEA), read by the pixel
+    # pathway's waypoint loss only; False: it replaces the batch's pixels.
+    stream: bool = False
 
     def __post_init__(self):
         if not (math.isfinite(self.color) and 0.0 <= self.color < 1.0):
@@ -160,3 +168,12 @@ def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int
         convolved = random_conv(out, g)
         out = torch.where(pick.to(out.device)[:, None, None, None], convolved, out)
     return out.reshape(B, cameras, C, H, W // cameras).permute(0, 2, 3, 1, 4).reshape(B, C, H, W)
+
+
+def augment_batch(batch: dict, spec: AugmentSpec, seed: int, step: int, cameras: int) -> None:
+    """A training batch's pixels augmented in place, at its step: they are replaced, or with
+    `spec.stream` joined by the augmented copy `pixels_aug`; its background mask is consumed."""
+    background = batch.pop("background", None)
+    if "pixels" in batch and spec.active:
+        aug = augment_pixels(batch["pixels"], spec, seed, step, cameras, background)
+        batch["pixels_aug" if spec.stream else "pixels"] = aug

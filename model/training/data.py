@@ -254,6 +254,10 @@ class NormStats:
         c, h = self.action_center_half()
         return (a * h + c).astype(np.float32)
 
+    def state_center_half(self) -> tuple[np.ndarray, np.ndarray]:
+        """(S,) centre and half-range of the state normalization."""
+        return self._center_half(self.state_min, self.state_max)
+
     def normalize_state(self, s):
         c, h = self._center_half(self.state_min, self.state_max)
         return ((s - c) / h).astype(np.float32)

@@ -55,6 +55,17 @@ RECIPES: dict[str, Recipe] = {
         "the frame also through a keypoint pathway that predicts grasp and place (90% on easy-pick)",
         PATHWAY,
     ),
+    # The pathway recipe made to hold up under the scene shifts (docs/results.md): the grasp point
+    # triangulated through the calibrated cameras (pixel_waypoint_rays; a table height it never saw),
+    # and beside every clean batch its copy with the background (empty background, table, mat)
+    # replaced by random textures, a second stream for the waypoint loss only (SVEA). The
+    # background copy reads the recorded segmentation: a labelled arm, the same for every variant.
+    "robust": Recipe(
+        "robust",
+        "pathway, with the grasp triangulated and random backgrounds beside each batch (uses the segmentation)",
+        {**PATHWAY, "model.pixel_waypoint_rays": True, "train.augment_background": 1.0,
+         "train.augment_background_cells": 64, "train.augment_stream": True},
+    ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
     # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
     # usually are, and stay near 0% on easy-pick.

@@ -38,7 +38,7 @@ from model.training import data as D
 from model.network.config import DEFAULT_PRESET, DEFAULT_VARIANT
 from model.training.autoencoder_stage import (AUTOENCODER_FILE, check_reusable, load_autoencoder, reuse_autoencoder,
                                      save_autoencoder)
-from model.training.augment import augment_pixels
+from model.training.augment import augment_batch
 from model.training.device import check_device
 from model.training.distributed import Dist, all_finite, barrier, gather_rng, init_distributed, mean_over_ranks, wrap_ddp
 from model.training.ema import EMA
@@ -52,7 +52,7 @@ from model.training.recipes import DEFAULT_RECIPE
 from model.training.schedule import lr_at, make_optimizer
 from model.training.validation import LOSS_KEYS, loss_terms, validate
 from model.network.wam import GeoSemWAM
-from model.training.wam_data import WAMData, prepare_data, to_torch
+from model.training.wam_data import WAMData, calibrate_cameras, prepare_data, to_torch
 
 
 @dataclass
@@ -174,6 +174,7 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
     """The seeded network, optimizer, schedule, EMA and sampler; a training state restores them."""
     seed_everything(cfg.seed)
     wam = GeoSemWAM(config.model).to(device)
+    calibrate_cameras(wam, config, data)
     opt = make_optimizer(wam, cfg)
     # the schedule's lambda is a function, so a checkpoint never stores it: after a resume it is
     # this one, and a longer run stretches the cosine over the new total (LambdaLR keeps the step)
@@ -206,9 +207,7 @@ def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, d
     """One step on the next batch; returns the gradient norm before clipping and, on a step the
     gradient conflict is measured, its record."""
     batch = to_torch(data.batch(t.sampler.next()), device)
-    if "pixels" in batch and cfg.augment.active:  # the same draws for every variant (model/training/augment.py)
-        batch["pixels"] = augment_pixels(batch["pixels"], cfg.augment, cfg.seed, t.step + 1, len(t.wam.config.cameras),
-                                         batch.pop("background", None))
+    augment_batch(batch, cfg.augment, cfg.seed, t.step + 1, len(t.wam.config.cameras))  # the same for every variant
     out = forward_backward(t.model, t.opt, batch, dist, cfg.amp, t.conflict, t.step + 1)
     if out is None:
         where = f"the last good checkpoint is {t.folder}" if t.folder else "no checkpoint was written yet"

@@ -21,6 +21,7 @@ from model.training.distributed import Dist
 from model.training.rng import seed_everything
 from model.training.runconfig import RunConfig
 from model.training.runlog import MetricsLog
+from model.network.cameras import calibration_from_dataset
 from model.network.text import TextEncoder
 from model.network.waypoints import normalize_waypoints, waypoint_targets
 
@@ -165,3 +166,16 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
                    lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths), waypoints=waypoints,
                    with_background=store.background is not None)
     return data, ae, ae_psnr
+
+
+def calibrate_cameras(wam, config: RunConfig, data: WAMData) -> None:
+    """pixel_waypoint_rays: the rig's calibration from the first dataset, and the normalization
+    of its state and positions (model/network/cameras.py); a resumed run loads them instead."""
+    rig = wam.pixel_encoder.rig if wam.pixel_encoder is not None else None
+    if rig is None:
+        return
+    calib = calibration_from_dataset(config.data[0], config.model.cameras, config.model.image_size)
+    s_center, s_half = data.stats.state_center_half()
+    a_center, a_half = data.stats.action_center_half()
+    rig.calibrate(**calib, state_center=s_center, state_half=s_half, position_center=a_center[:3],
+                  position_half=a_half[:3])

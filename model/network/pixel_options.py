@@ -1,0 +1,43 @@
+"""Validation of the pixel pathway's options (ModelConfig's pixel_* fields; model/network/pixel_encoder.py)."""
+
+from __future__ import annotations
+
+PIXEL_FUSE = ("none", "add", "replace")
+PIXEL_BACKBONES = ("conv", "efficientnet-lite0", "efficientnet-lite0-frozen")
+
+
+def check_pixel_pathway(cfg) -> None:
+    """Raise ValueError on pixel_* options of a ModelConfig that cannot train together;
+    normalizes pixel_waypoints to a float."""
+    if cfg.pixel_widths and (min(cfg.pixel_widths) < 1 or 2 ** len(cfg.pixel_widths) > min(cfg.image_size)):
+        raise ValueError(f"pixel_widths {cfg.pixel_widths} must be positive, at most one stride-2 stage "
+                         f"per factor 2 of image_size {cfg.image_size}")
+    if cfg.pixel_fuse not in PIXEL_FUSE:
+        raise ValueError(f"pixel_fuse ({cfg.pixel_fuse!r}) must be one of {', '.join(PIXEL_FUSE)}")
+    if cfg.pixel_backbone not in PIXEL_BACKBONES:
+        raise ValueError(f"pixel_backbone ({cfg.pixel_backbone!r}) must be one of {', '.join(PIXEL_BACKBONES)}")
+    if cfg.pixel_backbone != "conv" and cfg.pixel_film:
+        raise ValueError("pixel_film conditions the pathway's own convolutions: it needs pixel_backbone 'conv'")
+    if cfg.pixel_fuse != "none" and not cfg.pixel_widths:
+        raise ValueError("pixel_fuse needs the pixel pathway (pixel_widths)")
+    if cfg.pixel_shift < 0:
+        raise ValueError(f"pixel_shift ({cfg.pixel_shift}) must be >= 0")
+    cfg.pixel_waypoints = float(cfg.pixel_waypoints)
+    if cfg.pixel_waypoints < 0:
+        raise ValueError(f"pixel_waypoints ({cfg.pixel_waypoints}) must be >= 0")
+    if cfg.pixel_waypoints > 0 and not cfg.pixel_widths:
+        raise ValueError("pixel_waypoints needs the pixel pathway (pixel_widths)")
+    if cfg.pixel_detach and cfg.pixel_waypoints <= 0:
+        raise ValueError("pixel_detach needs pixel_waypoints > 0: nothing else would train the pathway")
+    if cfg.pixel_waypoint_input and cfg.pixel_waypoints <= 0:
+        raise ValueError("pixel_waypoint_input needs pixel_waypoints > 0 (the waypoint head)")
+    if cfg.pixel_relative and not cfg.pixel_waypoint_input:
+        raise ValueError("pixel_relative needs pixel_waypoint_input (the deployed waypoint head)")
+    if cfg.pixel_film and not cfg.pixel_widths:
+        raise ValueError("pixel_film needs the pixel pathway (pixel_widths)")
+    if cfg.pixel_keypoints < 1:
+        raise ValueError(f"pixel_keypoints ({cfg.pixel_keypoints}) must be positive")
+    if cfg.pixel_waypoint_rays and not cfg.pixel_waypoint_input:
+        raise ValueError("pixel_waypoint_rays needs pixel_waypoint_input (the head that triangulates is deployed)")
+    if cfg.pixel_waypoint_rays and len(cfg.cameras) < 2:
+        raise ValueError("pixel_waypoint_rays needs two cameras or more: one ray alone does not meet another")
