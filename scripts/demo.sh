@@ -15,7 +15,7 @@ OUT=${OUT:-outputs/demo}
 EPISODES=${EPISODES:-200}
 EVAL_EPISODES=${EVAL_EPISODES:-50}
 STEPS=${STEPS:-}  # WAM steps; empty keeps the recipe's 3200
-RECIPE=${RECIPE:-robust}  # model/training/recipes.py
+RECIPE=${RECIPE:-pathway}  # model/training/recipes.py
 WORKERS=${WORKERS:-2}
 # more `geosem train` overrides, space-separated, e.g. TRAIN_SET=train.compile=true (the compiled
 # blocks: 31.6 min to the same 90%, docs/training.md)

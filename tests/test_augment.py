@@ -130,3 +130,37 @@ def test_background_masks_are_the_scene_classes_of_the_recorded_segmentation(tin
     assert store.background.shape == store.rgb.shape[:3] and store.background.dtype == bool
     assert store.background.any() and not (store.background & store.objects).any()
     assert set(schema.BACKGROUND_CLASSES) == {"background", "table", "mat"}
+
+
+def test_with_the_stream_the_batch_keeps_its_clean_pixels_beside_the_augmented_copy():
+    x = mosaic(4)
+    background = torch.ones(4, 16, 32, dtype=torch.bool)
+    spec = AugmentSpec(background=1.0, stream=True)
+    batch = {"pixels": x, "background": background}
+    A.augment_batch(batch, spec, seed=0, step=5, cameras=2)
+    assert batch["pixels"] is x and "background" not in batch
+    assert torch.equal(batch["pixels_aug"], augment_pixels(x, spec, 0, 5, 2, background))
+    replaced = {"pixels": x, "background": background}
+    A.augment_batch(replaced, AugmentSpec(background=1.0), seed=0, step=5, cameras=2)
+    assert torch.equal(replaced["pixels"], batch["pixels_aug"]) and "pixels_aug" not in replaced
+
+
+def test_the_streams_waypoint_loss_is_the_mean_of_the_clean_and_the_augmented_frames():
+    from model.network.wam import GeoSemWAM
+    from test_model_wam import make_batch, randomize
+    from test_pixel_pathway import config, inputs
+
+    torch.manual_seed(0)
+    cfg = config(**{**PATHWAY, "pixel_shift": 0})  # no random shift: the pathway is deterministic
+    model = randomize(GeoSemWAM(cfg), scale=0.05)
+    batch = {**make_batch(cfg, B=2), "pixels": inputs(cfg)["pixels"],
+             "waypoints": torch.rand(2, 6) * 2 - 1, "waypoints_ahead": torch.ones(2, 2, dtype=torch.bool)}
+    aug = {**batch, "pixels_aug": 1.0 - batch["pixels"]}
+
+    def way_loss(pixels):
+        vec = model.instruction_vector(batch["text"], batch["text_mask"])
+        pred = model.pixel_encoder.encode(pixels, instruction=vec, state=batch["state"])[2]
+        return model.waypoints().prediction_loss(pred, batch["waypoints"], batch["waypoints_ahead"])
+
+    torch.testing.assert_close(model(batch)["way"], way_loss(batch["pixels"]))
+    torch.testing.assert_close(model(aug)["way"], 0.5 * (way_loss(batch["pixels"]) + way_loss(aug["pixels_aug"])))

@@ -171,7 +171,8 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
 def calibrate_cameras(wam, config: RunConfig, data: WAMData) -> None:
     """pixel_waypoint_rays: the rig's calibration from the first dataset, and the normalization
     of its state and positions (model/network/cameras.py); a resumed run loads them instead."""
-    rig = wam.pixel_encoder.rig if wam.pixel_encoder is not None else None
+    pathway = getattr(wam, "pixel_encoder", None)  # a wrapped model (tests) may have none
+    rig = getattr(pathway, "rig", None)
     if rig is None:
         return
     calib = calibration_from_dataset(config.data[0], config.model.cameras, config.model.image_size)
