@@ -122,7 +122,7 @@ def test_an_unknown_recipe_is_refused_in_one_sentence_that_lists_the_names(cli, 
     lines = [line for line in text.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ")
     assert "'fast' is not one of " + ", ".join(repr(n) for n in RECIPES) in lines[0]
-    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, robust, paper$"):
+    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, paper$"):
         resolve_run_config([data], "geosem", "tiny", recipe="fast")
 
 
@@ -186,3 +186,11 @@ def test_every_recipe_resolves_for_every_variant(recipe, data):
         cfg = resolve_run_config([data], variant, "tiny", recipe=recipe)
         assert cfg.recipe == recipe and cfg.variant == variant
         assert RECIPES[recipe].name == recipe and RECIPES[recipe].summary
+
+
+def test_rays_and_robust_are_the_pathway_recipe_with_their_levers():
+    pathway = RECIPES["pathway"].overrides
+    assert RECIPES["rays"].overrides == {**pathway, "model.pixel_waypoint_rays": True}
+    robust = RECIPES["robust"].overrides
+    assert {k: v for k, v in robust.items() if k in pathway} == pathway
+    assert robust["model.pixel_waypoint_rays"] and robust["train.augment_stream"] and robust["train.augment_background"] > 0

@@ -55,6 +55,15 @@ RECIPES: dict[str, Recipe] = {
         "the frame also through a keypoint pathway that predicts grasp and place (90% on easy-pick)",
         PATHWAY,
     ),
+    # The pathway recipe with the grasp point triangulated through the calibrated cameras
+    # (pixel_waypoint_rays, model/network/cameras.py): the raised table (d) no longer costs the
+    # localiser its height. Tiny geosem, seed 0, 200 demos: easy-pick base 48/50 = 96% [87, 99],
+    # d 42/50 = 84% [71, 92] (the pathway recipe: 94%, 40%); 41 min of training.
+    "rays": Recipe(
+        "rays",
+        "pathway, with the grasp point triangulated through the calibrated cameras (96% base, 84% raised table)",
+        {**PATHWAY, "model.pixel_waypoint_rays": True},
+    ),
     # The pathway recipe made to hold up under the scene shifts (docs/results.md): the grasp point
     # triangulated through the calibrated cameras (pixel_waypoint_rays; a table height it never saw),
     # and beside every clean batch its copy with the background (empty background, table, mat)
