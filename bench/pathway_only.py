@@ -35,9 +35,8 @@ from model.training.augment import AugmentSpec, augment_pixels  # noqa: E402
 from model.training.autoencoder_stage import mosaic_to_tensor  # noqa: E402
 from model.network.config import make_config  # noqa: E402
 from model.training.overrides import parse_overrides  # noqa: E402
-from model.network.cameras import calibration_from_dataset  # noqa: E402
 from model.network.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
-from model.training.wam_data import encode_text  # noqa: E402
+from model.training.wam_data import calibrate_rig, encode_text  # noqa: E402
 from model.network.waypoints import WaypointHead, normalize_waypoints, waypoint_targets  # noqa: E402
 
 PATHWAY = {"image_size": [64, 64], "aux_size": [32, 64], "pixel_widths": [32, 64, 64], "pixel_shift": 2,
@@ -118,10 +117,8 @@ def main() -> None:
     others = [(path.stem, frames_of(load(path))) for path in args.eval]
     train, val = (f[ahead[f, 0]] for f in (store.frames_of(train_eps), store.frames_of(val_eps)))
     enc = PixelEncoder(cfg)
-    if enc.rig is not None:  # pixel_waypoint_rays: calibrated as `geosem train` does (model/training/wam_data.py)
-        enc.rig.calibrate(**calibration_from_dataset(args.data, cfg.cameras, cfg.image_size), **dict(zip(
-            ("state_center", "state_half"), norm.state_center_half())), position_center=norm.action_center_half()[0][:3],
-            position_half=norm.action_center_half()[1][:3])
+    if enc.rig is not None:  # pixel_waypoint_rays: calibrated as `geosem train` calibrates it
+        calibrate_rig(enc.rig, args.data, cfg, norm)
     if args.from_run:
         prefix = "pixel_encoder."
         enc.load_state_dict({k[len(prefix):]: v for k, v in trained.model.items() if k.startswith(prefix)})

@@ -203,6 +203,11 @@ def _demo_index(name: str) -> int:
     return int(name.split("_")[1])
 
 
+def episode_names(data) -> list[str]:
+    """The episode groups ("demo_<i>") of a file's /data group, in index order."""
+    return sorted((k for k in data.keys() if k.startswith("demo_")), key=_demo_index)
+
+
 def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
     """Check a dataset file against the schema and return its description.
 
@@ -238,7 +243,7 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
         if action_dim != ACTION_DIM:
             raise SchemaError(f"{path}: action_dim {action_dim}, expected {ACTION_DIM}")
         res = tuple(json.loads(data.attrs["resolution"]))
-        episodes = sorted((k for k in data.keys() if k.startswith("demo_")), key=_demo_index)
+        episodes = episode_names(data)
         if not episodes:
             raise SchemaError(f"{path} holds no episodes")
         expected = obs_keys(cameras)

@@ -18,19 +18,24 @@ action normalization's [-1, 1] per position axis (model/training/data.py NormSta
 o = (c - center) / half is its centre, and M = diag(1 / half) R A maps an image coordinate
 (x, y, 1) to the direction of its ray, R the camera-to-base rotation (OpenCV axes: x right, y
 down, z forward) and A the intrinsics in image coordinates. A point p then projects to
-M^-1 (p - o), divided by its third component. The calibration is what a real robot has: each
-frame's camera-to-base transform (`<camera>_extrinsics`, schema.py: the fixed camera's
-calibration, the wrist camera's through the arm's kinematics) and the intrinsics the dataset
-records.
+M^-1 (p - o), divided by its third component. The calibration is what a real robot has: the
+fixed camera's pose and the wrist camera's mount on the TCP, measured once from a dataset's
+recorded extrinsics and TCP poses (`calibration_from_dataset`), the intrinsics the dataset
+records, and per frame the TCP pose of the robot state (`CameraRig`).
 """
 
 from __future__ import annotations
 
+import json
+
+import h5py
 import numpy as np
 import torch
 
-# A point counts as seen by a camera when it lies this far (normalized units along the optical
-# axis, as M^-1 gives them) in front of it; behind that its projection is not supervised.
+from geosem_common.schema import episode_names
+
+# A point counts as in front of a camera (`project`) when it lies this far along the optical axis
+# (normalized units, as M^-1 gives them); nearer or behind, its image coordinates mean nothing.
 MIN_DEPTH = 1e-3
 
 
@@ -91,13 +96,10 @@ def calibration_from_dataset(path, cameras: tuple[str, ...], image_hw: tuple[int
     that rides on the arm), whether it rides on the arm, and its `pixel_intrinsics` at image_hw.
     Read from the first episode's recorded extrinsics and TCP poses (schema.py); a camera that
     is neither fixed nor rigid on the TCP is a ValueError."""
-    import h5py
-    import json
-
     with h5py.File(path, "r") as f:
         data = f["data"]
         K, res = json.loads(data.attrs["intrinsics"]), tuple(json.loads(data.attrs["resolution"]))
-        obs = data[episode or sorted(data.keys(), key=lambda n: int(n.split("_")[-1]))[0]]["obs"]
+        obs = data[episode or episode_names(data)[0]]["obs"]
         tcp = np.tile(np.eye(4), (len(obs["ee_pos"]), 1, 1))
         tcp[:, :3, :3] = rot6d_matrix(torch.from_numpy(np.asarray(obs["ee_rot6d"][()], np.float64))).numpy()
         tcp[:, :3, 3] = obs["ee_pos"][()]

@@ -259,7 +259,7 @@ class NormStats:
         return self._center_half(self.state_min, self.state_max)
 
     def normalize_state(self, s):
-        c, h = self._center_half(self.state_min, self.state_max)
+        c, h = self.state_center_half()
         return ((s - c) / h).astype(np.float32)
 
     def to_dict(self) -> dict:

@@ -174,7 +174,8 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
     """The seeded network, optimizer, schedule, EMA and sampler; a training state restores them."""
     seed_everything(cfg.seed)
     wam = GeoSemWAM(config.model).to(device)
-    calibrate_cameras(wam, config, data)
+    if state is None:
+        calibrate_cameras(wam, config, data)
     opt = make_optimizer(wam, cfg)
     # the schedule's lambda is a function, so a checkpoint never stores it: after a resume it is
     # this one, and a longer run stretches the cosine over the new total (LambdaLR keeps the step)

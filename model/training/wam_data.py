@@ -169,14 +169,16 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
 
 
 def calibrate_cameras(wam, config: RunConfig, data: WAMData) -> None:
-    """pixel_waypoint_rays: the rig's calibration from the first dataset, and the normalization
-    of its state and positions (model/network/cameras.py); a resumed run loads them instead."""
-    pathway = getattr(wam, "pixel_encoder", None)  # a wrapped model (tests) may have none
-    rig = getattr(pathway, "rig", None)
-    if rig is None:
-        return
-    calib = calibration_from_dataset(config.data[0], config.model.cameras, config.model.image_size)
-    s_center, s_half = data.stats.state_center_half()
-    a_center, a_half = data.stats.action_center_half()
-    rig.calibrate(**calib, state_center=s_center, state_half=s_half, position_center=a_center[:3],
-                  position_half=a_half[:3])
+    """pixel_waypoint_rays: the rig of a new run calibrated from its first dataset (a resumed
+    run loads its rig with the weights)."""
+    if config.model.pixel_waypoint_rays:
+        calibrate_rig(wam.pixel_encoder.rig, config.data[0], config.model, data.stats)
+
+
+def calibrate_rig(rig, path, model_cfg, stats: D.NormStats) -> None:
+    """A CameraRig (model/network/cameras.py) calibrated from the dataset at `path`, with the
+    state's and the positions' normalization of `stats`."""
+    s_center, s_half = stats.state_center_half()
+    a_center, a_half = stats.action_center_half()
+    rig.calibrate(**calibration_from_dataset(path, model_cfg.cameras, model_cfg.image_size), state_center=s_center,
+                  state_half=s_half, position_center=a_center[:3], position_half=a_half[:3])
