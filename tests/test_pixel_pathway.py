@@ -198,6 +198,30 @@ def test_the_world_model_losses_reach_the_pathway_convolutions_only_through_the_
         assert reached == (fuse != "none"), term
 
 
+def test_pixel_fuse_grad_scales_only_the_world_models_gradient_into_the_convolutions():
+    """pixel_fuse_grad passes that share of the dense and video losses' gradient on into the
+    convolutions; the forward pass, and the gradient of the fuse's own map, stay as they are."""
+    grads = {}
+    for share in (1.0, 0.25):
+        torch.manual_seed(0)
+        model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_detach=True,
+                                 pixel_fuse="add", pixel_fuse_grad=share))
+        for p in model.parameters():
+            p.data.add_(torch.randn_like(p) * 0.05)
+        torch.manual_seed(1)
+        out = model(_training_batch(model.config))
+        model.zero_grad(set_to_none=True)
+        out["geo"].backward()
+        grads[share] = (out["geo"].detach(), model.pixel_encoder.encoders[0].features[0].weight.grad.clone(),
+                        model.pixel_encoder.fuse_proj.weight.grad.clone())
+    (loss1, conv1, proj1), (loss_q, conv_q, proj_q) = grads[1.0], grads[0.25]
+    torch.testing.assert_close(loss_q, loss1)
+    torch.testing.assert_close(conv_q, 0.25 * conv1)
+    torch.testing.assert_close(proj_q, proj1)
+    with pytest.raises(ValueError, match="pixel_fuse_grad"):
+        config(pixel_widths=WIDTHS, pixel_fuse="add", pixel_fuse_grad=1.5)
+
+
 def test_no_dense_head_runs_at_inference_with_the_fuse(monkeypatch):
     model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_fuse="replace")).eval()
     assert model.dense is not None and model.video_head is not None

@@ -178,6 +178,10 @@ class DenseHeadConfig:
     # s < gate_threshold. Weighted means over the batch, so the loss scale stays comparable.
     gate: str = "none"
     gate_threshold: float = 0.5
+    # The geometry head's output offset (ours): False, none (the paper's head); True, a fixed
+    # per-pixel offset at the training windows' mean depth, set when a run starts, so that the
+    # head predicts the residual on what the fixed scene already tells (validation's prior).
+    depth_prior_offset: bool = False
 
     def __post_init__(self):
         self.taps = tuple(int(t) for t in self.taps)
@@ -260,6 +264,9 @@ class ModelConfig:
     # depth and segmentation losses then train the convolutions the keypoints read; inference is
     # still one cached pass. "none": the two meet only in the experts' cross-attention.
     pixel_fuse: str = "none"
+    # The share of the world model's gradient that the fuse passes on into the pathway's
+    # convolutions (its forward pass is unchanged): below 1 the waypoint loss keeps the lead there.
+    pixel_fuse_grad: float = 1.0
     # The pathway's per-camera features (ours): "conv", its own stride-2 convolutions
     # (pixel_widths); "efficientnet-lite0", the early ImageNet stages of EfficientNet-Lite0 from a
     # registry package, fine-tuned, or "-frozen" (model/network/pretrained.py).

@@ -145,6 +145,11 @@ class DenseHeads(nn.Module):
         )
         self.fusion = nn.ModuleList(FusionBlock3d(feats, coarsest=(i == n - 1)) for i in range(n))
         self.geometry = DenseHead(feats, 1, cfg.aux_size) if geometry else None
+        # depth_prior_offset: the pre-sigmoid per-pixel offset (Ho, Wo), zero until set_depth_prior
+        if geometry and cfg.dense.depth_prior_offset:
+            self.register_buffer("depth_offset", torch.zeros(tuple(cfg.aux_size)))
+        else:
+            self.depth_offset = None
         self.semantic = DenseHead(feats, cfg.num_classes, cfg.aux_size) if semantic else None
 
     def forward(self, taps: list[torch.Tensor], frames: int) -> dict[str, torch.Tensor]:
@@ -159,10 +164,20 @@ class DenseHeads(nn.Module):
             path = fuse(path, vol)  # (B, F, K, h_i, w_i)
         out = {}
         if self.geometry is not None:
-            out["depth"] = torch.sigmoid(self.geometry(path)[:, 0])  # (B, K, Ho, Wo)
+            logits = self.geometry(path)[:, 0]  # (B, K, Ho, Wo)
+            out["depth"] = torch.sigmoid(logits if self.depth_offset is None else logits + self.depth_offset)
         if self.semantic is not None:
             out["seg"] = self.semantic(path).transpose(1, 2)  # (B, K, classes, Ho, Wo)
         return out
+
+    def set_depth_prior(self, prior_m: torch.Tensor) -> None:
+        """depth_prior_offset: the offset at which the head, with a zero output, predicts the
+        depth map prior_m (Ho, Wo), in metres."""
+        if self.depth_offset is None:
+            raise ValueError("this geometry head has no prior offset (dense.depth_prior_offset)")
+        if tuple(prior_m.shape) != self.size:
+            raise ValueError(f"the depth prior is {tuple(prior_m.shape)}, expected the aux size {self.size}")
+        self.depth_offset.copy_(torch.logit(normalize_depth(prior_m.to(self.depth_offset)), eps=1e-3))
 
     def losses(self, taps: list[torch.Tensor], frames: int, batch: dict, frame_mask,
                weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

@@ -145,6 +145,13 @@ class CameraEncoder(nn.Module):
         return self.softmax(self.keypoints(f)).flatten(1)  # (B, 2K)
 
 
+def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
+    """x in the forward pass; its gradient times `scale` in the backward pass."""
+    if scale == 1.0:
+        return x
+    return x * scale + x.detach() * (1.0 - scale)
+
+
 def feature_channels(widths: tuple[int, ...], backbone: str) -> int:
     """Channels of a camera encoder's last feature maps."""
     return widths[-1] if backbone == "conv" else PRETRAINED_CHANNELS
@@ -194,6 +201,7 @@ class PixelEncoder(nn.Module):
         # (or are added to) its current-frame tokens, so that the world model's losses train the
         # convolutions the keypoints read (model/network/wam.py _video_parts).
         self.fuse = cfg.pixel_fuse
+        self.fuse_grad = float(cfg.pixel_fuse_grad)
         self.grid = cfg.token_grid
         self.fuse_proj = nn.Linear(feature_channels(cfg.pixel_widths, cfg.pixel_backbone), cfg.video_dim) if cfg.pixel_fuse != "none" else None
         if cfg.pixel_fuse == "add":  # starts as the latent's tokens alone
@@ -242,5 +250,6 @@ class PixelEncoder(nn.Module):
         if grids is None:
             return None
         gh, gw = self.grid
+        grids = [scale_grad(g, self.fuse_grad) for g in grids]
         pooled = torch.cat([F.adaptive_avg_pool2d(g, (gh, gw // self.cameras)) for g in grids], dim=-1)
         return self.fuse_proj(pooled.flatten(2).transpose(1, 2))

@@ -20,6 +20,8 @@ def check_pixel_pathway(cfg) -> None:
         raise ValueError("pixel_film conditions the pathway's own convolutions: it needs pixel_backbone 'conv'")
     if cfg.pixel_fuse != "none" and not cfg.pixel_widths:
         raise ValueError("pixel_fuse needs the pixel pathway (pixel_widths)")
+    if not 0.0 <= cfg.pixel_fuse_grad <= 1.0:
+        raise ValueError(f"pixel_fuse_grad ({cfg.pixel_fuse_grad}) must lie in [0, 1]")
     if cfg.pixel_shift < 0:
         raise ValueError(f"pixel_shift ({cfg.pixel_shift}) must be >= 0")
     cfg.pixel_waypoints = float(cfg.pixel_waypoints)

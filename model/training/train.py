@@ -52,7 +52,7 @@ from model.training.recipes import DEFAULT_RECIPE
 from model.training.schedule import lr_at, make_optimizer
 from model.training.validation import LOSS_KEYS, loss_terms, validate
 from model.network.wam import GeoSemWAM
-from model.training.wam_data import WAMData, calibrate_cameras, prepare_data, to_torch
+from model.training.wam_data import WAMData, calibrate_from_data, prepare_data, to_torch
 
 
 @dataclass
@@ -175,7 +175,7 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
     seed_everything(cfg.seed)
     wam = GeoSemWAM(config.model).to(device)
     if state is None:
-        calibrate_cameras(wam, config, data)
+        calibrate_from_data(wam, config, data)
     opt = make_optimizer(wam, cfg)
     # the schedule's lambda is a function, so a checkpoint never stores it: after a resume it is
     # this one, and a longer run stretches the cosine over the new total (LambdaLR keeps the step)

@@ -20,13 +20,11 @@ import torch
 from geosem_common import schema
 from model.network import flow
 from model.network.dpt import dense_predictions
-from model.probe.depth import depth_prior
 from model.probe.samples import valid_depth
-from model.training.wam_data import WAMData, to_torch
+from model.training.wam_data import WAMData, depth_prior_of, to_torch
 
 LOSS_KEYS = ("rgb", "geo", "sem", "act")
 DENSE_LEVEL = 0.5  # the video noise level the dense heads are validated at
-PRIOR_WINDOWS = 1024  # training windows the mean-depth prior is taken over
 
 
 def loss_terms(out: dict) -> dict[str, float]:
@@ -51,7 +49,7 @@ def validate(model, data: WAMData, cfg, device) -> dict:
     cams = model.config.cameras
     absrel = {c: [0.0, 0] for c in ("all",) + tuple(cams)}
     prior_absrel = {c: [0.0, 0] for c in cams}
-    prior = _depth_prior(data, cfg.seed) if model.dense is not None and data.with_depth else None
+    prior = depth_prior_of(data, cfg.seed) if model.dense is not None and data.with_depth else None
     grasp_err, place_err = [], []
     n_cls = len(schema.CLASS_NAMES)
     inter, union = np.zeros(n_cls), np.zeros(n_cls)
@@ -133,17 +131,6 @@ def _add_absrel(acc: dict, pred: np.ndarray, gt: np.ndarray, cameras) -> None:
             if key in acc:
                 acc[key][0] += err
                 acc[key][1] += int(m.sum())
-
-
-def _depth_prior(data: WAMData, seed: int) -> np.ndarray:
-    """The per-pixel mean-depth prior (Ho, Wo) of the future depth maps of a fixed sample of
-    training windows, computed once per dataset."""
-    if getattr(data, "_depth_prior", None) is None:
-        frames = data.store.frames_of(data.train_eps)
-        pick = np.random.default_rng(seed).choice(frames, min(PRIOR_WINDOWS, len(frames)), replace=False)
-        b = data.batch(np.sort(pick))
-        data._depth_prior = depth_prior(b["depth"][b["frame_mask"]])
-    return data._depth_prior
 
 
 def _waypoint_errors(model, b: dict, data: WAMData) -> tuple[np.ndarray, np.ndarray]:

@@ -24,6 +24,9 @@ from model.training.runlog import MetricsLog
 from model.network.cameras import calibration_from_dataset
 from model.network.text import TextEncoder
 from model.network.waypoints import normalize_waypoints, waypoint_targets
+from model.probe.depth import depth_prior
+
+PRIOR_WINDOWS = 1024  # training windows the mean-depth prior is taken over
 
 
 @dataclass
@@ -168,11 +171,26 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
     return data, ae, ae_psnr
 
 
-def calibrate_cameras(wam, config: RunConfig, data: WAMData) -> None:
-    """pixel_waypoint_rays: the rig of a new run calibrated from its first dataset (a resumed
-    run loads its rig with the weights)."""
+def calibrate_from_data(wam, config: RunConfig, data: WAMData) -> None:
+    """What a new run measures from its data before the first step (a resumed run loads it with
+    the weights): with pixel_waypoint_rays, the rig calibrated from its first dataset; with
+    dense.depth_prior_offset, the geometry head's offset at the training windows' mean depth."""
     if config.model.pixel_waypoint_rays:
         calibrate_rig(wam.pixel_encoder.rig, config.data[0], config.model, data.stats)
+    if wam.dense is not None and getattr(wam.dense, "depth_offset", None) is not None:
+        wam.dense.set_depth_prior(torch.from_numpy(depth_prior_of(data, config.train.seed)))
+
+
+def depth_prior_of(data: WAMData, seed: int) -> np.ndarray:
+    """The per-pixel mean-depth prior (Ho, Wo), in metres, of the future depth maps of a fixed
+    sample of PRIOR_WINDOWS training windows (model.probe.depth.depth_prior); computed once per
+    dataset."""
+    if getattr(data, "_depth_prior", None) is None:
+        frames = data.store.frames_of(data.train_eps)
+        pick = np.random.default_rng(seed).choice(frames, min(PRIOR_WINDOWS, len(frames)), replace=False)
+        b = data.batch(np.sort(pick))
+        data._depth_prior = depth_prior(b["depth"][b["frame_mask"]])
+    return data._depth_prior
 
 
 def calibrate_rig(rig, path, model_cfg, stats: D.NormStats) -> None:
