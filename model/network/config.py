@@ -267,6 +267,10 @@ class ModelConfig:
     # The share of the world model's gradient that the fuse passes on into the pathway's
     # convolutions (its forward pass is unchanged): below 1 the waypoint loss keeps the lead there.
     pixel_fuse_grad: float = 1.0
+    # The weight of the pathway's own segmentation loss (ours; a labelled arm: it reads the recorded
+    # segmentation): per camera, a 1x1 map of its last feature maps to the current frame's background,
+    # object and robot, upsampled to the image (model/network/pixel_encoder.py). 0: off.
+    pixel_seg: float = 0.0
     # The pathway's per-camera features (ours): "conv", its own stride-2 convolutions
     # (pixel_widths); "efficientnet-lite0", the early ImageNet stages of EfficientNet-Lite0 from a
     # registry package, fine-tuned, or "-frozen" (model/network/pretrained.py).

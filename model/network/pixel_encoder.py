@@ -39,6 +39,8 @@ from .pretrained import CHANNELS as PRETRAINED_CHANNELS
 from .pretrained import EfficientNetLite0Stages
 from .waypoints import WaypointHead
 
+SEG_CLASSES = 3  # pixel_seg's classes: 0 the background (schema.BACKGROUND_CLASSES), 1 an object, 2 the robot
+
 
 def instruction_vector(text: torch.Tensor, text_mask: torch.Tensor) -> torch.Tensor:
     """(B, L, Dt) token states, (B, L) bool -> (B, Dt): their mean over the unpadded tokens."""
@@ -209,6 +211,10 @@ class PixelEncoder(nn.Module):
             nn.init.zeros_(self.fuse_proj.bias)
         # pixel_waypoint_rays: the cameras' rays for the state's arm pose (model/network/cameras.py)
         self.rig = CameraRig(len(cfg.cameras), cfg.state_dim, cfg.tcp_columns) if cfg.pixel_waypoint_rays else None
+        # pixel_seg (training only): per camera, its last feature maps -> background / object / robot
+        channels = feature_channels(cfg.pixel_widths, cfg.pixel_backbone)
+        self.seg_heads = (nn.ModuleList(nn.Conv2d(channels, SEG_CLASSES, 1) for _ in cfg.cameras)
+                          if cfg.pixel_seg > 0 else None)
 
     def forward(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None,
                 state: torch.Tensor | None = None) -> torch.Tensor:
@@ -219,22 +225,31 @@ class PixelEncoder(nn.Module):
         return self.encode(pixels, dtype, instruction, state)[0]
 
     def encode(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None,
-               state: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+               state: torch.Tensor | None = None, seg: torch.Tensor | None = None, losses: dict | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """(the tokens of `forward`, the keypoint coordinates (B, n * 2K) of every camera, the
         waypoint head's prediction (B, 6) with pixel_waypoint_input, else None, the current-frame
         tokens (B, gh * gw, Dv) at the video width with pixel_fuse, else None). The prediction
         keeps its gradient (for the waypoint loss); the token that maps it is detached with
         pixel_detach. A training-only head is not run here: the WAM's loss runs it on the
-        keypoints (GeoSemWAM._waypoint_prediction)."""
+        keypoints (GeoSemWAM._waypoint_prediction). seg (B, H, n*W): the frame's classes
+        (pixel_seg; data.assemble_batch), shifted with the images; then the pathway's segmentation
+        loss goes into losses["pixel_seg"]."""
         if pixels is None:
             raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
         views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
+        if seg is not None:  # the classes ride along as a fourth channel, so that they shift with the image
+            views = [torch.cat([v, s[:, None].to(v.dtype)], 1) for v, s in zip(views, seg.chunk(self.cameras, dim=-1))]
         moved = None  # (B, n, 2): how far the random shift moved each view's content
         if self.training and self.shift > 0:
             views, moved = zip(*(shift_with_offset(v, self.shift) for v in views))
             moved = torch.stack(moved, dim=1)
-        grids = [] if self.fuse_proj is not None else None
+        labels = None if seg is None else [v[:, 3].round().long() for v in views]  # n x (B, H, W)
+        views = views if seg is None else [v[:, :3] for v in views]
+        grids = [] if self.fuse_proj is not None or labels is not None else None
         points = [enc(v, instruction, grids) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
+        if labels is not None:
+            losses["pixel_seg"] = self.segmentation_loss(grids, labels)
         read = [k.detach() for k in points] if self.detach else points
         tokens, keypoints = torch.stack([p(k) for p, k in zip(self.proj, read)], dim=1), torch.cat(points, dim=1)
         way = None
@@ -242,7 +257,16 @@ class PixelEncoder(nn.Module):
             cameras = self.rig(state) if self.rig is not None else None
             way = self.waypoint_head(keypoints, cameras, moved)  # (B, 6); the waypoint loss trains the pathway through it
             tokens = torch.cat([tokens, self.waypoint_proj(way.detach() if self.detach else way)[:, None]], dim=1)
-        return tokens, keypoints, way, self._grid_tokens(grids)
+        return tokens, keypoints, way, self._grid_tokens(grids if self.fuse_proj is not None else None)
+
+    def segmentation_loss(self, maps: list[torch.Tensor], labels: list[torch.Tensor]) -> torch.Tensor:
+        """pixel_seg: n x (B, c, h, w) last-stage maps, n x (B, H, W) classes -> the cross-entropy
+        of each camera's 1x1 map to SEG_CLASSES logits, upsampled bilinearly to the image, averaged."""
+        if self.seg_heads is None:
+            raise ValueError("this pixel pathway has no segmentation head (pixel_seg)")
+        return torch.stack([F.cross_entropy(F.interpolate(head(m), size=tuple(y.shape[-2:]), mode="bilinear",
+                                                          align_corners=False), y)
+                            for head, m, y in zip(self.seg_heads, maps, labels)]).mean()
 
     def _grid_tokens(self, grids: list[torch.Tensor] | None) -> torch.Tensor | None:
         """n x (B, c, h, w) last-stage maps -> (B, gh * gw, Dv): each camera's pooled to its

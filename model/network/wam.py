@@ -141,7 +141,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
     def training_only_prefixes(self) -> tuple[str, ...]:
         """State-dict prefixes of the heads only training uses, dropped from the deployed model:
         the dense heads, and the pathway's waypoint head unless its prediction is an input."""
-        return ("dense.",) if self.config.pixel_waypoint_input else ("dense.", "pixel_encoder.waypoint_head.")
+        heads = ("dense.", "pixel_encoder.seg_heads.")  # pixel_seg's maps too
+        return heads if self.config.pixel_waypoint_input else heads + ("pixel_encoder.waypoint_head.",)
 
     def inference_state_dict(self) -> dict[str, torch.Tensor]:
         """The tensors of the deployable model: everything but the training-only heads."""
@@ -264,9 +265,10 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         zero = lat.new_zeros(())
         out = {"rgb": zero, "geo": zero, "sem": zero}
         # The pathway runs once: its tokens feed the experts, its keypoints the waypoint head.
+        path_losses = {}
         pixel_tokens, keypoints, way, grid = (self.pixel_encoder.encode(
             batch.get("pixels"), instruction=self.instruction_vector(batch["text"], batch["text_mask"]),
-            state=batch["state"])
+            state=batch["state"], seg=batch.get("pixel_seg") if cfg.pixel_seg else None, losses=path_losses)
             if self.pixel_encoder is not None else (None,) * 4)
         way = self._waypoint_prediction(keypoints, way)
         reference = self._reference(batch["state"], way)
@@ -314,15 +316,23 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         if cfg.pixel_waypoints:
             out["way"] = WaypointHead.prediction_loss(way, batch["waypoints"], batch["waypoints_ahead"])
             if batch.get("pixels_aug") is not None:  # the augmented second stream (model/training/augment.py)
-                out["way"] = 0.5 * (out["way"] + self._augmented_waypoint_loss(batch))
+                out["way"] = 0.5 * (out["way"] + self._augmented_waypoint_loss(batch, path_losses))
             out["loss"] = out["loss"] + cfg.pixel_waypoints * out["way"]
+        if path_losses:  # pixel_seg: the pathway's own segmentation loss, the mean over both streams
+            out["pseg"] = sum(path_losses.values()) / len(path_losses)
+            out["loss"] = out["loss"] + cfg.pixel_seg * out["pseg"]
         return out
 
-    def _augmented_waypoint_loss(self, batch: dict) -> torch.Tensor:
-        """The waypoint loss of the pathway's prediction from the augmented copy of the frame."""
-        _, _, way, _ = self.pixel_encoder.encode(batch["pixels_aug"], state=batch["state"],
-                                                 instruction=self.instruction_vector(batch["text"], batch["text_mask"]))
-        return WaypointHead.prediction_loss(way, batch["waypoints"], batch["waypoints_ahead"])
+    def _augmented_waypoint_loss(self, batch: dict, path_losses: dict) -> torch.Tensor:
+        """The waypoint loss of the pathway's prediction from the augmented copy of the frame (its
+        segmentation loss, with pixel_seg, into path_losses["pixel_seg_aug"])."""
+        aug = {}
+        _, keypoints, way, _ = self.pixel_encoder.encode(batch["pixels_aug"], state=batch["state"], losses=aug,
+                                                         seg=batch.get("pixel_seg") if self.config.pixel_seg else None,
+                                                         instruction=self.instruction_vector(batch["text"], batch["text_mask"]))
+        path_losses.update({f"{k}_aug": v for k, v in aug.items()})
+        return WaypointHead.prediction_loss(self._waypoint_prediction(keypoints, way), batch["waypoints"],
+                                            batch["waypoints_ahead"])
 
     def waypoints(self) -> nn.Module | None:
         """The pathway's waypoint head (model/network/waypoints.py), or None without one."""

@@ -49,6 +49,7 @@ class WAMData:
     # (model/network/waypoints.py), or None
     waypoints: tuple[np.ndarray, np.ndarray] | None = None
     with_background: bool = False  # batches carry the current frame's background mask (augmentation)
+    with_pixel_seg: bool = False  # and its classes for the pathway's segmentation loss (pixel_seg)
 
     def stats_dict(self) -> dict:
         """stats.json: normalization of actions, state and latents, and the split."""
@@ -64,7 +65,8 @@ class WAMData:
 
     def batch(self, starts) -> dict[str, np.ndarray]:
         return D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
-                                self.with_depth, self.with_seg, self.with_pixels, self.waypoints, self.with_background)
+                                self.with_depth, self.with_seg, self.with_pixels, self.waypoints, self.with_background,
+                                self.with_pixel_seg)
 
     def val_starts(self, n: int) -> np.ndarray:
         """A fixed, evenly spaced set of held-out window starts (the same at every validation)."""
@@ -141,8 +143,9 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
         aux_size=model_cfg.aux_size,
         load_depth=need_depth,
         load_seg=need_seg,
-        load_objects=cfg.ae_weight == "objects" and ae is None,  # only stage 1 reads them
-        load_background=cfg.augment.background > 0 and bool(model_cfg.pixel_widths),
+        # stage 1 reads the object masks, and the pathway's segmentation loss them and the background's
+        load_objects=(cfg.ae_weight == "objects" and ae is None) or model_cfg.pixel_seg > 0,
+        load_background=(cfg.augment.background > 0 and bool(model_cfg.pixel_widths)) or model_cfg.pixel_seg > 0,
     )
     train_eps, val_eps = D.split_episodes(store.num_episodes, cfg.val_fraction, cfg.seed)
     norm = D.NormStats.from_dict(stats) if stats else D.compute_stats(store, train_eps)
@@ -167,7 +170,7 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
         waypoints = (normalize_waypoints(points, *norm.action_center_half()), ahead)
     data = WAMData(store, spec, norm, latents, text, train_eps, val_eps, need_depth, need_seg,
                    lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths), waypoints=waypoints,
-                   with_background=store.background is not None)
+                   with_background=store.background is not None, with_pixel_seg=model_cfg.pixel_seg > 0)
     return data, ae, ae_psnr
 
 
