@@ -123,7 +123,7 @@ def test_an_unknown_recipe_is_refused_in_one_sentence_that_lists_the_names(cli, 
     lines = [line for line in text.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ")
     assert "'fast' is not one of " + ", ".join(repr(n) for n in RECIPES) in lines[0]
-    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, paper$"):
+    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, paper$"):
         resolve_run_config([data], "geosem", "tiny", recipe="fast")
 
 
@@ -195,3 +195,7 @@ def test_rays_and_robust_are_the_pathway_recipe_with_their_levers():
     robust = RECIPES["robust"].overrides
     assert {k: v for k, v in robust.items() if k in pathway} == pathway
     assert robust["model.pixel_waypoint_rays"] and robust["train.augment_stream"] and robust["train.augment_background"] > 0
+    seg = RECIPES["robust-seg"].overrides
+    assert {k: v for k, v in seg.items() if k in robust and k != "model.pixel_widths"} == {
+        k: v for k, v in robust.items() if k != "model.pixel_widths"}
+    assert seg["model.pixel_seg"] > 0 and seg["model.dense.depth_prior_offset"]

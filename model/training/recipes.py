@@ -75,6 +75,19 @@ RECIPES: dict[str, Recipe] = {
         {**PATHWAY, "model.pixel_waypoint_rays": True, "train.augment_background": 1.0,
          "train.augment_background_cells": 64, "train.augment_stream": True},
     ),
+    # The robust recipe with a pathway twice as wide that also segments the frame it localises in:
+    # convolutions of 64, 128, 128 channels, and its own segmentation loss (pixel_seg 0.1: background
+    # / object / robot of the current frame, on both streams; a labelled arm), and the geometry
+    # head's per-pixel prior offset. Tiny geosem, seed 0, 200 demos, 54.8 min with stage 1: base
+    # 46/50 = 92% [81, 97], b1 22/50 = 44% [31, 58], b2 1/50 = 2% [0, 10], d 26/50 = 52% [39, 65];
+    # held-out depth AbsRel third 0.078 (prior 0.096), wrist 0.41 (prior 1.42).
+    "robust-seg": Recipe(
+        "robust-seg",
+        "robust, wider, with the pathway's own segmentation loss (uses the segmentation; 44% on the yellow mat)",
+        {**PATHWAY, "model.pixel_waypoint_rays": True, "train.augment_background": 1.0,
+         "train.augment_background_cells": 64, "train.augment_stream": True,
+         "model.pixel_widths": (64, 128, 128), "model.pixel_seg": 0.1, "model.dense.depth_prior_offset": True},
+    ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
     # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
     # usually are, and stay near 0% on easy-pick.
