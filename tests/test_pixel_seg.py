@@ -16,7 +16,9 @@ from model.network.pixel_encoder import SEG_CLASSES
 from model.network.wam import GeoSemWAM
 from model.policy.policy import WAMPolicy
 from model.training import train as T
+from model.training.distributed import Dist
 from model.training.runconfig import add_layout, resolve_run_config
+from model.training.wam_data import prepare_data
 from test_data_pipeline import write_synthetic
 from test_pixel_pathway import WIDTHS, _training_batch, config
 
@@ -77,8 +79,6 @@ def test_a_run_reads_its_classes_from_the_recorded_segmentation_and_deploys_with
     overrides = {f"model.{k}": v for k, v in model.items()}
     overrides.update({f"train.{k}": v for k, v in {**TINY_TRAIN, "steps": 3, "ae_steps": 2}.items()})
     cfg = add_layout(resolve_run_config([data], "rgb", "tiny", None, overrides))
-    from model.training.wam_data import prepare_data
-    from model.training.distributed import Dist
     wam_data, _, _ = prepare_data(cfg, cfg.data, None, Dist(), progress=False)
     b = wam_data.batch(np.arange(4))
     cur = np.arange(4)

@@ -170,7 +170,8 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
         waypoints = (normalize_waypoints(points, *norm.action_center_half()), ahead)
     data = WAMData(store, spec, norm, latents, text, train_eps, val_eps, need_depth, need_seg,
                    lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths), waypoints=waypoints,
-                   with_background=store.background is not None, with_pixel_seg=model_cfg.pixel_seg > 0)
+                   with_background=cfg.augment.background > 0 and store.background is not None,
+                   with_pixel_seg=model_cfg.pixel_seg > 0)
     return data, ae, ae_psnr
 
 
@@ -180,7 +181,7 @@ def calibrate_from_data(wam, config: RunConfig, data: WAMData) -> None:
     dense.depth_prior_offset, the geometry head's offset at the training windows' mean depth."""
     if config.model.pixel_waypoint_rays:
         calibrate_rig(wam.pixel_encoder.rig, config.data[0], config.model, data.stats)
-    if wam.dense is not None and getattr(wam.dense, "depth_offset", None) is not None:
+    if wam.dense is not None and wam.dense.depth_offset is not None:
         wam.dense.set_depth_prior(torch.from_numpy(depth_prior_of(data, config.train.seed)))
 
 
