@@ -72,6 +72,14 @@ def test_good_overrides_land_on_the_dataclasses_and_ranges_are_still_checked():
     assert cfg.model.autoencoder.downsample == 8 and cfg.train.lr == 1e-3 and cfg.layout is None
 
 
+def test_a_section_given_as_a_dict_is_copied_so_later_keys_never_edit_the_callers_dict():
+    dense = {"features": 8}
+    cfg = resolve({"dense": dense, "dense.depth_prior_offset": True})
+    assert cfg.model.dense.features == 8 and cfg.model.dense.depth_prior_offset
+    assert dense == {"features": 8}  # a second run given the same dict must not inherit the offset
+    assert not resolve({"dense": dense}).model.dense.depth_prior_offset
+
+
 def test_config_json_layout_round_trips():
     cfg = resolve({"lr": 3e-4})
     d = cfg.to_dict()

@@ -11,6 +11,7 @@ refused with its value quoted ("lr='abc' must be a number") before any __post_in
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import json
@@ -159,7 +160,7 @@ def set_path(tree: dict, cls: type, path: list[str], value, key: str) -> None:
         hint = types_[name]
         if depth == len(path) - 1:
             check_value(key, value, hint)
-            node[name] = value
+            node[name] = copy.deepcopy(value)  # a later key inside it must never edit the caller's dict
             return
         if not dataclasses.is_dataclass(hint) or not isinstance(node.get(name), dict):
             raise ConfigError(f"config key {'.'.join(path)} goes inside a value that is not a section")
