@@ -15,7 +15,9 @@ decays it by a cosine) on the frames whose grasp is still ahead, of the training
 same split (10% held out, seed 0). Prints, every 500 steps, the median distance of the predicted
 grasp point from the demo's on the held-out frames and the share within 3 cm; with `--eval`, the
 same on every grasp-ahead frame of each further dataset (e.g. demos collected on scene b1, which
-the pathway never trained on), normalized with the training data's statistics.
+the pathway never trained on), normalized with the training data's statistics. With `--set
+pixel_seg=W` the pathway's own segmentation loss (a labelled arm) is added at weight W, on both
+streams, as GeoSemWAM.loss adds it.
 """
 
 from __future__ import annotations
@@ -78,11 +80,12 @@ def main() -> None:
     else:
         cfg = make_config("tiny", "geosem", **{**PATHWAY, **parse_overrides(args.set)})
 
-    def load(path, background=False):
+    def load(path, background=False, objects=False):
         return D.load_frames([path], require=(), image_size=cfg.image_size, aux_size=cfg.aux_size,
-                             load_depth=False, load_seg=False, load_objects=False, load_background=background)
+                             load_depth=False, load_seg=False, load_objects=objects, load_background=background)
 
-    store = load(args.data, spec.background > 0)
+    seg_weight = float(cfg.pixel_seg) if not args.from_run else 0.0
+    store = load(args.data, spec.background > 0 or seg_weight > 0, seg_weight > 0)
     train_eps, val_eps = D.split_episodes(store.num_episodes, 0.1, 0)
     norm = D.compute_stats(store, train_eps)
     half = norm.action_center_half()[1][:3]
@@ -101,13 +104,15 @@ def main() -> None:
         pixels = mosaic_to_tensor(st.rgb[frames], "cpu")
         back = torch.from_numpy(st.background[frames]) if st.background is not None else None
         state = torch.from_numpy(norm.normalize_state(st.state[frames]))  # what pixel_waypoint_rays reads
-        return pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames]), back, state
+        classes = (torch.from_numpy(np.where(st.background[frames], 0, np.where(st.objects[frames], 1, 2)))
+                   if st.objects is not None else None)  # pixel_seg's classes, as data.assemble_batch builds them
+        return pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames]), back, state, classes
 
     def grasp_errors(frames, source=None):
         errs = []
         with torch.no_grad():
             for i in range(0, len(frames), 256):
-                pixels, vec, target, _, _, state = batch(frames[i: i + 256], source)
+                pixels, vec, target, _, _, state, _ = batch(frames[i: i + 256], source)
                 pred = enc.encode(pixels, instruction=vec, state=state)[2]
                 errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
         return np.concatenate(errs)
@@ -140,12 +145,18 @@ def main() -> None:
         print(f"{args.from_run}: {report(val)}", flush=True)
     for step in range(1, args.steps + 1):
         enc.train()
-        pixels, vec, target, mask, back, state = batch(rng.choice(train, args.batch_size))
+        pixels, vec, target, mask, back, state, classes = batch(rng.choice(train, args.batch_size))
         aug = augment_pixels(pixels, spec, args.seed, step, len(cfg.cameras), back)
-        loss = WaypointHead.prediction_loss(enc.encode(aug, instruction=vec, state=state)[2], target, mask)
+        seg_losses = [{}, {}]
+        seg = classes if seg_weight > 0 else None
+        loss = WaypointHead.prediction_loss(enc.encode(aug, instruction=vec, state=state, seg=seg, losses=seg_losses[0])[2],
+                                            target, mask)
         if spec.stream:  # the clean batch beside its augmented copy (SVEA)
-            clean = enc.encode(pixels, instruction=vec, state=state)[2]
+            clean = enc.encode(pixels, instruction=vec, state=state, seg=seg, losses=seg_losses[1])[2]
             loss = 0.5 * (loss + WaypointHead.prediction_loss(clean, target, mask))
+        pseg = [d["pixel_seg"] for d in seg_losses if d]
+        if pseg:  # the mean over the streams, as GeoSemWAM.loss takes it
+            loss = loss + seg_weight * torch.stack(pseg).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(enc.parameters(), 1.0)
