@@ -41,7 +41,7 @@ def list_tasks() -> str:
         lines.append(f"  {name:<11} {spec.description} (at most {spec.max_steps} steps)")
     lines.append("scenes: " + ", ".join(SCENES) + "  (base: training mat; b1 yellow mat; "
                  "b2 blue-yellow checker mat; d table raised 4 cm)")
-    lines.append("selection scenes: " + ", ".join(SELECTION_SCENES) + "  (v1 mauve mat; v2 speckled mat; for "
+    lines.append("selection scenes: " + ", ".join(SELECTION_SCENES) + "  (v1 mauve mat; v2 speckled mat; v3 ruled mat; for "
                  "choosing a lever, never evaluated)")
     return "\n".join(lines)
 

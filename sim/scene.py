@@ -51,7 +51,9 @@ COLORS = {
 # Mats per scene: the base mat is a muted grey-green; b1 a uniform yellow; b2 a blue-yellow
 # checker texture; d keeps the base mat on a raised table. The selection scenes (sim.tasks
 # SELECTION_SCENES), never evaluated in the reports: v1 a uniform mauve mat, v2 a dark mat with
-# light speckles, for choosing a lever's strength without looking at b1, b2 or d.
+# light speckles, v3 a pale mat ruled by a dark grid of lines at about the objects' scale (a strong
+# pattern, where the keypoints' edges and corners are everywhere), for choosing a lever's strength
+# without looking at b1, b2 or d.
 MAT_RGBA = {"base": "0.36 0.42 0.38 1", "b1": "0.92 0.8 0.12 1", "d": "0.36 0.42 0.38 1",
             "v1": "0.55 0.3 0.6 1"}
 MAT_TEXTURE = {
@@ -61,6 +63,9 @@ MAT_TEXTURE = {
     "v2": ('<texture name="mat_tex" type="2d" builtin="flat" width="20" height="20" rgb1="0.3 0.22 0.15" '
            'mark="random" random="0.35" markrgb="0.85 0.85 0.8"/>'
            '<material name="mat_mat" texture="mat_tex" texrepeat="2 3"/>'),
+    "v3": ('<texture name="mat_tex" type="2d" builtin="flat" width="8" height="8" rgb1="0.82 0.8 0.72" '
+           'mark="edge" markrgb="0.1 0.12 0.2"/>'
+           '<material name="mat_mat" texture="mat_tex" texrepeat="8 12"/>'),
 }
 
 

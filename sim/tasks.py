@@ -21,7 +21,7 @@ from sim.scene import EpisodeLayout, ObjectSpec
 
 SCENES = ("base", "b1", "b2", "d")
 # Shifts for choosing a lever's strength (sim/scene.py), kept apart from the evaluated SCENES.
-SELECTION_SCENES = ("v1", "v2")
+SELECTION_SCENES = ("v1", "v2", "v3")
 
 PICKABLE = ("cube", "cylinder")
 OBJECT_COLORS = ("red", "green", "blue", "purple", "orange", "pink", "cyan")

@@ -112,7 +112,7 @@ def test_steps_are_deterministic(env):
 
 def test_each_scene_changes_the_mat_or_the_table():
     obs, top, std = {}, {}, {}
-    for v in ("base", "b1", "b2", "d"):
+    for v in ("base", "b1", "b2", "d", "v3"):
         e = make_env("easy-pick", v, 64, cameras=("third",), modalities=("rgb", "seg"))
         o = e.reset(0)
         top[v] = e.episode.layout.mat_top
@@ -123,6 +123,7 @@ def test_each_scene_changes_the_mat_or_the_table():
     assert top["d"] == pytest.approx(top["base"] + 0.04)
     assert obs["b1"].mean(0)[0] > obs["base"].mean(0)[0] + 60  # yellow: much more red channel
     assert std["b2"] > 3 * std["b1"]  # the checker texture, against a uniform mat
+    assert std["v3"] > 3 * std["b1"] and top["v3"] == top["base"]  # the selection scene's ruled mat
 
 
 def test_bad_actions_and_configs_are_rejected(env):
@@ -150,7 +151,7 @@ def test_tasks_and_scenes_have_one_check_with_one_sentence():
     assert check_task("pick-pour") == "pick-pour" and check_scene("d") == "d" and check_scene("v2") == "v2"
     with pytest.raises(ValueError, match=r"^unknown task 'fly'; expected one of easy-pick, multi-pick, multi-goal, pick-pour$"):
         check_task("fly")
-    with pytest.raises(ValueError, match=r"^unknown scene 'b3'; expected one of base, b1, b2, d, v1, v2$"):
+    with pytest.raises(ValueError, match=r"^unknown scene 'b3'; expected one of base, b1, b2, d, v1, v2, v3$"):
         check_scene("b3")
 
 
