@@ -60,6 +60,7 @@ def main() -> None:
     ap.add_argument("--augment-background", type=float, default=0.0,
                     help="train.augment_background (reads the recorded segmentation)")
     ap.add_argument("--augment-background-cells", type=int, default=16, help="train.augment_background_cells")
+    ap.add_argument("--augment-background-sharp", type=float, default=0.0, help="train.augment_background_sharp")
     ap.add_argument("--augment-stream", action="store_true",
                     help="train.augment_stream: the augmented copy beside the clean batch, the mean of both losses")
     ap.add_argument("--from-run", type=Path, metavar="RUN",
@@ -69,7 +70,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     spec = AugmentSpec(args.augment_color, args.augment_color_share, args.augment_conv, args.augment_background,
-                       args.augment_background_cells, args.augment_stream)
+                       args.augment_background_cells, args.augment_stream, args.augment_background_sharp)
     torch.manual_seed(args.seed)
     if args.from_run:
         from model.training import checkpoint as ckpt

@@ -164,3 +164,19 @@ def test_the_streams_waypoint_loss_is_the_mean_of_the_clean_and_the_augmented_fr
 
     torch.testing.assert_close(model(batch)["way"], way_loss(batch["pixels"]))
     torch.testing.assert_close(model(aug)["way"], 0.5 * (way_loss(batch["pixels"]) + way_loss(aug["pixels_aug"])))
+
+
+def test_sharp_textures_are_two_full_colours_and_off_they_draw_as_before():
+    from model.training.augment import generator, random_textures
+    plain = random_textures(6, 16, 16, generator(0, 1), 8)
+    assert torch.equal(plain, random_textures(6, 16, 16, generator(0, 1), 8, sharp=0.0))
+    sharp = random_textures(6, 16, 16, generator(0, 1), 8, sharp=1.0)
+    for t in sharp:  # every pixel is one of the texture's two colours
+        colours = torch.unique(t.flatten(1).T, dim=0)
+        assert len(colours) <= 2
+    some = random_textures(40, 16, 16, generator(0, 2), 8, sharp=0.5)
+    kinds = [len(torch.unique(t.flatten(1).T, dim=0)) <= 2 for t in some]
+    assert 0 < sum(kinds) < len(kinds)  # a share of them
+    with pytest.raises(ValueError, match="augment_background_sharp"):
+        AugmentSpec(background=1.0, background_sharp=1.5)
+    assert TrainConfig(augment_background=1.0, augment_background_sharp=0.5).augment.background_sharp == 0.5

@@ -19,8 +19,11 @@ And one that uses a label rgb alone would not have, a separate arm (GreenAug, ar
 GenAug): **background** (= share of each batch) replaces the pixels of the scene behind the task
 (schema.BACKGROUND_CLASSES: empty background, table, mat; from the recorded segmentation) by a
 random texture: two colours drawn uniformly from the RGB cube, blended by uniform noise on a grid
-of 1 to `background_cells` cells per side, upsampled bilinearly or by nearest neighbour. Nothing of it is drawn
-from the evaluation scenes' mats. It runs first, so the jitter and the convolution apply on top.
+of 1 to `background_cells` cells per side, upsampled bilinearly or by nearest neighbour. With
+`background_sharp` = p, a share p of the textures has its upsampled noise thresholded at a random
+level: the two colours at full contrast in hard-edged patches, so that edges and
+corners as strong as the object's own are everywhere behind it. Nothing of it is drawn from the
+evaluation scenes' mats. It runs first, so the jitter and the convolution apply on top.
 
 The draws come from their own generator, seeded by (training seed, step): the same step of two
 runs with the same seed sees the same augmentation whatever the variant, the model's own draws
@@ -55,13 +58,14 @@ class AugmentSpec:
     # True: the augmented copy is a second stream beside the clean batch (SVEA), read by the pixel
     # pathway's waypoint loss only; False: it replaces the batch's pixels.
     stream: bool = False
+    background_sharp: float = 0.0  # share of the textures thresholded to two full-contrast colours
 
     def __post_init__(self):
         if not (math.isfinite(self.color) and 0.0 <= self.color < 1.0):
             raise ValueError(f"augment_color ({self.color}) must be in [0, 1)")
         if not 1 <= self.background_cells <= 256:
             raise ValueError(f"augment_background_cells ({self.background_cells}) must be in [1, 256]")
-        for name in ("color_share", "conv", "background"):
+        for name in ("color_share", "conv", "background", "background_sharp"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"augment_{name} ({v}) must be in [0, 1]")
@@ -117,17 +121,22 @@ def random_conv(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
     return torch.sigmoid(y.reshape(n, c, h, w))
 
 
-def random_textures(n: int, h: int, w: int, g: torch.Generator, max_cells: int = 16) -> torch.Tensor:
+def random_textures(n: int, h: int, w: int, g: torch.Generator, max_cells: int = 16, sharp: float = 0.0) -> torch.Tensor:
     """(n, 3, h, w) in [0, 1]: per image two uniform colours blended by upsampled uniform noise on a
-    grid of 1 to max_cells cells per side (uniform; bilinear or nearest, at random)."""
+    grid of 1 to max_cells cells per side (uniform; bilinear or nearest, at random); a share
+    `sharp` of them with the noise thresholded at a level in [0.25, 0.75] (two colours, hard-edged).
+    With sharp 0 the draws are those of before the option existed."""
     colors = torch.rand(n, 2, 3, generator=g)
     cells = torch.randint(1, max_cells + 1, (n, 2), generator=g)
     nearest = torch.rand(n, generator=g) < 0.5
+    level = torch.where(torch.rand(n, generator=g) < sharp, 0.25 + 0.5 * torch.rand(n, generator=g), -1.0) if sharp > 0 else None
     out = []
     for i in range(n):
         grid = torch.rand(1, 1, int(cells[i, 0]), int(cells[i, 1]), generator=g)
         mode = "nearest" if nearest[i] else "bilinear"
         t = F.interpolate(grid, size=(h, w), mode=mode, **({} if nearest[i] else {"align_corners": False}))[0]
+        if level is not None and level[i] >= 0:  # thresholded after the upsampling: hard edges either way
+            t = (t > level[i]).to(t.dtype)
         out.append(colors[i, 0, :, None, None] + (colors[i, 1] - colors[i, 0])[:, None, None] * t)
     return torch.stack(out)
 
@@ -158,7 +167,8 @@ def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int
             raise ValueError("the background augmentation needs the background masks of the frames")
         pick = _chosen(len(out), spec.background, g)
         mask = _views(background[:, None].to(torch.bool), cameras) & pick.to(out.device)[:, None, None, None]
-        out = torch.where(mask, random_textures(len(out), H, W // cameras, g, spec.background_cells).to(out), out)
+        out = torch.where(mask, random_textures(len(out), H, W // cameras, g, spec.background_cells,
+                                                        spec.background_sharp).to(out), out)
     if spec.color > 0 and spec.color_share > 0:
         pick = _chosen(len(out), spec.color_share, g)
         jittered = photometric(out, spec.color, g)  # drawn for every image: the draws stay aligned
