@@ -271,6 +271,11 @@ class ModelConfig:
     # segmentation): per camera, a 1x1 map of its last feature maps to the current frame's background,
     # object and robot, upsampled to the image (model/network/pixel_encoder.py). 0: off.
     pixel_seg: float = 0.0
+    # Whether the keypoints attend only where that segmentation head sees the object or the robot
+    # (ours; needs pixel_seg): its log-probability of "not background", detached, is added to every
+    # keypoint map's logits, so a background the head has learnt to label cannot draw a keypoint.
+    # The head then runs at inference too (a 1x1 convolution per camera).
+    pixel_seg_gate: bool = False
     # The pathway's per-camera features (ours): "conv", its own stride-2 convolutions
     # (pixel_widths); "efficientnet-lite0", the early ImageNet stages of EfficientNet-Lite0 from a
     # registry package, fine-tuned, or "-frozen" (model/network/pretrained.py).

@@ -66,9 +66,11 @@ class SpatialSoftmax(nn.Module):
         super().__init__()
         self.log_temperature = nn.Parameter(torch.zeros(()))
 
-    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+    def forward(self, maps: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        """bias (B, 1, h, w): added to every map's logits after the temperature (a log-mask), or None."""
         h, w = maps.shape[-2:]
-        attn = (maps.flatten(2) / self.log_temperature.exp()).softmax(-1)  # (B, K, h*w)
+        logits = maps.flatten(2) / self.log_temperature.exp()
+        attn = (logits if bias is None else logits + bias.flatten(2)).softmax(-1)  # (B, K, h*w)
         yx = _coords(h, w, maps).flatten(1)  # (2, h*w)
         expected = attn @ yx.T  # (B, K, 2) as (y, x)
         return expected.flip(-1)  # (x, y)
@@ -138,13 +140,24 @@ class CameraEncoder(nn.Module):
         self.softmax = SpatialSoftmax()
 
     def forward(self, x: torch.Tensor, instruction: torch.Tensor | None = None,
-                maps: list[torch.Tensor] | None = None) -> torch.Tensor:
-        """maps: a list that the last stage's feature maps (B, widths[-1], h, w) are appended to."""
+                maps: list[torch.Tensor] | None = None, gate: nn.Module | None = None) -> torch.Tensor:
+        """maps: a list that the last stage's feature maps (B, widths[-1], h, w) are appended to.
+        gate: a segmentation head (pixel_seg_gate) whose log-probability that a cell is not
+        background, detached, is added to every keypoint's logits."""
         f = (self.features(x) if self.pretrained
              else run_features(self.features, with_coords(x), _film(self.film, instruction)))
         if maps is not None:
             maps.append(f)
-        return self.softmax(self.keypoints(f)).flatten(1)  # (B, 2K)
+        return self.softmax(self.keypoints(f), foreground_log_prob(gate, f)).flatten(1)  # (B, 2K)
+
+
+def foreground_log_prob(head: nn.Module | None, maps: torch.Tensor) -> torch.Tensor | None:
+    """(B, c, h, w) feature maps -> (B, 1, h, w) log(1 - p(background)) under a SEG_CLASSES head,
+    detached (only the segmentation loss trains the head), or None without a head."""
+    if head is None:
+        return None
+    log_p = head(maps).detach().float().log_softmax(1)
+    return log_p[:, 1:].logsumexp(1, keepdim=True).to(maps.dtype)
 
 
 def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
@@ -215,6 +228,8 @@ class PixelEncoder(nn.Module):
         channels = feature_channels(cfg.pixel_widths, cfg.pixel_backbone)
         self.seg_heads = (nn.ModuleList(nn.Conv2d(channels, SEG_CLASSES, 1) for _ in cfg.cameras)
                           if cfg.pixel_seg > 0 else None)
+        # pixel_seg_gate: the keypoints attend only where that head sees the object or the robot
+        self.seg_gate = cfg.pixel_seg_gate
 
     def forward(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None,
                 state: torch.Tensor | None = None) -> torch.Tensor:
@@ -247,7 +262,8 @@ class PixelEncoder(nn.Module):
         labels = None if seg is None else [v[:, 3].round().long() for v in views]  # n x (B, H, W)
         views = views if seg is None else [v[:, :3] for v in views]
         grids = [] if self.fuse_proj is not None or labels is not None else None
-        points = [enc(v, instruction, grids) for enc, v in zip(self.encoders, views)]  # n x (B, 2K)
+        gates = self.seg_heads if self.seg_gate else [None] * self.cameras
+        points = [enc(v, instruction, grids, gate) for enc, v, gate in zip(self.encoders, views, gates)]  # n x (B, 2K)
         if labels is not None:
             losses["pixel_seg"] = self.segmentation_loss(grids, labels)
         read = [k.detach() for k in points] if self.detach else points

@@ -23,6 +23,8 @@ def check_pixel_pathway(cfg) -> None:
     cfg.pixel_seg = float(cfg.pixel_seg)
     if cfg.pixel_seg < 0 or (cfg.pixel_seg > 0 and not cfg.pixel_widths):
         raise ValueError(f"pixel_seg ({cfg.pixel_seg}) must be >= 0, and > 0 only with the pixel pathway (pixel_widths)")
+    if cfg.pixel_seg_gate and cfg.pixel_seg <= 0:
+        raise ValueError("pixel_seg_gate needs pixel_seg > 0: the gate is the pathway's segmentation head")
     if not 0.0 <= cfg.pixel_fuse_grad <= 1.0:
         raise ValueError(f"pixel_fuse_grad ({cfg.pixel_fuse_grad}) must lie in [0, 1]")
     if cfg.pixel_shift < 0:

@@ -140,8 +140,9 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
     @property
     def training_only_prefixes(self) -> tuple[str, ...]:
         """State-dict prefixes of the heads only training uses, dropped from the deployed model:
-        the dense heads, and the pathway's waypoint head unless its prediction is an input."""
-        heads = ("dense.", "pixel_encoder.seg_heads.")  # pixel_seg's maps too
+        the dense heads, the pathway's segmentation head unless it gates the keypoints
+        (pixel_seg_gate), and its waypoint head unless its prediction is an input."""
+        heads = ("dense.",) if self.config.pixel_seg_gate else ("dense.", "pixel_encoder.seg_heads.")
         return heads if self.config.pixel_waypoint_input else heads + ("pixel_encoder.waypoint_head.",)
 
     def inference_state_dict(self) -> dict[str, torch.Tensor]:
