@@ -88,6 +88,19 @@ RECIPES: dict[str, Recipe] = {
          "train.augment_background_cells": 64, "train.augment_stream": True,
          "model.pixel_widths": (64, 128, 128), "model.pixel_seg": 0.1, "model.dense.depth_prior_offset": True},
     ),
+    # robust-seg with the pathway's convolutions replaced by the stem and first five blocks of
+    # ImageNet EfficientNet-Lite0 (weights from a registry package, fine-tuned at the pathway's lr;
+    # model/network/pretrained.py), and 2600 steps (166k samples) so that its slower step fits the
+    # hour. Tiny geosem, seed 0, 200 demos, 60.4 min with stage 1: base 49/50 = 98% [90, 100],
+    # b1 36/50 = 72% [58, 83], b2 3/50 = 6% [2, 16], d 17/50 = 34% [22, 48].
+    "robust-imagenet": Recipe(
+        "robust-imagenet",
+        "robust-seg with an ImageNet EfficientNet-Lite0 pathway, fine-tuned (uses the segmentation; 72% on the yellow mat)",
+        {**PATHWAY, "model.pixel_waypoint_rays": True, "train.augment_background": 1.0,
+         "train.augment_background_cells": 64, "train.augment_stream": True,
+         "model.pixel_widths": (64, 128, 128), "model.pixel_seg": 0.1, "model.dense.depth_prior_offset": True,
+         "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600},
+    ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
     # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
     # usually are, and stay near 0% on easy-pick.
