@@ -91,7 +91,7 @@ RECIPES: dict[str, Recipe] = {
     # robust-seg with the pathway's convolutions replaced by the stem and first five blocks of
     # ImageNet EfficientNet-Lite0 (weights from a registry package, fine-tuned at the pathway's lr;
     # model/network/pretrained.py), and 2600 steps (166k samples) so that its slower step fits the
-    # hour. Tiny geosem, seed 0, 200 demos, 60.4 min with stage 1: base 49/50 = 98% [90, 100],
+    # hour. Tiny geosem, seed 0, 200 demos, 58.9 min with stage 1: base 49/50 = 98% [90, 100],
     # b1 36/50 = 72% [58, 83], b2 3/50 = 6% [2, 16], d 17/50 = 34% [22, 48].
     "robust-imagenet": Recipe(
         "robust-imagenet",
