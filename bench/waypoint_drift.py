@@ -39,6 +39,7 @@ class _HeadAtClose(LoopHooks):
     def __init__(self, env, policy: WAMPolicy):
         self.env, self.policy = env, policy
         self.first = self.at_close = self.tcp = None
+        self.trace = []  # (TCP, the head's grasp point) per control step until the first close
 
     def _grasp_point(self, obs) -> np.ndarray:
         inputs = self.policy.encode_observation(obs)
@@ -50,6 +51,8 @@ class _HeadAtClose(LoopHooks):
     def applying(self, step, obs, action):
         if self.first is None:
             self.first = self._grasp_point(obs)
+        if self.at_close is None:
+            self.trace.append((self.env.tcp_pose()[0].copy(), self._grasp_point(obs)))
         if action[9] >= GRIPPER_CLOSED and self.at_close is None:
             self.at_close, self.tcp = self._grasp_point(obs), self.env.tcp_pose()[0].copy()
 
@@ -77,8 +80,13 @@ def main(argv=None) -> None:
         target = env.object_pos(env.episode.goals[0].obj).copy()
         hook = _HeadAtClose(env, policy)
         ok = run_loop(env, r["seed"], policy, max_steps=args.limit, hooks=hook).success
-        if hook.at_close is None:
-            print(f"seed {r['seed']}: {'succeeded' if ok else 'failed'}, the gripper never closed")
+        if hook.at_close is None:  # where the TCP came nearest the object, and where the head pointed then
+            tcp, head = map(np.array, zip(*hook.trace))
+            i = int(np.argmin(np.linalg.norm((tcp - target)[:, :2], axis=1)))
+            print(f"seed {r['seed']}: {'succeeded' if ok else 'failed'}, the gripper never closed; nearest the object "
+                  f"(step {i}) the TCP was {np.linalg.norm((tcp[i] - target)[:2]) * 100:.1f} cm from it at "
+                  f"{(tcp[i, 2] - target[2]) * 100:+.1f} cm, the head's point {np.linalg.norm((head[i] - target)[:2]) * 100:.1f} cm "
+                  f"at {(head[i, 2] - target[2]) * 100:+.1f} cm; at the end the TCP at {(tcp[-1, 2] - target[2]) * 100:+.1f} cm")
             continue
         d = [float(np.linalg.norm((p - target)[:2])) for p in (hook.first, hook.at_close, hook.tcp)]
         dz = [float(p[2] - target[2]) for p in (hook.at_close, hook.tcp)]
