@@ -186,3 +186,52 @@ def test_a_camera_that_moves_on_its_own_cannot_be_calibrated(tmp_path):
         ext[3, 0, 3] = 0.5  # the third camera jumps once
     with pytest.raises(ValueError, match="neither fixed nor rigid"):
         calibration_from_dataset(data, ("third", "wrist"), (32, 32))
+
+
+def _height_model(**kw):
+    torch.manual_seed(0)
+    model = GeoSemWAM(config(**RAYS, pixel_relative=True, state_height="waypoint", **kw)).double().eval()
+    rig, _ = rig_and_states()
+    model.pixel_encoder.rig.load_state_dict(rig.state_dict())
+    return model
+
+
+def test_the_experts_read_the_tcp_height_above_the_predicted_point_so_a_raised_table_moves_nothing():
+    model = _height_model()
+    rig, z, grip = model.pixel_encoder.rig, model.config.tcp_columns[2], model.config.gripper_column
+    x = inputs(model.config)
+    state = x["state"].double()
+    way = torch.rand(2, 6, dtype=torch.float64) * 2 - 1
+    out = model._expert_state(state, way)
+    ref = torch.where((state[:, grip] < 0.8)[:, None], way[:, 3:], way[:, :3])
+    metres = ((state[:, z] * rig.state_half[z] + rig.state_center[z])
+              - (ref[:, 2] * rig.position_half[2] + rig.position_center[2]))
+    torch.testing.assert_close(out[:, z] * rig.state_half[z], metres)
+    others = [c for c in range(state.shape[1]) if c != z]
+    torch.testing.assert_close(out[:, others], state[:, others], rtol=0, atol=0)
+    raised = state.clone()  # the TCP and both predicted points 4 cm higher: the experts read the same state
+    raised[:, z] += 0.04 / rig.state_half[z]
+    lifted = way.clone()
+    lifted[:, [2, 5]] += 0.04 / rig.position_half[2]
+    torch.testing.assert_close(model._expert_state(raised, lifted), out)
+    absolute = GeoSemWAM(config(**RAYS)).double()
+    assert absolute._expert_state(state, way) is state
+    with pytest.raises(ValueError, match="state_height"):
+        config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_waypoint_input=True, state_height="waypoint")
+
+
+def test_the_cached_path_equals_the_joint_pass_with_the_height_above_the_point():
+    model = _height_model()
+    for p in model.parameters():
+        p.data.add_(torch.randn_like(p) * 0.05)
+    x = {k: (v.double() if v.is_floating_point() else v) for k, v in inputs(model.config).items()}
+    s = torch.full((2,), 0.4, dtype=torch.float64)
+    cache, _ = model.prefill(x["latent0"], x["state"], x["text"], x["text_mask"], pixels=x["pixels"])
+    _, xa, emb, _, _ = model._joint(x["latent0"][:, None], None, x["noise"], s, x["state"], x["text"],
+                                    x["text_mask"], pixels=x["pixels"])
+    torch.testing.assert_close(model.action_velocity(x["noise"], s, cache), model.action_head(xa, emb),
+                               atol=1e-10, rtol=0)
+    plain = GeoSemWAM(config(**RAYS, pixel_relative=True)).double().eval()  # the same weights reading the absolute height
+    plain.load_state_dict(model.state_dict())
+    cache_abs, _ = plain.prefill(x["latent0"], x["state"], x["text"], x["text_mask"], pixels=x["pixels"])
+    assert (plain.action_velocity(x["noise"], s, cache_abs) - model.action_velocity(x["noise"], s, cache)).abs().max() > 1e-6

@@ -143,6 +143,7 @@ DENSE_GATES = ("none", "linear", "threshold")
 # TrainConfig.grad_surgery: how the objectives' gradients combine (model/training/gradconflict.py).
 GRAD_SURGERIES = ("none", "pcgrad")
 STATE_INPUTS = ("context", "token", "none")
+STATE_HEIGHTS = ("absolute", "waypoint")
 # Options a config.json of an earlier run may still hold, each with the one value this version
 # implements (what every run that left the option alone has): ModelConfig.from_dict drops such
 # a key and refuses any other value (docs/model.md, Inputs: "measured and not kept").
@@ -284,6 +285,11 @@ class ModelConfig:
     # the point, and the calibrated cameras' rays through them meet at it (model/network/cameras.py).
     # Needs pixel_waypoint_input and the TCP pose in the state.
     pixel_waypoint_rays: bool = False
+    # The TCP height the experts' state reads (ours): "absolute", the state as recorded; "waypoint",
+    # the TCP's height above the predicted reference point (the grasp while the gripper is open, the
+    # place once closed, as pixel_relative takes the actions), so that a table at another height
+    # moves both together. The pathway's rays still read the recorded state. Needs pixel_waypoint_rays.
+    state_height: str = "absolute"
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
     # data layout
@@ -325,6 +331,10 @@ class ModelConfig:
         if self.state_keys != STATE_KEYS and self.state_input == "none":
             raise ValueError("state_keys needs a state input (state_input is 'none')")
         check_pixel_pathway(self)
+        if self.state_height not in STATE_HEIGHTS:
+            raise ValueError(f"state_height ({self.state_height!r}) must be one of {', '.join(STATE_HEIGHTS)}")
+        if self.state_height != "absolute" and not (self.pixel_waypoint_rays and self.state_input != "none"):
+            raise ValueError("state_height 'waypoint' needs pixel_waypoint_rays (the calibrated rig's normalization) and a state input")
         if self.state_input not in STATE_INPUTS:
             raise ValueError(f"state_input ({self.state_input!r}) must be one of {', '.join(STATE_INPUTS)}")
         if not self.cameras:

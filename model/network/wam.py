@@ -205,10 +205,10 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
 
     # Joint pass (training, imagine) ---------------------------------------------------------
     def _joint(self, video_latents, s_video, actions_noisy, s_action, state, text, text_mask, taps=(), pixels=None,
-               pixel_tokens=None, pixel_grid=None):
+               pixel_tokens=None, pixel_grid=None, expert_state=None):
         """Full MoT pass. video_latents (B, 1+K, C, h, w) with frame 0 clean. `pixel_tokens` (and
-        `pixel_grid`, with pixel_fuse): the pathway's output for `pixels`, when the caller has it
-        already (the waypoint loss).
+        `pixel_grid`, with pixel_fuse, and `expert_state`, `_expert_state`'s): the pathway's output
+        for `pixels`, when the caller has it already (the waypoint loss).
 
         Returns (video out (B, K*N, Dv) future tokens or None, action out (B, H, Da), action time
         emb, video time emb of FUT, {tap: (B, K*N, Dv)}).
@@ -216,10 +216,12 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         Fr = video_latents.shape[1]
         grid = pixel_grid
         if self.pixel_encoder is not None and pixel_tokens is None:
-            pixel_tokens, _, _, grid = self.pixel_encoder.encode(pixels, instruction=self.instruction_vector(text, text_mask),
-                                                                  state=state)
-        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, state, pixel_tokens)
-        video = self._video_parts(video_latents, state, s_video, grid)
+            pixel_tokens, _, way, grid = self.pixel_encoder.encode(pixels, instruction=self.instruction_vector(text, text_mask),
+                                                                    state=state)
+            expert_state = self._expert_state(state, way)
+        expert_state = state if expert_state is None else expert_state
+        ctx_v, ctx_a, tmask = self._text_contexts(text, text_mask, expert_state, pixel_tokens)
+        video = self._video_parts(video_latents, expert_state, s_video, grid)
         action, emb_a = self._action_part(actions_noisy, s_action)
         tapped, last = {}, len(self.blocks) - 1
         for i, (blk, ckv) in enumerate(zip(self.blocks, self._context_kv(ctx_v, ctx_a))):
@@ -294,7 +296,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             s_v, video = None, lat[:, :1]
         taps = cfg.dense_taps if self.dense is not None else ()
         xv, xa, emb_a, emb_v, tapped = self._joint(video, s_v, a_noisy, s_a, batch["state"], batch["text"],
-                                                   batch["text_mask"], taps, batch.get("pixels"), pixel_tokens, grid)
+                                                   batch["text_mask"], taps, batch.get("pixels"), pixel_tokens, grid,
+                                                   self._expert_state(batch["state"], way))
         # Action flow loss: MSE per step, padded steps masked, optionally the bell weight per sample.
         err_a = (self.action_head(xa, emb_a) - flow.velocity_target(actions, eps_a)).pow(2).mean(-1)  # (B, H)
         per, valid = masked_mean(err_a, batch.get("action_mask"))
@@ -359,6 +362,21 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
             return None
         return action_reference(way.detach(), state[:, self.config.gripper_column])
 
+    def _expert_state(self, state, way) -> torch.Tensor:
+        """The state the experts read: `state` itself, or with state_height "waypoint" its TCP
+        height replaced by the height above the predicted reference point (`action_reference`
+        of the head's (B, 6) `way`, without gradient), in the state's own scale, through the
+        calibrated rig's normalizations (metres = normalized * half + centre)."""
+        if self.config.state_height == "absolute" or way is None:
+            return state
+        rig, z = self.pixel_encoder.rig, self.config.tcp_columns[2]
+        ref = action_reference(way.detach(), state[:, self.config.gripper_column])  # (B, 3) normalized
+        ref_z = ref[:, 2].to(rig.position_half.dtype) * rig.position_half[2] + rig.position_center[2]
+        tcp_z = state[:, z].to(rig.state_half.dtype) * rig.state_half[z] + rig.state_center[z]
+        out = state.clone()
+        out[:, z] = ((tcp_z - ref_z) / rig.state_half[z]).to(state.dtype)
+        return out
+
     @staticmethod
     def _weight(s, shift, on: bool):
         return flow.bell_weight(s, shift) if on else None
@@ -393,9 +411,10 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         context = context if context is not None else self.instruction_context(text, text_mask)
         tokens, _, way, grid = (self.pixel_encoder.encode(pixels, state.dtype, context.get("instruction"), state)
                                 if self.pixel_encoder is not None else (None,) * 4)
-        context = self._with_observation(context, state, tokens)
+        expert_state = self._expert_state(state, way)
+        context = self._with_observation(context, expert_state, tokens)
         tmask = context["text_mask"]
-        (cur,) = self._video_parts(latent0[:, None], state, None, grid)
+        (cur,) = self._video_parts(latent0[:, None], expert_state, None, grid)
         kvs, outputs, last = [], {}, len(self.blocks) - 1
         for i, (blk, ckv) in enumerate(zip(self.blocks, context["kv"])):
             # CUR attends to CUR only; after the last block only its K/V are needed (unless collected)
