@@ -143,7 +143,6 @@ DENSE_GATES = ("none", "linear", "threshold")
 # TrainConfig.grad_surgery: how the objectives' gradients combine (model/training/gradconflict.py).
 GRAD_SURGERIES = ("none", "pcgrad")
 STATE_INPUTS = ("context", "token", "none")
-STATE_HEIGHTS = ("absolute", "waypoint")
 # Options a config.json of an earlier run may still hold, each with the one value this version
 # implements (what every run that left the option alone has): ModelConfig.from_dict drops such
 # a key and refuses any other value (docs/model.md, Inputs: "measured and not kept").
@@ -272,10 +271,8 @@ class ModelConfig:
     # segmentation): per camera, a 1x1 map of its last feature maps to the current frame's background,
     # object and robot, upsampled to the image (model/network/pixel_encoder.py). 0: off.
     pixel_seg: float = 0.0
-    # Whether the keypoints attend only where that segmentation head sees the object or the robot
-    # (ours; needs pixel_seg): its log-probability of "not background", detached, is added to every
-    # keypoint map's logits, so a background the head has learnt to label cannot draw a keypoint.
-    # The head then runs at inference too (a 1x1 convolution per camera).
+    # Whether the keypoints attend only where that head sees the object or the robot (ours; needs
+    # pixel_seg): its detached log p(not background) joins every keypoint map's logits; then deployed.
     pixel_seg_gate: bool = False
     # The pathway's per-camera features (ours): "conv", its own stride-2 convolutions
     # (pixel_widths); "efficientnet-lite0", the early ImageNet stages of EfficientNet-Lite0 from a
@@ -285,10 +282,8 @@ class ModelConfig:
     # the point, and the calibrated cameras' rays through them meet at it (model/network/cameras.py).
     # Needs pixel_waypoint_input and the TCP pose in the state.
     pixel_waypoint_rays: bool = False
-    # The TCP height the experts' state reads (ours): "absolute", the state as recorded; "waypoint",
-    # the TCP's height above the predicted reference point (the grasp while the gripper is open, the
-    # place once closed, as pixel_relative takes the actions), so that a table at another height
-    # moves both together. The pathway's rays still read the recorded state. Needs pixel_waypoint_rays.
+    # The TCP height the experts read (ours): "absolute", as recorded; "waypoint", its height above the
+    # predicted reference point (grasp while open, place once closed; the rays read the recorded state).
     state_height: str = "absolute"
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
@@ -331,10 +326,6 @@ class ModelConfig:
         if self.state_keys != STATE_KEYS and self.state_input == "none":
             raise ValueError("state_keys needs a state input (state_input is 'none')")
         check_pixel_pathway(self)
-        if self.state_height not in STATE_HEIGHTS:
-            raise ValueError(f"state_height ({self.state_height!r}) must be one of {', '.join(STATE_HEIGHTS)}")
-        if self.state_height != "absolute" and not (self.pixel_waypoint_rays and self.state_input != "none"):
-            raise ValueError("state_height 'waypoint' needs pixel_waypoint_rays (the calibrated rig's normalization) and a state input")
         if self.state_input not in STATE_INPUTS:
             raise ValueError(f"state_input ({self.state_input!r}) must be one of {', '.join(STATE_INPUTS)}")
         if not self.cameras:

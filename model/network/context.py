@@ -11,7 +11,8 @@ pixel_waypoint_input). Every block's cross-attention of both experts reads them.
 token, so the instruction's stay cached while the observation's are computed per call.
 
 A mixin of GeoSemWAM (it uses the model's state_embed, pixel_encoder, video_text, action_text
-and blocks), so that parameter names stay those of the model.
+and blocks), so that parameter names stay those of the model. `_reference` and `_expert_state`
+are what the predicted waypoint changes in what the experts read (pixel_relative, state_height).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from __future__ import annotations
 import torch
 
 from .pixel_encoder import instruction_vector
+from .waypoints import action_reference
 
 
 class ContextMixin:
@@ -81,3 +83,25 @@ class ContextMixin:
         m = context["text_mask"]
         return {"kv": kv, "text_mask": None if m is None else torch.cat([m, m.new_ones(*m.shape[:-1], obs.shape[1])], -1),
                 "instruction": context.get("instruction")}
+
+    def _reference(self, state, way) -> torch.Tensor | None:
+        """pixel_relative: (B, 3) the predicted waypoint (`way`, the head's (B, 6)) the chunk's
+        positions are relative to (model/network/waypoints.py), without gradient; else None."""
+        if not self.config.pixel_relative:
+            return None
+        return action_reference(way.detach(), state[:, self.config.gripper_column])
+
+    def _expert_state(self, state, way) -> torch.Tensor:
+        """The state the experts read: `state` itself, or with state_height "waypoint" its TCP
+        height replaced by the height above the predicted reference point (`action_reference`
+        of the head's (B, 6) `way`, without gradient), in the state's own scale, through the
+        calibrated rig's normalizations (metres = normalized * half + centre)."""
+        if self.config.state_height == "absolute" or way is None:
+            return state
+        rig, z = self.pixel_encoder.rig, self.config.tcp_columns[2]
+        ref = action_reference(way.detach(), state[:, self.config.gripper_column])  # (B, 3) normalized
+        ref_z = ref[:, 2].to(rig.position_half.dtype) * rig.position_half[2] + rig.position_center[2]
+        tcp_z = state[:, z].to(rig.state_half.dtype) * rig.state_half[z] + rig.state_center[z]
+        out = state.clone()
+        out[:, z] = ((tcp_z - ref_z) / rig.state_half[z]).to(state.dtype)
+        return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 PIXEL_FUSE = ("none", "add", "replace")
 PIXEL_BACKBONES = ("conv", "efficientnet-lite0", "efficientnet-lite0-frozen")
+STATE_HEIGHTS = ("absolute", "waypoint")
 
 
 def check_pixel_pathway(cfg) -> None:
@@ -23,6 +24,10 @@ def check_pixel_pathway(cfg) -> None:
     cfg.pixel_seg = float(cfg.pixel_seg)
     if cfg.pixel_seg < 0 or (cfg.pixel_seg > 0 and not cfg.pixel_widths):
         raise ValueError(f"pixel_seg ({cfg.pixel_seg}) must be >= 0, and > 0 only with the pixel pathway (pixel_widths)")
+    if cfg.state_height not in STATE_HEIGHTS:
+        raise ValueError(f"state_height ({cfg.state_height!r}) must be one of {', '.join(STATE_HEIGHTS)}")
+    if cfg.state_height != "absolute" and not (cfg.pixel_waypoint_rays and cfg.state_input != "none"):
+        raise ValueError("state_height 'waypoint' needs pixel_waypoint_rays (the calibrated rig's normalization) and a state input")
     if cfg.pixel_seg_gate and cfg.pixel_seg <= 0:
         raise ValueError("pixel_seg_gate needs pixel_seg > 0: the gate is the pathway's segmentation head")
     if not 0.0 <= cfg.pixel_fuse_grad <= 1.0:

@@ -36,7 +36,7 @@ from .dpt import DenseHeads
 from .layers import StateEmbedding, batch_mean, masked_mean, patchify, rope_1d, rope_3d, rope_rotations, unpatchify
 from .mot import FinalLayer, MoTBlock, Part, TextProjection, TimeEmbedding
 from .pixel_encoder import PixelEncoder
-from .waypoints import WaypointHead, action_reference, shift_positions
+from .waypoints import WaypointHead, shift_positions
 
 
 class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
@@ -354,28 +354,6 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         (`instruction`: the `instruction_vector`, needed with pixel_film; `state`, the normalized
         robot state, with pixel_waypoint_rays)."""
         return self._waypoint_prediction(*self.pixel_encoder.encode(pixels, instruction=instruction, state=state)[1:3])
-
-    def _reference(self, state, way) -> torch.Tensor | None:
-        """pixel_relative: (B, 3) the predicted waypoint (`way`, the head's (B, 6)) the chunk's
-        positions are relative to (model/network/waypoints.py), without gradient; else None."""
-        if not self.config.pixel_relative:
-            return None
-        return action_reference(way.detach(), state[:, self.config.gripper_column])
-
-    def _expert_state(self, state, way) -> torch.Tensor:
-        """The state the experts read: `state` itself, or with state_height "waypoint" its TCP
-        height replaced by the height above the predicted reference point (`action_reference`
-        of the head's (B, 6) `way`, without gradient), in the state's own scale, through the
-        calibrated rig's normalizations (metres = normalized * half + centre)."""
-        if self.config.state_height == "absolute" or way is None:
-            return state
-        rig, z = self.pixel_encoder.rig, self.config.tcp_columns[2]
-        ref = action_reference(way.detach(), state[:, self.config.gripper_column])  # (B, 3) normalized
-        ref_z = ref[:, 2].to(rig.position_half.dtype) * rig.position_half[2] + rig.position_center[2]
-        tcp_z = state[:, z].to(rig.state_half.dtype) * rig.state_half[z] + rig.state_center[z]
-        out = state.clone()
-        out[:, z] = ((tcp_z - ref_z) / rig.state_half[z]).to(state.dtype)
-        return out
 
     @staticmethod
     def _weight(s, shift, on: bool):
