@@ -58,10 +58,11 @@ def main(argv=None) -> None:
     if not episodes:
         raise SystemExit(f"error: {args.eval_info} has no episode in scene {args.scene!r}")
     episodes = episodes[: args.seeds]
-    env = make_env(episodes[0]["task"], args.scene, WAMPolicy(args.run, seed=0).resolution)
+    policy = WAMPolicy(args.run, seed=0)
+    env = make_env(episodes[0]["task"], args.scene, policy.resolution)
     for metres in (0.0, args.shift):
-        policy = WAMPolicy(args.run, seed=0)
-        if metres:
+        if metres:  # a fresh policy, so that the shifted pass starts from the same seed as the unshifted
+            policy = WAMPolicy(args.run, seed=0)
             shift_state_height(policy, metres)
         ok = sum(run_loop(env, r["seed"], policy, max_steps=args.limit).success for r in episodes)
         print(f"scene {args.scene}, the experts' TCP height {metres * 100:+.1f} cm: {ok}/{len(episodes)} succeed", flush=True)

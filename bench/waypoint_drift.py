@@ -49,12 +49,14 @@ class _HeadAtClose(LoopHooks):
         return way[:3] * half[:3] + centre[:3]
 
     def applying(self, step, obs, action):
+        if self.at_close is not None:
+            return
+        point, tcp = self._grasp_point(obs), self.env.tcp_pose()[0].copy()  # one pathway pass per step
+        self.trace.append((tcp, point))
         if self.first is None:
-            self.first = self._grasp_point(obs)
-        if self.at_close is None:
-            self.trace.append((self.env.tcp_pose()[0].copy(), self._grasp_point(obs)))
-        if action[9] >= GRIPPER_CLOSED and self.at_close is None:
-            self.at_close, self.tcp = self._grasp_point(obs), self.env.tcp_pose()[0].copy()
+            self.first = point
+        if action[9] >= GRIPPER_CLOSED:
+            self.at_close, self.tcp = point, tcp
 
 
 def main(argv=None) -> None:

@@ -145,11 +145,18 @@ def test_an_uncalibrated_rig_refuses_to_run():
         model.pixel_encoder.encode(x["pixels"], state=x["state"])
 
 
-def test_the_cached_path_equals_the_joint_pass_with_rays():
+def _rays_model(**kw):
+    """A float64 model with rays (and `kw`), its rig calibrated by rig_and_states."""
     torch.manual_seed(0)
-    model = GeoSemWAM(config(**RAYS)).double().eval()
+    model = GeoSemWAM(config(**RAYS, **kw)).double().eval()
     rig, _ = rig_and_states()
     model.pixel_encoder.rig.load_state_dict(rig.state_dict())
+    return model
+
+
+def _assert_cached_equals_joint(model):
+    """Perturb the weights, then check the cached path against the joint pass; returns the inputs,
+    the level and the cache for further checks."""
     for p in model.parameters():
         p.data.add_(torch.randn_like(p) * 0.05)
     x = {k: (v.double() if v.is_floating_point() else v) for k, v in inputs(model.config).items()}
@@ -159,6 +166,11 @@ def test_the_cached_path_equals_the_joint_pass_with_rays():
                                     x["text_mask"], pixels=x["pixels"])
     torch.testing.assert_close(model.action_velocity(x["noise"], s, cache), model.action_head(xa, emb),
                                atol=1e-10, rtol=0)
+    return x, s, cache
+
+
+def test_the_cached_path_equals_the_joint_pass_with_rays():
+    _assert_cached_equals_joint(_rays_model())
 
 
 def test_a_run_calibrates_its_rig_from_the_data_and_the_policy_deploys_it(tmp_path):
@@ -188,16 +200,8 @@ def test_a_camera_that_moves_on_its_own_cannot_be_calibrated(tmp_path):
         calibration_from_dataset(data, ("third", "wrist"), (32, 32))
 
 
-def _height_model(**kw):
-    torch.manual_seed(0)
-    model = GeoSemWAM(config(**RAYS, pixel_relative=True, state_height="waypoint", **kw)).double().eval()
-    rig, _ = rig_and_states()
-    model.pixel_encoder.rig.load_state_dict(rig.state_dict())
-    return model
-
-
 def test_the_experts_read_the_tcp_height_above_the_predicted_point_so_a_raised_table_moves_nothing():
-    model = _height_model()
+    model = _rays_model(pixel_relative=True, state_height="waypoint")
     rig, z, grip = model.pixel_encoder.rig, model.config.tcp_columns[2], model.config.gripper_column
     x = inputs(model.config)
     state = x["state"].double()
@@ -221,16 +225,8 @@ def test_the_experts_read_the_tcp_height_above_the_predicted_point_so_a_raised_t
 
 
 def test_the_cached_path_equals_the_joint_pass_with_the_height_above_the_point():
-    model = _height_model()
-    for p in model.parameters():
-        p.data.add_(torch.randn_like(p) * 0.05)
-    x = {k: (v.double() if v.is_floating_point() else v) for k, v in inputs(model.config).items()}
-    s = torch.full((2,), 0.4, dtype=torch.float64)
-    cache, _ = model.prefill(x["latent0"], x["state"], x["text"], x["text_mask"], pixels=x["pixels"])
-    _, xa, emb, _, _ = model._joint(x["latent0"][:, None], None, x["noise"], s, x["state"], x["text"],
-                                    x["text_mask"], pixels=x["pixels"])
-    torch.testing.assert_close(model.action_velocity(x["noise"], s, cache), model.action_head(xa, emb),
-                               atol=1e-10, rtol=0)
+    model = _rays_model(pixel_relative=True, state_height="waypoint")
+    x, s, cache = _assert_cached_equals_joint(model)
     plain = GeoSemWAM(config(**RAYS, pixel_relative=True)).double().eval()  # the same weights reading the absolute height
     plain.load_state_dict(model.state_dict())
     cache_abs, _ = plain.prefill(x["latent0"], x["state"], x["text"], x["text_mask"], pixels=x["pixels"])
