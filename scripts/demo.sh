@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # The main job on the built-in default, resumable stage by stage:
-#   collect 200 easy-pick demos at 64 px -> train tiny geosem with the `rays` recipe (stage 1,
-#   then 3200 steps with the waypoint-relative pixel pathway and its triangulated grasp point,
-#   model/training/recipes.py;
-#   docs/history.md) -> probe -> evaluate in closed loop,
-#   printing the success table last.
+#   collect 200 easy-pick demos at 64 px -> train tiny geosem with the `robust-height` recipe
+#   (stage 1, then 2600 steps with the pixel pathway on ImageNet EfficientNet-Lite0's first stages,
+#   its grasp point triangulated, a random-background copy of each batch beside it, and the
+#   experts reading the TCP's height above the predicted point; model/training/recipes.py,
+#   docs/history.md) -> probe -> evaluate in closed loop, printing the success table last.
 # Each stage is skipped when its output is complete; an interrupted training run resumes.
-# Measured on 2 cores (docs/results.md, "Scene shifts"): the `rays` recipe's 3200 steps (205k samples)
-# in 41.1 min with stage 1 reused (a test suite ran beside it for 10 min); easy-pick base 48/50 =
-# 96% [87, 99], raised table (d) 42/50 = 84% [71, 92]. RECIPE=pathway: 35.2 min, base 94%, d 40%.
+# Measured on 2 cores (docs/results.md, "Scene shifts"): the recipe's 2600 steps (166k samples) in
+# 63.1 min with stage 1 (a package install beside it for the first 27 min); easy-pick base 49/50 =
+# 98% [90, 100], b1 27/50 = 54% [40, 67], b2 1/50 = 2% [0, 10], d 48/50 = 96% [87, 99].
+# RECIPE=rays: 41.1 min, base 96%, b1 0%, b2 0%, d 84%.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -16,8 +17,8 @@ GEOSEM=${GEOSEM:-.venv/bin/geosem}
 OUT=${OUT:-outputs/demo}
 EPISODES=${EPISODES:-200}
 EVAL_EPISODES=${EVAL_EPISODES:-50}
-STEPS=${STEPS:-}  # WAM steps; empty keeps the recipe's 3200
-RECIPE=${RECIPE:-rays}  # model/training/recipes.py
+STEPS=${STEPS:-}  # WAM steps; empty keeps the recipe's (2600)
+RECIPE=${RECIPE:-robust-height}  # model/training/recipes.py
 WORKERS=${WORKERS:-2}
 # more `geosem train` overrides, space-separated, e.g. TRAIN_SET=train.compile=true (the compiled
 # blocks: 31.6 min to the same 90%, docs/training.md)

@@ -125,7 +125,7 @@ def test_an_unknown_recipe_is_refused_in_one_sentence_that_lists_the_names(cli, 
     lines = [line for line in text.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ")
     assert "'fast' is not one of " + ", ".join(repr(n) for n in RECIPES) in lines[0]
-    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, robust-imagenet, paper$"):
+    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, robust-imagenet, robust-height, paper$"):
         resolve_run_config([data], "geosem", "tiny", recipe="fast")
 
 
@@ -203,3 +203,4 @@ def test_rays_and_robust_are_the_pathway_recipe_with_their_levers():
     assert seg["model.pixel_seg"] > 0 and seg["model.dense.depth_prior_offset"]
     imagenet = RECIPES["robust-imagenet"].overrides
     assert imagenet == {**seg, "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600}
+    assert RECIPES["robust-height"].overrides == {**imagenet, "model.state_height": "waypoint"}

@@ -101,6 +101,19 @@ RECIPES: dict[str, Recipe] = {
          "model.pixel_widths": (64, 128, 128), "model.pixel_seg": 0.1, "model.dense.depth_prior_offset": True,
          "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600},
     ),
+    # robust-imagenet with the experts reading the TCP's height above the predicted reference
+    # point (model.state_height=waypoint: the grasp while the gripper is open, the place once
+    # closed) instead of its absolute height, so that a raised table no longer leaves the arm
+    # hovering above an object the localiser found. Tiny geosem, seed 0, 200 demos: base 49/50 =
+    # 98% [90, 100], b1 27/50 = 54% [40, 67], b2 1/50 = 2% [0, 10], d 48/50 = 96% [87, 99].
+    "robust-height": Recipe(
+        "robust-height",
+        "robust-imagenet, the experts reading the TCP's height above the predicted point (uses the segmentation; 96% on the raised table)",
+        {**PATHWAY, "model.pixel_waypoint_rays": True, "train.augment_background": 1.0,
+         "train.augment_background_cells": 64, "train.augment_stream": True,
+         "model.pixel_widths": (64, 128, 128), "model.pixel_seg": 0.1, "model.dense.depth_prior_offset": True,
+         "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600, "model.state_height": "waypoint"},
+    ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
     # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
     # usually are, and stay near 0% on easy-pick.
