@@ -66,6 +66,27 @@ def test_the_pathway_runs_on_the_pretrained_backbone(backbone):
     assert predict(model, x, x["pixels"]).isfinite().all()
 
 
-def test_film_needs_the_pathways_own_convolutions():
+@pytest.mark.parametrize("backbone", ["efficientnet-lite0", "efficientnet-lite0-frozen"])
+def test_film_conditions_the_pretrained_backbone_from_the_unconditioned_start(backbone):
+    torch.manual_seed(0)
+    model = GeoSemWAM(config(pixel_widths=WIDTHS, pixel_backbone=backbone, pixel_film=True)).eval()
+    pixels, enc = inputs(model.config)["pixels"], model.pixel_encoder
+    camera = enc.encoders[0]
+    assert camera.film.out_features == 2 * sum(camera.features.stage_channels) == 2 * (32 + 16 + 24 + 24 + 40 + 40)
+    red, blue = torch.randn(2, model.config.text_dim), torch.randn(2, model.config.text_dim)
     with pytest.raises(ValueError, match="pixel_film"):
-        config(pixel_widths=WIDTHS, pixel_backbone="efficientnet-lite0", pixel_film=True)
+        enc.encode(pixels)
+    # zero-initialised: the instruction changes nothing yet, and the keypoints are the unconditioned backbone's
+    with torch.no_grad():
+        first = enc.encode(pixels, instruction=red)[1]
+        torch.testing.assert_close(first, enc.encode(pixels, instruction=blue)[1], rtol=0, atol=0)
+        plain = torch.cat([c.softmax(c.keypoints(c.features(v))).flatten(1)
+                           for c, v in zip(enc.encoders, pixels.chunk(2, dim=-1))], 1)
+        torch.testing.assert_close(first, plain, rtol=0, atol=0)
+    # the conditioning trains, even on the frozen backbone, and once trained the words steer the keypoints
+    enc.encode(pixels, instruction=red)[1].square().sum().backward()
+    assert camera.film.weight.requires_grad and camera.film.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in camera.features.parameters()) == backbone.endswith("-frozen")
+    with torch.no_grad():
+        camera.film.weight.normal_(0, 0.05)
+        assert not torch.allclose(enc.encode(pixels, instruction=red)[1], enc.encode(pixels, instruction=blue)[1])

@@ -19,8 +19,9 @@ padding, a random integer offset per sample and camera; DrQ's augmentation), nev
 `pixel_film` conditions every convolution stage on the instruction (FiLM, Perez et al. 2018; RT-1
 conditions its image encoder so): a linear map of the instruction's sentence vector (the masked
 mean of its MiniLM token states, the pooling MiniLM's sentence embedding uses) gives a per-channel
-scale and shift after each GroupNorm, zero at initialisation (the unconditioned pathway). The
-keypoints can then find the object the instruction names among others (multi-pick).
+scale and shift after each GroupNorm (on the ImageNet backbone: after its stem's normalization
+and each kept block), zero at initialisation (the unconditioned pathway). The keypoints can then
+find the object the instruction names among others (multi-pick).
 With `pixel_waypoints` > 0 the pathway also holds the waypoint head (`waypoint_head`,
 model/network/waypoints.py) that reads its keypoints, so the head's parameters have one name
 whatever the other flags: training only unless `pixel_waypoint_input` makes its prediction one
@@ -132,7 +133,7 @@ class CameraEncoder(nn.Module):
         self.pretrained = backbone != "conv"
         if self.pretrained:  # ImageNet stages in place of the convolutions (model/network/pretrained.py)
             self.features = EfficientNetLite0Stages(frozen=backbone.endswith("-frozen"))
-            self.film = None
+            self.film = film_projection(self.features.stage_channels, text_dim)
         else:
             self.features = conv_features(widths)
             self.film = film_projection(widths, text_dim)
@@ -144,8 +145,8 @@ class CameraEncoder(nn.Module):
         """maps: a list that the last stage's feature maps (B, widths[-1], h, w) are appended to.
         gate: a segmentation head (pixel_seg_gate) whose log-probability that a cell is not
         background, detached, is added to every keypoint's logits."""
-        f = (self.features(x) if self.pretrained
-             else run_features(self.features, with_coords(x), _film(self.film, instruction)))
+        film = _film(self.film, instruction)
+        f = self.features(x, film) if self.pretrained else run_features(self.features, with_coords(x), film)
         if maps is not None:
             maps.append(f)
         return self.softmax(self.keypoints(f), foreground_log_prob(gate, f)).flatten(1)  # (B, 2K)

@@ -17,8 +17,6 @@ def check_pixel_pathway(cfg) -> None:
         raise ValueError(f"pixel_fuse ({cfg.pixel_fuse!r}) must be one of {', '.join(PIXEL_FUSE)}")
     if cfg.pixel_backbone not in PIXEL_BACKBONES:
         raise ValueError(f"pixel_backbone ({cfg.pixel_backbone!r}) must be one of {', '.join(PIXEL_BACKBONES)}")
-    if cfg.pixel_backbone != "conv" and cfg.pixel_film:
-        raise ValueError("pixel_film conditions the pathway's own convolutions: it needs pixel_backbone 'conv'")
     if cfg.pixel_fuse != "none" and not cfg.pixel_widths:
         raise ValueError("pixel_fuse needs the pixel pathway (pixel_widths)")
     cfg.pixel_seg = float(cfg.pixel_seg)

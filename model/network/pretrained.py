@@ -10,6 +10,8 @@ five MBConv blocks (output stride 8, 40 channels): the stride of the pathway's o
 stride-2 stages, so the keypoint maps keep their size at 64 px. With `frozen`, the backbone is a
 fixed feature extractor (its BatchNorm statistics too: it stays in eval mode); otherwise it is
 fine-tuned with the pathway (PIE-G keeps early ImageNet layers frozen, arXiv 2212.08860).
+With `pixel_film` the stem's and every kept block's output are conditioned on the instruction
+(`forward(x, film)`), as the pathway's own convolutions are; frozen, only that conditioning trains.
 """
 
 from __future__ import annotations
@@ -58,8 +60,27 @@ class EfficientNetLite0Stages(nn.Module):
         super().train(mode and not self.frozen)  # a frozen backbone keeps its BatchNorm statistics
         return self
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.act(self.stem((x - self.mean) / self.std))
+    @property
+    def stage_channels(self) -> tuple[int, ...]:
+        """Channels after the stem and after each kept block: the stages FiLM conditions."""
+        return (self.stem[1].num_features, *(block._project_conv.out_channels for block in self.blocks))
+
+    def forward(self, x: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
+        """film (B, 2 * sum(stage_channels)) or None: per stage a per-channel (scale, shift),
+        applied as h * (1 + scale) + shift to the stem's normalized output (before its
+        activation) and to each block's output."""
+        h = self.stem((x - self.mean) / self.std)
+        h, film = _modulate(h, film)
+        h = self.act(h)
         for block in self.blocks:
-            h = block(h)
+            h, film = _modulate(block(h), film)
         return h
+
+
+def _modulate(h: torch.Tensor, film: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """h (B, c, H, W) under the first 2c columns of film as (scale, shift); the rest of film."""
+    if film is None:
+        return h, None
+    c = h.shape[1]
+    scale, shift = film[:, : 2 * c].unflatten(1, (2, c))[..., None, None].to(h.dtype).unbind(1)
+    return h * (1.0 + scale) + shift, film[:, 2 * c:]
