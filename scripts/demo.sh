@@ -8,7 +8,8 @@
 # Each stage is skipped when its output is complete; an interrupted training run resumes.
 # Measured on 2 cores (docs/results.md, "Scene shifts"): the recipe's 2600 steps (166k samples) in
 # 63.1 min with stage 1 (a package install beside it for the first 27 min); easy-pick base 49/50 =
-# 98% [90, 100], b1 27/50 = 54% [40, 67], b2 1/50 = 2% [0, 10], d 48/50 = 96% [87, 99].
+# 98% [90, 100], b1 27/50 = 54% [40, 67], b2 1/50 = 2% [0, 10], d 48/50 = 96% [87, 99] (training
+# seed 1: 92%, 78%, 0%, 72%).
 # RECIPE=rays: 41.1 min, base 96%, b1 0%, b2 0%, d 84%.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -105,7 +105,8 @@ RECIPES: dict[str, Recipe] = {
     # point (model.state_height=waypoint: the grasp while the gripper is open, the place once
     # closed) instead of its absolute height, so that a raised table no longer leaves the arm
     # hovering above an object the localiser found. Tiny geosem, seed 0, 200 demos: base 49/50 =
-    # 98% [90, 100], b1 27/50 = 54% [40, 67], b2 1/50 = 2% [0, 10], d 48/50 = 96% [87, 99].
+    # 98% [90, 100], b1 27/50 = 54% [40, 67], b2 1/50 = 2% [0, 10], d 48/50 = 96% [87, 99]; seed 1:
+    # 92%, 78%, 0%, 72%.
     "robust-height": Recipe(
         "robust-height",
         "robust-imagenet, the experts reading the TCP's height above the predicted point (uses the segmentation; 96% on the raised table)",
