@@ -41,6 +41,13 @@ PATHWAY: dict[str, object] = {
     "train.pathway_lr": 2e-3,
 }
 
+# The robust family builds on itself (each recipe's comment below says what its step adds).
+ROBUST: dict[str, object] = {**PATHWAY, "model.pixel_waypoint_rays": True, "train.augment_background": 1.0,
+                             "train.augment_background_cells": 64, "train.augment_stream": True}
+ROBUST_SEG: dict[str, object] = {**ROBUST, "model.pixel_widths": (64, 128, 128), "model.pixel_seg": 0.1,
+                                 "model.dense.depth_prior_offset": True}
+ROBUST_IMAGENET: dict[str, object] = {**ROBUST_SEG, "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600}
+
 # Named recipes. Measured runs (scripts/demo.sh's command on 200 easy-pick demos at 64 px,
 # tiny geosem, seed 0, 2 CPU cores; docs/history.md, "3200 steps, inside 45 minutes"):
 RECIPES: dict[str, Recipe] = {
@@ -72,8 +79,7 @@ RECIPES: dict[str, Recipe] = {
     "robust": Recipe(
         "robust",
         "pathway, with the grasp triangulated and random backgrounds beside each batch (uses the segmentation)",
-        {**PATHWAY, "model.pixel_waypoint_rays": True, "train.augment_background": 1.0,
-         "train.augment_background_cells": 64, "train.augment_stream": True},
+        ROBUST,
     ),
     # The robust recipe with a pathway twice as wide that also segments the frame it localises in:
     # convolutions of 64, 128, 128 channels, and its own segmentation loss (pixel_seg 0.1: background
@@ -84,9 +90,7 @@ RECIPES: dict[str, Recipe] = {
     "robust-seg": Recipe(
         "robust-seg",
         "robust, wider, with the pathway's own segmentation loss (uses the segmentation; 44% on the yellow mat)",
-        {**PATHWAY, "model.pixel_waypoint_rays": True, "train.augment_background": 1.0,
-         "train.augment_background_cells": 64, "train.augment_stream": True,
-         "model.pixel_widths": (64, 128, 128), "model.pixel_seg": 0.1, "model.dense.depth_prior_offset": True},
+        ROBUST_SEG,
     ),
     # robust-seg with the pathway's convolutions replaced by the stem and first five blocks of
     # ImageNet EfficientNet-Lite0 (weights from a registry package, fine-tuned at the pathway's lr;
@@ -96,10 +100,7 @@ RECIPES: dict[str, Recipe] = {
     "robust-imagenet": Recipe(
         "robust-imagenet",
         "robust-seg with an ImageNet EfficientNet-Lite0 pathway, fine-tuned (uses the segmentation; 72% on the yellow mat)",
-        {**PATHWAY, "model.pixel_waypoint_rays": True, "train.augment_background": 1.0,
-         "train.augment_background_cells": 64, "train.augment_stream": True,
-         "model.pixel_widths": (64, 128, 128), "model.pixel_seg": 0.1, "model.dense.depth_prior_offset": True,
-         "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600},
+        ROBUST_IMAGENET,
     ),
     # robust-imagenet with the experts reading the TCP's height above the predicted reference
     # point (model.state_height=waypoint: the grasp while the gripper is open, the place once
@@ -110,10 +111,7 @@ RECIPES: dict[str, Recipe] = {
     "robust-height": Recipe(
         "robust-height",
         "robust-imagenet, the experts reading the TCP's height above the predicted point (uses the segmentation; 96% on the raised table)",
-        {**PATHWAY, "model.pixel_waypoint_rays": True, "train.augment_background": 1.0,
-         "train.augment_background_cells": 64, "train.augment_stream": True,
-         "model.pixel_widths": (64, 128, 128), "model.pixel_seg": 0.1, "model.dense.depth_prior_offset": True,
-         "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600, "model.state_height": "waypoint"},
+        {**ROBUST_IMAGENET, "model.state_height": "waypoint"},
     ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
     # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
