@@ -51,6 +51,16 @@ def modulate(x, shift, scale):
     return x * (1 + scale) + shift
 
 
+def film_stage(x: torch.Tensor, film: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """x (B, c, H, W) under the first 2c columns of a FiLM vector (B, >= 2c) as per-channel
+    (scale, shift), and the rest of the vector for the next stage; (x, None) without one."""
+    if film is None:
+        return x, None
+    c = x.shape[1]
+    scale, shift = film[:, : 2 * c].unflatten(1, (2, c))[..., None, None].unbind(1)
+    return modulate(x, shift, scale), film[:, 2 * c:]
+
+
 def timestep_features(s: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
     """Sinusoidal features of the noise level: s in [0, 1] is scaled to t = 1000 s as in Wan/DiT.
 

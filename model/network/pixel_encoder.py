@@ -36,6 +36,7 @@ import torch.nn.functional as F
 
 from .cameras import CameraRig
 from .config import ModelConfig
+from .layers import film_stage
 from .pretrained import CHANNELS as PRETRAINED_CHANNELS
 from .pretrained import EfficientNetLite0Stages
 from .waypoints import WaypointHead
@@ -93,9 +94,8 @@ def run_features(features: nn.Sequential, x: torch.Tensor, film: torch.Tensor | 
         return features(x)
     for i in range(0, len(features), 3):
         conv, norm, act = features[i: i + 3]
-        x = norm(conv(x))
-        scale, shift = film[:, : 2 * x.shape[1]].unflatten(1, (2, x.shape[1]))[..., None, None].unbind(1)
-        x, film = act(x * (1.0 + scale) + shift), film[:, 2 * x.shape[1]:]
+        x, film = film_stage(norm(conv(x)), film)
+        x = act(x)
     return x
 
 

@@ -19,6 +19,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+from .layers import film_stage
+
 BACKBONES = ("conv", "efficientnet-lite0", "efficientnet-lite0-frozen")
 STAGES = 5  # MBConv blocks kept: through the second stride-2 block after the stem (stride 8)
 CHANNELS = 40
@@ -69,18 +71,8 @@ class EfficientNetLite0Stages(nn.Module):
         """film (B, 2 * sum(stage_channels)) or None: per stage a per-channel (scale, shift),
         applied as h * (1 + scale) + shift to the stem's normalized output (before its
         activation) and to each block's output."""
-        h = self.stem((x - self.mean) / self.std)
-        h, film = _modulate(h, film)
+        h, film = film_stage(self.stem((x - self.mean) / self.std), film)
         h = self.act(h)
         for block in self.blocks:
-            h, film = _modulate(block(h), film)
+            h, film = film_stage(block(h), film)
         return h
-
-
-def _modulate(h: torch.Tensor, film: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """h (B, c, H, W) under the first 2c columns of film as (scale, shift); the rest of film."""
-    if film is None:
-        return h, None
-    c = h.shape[1]
-    scale, shift = film[:, : 2 * c].unflatten(1, (2, c))[..., None, None].to(h.dtype).unbind(1)
-    return h * (1.0 + scale) + shift, film[:, 2 * c:]
