@@ -13,7 +13,8 @@ from geosem_cli.limits import cap_workers
 from geosem_cli.paths import check_output_file, check_path_length
 from geosem_common.schema import DEFAULT_RESOLUTION, SchemaError, validate
 from sim.collect import CollectConfig, collect
-from sim.tasks import SCENES, SELECTION_SCENES, TASKS
+from sim import metaworld_suite as MW
+from sim.tasks import SCENES, SELECTION_SCENES, TASKS, task_list
 
 
 def _check_output(out: Path, overwrite: bool, append: bool) -> str:
@@ -43,13 +44,18 @@ def list_tasks() -> str:
                  "b2 blue-yellow checker mat; d table raised 4 cm)")
     lines.append("selection scenes: " + ", ".join(SELECTION_SCENES) + "  (v1 mauve mat; v2 speckled mat; v3 ruled mat; for "
                  "choosing a lever, never evaluated)")
+    lines.append(f"Meta-World v3 tasks (scene base only, at most {MW.MAX_STEPS} steps; group as DP3 reports them):")
+    for name in MW.task_names():
+        lines.append(f"  {name:<40} {MW.group_of(name):<9}  {MW.TASKS[name[len(MW.PREFIX):]][0]}")
+    lines.append("Meta-World task sets (--episodes of each task): "
+                 + ", ".join(f"{MW.PREFIX}{k} ({len(v)} tasks)" for k, v in MW.TASK_SETS.items()))
     return "\n".join(lines)
 
 
 def register(app: typer.Typer) -> None:
     @app.command("collect")
     def collect_command(
-        task: Optional[str] = typer.Argument(None, help="Task name (see --list)."),
+        task: Optional[str] = typer.Argument(None, help="Task name, or a Meta-World task set (see --list)."),
         episodes: int = typer.Option(50, "--episodes", "-n", help="Successful episodes to keep."),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output dataset file (.hdf5)."),
         scene: str = typer.Option("base", "--scene", "-s", help=f"Scene: {', '.join(SCENES)}."),
@@ -74,10 +80,15 @@ def register(app: typer.Typer) -> None:
                 config = CollectConfig(task, episodes, out, scene, workers, seed, resolution, mode)
             config.workers = cap_workers(config.workers)
             summary = _run(config)
+            if len(summary.per_task) > 1:
+                for name, (kept, failed) in summary.per_task.items():
+                    typer.echo(f"  {name:<40} expert succeeded in {kept}/{kept + failed} = "
+                               f"{100 * kept / max(kept + failed, 1):.0f}%")
+            tried = summary.kept + summary.failed
             typer.echo(
                 f"kept {summary.kept} episodes ({summary.steps} steps), discarded {summary.failed} expert "
-                f"failures, {summary.episodes_per_s:.2f} episodes/s, {summary.frames_per_s:.1f} frames/s "
-                f"-> {summary.path}")
+                f"failures (the expert succeeded in {100 * summary.kept / max(tried, 1):.1f}% of {tried}), "
+                f"{summary.episodes_per_s:.2f} episodes/s, {summary.frames_per_s:.1f} frames/s -> {summary.path}")
 
 
 def _run(config: CollectConfig):
@@ -85,7 +96,7 @@ def _run(config: CollectConfig):
 
     def progress(kept: int, failed: int) -> None:
         if state["bar"] is None:  # drawn from the first episode on: a refusal before it prints one line
-            state["bar"] = tqdm(total=config.episodes, unit="ep", desc=f"{config.task}/{config.scene}",
+            state["bar"] = tqdm(total=config.episodes * len(task_list(config.task)), unit="ep", desc=f"{config.task}/{config.scene}",
                                 dynamic_ncols=True)
         state["bar"].update(kept - state["kept"])
         state["kept"] = kept

@@ -76,7 +76,7 @@ def describe(path: str, s, n_action_steps: int | None) -> dict:
 
 def eval_command(
     checkpoints: list[str] = typer.Argument(None, help="Checkpoints: run folders, step folders or exports."),
-    task: list[str] = typer.Option(..., "--task", "-t", help="Task(s); repeat or comma-separate."),
+    task: list[str] = typer.Option(..., "--task", "-t", help="Task(s), or a Meta-World task set (metaworld/mt10); repeat or comma-separate."),
     scene: str = typer.Option("base", "--scene", "-s", help=f"Scenes, comma-separated: {','.join(SCENES)}."),
     episodes: int = typer.Option(50, "--episodes", "-n", help="Episodes per task and scene."),
     workers: int = typer.Option(1, "--workers", "-w", help="Parallel worker processes."),

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geosem_common.schema import CLASS_NAMES, SchemaError, masks_without_episode, read_masks, validate
+from geosem_common.schema import SchemaError, masks_without_episode, read_masks, validate
 
 
 def summarize(path: Path, max_frames: int = 2000) -> dict:
@@ -21,7 +21,8 @@ def summarize(path: Path, max_frames: int = 2000) -> dict:
     import h5py  # heavy, loaded where used (as geosem_common.schema does)
 
     info = validate(path)
-    counts = np.zeros(len(CLASS_NAMES), np.int64)
+    names = info.class_names
+    counts = np.zeros(len(names), np.int64)
     instructions: dict[str, int] = {}
     tasks: dict[str, int] = {}
     successes = 0
@@ -42,7 +43,7 @@ def summarize(path: Path, max_frames: int = 2000) -> dict:
                     except OSError as e:
                         raise SchemaError(f"{path}: {name}/obs/{cam}_seg cannot be read ({e}); "
                                           f"`geosem dataset check {path}` lists the damaged chunks") from None
-                    counts += np.bincount(seg.reshape(-1), minlength=len(CLASS_NAMES))[: len(CLASS_NAMES)]
+                    counts += np.bincount(seg.reshape(-1), minlength=len(names))[: len(names)]
         attrs = dict(f["data"].attrs)
         try:
             masks = read_masks(f)
@@ -60,9 +61,10 @@ def summarize(path: Path, max_frames: int = 2000) -> dict:
         "cameras": list(info.cameras),
         "resolution": list(info.resolution),
         "control_hz": info.control_hz,
+        "suite": info.suite,
         "tasks": tasks,
         "instructions": instructions,
-        "class_share": {n: float(s) for n, s in zip(CLASS_NAMES, share)} if info.has_seg else None,
+        "class_share": {n: float(s) for n, s in zip(names, share)} if info.has_seg else None,
         "action_convention": str(attrs.get("action_convention", "")),
         "intrinsics": json.loads(attrs["intrinsics"]),
         # the episodes each filter key (/mask/train, /mask/valid) lists that the file holds, and

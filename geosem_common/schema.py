@@ -89,6 +89,54 @@ STATE_KEYS = ("joint_pos", "gripper_opening", "ee_pos", "ee_rot6d")
 STATE_DIMS = {"joint_pos": 7, "gripper_opening": 1, "ee_pos": 3, "ee_rot6d": 6}
 STATE_DIM = sum(STATE_DIMS.values())
 
+
+
+@dataclass(frozen=True)
+class Suite:
+    """What differs between the task suites a dataset can come from: the action, the robot state,
+    the class table and the control rate. Everything else in this schema (cameras, image keys,
+    layout) is shared. A file names its suite in data.attrs["suite"]; a file without it is ours."""
+
+    name: str
+    action_dim: int
+    action_convention: str
+    state_dims: tuple[tuple[str, int], ...]  # (key, width) in state-vector order
+    class_names: tuple[str, ...]
+    control_hz: float
+    object_classes: tuple[str, ...]  # what a task manipulates (OBJECT_CLASSES)
+    background_classes: tuple[str, ...]  # the scene behind the task (BACKGROUND_CLASSES)
+
+    @property
+    def state_keys(self) -> tuple[str, ...]:
+        return tuple(k for k, _ in self.state_dims)
+
+    @property
+    def state_dim(self) -> int:
+        return sum(n for _, n in self.state_dims)
+
+
+GEOSEM = Suite("geosem", ACTION_DIM, ACTION_CONVENTION, tuple(STATE_DIMS.items()), CLASS_NAMES, 10.0,
+               OBJECT_CLASSES, BACKGROUND_CLASSES)
+# Meta-World v3 (metaworld 3.1.1, sim/metaworld_suite.py): its own 4-D action, the hand's position and
+# the gripper, one class for everything a task moves or works on and one for the goal marker.
+METAWORLD_CLASS_NAMES = ("background", "table", "robot", "object", "goal")
+METAWORLD = Suite(
+    "metaworld", 4,
+    "Meta-World's own action: hand xyz displacement in [-1, 1] (x 1 cm per step, world frame), gripper "
+    "effort in [-1, 1] (1 closes); 80 Hz (5 physics substeps of 2.5 ms)",
+    (("ee_pos", 3), ("gripper_opening", 1)), METAWORLD_CLASS_NAMES, 80.0, ("object",), ("background", "table"))
+SUITES = {s.name: s for s in (GEOSEM, METAWORLD)}
+
+
+def suite_of(attrs) -> Suite:
+    """The suite a file's /data attributes name (ours when they name none)."""
+    name = attrs.get("suite", GEOSEM.name)
+    name = name.decode() if isinstance(name, bytes) else str(name)
+    if name not in SUITES:
+        raise SchemaError(f"unknown suite {name!r}; expected one of {', '.join(SUITES)}")
+    return SUITES[name]
+
+
 IMAGE_MODALITIES = ("rgb", "depth", "seg", "instance", "extrinsics")
 _IMAGE_DTYPES = {
     "rgb": np.uint8,
@@ -119,16 +167,17 @@ VALID_FRACTION = 0.1  # share of demos in /mask/valid (robomimic's split_train_v
 EPISODE_ATTRS = ("instruction", "seed", "task", "variant", "num_samples", "success")
 
 
-def obs_keys(cameras=CAMERAS) -> dict[str, type]:
+def obs_keys(cameras=CAMERAS, suite: Suite = GEOSEM) -> dict[str, type]:
     """All observation keys of a complete dataset and their dtypes."""
     keys = {f"{c}_{m}": _IMAGE_DTYPES[m] for c in cameras for m in IMAGE_MODALITIES}
-    keys.update({k: np.float32 for k in STATE_KEYS})
+    keys.update({k: np.float32 for k in suite.state_keys})
     return keys
 
 
-def state_vector(obs: dict) -> np.ndarray:
-    """Concatenate the robot state in STATE_KEYS order: (..., STATE_DIM) float32."""
-    return np.concatenate([np.asarray(obs[k], np.float32) for k in STATE_KEYS], axis=-1)
+def state_vector(obs: dict, keys: tuple[str, ...] = STATE_KEYS) -> np.ndarray:
+    """Concatenate the robot state in `keys` order (a suite's state_keys; ours by default):
+    (..., state_dim) float32."""
+    return np.concatenate([np.asarray(obs[k], np.float32) for k in keys], axis=-1)
 
 
 def depth_frames(depth) -> np.ndarray:
@@ -197,6 +246,7 @@ class DatasetInfo:
     lengths: tuple[int, ...]
     has_depth: bool
     has_seg: bool
+    suite: str = "geosem"  # a key of SUITES
 
 
 def _demo_index(name: str) -> int:
@@ -236,18 +286,19 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
         if version not in READABLE_VERSIONS:
             raise SchemaError(f"{path}: schema version {version}, expected one of {list(READABLE_VERSIONS)}")
         cameras = tuple(json.loads(data.attrs["cameras"]))
+        suite = suite_of(data.attrs)
         class_names = tuple(json.loads(data.attrs["class_names"]))
-        if class_names != CLASS_NAMES:
-            raise SchemaError(f"{path}: class table {list(class_names)} != {list(CLASS_NAMES)}")
+        if class_names != suite.class_names:
+            raise SchemaError(f"{path}: class table {list(class_names)} != {list(suite.class_names)}")
         action_dim = int(data.attrs["action_dim"])
-        if action_dim != ACTION_DIM:
-            raise SchemaError(f"{path}: action_dim {action_dim}, expected {ACTION_DIM}")
+        if action_dim != suite.action_dim:
+            raise SchemaError(f"{path}: action_dim {action_dim}, expected {suite.action_dim}")
         res = tuple(json.loads(data.attrs["resolution"]))
         episodes = episode_names(data)
         if not episodes:
             raise SchemaError(f"{path} holds no episodes")
-        expected = obs_keys(cameras)
-        required = STATE_KEYS + tuple(f"{c}_rgb" for c in cameras)
+        expected = obs_keys(cameras, suite)
+        required = suite.state_keys + tuple(f"{c}_rgb" for c in cameras)
         lengths = []
         present = None  # keys present in every episode
         for name in episodes:
@@ -258,9 +309,9 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
             if "actions" not in g or "obs" not in g or "dones" not in g:
                 raise SchemaError(f"{path}: {name} lacks actions, dones or obs")
             T = int(g.attrs["num_samples"])
-            if g["actions"].shape != (T, ACTION_DIM):
+            if g["actions"].shape != (T, action_dim):
                 raise SchemaError(
-                    f"{path}: {name}/actions has shape {g['actions'].shape}, expected {(T, ACTION_DIM)}"
+                    f"{path}: {name}/actions has shape {g['actions'].shape}, expected {(T, action_dim)}"
                 )
             obs = g["obs"]
             here = set()
@@ -301,6 +352,7 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
             lengths=tuple(lengths),
             has_depth=has_depth,
             has_seg=has_seg,
+            suite=suite.name,
         )
 
 
@@ -308,7 +360,7 @@ def check_compatible(infos: list[DatasetInfo]) -> None:
     """Several files feed one run only if cameras, resolution and control rate agree."""
     first = infos[0]
     for other in infos[1:]:
-        for field in ("cameras", "resolution", "control_hz", "class_names"):
+        for field in ("suite", "cameras", "resolution", "control_hz", "class_names"):
             a, b = getattr(first, field), getattr(other, field)
             if a != b:
                 raise SchemaError(f"{other.path} has {field} {b}, but {first.path} has {a}")

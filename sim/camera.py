@@ -43,8 +43,10 @@ class CameraRig:
         self._ids = np.empty((resolution, resolution, 3), np.uint8)
         self._depth = np.empty((resolution, resolution), np.float32)
 
-    def set_model(self, model, geom_class: np.ndarray, geom_instance: np.ndarray) -> None:
-        """Attach a freshly compiled model and its per-geom class and instance tables."""
+    def set_model(self, model, geom_class: np.ndarray, geom_instance: np.ndarray,
+                  site_class: np.ndarray | None = None, site_instance: np.ndarray | None = None) -> None:
+        """Attach a freshly compiled model and its per-geom class and instance tables; the sites
+        MuJoCo draws are background unless per-site tables are given."""
         mj = self._mj
         self._gl.make_current()
         if self._ctx is not None:
@@ -65,7 +67,9 @@ class CameraRig:
         self._geom_instance = geom_instance
         self._near = float(model.vis.map.znear * model.stat.extent)
         self._far = float(model.vis.map.zfar * model.stat.extent)
+        self._site_class, self._site_instance = site_class, site_instance
         self._geom_type = int(mj.mjtObj.mjOBJ_GEOM)  # ints: comparing to the enum is ~300x slower
+        self._site_type = int(mj.mjtObj.mjOBJ_SITE)
 
     def intrinsics(self, name: str) -> np.ndarray:
         fovy = float(self.model.cam_fovy[self.model.camera(name).id])
@@ -130,6 +134,9 @@ class CameraRig:
             if g.segid >= 0 and g.objtype == self._geom_type:
                 cls_of[g.segid + 1] = self._geom_class[g.objid]
                 inst_of[g.segid + 1] = self._geom_instance[g.objid]
+            elif g.segid >= 0 and g.objtype == self._site_type and self._site_class is not None:
+                cls_of[g.segid + 1] = self._site_class[g.objid]
+                inst_of[g.segid + 1] = self._site_instance[g.objid]
         seg_id = np.minimum(seg_id, n)
         return cls_of[seg_id], inst_of[seg_id]
 

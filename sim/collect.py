@@ -13,7 +13,7 @@ import os
 import pickle
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -23,7 +23,7 @@ from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
 from sim.env import check_resolution, make_env
 from sim.recording import DatasetWriter, EpisodeRecord, record_episode
 from sim.seeds import episode_seed
-from sim.tasks import check_scene, check_task
+from sim.tasks import check_scene, check_task, suite_of_task, task_list
 
 
 @dataclass
@@ -40,7 +40,8 @@ class CollectConfig:
 
     def __post_init__(self):
         self.out = Path(self.out)
-        check_task(self.task)
+        for task in task_list(self.task):
+            check_task(task)
         check_scene(self.scene)
         if self.episodes <= 0:
             raise ValueError(f"episodes ({self.episodes}) must be positive")
@@ -60,6 +61,7 @@ class CollectSummary:
     failed: int
     steps: int
     seconds: float
+    per_task: dict[str, tuple[int, int]] = field(default_factory=dict)  # task -> (kept, failed)
 
     @property
     def episodes_per_s(self) -> float:
@@ -230,47 +232,61 @@ def _records(cfg: CollectConfig, start: int):
 
 
 def collect(cfg: CollectConfig, progress: Callable[[int, int], None] | None = None) -> CollectSummary:
-    """Collect cfg.episodes successful expert episodes into cfg.out.
+    """Collect cfg.episodes successful expert episodes into cfg.out (cfg.episodes of each task of a
+    task set, such as metaworld/mt10, one task after the other, into the one file).
 
-    progress(kept, failed) is called after every episode (the CLI draws its bar with it).
-    A full disk raises DiskFull with the space the whole collection needs (estimated from the
-    episodes written) and leaves cfg.out as it was; a second collection into cfg.out while this
-    one runs is refused with OutputBusy.
+    progress(kept, failed) is called after every episode (the CLI draws its bar with it), with the
+    counts over the whole collection. A full disk raises DiskFull with the space the whole
+    collection needs (estimated from the episodes written) and leaves cfg.out as it was; a second
+    collection into cfg.out while this one runs is refused with OutputBusy.
     """
     t0 = time.perf_counter()
-    kept = failed = steps = 0
+    tasks = task_list(cfg.task)
+    total = {"kept": 0, "failed": 0, "steps": 0}
+    per_task: dict[str, tuple[int, int]] = {}
     opened: list[DatasetWriter] = []
     try:
-        with DatasetWriter(cfg.out, cfg.resolution, CAMERAS, mode=cfg.mode) as writer:
+        with DatasetWriter(cfg.out, cfg.resolution, CAMERAS, mode=cfg.mode, suite=suite_of_task(tasks[0])) as writer:
             opened.append(writer)
-            done_before = writer.existing_indices(cfg.task, cfg.scene, cfg.seed)
-            start = max(done_before) + 1 if done_before else 0
-            records = _records(cfg, start)
-            try:
-                for index, rec in records:
-                    raise_if_interrupted()
-                    if rec.success:
-                        writer.add(rec)
-                        kept += 1
-                        steps += rec.num_samples
-                    else:
-                        failed += 1
-                    if progress is not None:
-                        progress(kept, failed)
-                    if kept >= cfg.episodes:
-                        break
-                    if kept + failed >= cfg.max_attempts:
-                        raise RuntimeError(
-                            f"the expert succeeded in only {kept} of {kept + failed} episodes of "
-                            f"{cfg.task}/{cfg.scene}; stopping before {cfg.episodes} were collected")
-            finally:
-                records.close()
+            for task in tasks:
+                per_task[task] = _collect_task(replace(cfg, task=task), writer, total, progress)
             path = writer.close()
     except DiskFull as e:  # the writer has removed its file: what is free now is what the user has
         per_episode = opened[0].bytes_per_episode() if opened else None
         if per_episode is None:
             raise e.replace(free=free_space(cfg.out)) from None
-        needed = int(opened[0].start_size + per_episode * cfg.episodes)
+        wanted = cfg.episodes * len(tasks)
+        needed = int(opened[0].start_size + per_episode * wanted)
         raise e.replace(needed=needed, free=free_space(cfg.out),
-                        what=f"{cfg.episodes} episodes of about {human_bytes(per_episode)}") from None
-    return CollectSummary(path, kept, failed, steps, time.perf_counter() - t0)
+                        what=f"{wanted} episodes of about {human_bytes(per_episode)}") from None
+    return CollectSummary(path, total["kept"], total["failed"], total["steps"], time.perf_counter() - t0, per_task)
+
+
+def _collect_task(cfg: CollectConfig, writer: DatasetWriter, total: dict, progress) -> tuple[int, int]:
+    """cfg.episodes successful episodes of the one task cfg.task into `writer`; (kept, failed)."""
+    kept = failed = 0
+    done_before = writer.existing_indices(cfg.task, cfg.scene, cfg.seed)
+    start = max(done_before) + 1 if done_before else 0
+    records = _records(cfg, start)
+    try:
+        for index, rec in records:
+            raise_if_interrupted()
+            if rec.success:
+                writer.add(rec)
+                kept += 1
+                total["kept"] += 1
+                total["steps"] += rec.num_samples
+            else:
+                failed += 1
+                total["failed"] += 1
+            if progress is not None:
+                progress(total["kept"], total["failed"])
+            if kept >= cfg.episodes:
+                break
+            if kept + failed >= cfg.max_attempts:
+                raise RuntimeError(
+                    f"the expert succeeded in only {kept} of {kept + failed} episodes of "
+                    f"{cfg.task}/{cfg.scene}; stopping before {cfg.episodes} were collected")
+    finally:
+        records.close()
+    return kept, failed

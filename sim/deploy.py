@@ -24,7 +24,7 @@ import numpy as np
 from geosem_common.lifetime import remove_stale_partials
 from geosem_common.outputs import write_atomic
 from geosem_common.policy import reset_policy
-from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
+from geosem_common.schema import CAMERAS, CLASS_NAMES, DEFAULT_RESOLUTION, GEOSEM
 from sim.env import CONTROL_HZ, make_env
 from sim.loop import LoopHooks, run_loop
 from sim.policy_server import limit_threads
@@ -80,12 +80,13 @@ class DeployLogger:
         self.intrinsics: dict[str, np.ndarray] = {}
         self._cameras_logged = False
 
-    def start(self, task: str, scene: str, seed: int, instruction: str, policy: str, intrinsics=None) -> None:
+    def start(self, task: str, scene: str, seed: int, instruction: str, policy: str, intrinsics=None,
+              class_names: tuple[str, ...] = CLASS_NAMES) -> None:
         if not self.enabled:
             return
         rr = self.rr
         self.intrinsics = {c: np.asarray(k, np.float64) for c, k in (intrinsics or {}).items()}
-        log_class_table(self.rec)
+        log_class_table(self.rec, names=class_names)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)  # robot base frame
         text = f"task: {task}  scene: {scene}  seed: {seed}\npolicy: {policy}\ninstruction: {instruction}"
         self.rec.log("episode", rr.TextDocument(text), static=True)
@@ -278,7 +279,7 @@ class _ControlLoop(LoopHooks):
         if self.logger is not None:
             r = self.report
             self.logger.start(r.task, r.scene, r.seed, str(self.env.instruction), self.label,
-                              getattr(self.env, "intrinsics", None))
+                              getattr(self.env, "intrinsics", None), getattr(self.env, "suite", GEOSEM).class_names)
             self.logger.observation(0, hz, obs)
         self.next_tick = self.clock()
 

@@ -14,12 +14,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geosem_common.schema import (ACTION_DIM, CAMERAS, DEFAULT_RESOLUTION, IMAGE_MODALITIES, MAX_RESOLUTION,
-                                  MIN_RESOLUTION)
+from geosem_common.schema import (ACTION_DIM, CAMERAS, DEFAULT_RESOLUTION, GEOSEM, IMAGE_MODALITIES,
+                                  MAX_RESOLUTION, MIN_RESOLUTION)
 from sim import scene as S
 from sim.camera import CameraRig
 from sim.experts import make_expert
 from sim.robot import FINGER_MAX, HOME_QPOS, PandaKinematics, rot6d, rot6d_to_matrix
+from sim.metaworld_suite import is_metaworld
 from sim.tasks import TASKS, Episode, check_scene, check_task, inside_container, sample_episode
 
 CONTROL_HZ = 10.0
@@ -55,6 +56,8 @@ class EnvConfig:
     def __post_init__(self):
         check_task(self.task)
         check_scene(self.scene)
+        if is_metaworld(self.task) and self.scene != "base":
+            raise ValueError(f"{self.task} has one scene, base (got {self.scene!r})")
         check_resolution(self.resolution)
         bad = [c for c in self.cameras if c not in CAMERAS]
         if bad or not self.cameras:
@@ -67,6 +70,9 @@ class EnvConfig:
 
 class PandaEnv:
     """A task of the suite in MuJoCo; rebuilds its scene at every reset."""
+
+    suite = GEOSEM
+    action_dim = ACTION_DIM
 
     def __init__(self, config: EnvConfig):
         import mujoco  # lazily: the CLI and the task listing import this module without a renderer
@@ -229,6 +235,12 @@ class PandaEnv:
         obs["instruction"] = self.episode.instruction
         return obs
 
+    def watch(self):
+        """What the episode loop keeps of the objects, to say why an episode failed (sim.outcome)."""
+        from sim.outcome import EpisodeWatch
+
+        return EpisodeWatch.start(self)
+
     def expert(self):
         """The scripted expert for the current episode (privileged: it reads the simulator state)."""
         self._require_episode()
@@ -250,5 +262,11 @@ class PandaEnv:
 
 def make_env(task: str, scene: str = "base", resolution: int = DEFAULT_RESOLUTION,
              cameras: tuple[str, ...] = CAMERAS,
-             modalities: tuple[str, ...] = ("rgb", "depth", "seg", "instance")) -> PandaEnv:
-    return PandaEnv(EnvConfig(task, scene, resolution, tuple(cameras), tuple(modalities)))
+             modalities: tuple[str, ...] = ("rgb", "depth", "seg", "instance")):
+    """A PandaEnv for our tasks, a MetaWorldEnv (sim/metaworld_suite.py) for metaworld/<task>."""
+    config = EnvConfig(task, scene, resolution, tuple(cameras), tuple(modalities))
+    if is_metaworld(task):
+        from sim.metaworld_suite import MetaWorldEnv
+
+        return MetaWorldEnv(config)
+    return PandaEnv(config)

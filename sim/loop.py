@@ -23,7 +23,7 @@ from geosem_common.lifetime import raise_if_interrupted
 from geosem_common.policy import actions_to_execute, is_expert, reset_policy
 from geosem_common.schema import ACTION_DIM, STATE_KEYS
 from sim.env import SimulationDiverged
-from sim.outcome import EpisodeWatch, Reason, classify
+from sim.outcome import Reason
 
 
 class Failure(StrEnum):
@@ -76,12 +76,12 @@ class LoopResult:
     env_s: float = 0.0  # inside reset and step (physics, IK, rendering)
 
 
-def _as_chunk(actions) -> np.ndarray:
+def _as_chunk(actions, action_dim: int = ACTION_DIM) -> np.ndarray:
     chunk = np.asarray(actions, dtype=np.float32)
     if chunk.ndim == 1:
         chunk = chunk[None]  # a single action is a chunk of one
-    if chunk.ndim != 2 or chunk.shape[0] < 1 or chunk.shape[1] != ACTION_DIM:
-        raise ValueError(f"policy returned an action chunk of shape {chunk.shape}, expected (n, {ACTION_DIM})")
+    if chunk.ndim != 2 or chunk.shape[0] < 1 or chunk.shape[1] != action_dim:
+        raise ValueError(f"policy returned an action chunk of shape {chunk.shape}, expected (n, {action_dim})")
     return chunk
 
 
@@ -118,7 +118,7 @@ def run_loop(
     result.env_s += clock() - t0
     actor = env.expert() if is_expert(policy) else policy
     reset_policy(actor, seed)
-    watch = EpisodeWatch.start(env)
+    watch = env.watch()
     hooks.started(obs, actor)
 
     queue: list[np.ndarray] = []
@@ -129,7 +129,7 @@ def run_loop(
         hooks.tick(step)
         if not queue:
             t0 = clock()
-            chunk = _as_chunk(actor.act(obs))
+            chunk = _as_chunk(actor.act(obs), env.action_dim)
             result.act_s.append(clock() - t0)
             if not np.all(np.isfinite(chunk)):
                 result.failure = Failure.NON_FINITE_ACTIONS
@@ -163,5 +163,5 @@ def run_loop(
             result.failure, result.message = Failure.NO_SUCCESS, str(Failure.NO_SUCCESS)
     result.close_offset = watch.close_offset
     if result.failure is not None:
-        result.reason = classify(env, watch, diverged=result.failure in (Failure.DIVERGED, Failure.NON_FINITE_ACTIONS))
+        result.reason = watch.classify(env, diverged=result.failure in (Failure.DIVERGED, Failure.NON_FINITE_ACTIONS))
     return result

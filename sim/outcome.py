@@ -70,6 +70,10 @@ class EpisodeWatch:
             if i not in self.lifted and env.object_pos(i)[2] > self.rest_z[i] + LIFT_HEIGHT:
                 self.lifted.add(i)
 
+    def classify(self, env, diverged: bool = False) -> Reason:
+        """`classify` with this watch."""
+        return classify(env, self, diverged)
+
     def held(self, env, i: int) -> bool:
         """Object i is in the hand now: off the table and touching a finger."""
         return env.object_pos(i)[2] > self.rest_z[i] + LIFT_HEIGHT and env.touching_fingers(i)

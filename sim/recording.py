@@ -21,7 +21,6 @@ from geosem_common import schema
 from geosem_common.lifetime import partial_path, remove_stale_partials
 from geosem_common.outputs import DiskFull, OutputLock, disk_writes, full_disk_errno
 from geosem_common.policy import EXPERT
-from sim.env import CONTROL_HZ
 from sim.loop import LoopHooks, run_loop
 
 IMAGE_KEYS = ("rgb", "depth", "seg", "instance")
@@ -176,11 +175,13 @@ class DatasetWriter:
     disk raises DiskFull, with the temporary file removed and PATH as it was.
     """
 
-    def __init__(self, path: str | Path, resolution: int, cameras: tuple[str, ...], mode: str = "w"):
+    def __init__(self, path: str | Path, resolution: int, cameras: tuple[str, ...], mode: str = "w",
+                 suite: schema.Suite = schema.GEOSEM):
         if mode not in ("w", "a"):
             raise ValueError(f"mode must be 'w' or 'a', got {mode!r}")
         self.path = Path(path)
         self.mode = mode
+        self.suite = suite
         self.lock = OutputLock(self.path, "geosem collect").acquire()
         self.guard = self.file = None
         try:
@@ -202,6 +203,9 @@ class DatasetWriter:
                 raise schema.SchemaError(
                     f"{self.path} has schema version {info.schema_version} (depth without a channel axis, no "
                     f"rewards); appending needs version {schema.SCHEMA_VERSION}: collect into a new file")
+            if info.suite != self.suite.name:
+                raise schema.SchemaError(f"{self.path} holds {info.suite} episodes; this collection records "
+                                         f"{self.suite.name} ones: collect into a new file")
             if info.resolution != self.resolution or info.cameras != self.cameras:
                 raise schema.SchemaError(
                     f"{self.path} has resolution {list(info.resolution)} and cameras {list(info.cameras)}, "
@@ -279,7 +283,7 @@ class DatasetWriter:
         rewards[-1] = float(rec.success)
         g.create_dataset("rewards", data=rewards)
         obs = g.create_group("obs")
-        expected = schema.obs_keys(self.cameras)
+        expected = schema.obs_keys(self.cameras, self.suite)
         for key, dtype in expected.items():
             if key not in rec.obs:
                 continue
@@ -304,14 +308,17 @@ class DatasetWriter:
         a["cameras"] = json.dumps(list(self.cameras))
         a["intrinsics"] = json.dumps(self._intrinsics or {})
         a["resolution"] = json.dumps(list(self.resolution))
-        a["class_names"] = json.dumps(list(schema.CLASS_NAMES))
-        a["control_hz"] = float(CONTROL_HZ)
-        a["action_convention"] = schema.ACTION_CONVENTION
-        a["action_dim"] = schema.ACTION_DIM
-        a["state_keys"] = json.dumps(list(schema.STATE_KEYS))
+        suite = self.suite
+        if suite is not schema.GEOSEM:  # a file without the attribute is ours (older files included)
+            a["suite"] = suite.name
+        a["class_names"] = json.dumps(list(suite.class_names))
+        a["control_hz"] = float(suite.control_hz)
+        a["action_convention"] = suite.action_convention
+        a["action_dim"] = suite.action_dim
+        a["state_keys"] = json.dumps(list(suite.state_keys))
         episodes = [self.data[f"demo_{i}"].attrs for i in range(self.count)]
         a["env_args"] = schema.env_args([e["task"] for e in episodes], [e["variant"] for e in episodes],
-                                        CONTROL_HZ, self.cameras, self.resolution)
+                                        suite.control_hz, self.cameras, self.resolution)
         a["total"] = int(self.total_steps)
         self._write_masks()
         a["total_steps"] = int(self.total_steps)

@@ -180,10 +180,34 @@ TASKS: dict[str, TaskSpec] = {
 
 
 def check_task(name: str) -> str:
-    """The task name itself, or a ValueError that names the tasks there are."""
+    """The task name itself, or a ValueError that names the tasks there are (ours, or
+    metaworld/<task>: sim/metaworld_suite.py)."""
+    from sim.metaworld_suite import TASKS as METAWORLD_TASKS, is_metaworld
+
+    if is_metaworld(name):
+        if name.split("/", 1)[1] not in METAWORLD_TASKS:
+            raise ValueError(f"unknown Meta-World task {name!r}; `geosem collect --list` lists them")
+        return name
     if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; expected one of {', '.join(TASKS)}")
+        raise ValueError(f"unknown task {name!r}; expected one of {', '.join(TASKS)} or metaworld/<task>")
     return name
+
+
+def task_list(name: str) -> list[str]:
+    """A task, or a task set (metaworld/mt10, metaworld/mt50), as the list of its tasks."""
+    from sim.metaworld_suite import TASK_SETS, expand, is_metaworld
+
+    if is_metaworld(name) and name.split("/", 1)[1] in TASK_SETS:
+        return expand(name)
+    return [name]
+
+
+def suite_of_task(name: str):
+    """The schema.Suite a task's episodes are recorded in."""
+    from geosem_common.schema import GEOSEM, METAWORLD
+    from sim.metaworld_suite import is_metaworld
+
+    return METAWORLD if is_metaworld(check_task(name)) else GEOSEM
 
 
 def check_scene(name: str) -> str:

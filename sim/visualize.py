@@ -37,13 +37,15 @@ CLASS_COLORS = (
 assert len(CLASS_COLORS) == len(CLASS_NAMES)
 
 ACTION_LABELS = ("x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21", "gripper")
+METAWORLD_ACTION_LABELS = ("dx", "dy", "dz", "gripper_effort")  # schema.METAWORLD
 
 
-def log_class_table(rec, path: str = "/") -> None:
-    """Class names and colours for every segmentation image logged below `path` (static)."""
+def log_class_table(rec, path: str = "/", names: tuple[str, ...] = CLASS_NAMES) -> None:
+    """Class names (a suite's table; ours by default) and colours for every segmentation image
+    logged below `path` (static)."""
     import rerun as rr
 
-    infos = [rr.AnnotationInfo(id=i, label=name, color=CLASS_COLORS[i]) for i, name in enumerate(CLASS_NAMES)]
+    infos = [rr.AnnotationInfo(id=i, label=name, color=CLASS_COLORS[i]) for i, name in enumerate(names)]
     rec.log(path, rr.AnnotationContext(infos), static=True)
 
 
@@ -85,13 +87,16 @@ def log_action(rec, action: np.ndarray, prefix: str = "action") -> None:
     """One action in the schema convention, one scalar curve per component."""
     import rerun as rr
 
-    for label, v in zip(ACTION_LABELS, np.asarray(action, np.float64).reshape(-1)):
+    action = np.asarray(action, np.float64).reshape(-1)
+    labels = METAWORLD_ACTION_LABELS if len(action) == len(METAWORLD_ACTION_LABELS) else ACTION_LABELS
+    for label, v in zip(labels, action):
         rec.log(f"{prefix}/{label}", rr.Scalars(v))
 
 
-def log_episode(rec, demo, intrinsics: dict, resolution: tuple[int, int], cameras=CAMERAS) -> int:
+def log_episode(rec, demo, intrinsics: dict, resolution: tuple[int, int], cameras=CAMERAS,
+                class_names: tuple[str, ...] = CLASS_NAMES) -> int:
     """Log a dataset episode (an h5py group demo_<i>) step by step; returns the number of steps."""
-    log_class_table(rec)
+    log_class_table(rec, names=class_names)
     log_cameras(rec, intrinsics, resolution)
     obs_group = demo["obs"]
     actions = demo["actions"][()]
@@ -125,7 +130,7 @@ def write_dataset_episode(info: DatasetInfo, index: int, rrd: str | Path) -> int
     name = info.episodes[index]
     try:
         with h5py.File(info.path, "r") as f:
-            steps = log_episode(rec, f["data"][name], info.intrinsics, info.resolution, info.cameras)
+            steps = log_episode(rec, f["data"][name], info.intrinsics, info.resolution, info.cameras, info.class_names)
         rec.flush()
         data = stream.read(flush=True)
     except OSError as e:  # h5py's error for a chunk that fails to decompress or its checksum

@@ -586,7 +586,8 @@ def test_workers_beyond_the_cores_are_capped_with_a_one_line_warning(workspace, 
 
     def collect_run(config):
         ran.append(config.workers)
-        return SimpleNamespace(kept=1, steps=6, failed=0, episodes_per_s=1.0, frames_per_s=6.0, path=config.out)
+        return SimpleNamespace(kept=1, steps=6, failed=0, episodes_per_s=1.0, frames_per_s=6.0, path=config.out,
+                               per_task={})
 
     def evaluate(config, factories, out, **kwargs):
         ran.append(config.workers)

@@ -149,7 +149,7 @@ def test_non_finite_physics_raises(env):
 
 def test_tasks_and_scenes_have_one_check_with_one_sentence():
     assert check_task("pick-pour") == "pick-pour" and check_scene("d") == "d" and check_scene("v2") == "v2"
-    with pytest.raises(ValueError, match=r"^unknown task 'fly'; expected one of easy-pick, multi-pick, multi-goal, pick-pour$"):
+    with pytest.raises(ValueError, match=r"^unknown task 'fly'; expected one of easy-pick, multi-pick, multi-goal, pick-pour or metaworld/<task>$"):
         check_task("fly")
     with pytest.raises(ValueError, match=r"^unknown scene 'b3'; expected one of base, b1, b2, d, v1, v2, v3$"):
         check_scene("b3")

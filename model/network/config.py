@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEFAULT_RESOLUTION, STATE_DIM, STATE_DIMS, STATE_KEYS
+from geosem_common.schema import ACTION_DIM, CAMERAS, CLASS_NAMES, DEFAULT_RESOLUTION, STATE_DIM, STATE_KEYS, SUITES
 
 from .pixel_options import PIXEL_BACKBONES, PIXEL_FUSE, check_pixel_pathway  # noqa: F401 (re-exported)
 from .presets import DEFAULT_PRESET, PRESETS
@@ -287,7 +287,8 @@ class ModelConfig:
     state_height: str = "absolute"
     time_freq_dim: int = 256  # sinusoidal timestep features (Wan: 256)
     rope_theta: float = 10000.0
-    # data layout
+    # data layout: the suite (schema.SUITES) the datasets come from sets the action's and the state's
+    suite: str = "geosem"
     action_dim: int = ACTION_DIM
     state_dim: int = STATE_DIM
     chunk_size: int = 16  # H actions per chunk
@@ -319,11 +320,14 @@ class ModelConfig:
         if self.state_dropout > 0 and self.state_input == "none":
             raise ValueError("state_dropout needs a state input (state_input is 'none')")
         self.state_keys = tuple(self.state_keys)
-        unknown = [k for k in self.state_keys if k not in STATE_KEYS]
+        if self.suite not in SUITES:
+            raise ValueError(f"suite ({self.suite!r}) must be one of {', '.join(SUITES)}")
+        keys = SUITES[self.suite].state_keys
+        unknown = [k for k in self.state_keys if k not in keys]
         if unknown or not self.state_keys or len(set(self.state_keys)) != len(self.state_keys):
             raise ValueError(f"state_keys {list(self.state_keys)} must name distinct parts of the state: "
-                             f"{', '.join(STATE_KEYS)}")
-        if self.state_keys != STATE_KEYS and self.state_input == "none":
+                             f"{', '.join(keys)}")
+        if self.state_keys != keys and self.state_input == "none":
             raise ValueError("state_keys needs a state input (state_input is 'none')")
         check_pixel_pathway(self)
         if self.state_input not in STATE_INPUTS:
@@ -369,25 +373,24 @@ class ModelConfig:
         h, w = self.latent_size
         return (h // self.patch_size, w // self.patch_size)
 
+    def _column_keys(self) -> list[str]:
+        """The key of every column of the state vector (schema.state_vector's layout, the suite's)."""
+        return [k for k, n in SUITES[self.suite].state_dims for _ in range(n)]
+
     @property
     def state_columns(self) -> tuple[int, ...]:
-        """Indices of `state_keys` in the state vector (schema.state_vector's layout)."""
-        spans, start = {}, 0
-        for k in STATE_KEYS:
-            spans[k] = range(start, start + STATE_DIMS[k])
-            start += STATE_DIMS[k]
-        return tuple(c for k in self.state_keys for c in spans[k])
+        """Indices of `state_keys` in the state vector."""
+        return tuple(i for key in self.state_keys for i, k in enumerate(self._column_keys()) if k == key)
 
     @property
     def tcp_columns(self) -> tuple[int, ...]:
         """Indices of ee_pos then ee_rot6d in the state vector (pixel_waypoint_rays reads them)."""
-        names = [k for k in STATE_KEYS for _ in range(STATE_DIMS[k])]
-        return tuple(i for key in ("ee_pos", "ee_rot6d") for i, k in enumerate(names) if k == key)
+        return tuple(i for key in ("ee_pos", "ee_rot6d") for i, k in enumerate(self._column_keys()) if k == key)
 
     @property
     def gripper_column(self) -> int:
         """Index of gripper_opening in the state vector (pixel_relative reads it)."""
-        return [k for k in STATE_KEYS for _ in range(STATE_DIMS[k])].index("gripper_opening")
+        return self._column_keys().index("gripper_opening")
 
     @property
     def tokens_per_frame(self) -> int:

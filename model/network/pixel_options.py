@@ -17,6 +17,9 @@ def check_pixel_pathway(cfg) -> None:
         raise ValueError(f"pixel_fuse ({cfg.pixel_fuse!r}) must be one of {', '.join(PIXEL_FUSE)}")
     if cfg.pixel_backbone not in PIXEL_BACKBONES:
         raise ValueError(f"pixel_backbone ({cfg.pixel_backbone!r}) must be one of {', '.join(PIXEL_BACKBONES)}")
+    if cfg.suite != "geosem" and (cfg.pixel_waypoints or cfg.pixel_relative):
+        raise ValueError(f"pixel_waypoints and pixel_relative read our absolute TCP-pose actions; the {cfg.suite} "
+                         "suite's actions are not poses: train it with `--recipe paper`")
     if cfg.pixel_fuse != "none" and not cfg.pixel_widths:
         raise ValueError("pixel_fuse needs the pixel pathway (pixel_widths)")
     cfg.pixel_seg = float(cfg.pixel_seg)

@@ -52,7 +52,8 @@ class WAMPolicy:
         self.folder = loaded.folder
         self.config = loaded.config
         self.model_cfg = ckpt.model_config(loaded.config, loaded.folder)
-        ckpt.check_layout(loaded.config, self.model_cfg.cameras, schema.ACTION_DIM, schema.STATE_DIM)
+        ckpt.check_layout(loaded.config, self.model_cfg.cameras, self.model_cfg.action_dim, self.model_cfg.state_dim)
+        self.suite = schema.SUITES[self.model_cfg.suite]  # the action and state it was trained on
         self.model, self.has_aux = _build_model(self.model_cfg, loaded.model, loaded.folder)
         self.model.to(self.device).eval()
         self.autoencoder = _build_autoencoder(self.model_cfg, loaded.autoencoder, loaded.folder).to(self.device).eval()
@@ -103,7 +104,7 @@ class WAMPolicy:
         t0 = time.perf_counter()
         inputs = self.encode_observation(observation)
         if noise is None:  # seeded, or (generator None) torch's global RNG
-            noise = torch.randn((1, self.chunk_size, schema.ACTION_DIM), generator=self._gen, device=self.device)
+            noise = torch.randn((1, self.chunk_size, self.model_cfg.action_dim), generator=self._gen, device=self.device)
         if self._plan is None:
             self._plan = self.model.sampling_plan(self.steps, inputs["latent0"].dtype, self.device)
         with torch.inference_mode():
@@ -119,13 +120,13 @@ class WAMPolicy:
         """Observation -> the network's inputs: latent0 (1, C, h, w), state (1, S), text, text_mask,
         the instruction's cross-attention context (GeoSemWAM.instruction_context) and pixels
         (1, 3, H, nW), the mosaic, for a model with a pixel pathway (else None)."""
-        missing = [k for k in schema.STATE_KEYS if k not in observation]
+        missing = [k for k in self.suite.state_keys if k not in observation]
         if missing or "instruction" not in observation:
             raise KeyError(f"observation lacks {missing + ([] if 'instruction' in observation else ['instruction'])}")
         img = observation_mosaic(observation, size=self.model_cfg.image_size, cameras=self.cameras).to(self.device)
         with torch.inference_mode():
             latent0 = self._encode(img)  # (1, C, h, w); img (1, 3, H, nW)
-        state = self.stats.normalize_state(schema.state_vector(observation))[None]  # (1, S)
+        state = self.stats.normalize_state(schema.state_vector(observation, self.suite.state_keys))[None]  # (1, S)
         instruction = str(observation["instruction"])
         text, mask = self.instruction_states(instruction)
         if instruction not in self._contexts:
@@ -150,13 +151,13 @@ class WAMPolicy:
         self._sample = torch.compile(self.model.sample_actions, dynamic=False, options=options)
         h, w = self.model_cfg.image_size
         blank = {f"{c}_rgb": np.zeros((h, w, 3), np.uint8) for c in self.cameras}
-        blank.update({k: np.zeros(schema.STATE_DIMS[k], np.float32) for k in schema.STATE_KEYS}, instruction=_BLANK_INSTRUCTION)
+        blank.update({k: np.zeros(n, np.float32) for k, n in self.suite.state_dims}, instruction=_BLANK_INSTRUCTION)
         t0 = time.perf_counter()
         inputs = self.encode_observation(blank)
         for kv in inputs["context"]["kv"]:  # the instruction's length varies: one graph for all
             for k, v in kv.values():
                 torch._dynamo.mark_dynamic(k, 2), torch._dynamo.mark_dynamic(v, 2)
-        self.predict_chunk(blank, noise=torch.zeros(1, self.chunk_size, schema.ACTION_DIM, device=self.device))
+        self.predict_chunk(blank, noise=torch.zeros(1, self.chunk_size, self.model_cfg.action_dim, device=self.device))
         self.compile_s = time.perf_counter() - t0
         self._contexts.pop(_BLANK_INSTRUCTION, None), self._text.pop(_BLANK_INSTRUCTION, None)
         self._last_inputs, self.last_latency_s = None, None

@@ -82,9 +82,9 @@ def _by_episode(samples: SampleSet) -> dict[str, list[int]]:
 
 def read_observations(path: Path, samples: SampleSet, cameras) -> list[dict]:
     """The policy-protocol observation of every sample (RGB, state, instruction), in order."""
-    keys = [f"{c}_rgb" for c in cameras] + list(schema.STATE_KEYS)
     out: list[dict | None] = [None] * len(samples)
     with h5py.File(path, "r") as f:
+        keys = [f"{c}_rgb" for c in cameras] + list(schema.suite_of(f["data"].attrs).state_keys)
         for ep, idx in _by_episode(samples).items():
             g = f["data"][ep]
             steps = [samples.steps[i] for i in idx]  # increasing: h5py needs sorted indices

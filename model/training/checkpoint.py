@@ -32,7 +32,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from geosem_common.outputs import disk_writes, remove_quietly, write_atomic
-from geosem_common.schema import ACTION_DIM, STATE_DIM, SchemaError
+from geosem_common.schema import SchemaError
 from model.network.config import ModelConfig
 
 CONFIG = "config.json"
@@ -310,7 +310,7 @@ def summary(path: Path) -> Summary:
     verify_checksums(folder, (MODEL, AUTOENCODER))
     config = read_config(folder)
     cfg = model_config(config, folder)
-    check_layout(config, cfg.cameras, ACTION_DIM, STATE_DIM)
+    check_layout(config, cfg.cameras, cfg.action_dim, cfg.state_dim)
     resolution = int(config.get("layout", {}).get("resolution", cfg.image_size)[0])
     return Summary(folder, fingerprint(folder), resolution, int(cfg.chunk_size),
                    str(config.get("variant", cfg.variant)), str(config.get("preset", cfg.preset)), step_of(folder))

@@ -141,8 +141,9 @@ def load_frames(
     with_seg = load_seg and all(i.has_seg for i in infos)
     map_size = aux_map_size(aux_size, len(cameras)) if aux_size is not None else None
     rgb, depth, seg, state, actions, objects, background = [], [], [], [], [], [], []
-    object_ids = [schema.CLASS_IDS[c] for c in schema.OBJECT_CLASSES]
-    background_ids = [schema.CLASS_IDS[c] for c in schema.BACKGROUND_CLASSES]
+    suite = schema.SUITES[infos[0].suite]
+    object_ids = [suite.class_names.index(c) for c in suite.object_classes]
+    background_ids = [suite.class_names.index(c) for c in suite.background_classes]
     starts, lengths, instr_ids, names = [], [], [], []
     instructions: list[str] = []
     offset = 0
@@ -171,7 +172,7 @@ def load_frames(
                                 objects.append(np.isin(s, object_ids))  # (T, H, n*W)
                             if load_background:
                                 background.append(np.isin(s, background_ids))  # (T, H, n*W)
-                        state.append(schema.state_vector({k: obs[k][()] for k in schema.STATE_KEYS}))
+                        state.append(schema.state_vector({k: obs[k][()] for k in suite.state_keys}, suite.state_keys))
                         actions.append(np.asarray(g["actions"][()], np.float32))
                     except OSError as e:
                         raise schema.SchemaError(f"{info.path}: {name} cannot be read ({e}); `geosem dataset check "

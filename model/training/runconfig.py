@@ -376,11 +376,19 @@ def add_layout(cfg: RunConfig) -> RunConfig:
             f"{infos[0].path} has cameras {list(infos[0].cameras)}, but the model expects {list(cfg.model.cameras)}"
         )
     first = infos[0]
+    suite = schema.SUITES[first.suite]
+    if suite.name != cfg.model.suite:  # the data's suite sets the action and the state the model reads
+        keys = suite.state_keys if cfg.model.state_keys == schema.SUITES[cfg.model.suite].state_keys else cfg.model.state_keys
+        try:
+            cfg = dataclasses.replace(cfg, model=dataclasses.replace(
+                cfg.model, suite=suite.name, action_dim=suite.action_dim, state_dim=suite.state_dim, state_keys=keys))
+        except ValueError as e:
+            raise ConfigError(f"{first.path} holds {suite.name} episodes: {e}") from None
     layout = Layout(
         cameras=tuple(first.cameras),
         resolution=tuple(first.resolution),
-        action_dim=schema.ACTION_DIM,
-        state_dim=schema.STATE_DIM,
+        action_dim=suite.action_dim,
+        state_dim=suite.state_dim,
         control_hz=first.control_hz,
         schema_version=first.schema_version,
         episodes=int(sum(len(i.episodes) for i in infos)),

@@ -66,10 +66,12 @@ def validate(model, data: WAMData, cfg, device) -> dict:
             pred = data.stats.unnormalize_actions(pred.float().cpu().numpy())
             true = data.stats.unnormalize_actions(b["actions"].cpu().numpy())
             m = b["action_mask"].cpu().numpy()  # (B, H)
+            # ours: position, rot6d, gripper (closed at 0.5); Meta-World's: a move, gripper effort (closing above 0)
+            g, closed = (9, 0.5) if model.config.suite == "geosem" else (model.config.action_dim - 1, 0.0)
             pos_err += np.linalg.norm(pred[..., 0:3] - true[..., 0:3], axis=-1)[m].sum()
-            rot_err += np.abs(pred[..., 3:9] - true[..., 3:9]).mean(-1)[m].sum()
-            grip_err += np.abs(pred[..., 9] - true[..., 9])[m].sum()
-            grip_acc += ((pred[..., 9] > 0.5) == (true[..., 9] > 0.5))[m].sum()
+            rot_err += np.abs(pred[..., 3:g] - true[..., 3:g]).mean(-1)[m].sum() if g > 3 else 0.0
+            grip_err += np.abs(pred[..., g] - true[..., g])[m].sum()
+            grip_acc += ((pred[..., g] > closed) == (true[..., g] > closed))[m].sum()
             n_act += int(m.sum())
             if model.waypoints() is not None:
                 g, p = _waypoint_errors(model, b, data)

@@ -48,6 +48,7 @@ class WAMData:
     # ((N, 6) normalized grasp and place positions, (N, 2) whether each is ahead) per frame
     # (model/network/waypoints.py), or None
     waypoints: tuple[np.ndarray, np.ndarray] | None = None
+    suite: schema.Suite = schema.GEOSEM  # the datasets' (their action and state)
     with_background: bool = False  # batches carry the current frame's background mask (augmentation)
     with_pixel_seg: bool = False  # and its classes for the pathway's segmentation loss (pixel_seg)
 
@@ -58,8 +59,8 @@ class WAMData:
             **self.stats.to_dict(),
             "latent_mean": self.latent_mean.astype(np.float64).tolist(),
             "latent_std": self.latent_std.astype(np.float64).tolist(),
-            "action_convention": schema.ACTION_CONVENTION,
-            "state_keys": list(schema.STATE_KEYS),
+            "action_convention": self.suite.action_convention,
+            "state_keys": list(self.suite.state_keys),
             "split": {"train": [names[i] for i in self.train_eps], "val": [names[i] for i in self.val_eps]},
         }
 
@@ -171,7 +172,7 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
     data = WAMData(store, spec, norm, latents, text, train_eps, val_eps, need_depth, need_seg,
                    lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths), waypoints=waypoints,
                    with_background=cfg.augment.background > 0 and store.background is not None,
-                   with_pixel_seg=model_cfg.pixel_seg > 0)
+                   with_pixel_seg=model_cfg.pixel_seg > 0, suite=schema.SUITES[model_cfg.suite])
     return data, ae, ae_psnr
 
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from geosem_common.schema import DEFAULT_RESOLUTION
 from sim.env import check_resolution
 from sim.seeds import episode_seed
-from sim.tasks import check_scene, check_task
+from sim.tasks import check_scene, check_task, task_list
 
 
 @dataclass
@@ -27,7 +27,7 @@ class EvalConfig:
     threads: int | None = None  # torch/OpenMP threads per worker; None = the cores shared among workers
 
     def __post_init__(self):
-        self.tasks = tuple(self.tasks)
+        self.tasks = tuple(t for name in self.tasks for t in task_list(name))  # a task set: its tasks
         self.scenes = tuple(self.scenes)
         if not self.tasks:
             raise ValueError("at least one task is needed")

@@ -97,8 +97,11 @@ def _evaluate(config: EvalConfig, policies: dict, out: Path | None, policy_info:
     try:
         if config.workers == 1 or n_jobs <= 1:
             runner = EpisodeRunner(policies, config, video_dir)
-            for job in jobs:
-                finished(runner.run(job))
+            try:
+                for job in jobs:
+                    finished(runner.run(job))
+            finally:
+                runner.close()
         else:
             run_pool(jobs, n_jobs, policies, config, video_dir, finished)
     except KeyboardInterrupt:

@@ -51,6 +51,12 @@ class EpisodeRunner:
             self.envs[key] = make_env(task, scene=scene, resolution=self.config.resolution, modalities=modalities)
         return self.envs[key]
 
+    def close(self) -> None:
+        """Close the environments (their OpenGL contexts), not left to the interpreter's exit."""
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
+
     def run(self, job: EpisodeJob) -> EpisodeRecord:
         frames = [] if (job.video and self.video_dir is not None) else None
         policy = self.policy(job.policy)

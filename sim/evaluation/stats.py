@@ -90,4 +90,33 @@ def summarize(records: Iterable[EpisodeRecord]) -> dict:
         avg = pooled[label].as_dict()
         avg["success_rate"] = float(np.mean([s["success_rate"] for s in stats.values()]))
         out[label] = {"cells": stats, "average": avg}
+        groups = _groups(by_cell)
+        if groups:
+            out[label]["groups"] = groups
+    return out
+
+
+def _groups(by_cell: dict[str, Cell]) -> dict[str, dict]:
+    """Meta-World's cells pooled by DP3's difficulty groups (sim/metaworld_suite.py), each group's
+    rate the mean of its tasks' rates (as the average's), its interval Wilson's on its episodes."""
+    from sim import metaworld_suite as MW
+
+    pooled: dict[str, Cell] = {}
+    rates: dict[str, list[float]] = {}
+    for key, cell in by_cell.items():
+        task = key.rsplit("/", 1)[0]
+        if not MW.is_metaworld(task):
+            continue
+        group = MW.group_of(task)
+        merged = pooled.setdefault(group, Cell())
+        for name in ("n", "successes"):
+            setattr(merged, name, getattr(merged, name) + getattr(cell, name))
+        merged.steps += cell.steps
+        rates.setdefault(group, []).append(cell.successes / cell.n)
+    out = {}
+    for group in MW.GROUPS:
+        if group in pooled:
+            out[group] = pooled[group].as_dict()
+            out[group]["success_rate"] = float(np.mean(rates[group]))
+            out[group]["tasks"] = len(rates[group])
     return out

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+from sim.metaworld_suite import GROUPS
+
+MAX_COLUMNS = 8  # more cells than this, all Meta-World's: the table shows its difficulty groups
+
 
 def column_name(task: str, scene: str) -> str:
     """Paper-style column names: easy-pick, easy-pick-b1, ... (its Table 4)."""
@@ -12,8 +16,12 @@ def column_name(task: str, scene: str) -> str:
 
 def format_table(summary: dict, tasks: Iterable[str], scenes: Iterable[str], labels: Iterable[str]) -> str:
     """Rows: policies; columns: task x scene then the average. Cells: SR% [95% CI]."""
+    labels = list(labels)
     cols = [(t, s) for t in tasks for s in scenes]
-    header = ["policy"] + [column_name(t, s) for t, s in cols] + ["average"]
+    grouped = len(cols) > MAX_COLUMNS and all("groups" in summary.get(label, {}) for label in labels)
+    groups = [g for g in GROUPS if any(g in summary[label]["groups"] for label in labels)] if grouped else []
+    header = ["policy"] + ([f"{g} ({summary[next(iter(labels))]['groups'].get(g, {}).get('tasks', 0)})" for g in groups]
+                           if grouped else [column_name(t, s) for t, s in cols]) + ["average"]
 
     def cell(stats: dict | None, digits: int = 0) -> str:
         # Whole percents in the cells (50 episodes give steps of 2%), one decimal for the average,
@@ -26,7 +34,10 @@ def format_table(summary: dict, tasks: Iterable[str], scenes: Iterable[str], lab
     rows = []
     for label in labels:
         s = summary.get(label, {"cells": {}, "average": None})
-        row = [label] + [cell(s["cells"].get(f"{t}/{sc}")) for t, sc in cols] + [cell(s["average"], 1)]
+        if grouped:  # Meta-World's many tasks by DP3's difficulty groups (per task: eval_info.json)
+            row = [label] + [cell(s["groups"].get(g), 1) for g in groups] + [cell(s["average"], 1)]
+        else:
+            row = [label] + [cell(s["cells"].get(f"{t}/{sc}")) for t, sc in cols] + [cell(s["average"], 1)]
         rows.append(row)
     widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
 
