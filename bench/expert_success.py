@@ -2,6 +2,7 @@
 
     python bench/expert_success.py --episodes 100            # the full table (several minutes)
     python bench/expert_success.py --episodes 20 --tasks easy-pick --scenes base d
+    python bench/expert_success.py --episodes 5 --tasks metaworld/mt50 --scenes base --workers 2
 
 The experts read the simulator state, so the episodes render only a 16x16 third-person RGB frame.
 Prints one row per task, one column per scene, and the failing episode indices.
@@ -34,7 +35,7 @@ def run_cell(task: str, scene: str, episodes: int, seed: int) -> tuple[str, str,
 
 
 def main() -> None:
-    from sim.tasks import SCENES, TASKS
+    from sim.tasks import SCENES, TASKS, task_list
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=100)
@@ -43,6 +44,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1)
     args = p.parse_args()
+    args.tasks = [t for name in args.tasks for t in task_list(name)]  # metaworld/mt50: its 50 tasks
     cells = [(t, s) for t in args.tasks for s in args.scenes]
     results = {}
     with ProcessPoolExecutor(args.workers) as pool:
@@ -53,9 +55,10 @@ def main() -> None:
             print(f"{task}/{scene}: {ok}/{args.episodes} in {secs:.0f} s; failed episodes {failures}", flush=True)
     print()
     print(f"expert success over {args.episodes} episodes (seed {args.seed}, split train)")
-    print(f"{'task':<12}" + "".join(f"{s:>8}" for s in args.scenes))
+    width = max(12, *(len(t) + 1 for t in args.tasks))
+    print(f"{'task':<{width}}" + "".join(f"{s:>8}" for s in args.scenes))
     for t in args.tasks:
-        print(f"{t:<12}" + "".join(f"{100 * results[t, s][0] / args.episodes:7.0f}%" for s in args.scenes))
+        print(f"{t:<{width}}" + "".join(f"{100 * results[t, s][0] / args.episodes:7.0f}%" for s in args.scenes))
 
 
 if __name__ == "__main__":
