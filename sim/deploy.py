@@ -347,6 +347,9 @@ def run_deploy(
     hz = float(getattr(env, "control_hz", CONTROL_HZ))
     report = DeployReport(task, scene, int(seed), False, 0, None, hz, paced=realtime)
     hooks = _ControlLoop(report, logger, int(seed), label, env, warmup, realtime, clock, sleep)
-    result = run_loop(env, seed, policy, n_action_steps, max_steps=max_steps, hooks=hooks, clock=clock)
+    try:
+        result = run_loop(env, seed, policy, n_action_steps, max_steps=max_steps, hooks=hooks, clock=clock)
+    finally:
+        env.close()
     report.success, report.steps, report.failure = result.success, result.steps, result.message
     return report
