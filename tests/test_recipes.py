@@ -125,13 +125,13 @@ def test_an_unknown_recipe_is_refused_in_one_sentence_that_lists_the_names(cli, 
     lines = [line for line in text.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ")
     assert "'fast' is not one of " + ", ".join(repr(n) for n in RECIPES) in lines[0]
-    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, robust-imagenet, robust-height, paper$"):
+    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, robust-imagenet, robust-height, robust-sharp, paper$"):
         resolve_run_config([data], "geosem", "tiny", recipe="fast")
 
 
 def test_cli_choices_and_help_come_from_the_registry():
     assert typing.get_args(train_cli.RecipeName) == tuple(RECIPES)
-    text = runner.invoke(app, ["train", "--help"], env={"COLUMNS": "200"}).output
+    text = runner.invoke(app, ["train", "--help"], env={"COLUMNS": "300"}).output
     flat = " ".join(text.replace("│", " ").split())
     assert "<" + "|".join(RECIPES) + ">" in flat
     assert all(f"{name}, {r.summary}" in flat for name, r in RECIPES.items())
@@ -204,3 +204,4 @@ def test_rays_and_robust_are_the_pathway_recipe_with_their_levers():
     imagenet = RECIPES["robust-imagenet"].overrides
     assert imagenet == {**seg, "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600}
     assert RECIPES["robust-height"].overrides == {**imagenet, "model.state_height": "waypoint"}
+    assert RECIPES["robust-sharp"].overrides == {**RECIPES["robust-height"].overrides, "train.augment_background_sharp": 0.5}

@@ -113,6 +113,16 @@ RECIPES: dict[str, Recipe] = {
         "robust-imagenet, the experts reading the TCP's height above the predicted point (uses the segmentation; 96% on the raised table)",
         {**ROBUST_IMAGENET, "model.state_height": "waypoint"},
     ),
+    # robust-height with half of the random background textures thresholded to two full-contrast
+    # colours (train.augment_background_sharp=0.5: hard edges of random cells, a pattern of no
+    # particular mat; model/training/augment.py). Chosen on the selection scenes (v1, v2, v3: 238
+    # successes of 300 against robust-height's 232). Tiny geosem, seed 0, 200 demos: base 49/50 =
+    # 98% [90, 100], b1 29/50 = 58% [44, 71], b2 18/50 = 36% [24, 50], d 45/50 = 90% [79, 96].
+    "robust-sharp": Recipe(
+        "robust-sharp",
+        "robust-height, half of its random backgrounds sharp two-colour cells (uses the segmentation; 36% on the checker mat)",
+        {**ROBUST_IMAGENET, "model.state_height": "waypoint", "train.augment_background_sharp": 0.5},
+    ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
     # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
     # usually are, and stay near 0% on easy-pick.
