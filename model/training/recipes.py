@@ -117,7 +117,8 @@ RECIPES: dict[str, Recipe] = {
     # colours (train.augment_background_sharp=0.5: hard edges of random cells, a pattern of no
     # particular mat; model/training/augment.py). Chosen on the selection scenes (v1, v2, v3: 238
     # successes of 300 against robust-height's 232). Tiny geosem, seed 0, 200 demos: base 49/50 =
-    # 98% [90, 100], b1 29/50 = 58% [44, 71], b2 18/50 = 36% [24, 50], d 45/50 = 90% [79, 96].
+    # 98% [90, 100], b1 29/50 = 58% [44, 71], b2 18/50 = 36% [24, 50], d 45/50 = 90% [79, 96];
+    # seed 1: 96%, 84%, 50%, 82%.
     "robust-sharp": Recipe(
         "robust-sharp",
         "robust-height, half of its random backgrounds sharp two-colour cells (uses the segmentation; 36% on the checker mat)",
