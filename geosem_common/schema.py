@@ -90,7 +90,6 @@ STATE_DIMS = {"joint_pos": 7, "gripper_opening": 1, "ee_pos": 3, "ee_rot6d": 6}
 STATE_DIM = sum(STATE_DIMS.values())
 
 
-
 @dataclass(frozen=True)
 class Suite:
     """What differs between the task suites a dataset can come from: the action, the robot state,
@@ -105,6 +104,8 @@ class Suite:
     control_hz: float
     object_classes: tuple[str, ...]  # what a task manipulates (OBJECT_CLASSES)
     background_classes: tuple[str, ...]  # the scene behind the task (BACKGROUND_CLASSES)
+    gripper_action: int  # the action's gripper column (its last), closing above gripper_closed
+    gripper_closed: float
 
     @property
     def state_keys(self) -> tuple[str, ...]:
@@ -116,7 +117,7 @@ class Suite:
 
 
 GEOSEM = Suite("geosem", ACTION_DIM, ACTION_CONVENTION, tuple(STATE_DIMS.items()), CLASS_NAMES, 10.0,
-               OBJECT_CLASSES, BACKGROUND_CLASSES)
+               OBJECT_CLASSES, BACKGROUND_CLASSES, 9, 0.5)
 # Meta-World v3 (metaworld 3.1.1, sim/metaworld_suite.py): its own 4-D action, the hand's position and
 # the gripper, one class for everything a task moves or works on and one for the goal marker.
 METAWORLD_CLASS_NAMES = ("background", "table", "robot", "object", "goal")
@@ -124,7 +125,7 @@ METAWORLD = Suite(
     "metaworld", 4,
     "Meta-World's own action: hand xyz displacement in [-1, 1] (x 1 cm per step, world frame), gripper "
     "effort in [-1, 1] (1 closes); 80 Hz (5 physics substeps of 2.5 ms)",
-    (("ee_pos", 3), ("gripper_opening", 1)), METAWORLD_CLASS_NAMES, 80.0, ("object",), ("background", "table"))
+    (("ee_pos", 3), ("gripper_opening", 1)), METAWORLD_CLASS_NAMES, 80.0, ("object",), ("background", "table"), 3, 0.0)
 SUITES = {s.name: s for s in (GEOSEM, METAWORLD)}
 
 

@@ -195,11 +195,9 @@ def check_task(name: str) -> str:
 
 def task_list(name: str) -> list[str]:
     """A task, or a task set (metaworld/mt10, metaworld/mt50), as the list of its tasks."""
-    from sim.metaworld_suite import TASK_SETS, expand, is_metaworld
+    from sim.metaworld_suite import expand, is_metaworld
 
-    if is_metaworld(name) and name.split("/", 1)[1] in TASK_SETS:
-        return expand(name)
-    return [name]
+    return expand(name) if is_metaworld(name) else [name]
 
 
 def suite_of_task(name: str):

@@ -53,6 +53,9 @@ def validate(model, data: WAMData, cfg, device) -> dict:
     grasp_err, place_err = [], []
     n_cls = len(schema.CLASS_NAMES)
     inter, union = np.zeros(n_cls), np.zeros(n_cls)
+    # ours: position, rot6d, gripper; Meta-World's: a move, the gripper effort
+    suite = schema.SUITES[model.config.suite]
+    grip, closed = suite.gripper_action, suite.gripper_closed
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed + 0x7A1)
         for i in range(0, len(starts), cfg.batch_size):
@@ -66,12 +69,10 @@ def validate(model, data: WAMData, cfg, device) -> dict:
             pred = data.stats.unnormalize_actions(pred.float().cpu().numpy())
             true = data.stats.unnormalize_actions(b["actions"].cpu().numpy())
             m = b["action_mask"].cpu().numpy()  # (B, H)
-            # ours: position, rot6d, gripper (closed at 0.5); Meta-World's: a move, gripper effort (closing above 0)
-            g, closed = (9, 0.5) if model.config.suite == "geosem" else (model.config.action_dim - 1, 0.0)
             pos_err += np.linalg.norm(pred[..., 0:3] - true[..., 0:3], axis=-1)[m].sum()
-            rot_err += np.abs(pred[..., 3:g] - true[..., 3:g]).mean(-1)[m].sum() if g > 3 else 0.0
-            grip_err += np.abs(pred[..., g] - true[..., g])[m].sum()
-            grip_acc += ((pred[..., g] > closed) == (true[..., g] > closed))[m].sum()
+            rot_err += np.abs(pred[..., 3:grip] - true[..., 3:grip]).mean(-1)[m].sum() if grip > 3 else 0.0
+            grip_err += np.abs(pred[..., grip] - true[..., grip])[m].sum()
+            grip_acc += ((pred[..., grip] > closed) == (true[..., grip] > closed))[m].sum()
             n_act += int(m.sum())
             if model.waypoints() is not None:
                 g, p = _waypoint_errors(model, b, data)

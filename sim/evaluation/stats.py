@@ -79,44 +79,29 @@ def summarize(records: Iterable[EpisodeRecord]) -> dict:
     interval is Wilson's on the pooled episodes, which is exact when every cell has as many
     episodes, as they do in one call.
     """
+    from sim import metaworld_suite as MW
+
     cells: dict[str, dict[str, Cell]] = {}
     pooled: dict[str, Cell] = {}
+    grouped: dict[str, dict[str, Cell]] = {}  # Meta-World's tasks also pooled by DP3's difficulty groups
     for r in records:
         cells.setdefault(r.policy, {}).setdefault(f"{r.task}/{r.scene}", Cell()).add(r)
         pooled.setdefault(r.policy, Cell()).add(r)
+        if MW.is_metaworld(r.task):
+            grouped.setdefault(r.policy, {}).setdefault(MW.group_of(r.task), Cell()).add(r)
     out = {}
     for label, by_cell in cells.items():
         stats = {k: c.as_dict() for k, c in sorted(by_cell.items())}
         avg = pooled[label].as_dict()
         avg["success_rate"] = float(np.mean([s["success_rate"] for s in stats.values()]))
         out[label] = {"cells": stats, "average": avg}
-        groups = _groups(by_cell)
-        if groups:
-            out[label]["groups"] = groups
-    return out
-
-
-def _groups(by_cell: dict[str, Cell]) -> dict[str, dict]:
-    """Meta-World's cells pooled by DP3's difficulty groups (sim/metaworld_suite.py), each group's
-    rate the mean of its tasks' rates (as the average's), its interval Wilson's on its episodes."""
-    from sim import metaworld_suite as MW
-
-    pooled: dict[str, Cell] = {}
-    rates: dict[str, list[float]] = {}
-    for key, cell in by_cell.items():
-        task = key.rsplit("/", 1)[0]
-        if not MW.is_metaworld(task):
-            continue
-        group = MW.group_of(task)
-        merged = pooled.setdefault(group, Cell())
-        for name in ("n", "successes"):
-            setattr(merged, name, getattr(merged, name) + getattr(cell, name))
-        merged.steps += cell.steps
-        rates.setdefault(group, []).append(cell.successes / cell.n)
-    out = {}
-    for group in MW.GROUPS:
-        if group in pooled:
-            out[group] = pooled[group].as_dict()
-            out[group]["success_rate"] = float(np.mean(rates[group]))
-            out[group]["tasks"] = len(rates[group])
+        if label in grouped:
+            # each group's rate the mean of its cells' rates (as the average's), its interval
+            # Wilson's on its episodes
+            of_group = {g: [s["success_rate"] for k, s in stats.items()
+                            if MW.is_metaworld(k.rsplit("/", 1)[0]) and MW.group_of(k.rsplit("/", 1)[0]) == g]
+                        for g in grouped[label]}
+            out[label]["groups"] = {g: {**grouped[label][g].as_dict(), "tasks": len(of_group[g]),
+                                        "success_rate": float(np.mean(of_group[g]))}
+                                    for g in MW.GROUPS if g in grouped[label]}
     return out

@@ -20,7 +20,7 @@ def format_table(summary: dict, tasks: Iterable[str], scenes: Iterable[str], lab
     cols = [(t, s) for t in tasks for s in scenes]
     grouped = len(cols) > MAX_COLUMNS and all("groups" in summary.get(label, {}) for label in labels)
     groups = [g for g in GROUPS if any(g in summary[label]["groups"] for label in labels)] if grouped else []
-    header = ["policy"] + ([f"{g} ({summary[next(iter(labels))]['groups'].get(g, {}).get('tasks', 0)})" for g in groups]
+    header = ["policy"] + ([f"{g} ({summary[labels[0]]['groups'].get(g, {}).get('tasks', 0)})" for g in groups]
                            if grouped else [column_name(t, s) for t, s in cols]) + ["average"]
 
     def cell(stats: dict | None, digits: int = 0) -> str:
