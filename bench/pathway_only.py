@@ -61,6 +61,8 @@ def main() -> None:
                     help="train.augment_background (reads the recorded segmentation)")
     ap.add_argument("--augment-background-cells", type=int, default=16, help="train.augment_background_cells")
     ap.add_argument("--augment-background-sharp", type=float, default=0.0, help="train.augment_background_sharp")
+    ap.add_argument("--augment-background-camouflage", type=float, default=0.0,
+                    help="train.augment_background_camouflage (reads the recorded segmentation)")
     ap.add_argument("--augment-stream", action="store_true",
                     help="train.augment_stream: the augmented copy beside the clean batch, the mean of both losses")
     ap.add_argument("--from-run", type=Path, metavar="RUN",
@@ -70,7 +72,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     spec = AugmentSpec(args.augment_color, args.augment_color_share, args.augment_conv, args.augment_background,
-                       args.augment_background_cells, args.augment_stream, args.augment_background_sharp)
+                       args.augment_background_cells, args.augment_stream, args.augment_background_sharp,
+                       args.augment_background_camouflage)
     torch.manual_seed(args.seed)
     if args.from_run:
         from model.training import checkpoint as ckpt
@@ -86,7 +89,7 @@ def main() -> None:
                              load_depth=False, load_seg=False, load_objects=objects, load_background=background)
 
     seg_weight = float(cfg.pixel_seg) if not args.from_run else 0.0
-    store = load(args.data, spec.background > 0 or seg_weight > 0, seg_weight > 0)
+    store = load(args.data, spec.background > 0 or seg_weight > 0, seg_weight > 0 or spec.background_camouflage > 0)
     train_eps, val_eps = D.split_episodes(store.num_episodes, 0.1, 0)
     norm = D.compute_stats(store, train_eps)
     half = norm.action_center_half()[1][:3]
@@ -107,13 +110,15 @@ def main() -> None:
         state = torch.from_numpy(norm.normalize_state(st.state[frames]))  # what pixel_waypoint_rays reads
         classes = (torch.from_numpy(np.where(st.background[frames], 0, np.where(st.objects[frames], 1, 2)))
                    if st.objects is not None else None)  # pixel_seg's classes, as data.assemble_batch builds them
-        return pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames]), back, state, classes
+        objects = torch.from_numpy(st.objects[frames]) if st.objects is not None else None
+        return (pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames]), back, state, classes,
+                objects)
 
     def grasp_errors(frames, source=None):
         errs = []
         with torch.no_grad():
             for i in range(0, len(frames), 256):
-                pixels, vec, target, _, _, state, _ = batch(frames[i: i + 256], source)
+                pixels, vec, target, _, _, state, _, _ = batch(frames[i: i + 256], source)
                 pred = enc.encode(pixels, instruction=vec, state=state)[2]
                 errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
         return np.concatenate(errs)
@@ -146,8 +151,8 @@ def main() -> None:
         print(f"{args.from_run}: {report(val)}", flush=True)
     for step in range(1, args.steps + 1):
         enc.train()
-        pixels, vec, target, mask, back, state, classes = batch(rng.choice(train, args.batch_size))
-        aug = augment_pixels(pixels, spec, args.seed, step, len(cfg.cameras), back)
+        pixels, vec, target, mask, back, state, classes, objects = batch(rng.choice(train, args.batch_size))
+        aug = augment_pixels(pixels, spec, args.seed, step, len(cfg.cameras), back, objects)
         seg_losses = [{}, {}]
         seg = classes if seg_weight > 0 else None
         loss = WaypointHead.prediction_loss(enc.encode(aug, instruction=vec, state=state, seg=seg, losses=seg_losses[0])[2],

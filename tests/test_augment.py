@@ -94,15 +94,15 @@ def test_every_variant_sees_the_same_augmented_pixels(data, tmp_path, monkeypatc
     seen: dict[str, list] = {}
     real = A.augment_pixels
 
-    def spy(pixels, spec, seed, step, cameras, background=None):
-        out = real(pixels, spec, seed, step, cameras, background)
+    def spy(pixels, spec, seed, step, cameras, background=None, objects=None):
+        out = real(pixels, spec, seed, step, cameras, background, objects)
         seen.setdefault(variant, []).append(out.clone())
         return out
 
     monkeypatch.setattr(A, "augment_pixels", spy)
     for variant in ("geosem", "plain"):
         cfg = pathway_config(data, variant, steps=3, ae_steps=2, augment_color=0.4, augment_conv=0.5,
-                             augment_background=0.5)
+                             augment_background=0.5, augment_background_camouflage=0.5)
         T.run(tmp_path / variant, cfg, progress=False)
     assert len(seen["geosem"]) == len(seen["plain"]) == 3
     assert all(torch.equal(a, b) for a, b in zip(seen["geosem"], seen["plain"]))
@@ -180,3 +180,37 @@ def test_sharp_textures_are_two_full_colours_and_off_they_draw_as_before():
     with pytest.raises(ValueError, match="augment_background_sharp"):
         AugmentSpec(background=1.0, background_sharp=1.5)
     assert TrainConfig(augment_background=1.0, augment_background_sharp=0.5).augment.background_sharp == 0.5
+
+
+def test_camouflage_gives_the_background_an_object_pixels_colour_and_off_draws_as_before():
+    from model.training.augment import camouflage_colors, generator, random_textures
+    x = torch.rand(4, 3, 8, 8, generator=torch.Generator().manual_seed(0))
+    objects = torch.zeros(4, 1, 8, 8, dtype=torch.bool)
+    objects[0, 0, 2:4, 3:5] = True  # four object pixels in image 0, one in image 1, none in 2 and 3
+    objects[1, 0, 6, 1] = True
+    first = camouflage_colors(x, objects, 1.0, generator(0, 3))
+    candidates = x[0, :, 2:4, 3:5].reshape(3, -1).T  # (4, 3)
+    assert (first[0] - candidates).abs().max(1).values.min() <= 0.08 + 1e-6  # one of its object pixels, jittered
+    assert (first[1] - x[1, :, 6, 1]).abs().max() <= 0.08 + 1e-6
+    assert torch.isnan(first[2:]).all()  # no object pixel: the texture draws both colours
+    assert torch.isnan(camouflage_colors(x, objects, 0.0, generator(0, 3))).all()  # a share of none
+    textures = random_textures(4, 8, 8, generator(0, 4), 4, first=first)
+    assert torch.equal(textures[2:], random_textures(4, 8, 8, generator(0, 4), 4)[2:])
+    given = torch.tensor([0.2, 0.4, 0.6]).expand(20, 3)
+    two = 0
+    for t in random_textures(20, 16, 16, generator(0, 4), 8, sharp=1.0, first=given):
+        colours = torch.unique(t.flatten(1).T, dim=0)  # two colours (one where a single cell fell one side)
+        two += len(colours) == 2
+        assert len(colours) == 1 or (len(colours) == 2 and (colours - given[0]).abs().max(1).values.min() < 1e-6)
+    assert two > 10
+    back = torch.ones(4, 8, 16, dtype=torch.bool)
+    mosaic_objects = torch.zeros(4, 8, 16, dtype=torch.bool)
+    spec = AugmentSpec(background=1.0, background_camouflage=0.5)
+    m = torch.rand(4, 3, 8, 16, generator=torch.Generator().manual_seed(1))
+    a = augment_pixels(m, spec, 0, 5, 2, back, mosaic_objects)
+    assert torch.equal(a, augment_pixels(m, spec, 0, 5, 2, back, mosaic_objects))  # deterministic
+    with pytest.raises(ValueError, match="object masks"):
+        augment_pixels(m, spec, 0, 5, 2, back)
+    with pytest.raises(ValueError, match="augment_background_camouflage"):
+        AugmentSpec(background=1.0, background_camouflage=-0.1)
+    assert TrainConfig(augment_background=1.0, augment_background_camouflage=0.5).augment.background_camouflage == 0.5

@@ -22,7 +22,10 @@ random texture: two colours drawn uniformly from the RGB cube, blended by unifor
 of 1 to `background_cells` cells per side, upsampled bilinearly or by nearest neighbour. With
 `background_sharp` = p, a share p of the textures has its upsampled noise thresholded at a random
 level: the two colours at full contrast in hard-edged patches, so that edges and
-corners as strong as the object's own are everywhere behind it. Nothing of it is drawn from the
+corners as strong as the object's own are everywhere behind it. With `background_camouflage` = q,
+a share q of the textures takes as its first colour that of a task object's pixel in the same view,
+drawn uniformly from the segmentation's object pixels and jittered by up to 0.08 per channel: a background with patches
+of the object's colour, so that colour alone does not find it. Nothing of it is drawn from the
 evaluation scenes' mats. It runs first, so the jitter and the convolution apply on top.
 
 The draws come from their own generator, seeded by (training seed, step): the same step of two
@@ -59,13 +62,14 @@ class AugmentSpec:
     # pathway's waypoint loss only; False: it replaces the batch's pixels.
     stream: bool = False
     background_sharp: float = 0.0  # share of the textures thresholded to two full-contrast colours
+    background_camouflage: float = 0.0  # share of the textures with the objects' own colour as one of theirs
 
     def __post_init__(self):
         if not (math.isfinite(self.color) and 0.0 <= self.color < 1.0):
             raise ValueError(f"augment_color ({self.color}) must be in [0, 1)")
         if not 1 <= self.background_cells <= 256:
             raise ValueError(f"augment_background_cells ({self.background_cells}) must be in [1, 256]")
-        for name in ("color_share", "conv", "background", "background_sharp"):
+        for name in ("color_share", "conv", "background", "background_sharp", "background_camouflage"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"augment_{name} ({v}) must be in [0, 1]")
@@ -121,12 +125,16 @@ def random_conv(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
     return torch.sigmoid(y.reshape(n, c, h, w))
 
 
-def random_textures(n: int, h: int, w: int, g: torch.Generator, max_cells: int = 16, sharp: float = 0.0) -> torch.Tensor:
+def random_textures(n: int, h: int, w: int, g: torch.Generator, max_cells: int = 16, sharp: float = 0.0,
+                    first: torch.Tensor | None = None) -> torch.Tensor:
     """(n, 3, h, w) in [0, 1]: per image two uniform colours blended by upsampled uniform noise on a
     grid of 1 to max_cells cells per side (uniform; bilinear or nearest, at random); a share
     `sharp` of them with the noise thresholded at a level in [0.25, 0.75] (two colours, hard-edged).
-    With sharp 0 the draws are those of before the option existed."""
+    first: (n, 3), the first colour of the images where it is not NaN (drawn otherwise). With sharp
+    0 and no `first` the draws are those of before the options existed."""
     colors = torch.rand(n, 2, 3, generator=g)
+    if first is not None:
+        colors[:, 0] = torch.where(torch.isnan(first), colors[:, 0], first.to(colors))
     cells = torch.randint(1, max_cells + 1, (n, 2), generator=g)
     nearest = torch.rand(n, generator=g) < 0.5
     level = torch.where(torch.rand(n, generator=g) < sharp, 0.25 + 0.5 * torch.rand(n, generator=g), -1.0) if sharp > 0 else None
@@ -141,6 +149,24 @@ def random_textures(n: int, h: int, w: int, g: torch.Generator, max_cells: int =
     return torch.stack(out)
 
 
+def camouflage_colors(views: torch.Tensor, objects: torch.Tensor, share: float, g: torch.Generator) -> torch.Tensor:
+    """(N, 3, H, W) images and (N, 1, H, W) object masks -> (N, 3): for a share of the images the
+    colour of one of their object pixels drawn uniformly, jittered by up to 0.08 per channel; NaN
+    for the others (and for an image with no object pixel)."""
+    n = len(views)
+    pick = _chosen(n, share, g)
+    u = torch.rand(n, generator=g)
+    jitter = (torch.rand(n, 3, generator=g) * 2 - 1) * 0.08
+    flat = objects.reshape(n, -1).to(torch.int64)
+    cums = flat.cumsum(1)  # (N, HW)
+    count = cums[:, -1]
+    k = (u.to(views.device) * count).floor().to(torch.int64).clamp_max((count - 1).clamp_min(0))
+    index = torch.searchsorted(cums, (k + 1)[:, None]).clamp_max(flat.shape[1] - 1)  # the k-th object pixel
+    color = views.reshape(n, 3, -1).gather(2, index[:, None].expand(n, 3, 1))[..., 0]  # (N, 3)
+    keep = (pick.to(views.device) & (count > 0))[:, None]
+    return torch.where(keep, (color + jitter.to(color)).clamp(0.0, 1.0), torch.full_like(color, float("nan")))
+
+
 def _chosen(n: int, share: float, g: torch.Generator) -> torch.Tensor:
     """(n,) bool: which samples a share applies to (each independently with that probability)."""
     return torch.rand(n, generator=g) < share
@@ -153,10 +179,11 @@ def _views(x: torch.Tensor, cameras: int) -> torch.Tensor:
 
 
 def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int, cameras: int = 2,
-                   background: torch.Tensor | None = None) -> torch.Tensor:
+                   background: torch.Tensor | None = None, objects: torch.Tensor | None = None) -> torch.Tensor:
     """(B, 3, H, cameras * W) mosaic in [0, 1] -> the augmented mosaic (a new tensor; the input
     is untouched). background: (B, H, cameras * W) bool, the pixels the background augmentation
-    may replace (needed when it is on). Deterministic in (spec, seed, step, the inputs)."""
+    may replace (needed when it is on); objects: the same for the task objects' pixels (needed by
+    its camouflage). Deterministic in (spec, seed, step, the inputs)."""
     if not spec.active:
         return pixels
     g = generator(seed, step)
@@ -167,8 +194,14 @@ def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int
             raise ValueError("the background augmentation needs the background masks of the frames")
         pick = _chosen(len(out), spec.background, g)
         mask = _views(background[:, None].to(torch.bool), cameras) & pick.to(out.device)[:, None, None, None]
+        first = None
+        if spec.background_camouflage > 0:
+            if objects is None:
+                raise ValueError("the background's camouflage needs the object masks of the frames")
+            first = camouflage_colors(out, _views(objects[:, None].to(torch.bool), cameras),
+                                      spec.background_camouflage, g).cpu()
         out = torch.where(mask, random_textures(len(out), H, W // cameras, g, spec.background_cells,
-                                                        spec.background_sharp).to(out), out)
+                                                spec.background_sharp, first).to(out), out)
     if spec.color > 0 and spec.color_share > 0:
         pick = _chosen(len(out), spec.color_share, g)
         jittered = photometric(out, spec.color, g)  # drawn for every image: the draws stay aligned
@@ -182,8 +215,8 @@ def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int
 
 def augment_batch(batch: dict, spec: AugmentSpec, seed: int, step: int, cameras: int) -> None:
     """A training batch's pixels augmented in place, at its step: they are replaced, or with
-    `spec.stream` joined by the augmented copy `pixels_aug`; its background mask is consumed."""
-    background = batch.pop("background", None)
+    `spec.stream` joined by the augmented copy `pixels_aug`; its background and object masks are consumed."""
+    background, objects = batch.pop("background", None), batch.pop("objects", None)
     if "pixels" in batch and spec.active:
-        aug = augment_pixels(batch["pixels"], spec, seed, step, cameras, background)
+        aug = augment_pixels(batch["pixels"], spec, seed, step, cameras, background, objects)
         batch["pixels_aug" if spec.stream else "pixels"] = aug

@@ -374,13 +374,15 @@ def assemble_batch(
     waypoints: tuple[np.ndarray, np.ndarray] | None = None,
     with_background: bool = False,
     with_pixel_seg: bool = False,
+    with_objects: bool = False,
 ) -> dict[str, np.ndarray]:
     """The batch of docs/architecture.md for windows starting at `starts`, as numpy arrays;
     with_pixels adds the current frame's mosaic (the pixel pathway's input), `waypoints` (the
     per-frame positions (N, 6) and whether each is ahead (N, 2), model/network/waypoints.py) the current
     frame's rows, with_background the current frame's background mask (B, H, nW) bool,
     with_pixel_seg its classes for the pathway's segmentation loss (B, H, nW) int64: 0 the
-    background, 1 an object, 2 the robot (model/network/pixel_encoder.py)."""
+    background, 1 an object, 2 the robot (model/network/pixel_encoder.py), with_objects its task
+    objects' mask (B, H, nW) bool."""
     w = window_index(store, starts, spec)
     cur = np.asarray(starts, np.int64)[:, None]  # (B, 1)
     frames = np.concatenate([cur, w["frames"]], axis=1)  # (B, 1+K)
@@ -402,6 +404,8 @@ def assemble_batch(
         batch["pixels"] = store.rgb[cur[:, 0]].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
     if with_background:
         batch["background"] = store.background[cur[:, 0]]  # (B, H, nW) bool
+    if with_objects:
+        batch["objects"] = store.objects[cur[:, 0]]  # (B, H, nW) bool
     if with_pixel_seg:
         back, obj = store.background[cur[:, 0]], store.objects[cur[:, 0]]
         batch["pixel_seg"] = np.where(back, 0, np.where(obj, 1, 2)).astype(np.int64)  # (B, H, nW)

@@ -75,6 +75,7 @@ class TrainConfig:
     augment_background: float = 0.0
     augment_background_cells: int = 16  # the random textures' finest grid, cells per side
     augment_background_sharp: float = 0.0  # share of the textures thresholded to two full colours
+    augment_background_camouflage: float = 0.0  # share of the textures with the objects' own colour in them
     # True: the augmented pixels are a second stream beside the clean ones, read by the pathway's
     # waypoint loss only (SVEA); False: they replace the batch's pixels.
     augment_stream: bool = False
@@ -109,7 +110,8 @@ class TrainConfig:
     def augment(self) -> AugmentSpec:
         """The augmentation of the pixels (model/training/augment.py)."""
         return AugmentSpec(self.augment_color, self.augment_color_share, self.augment_conv, self.augment_background,
-                           self.augment_background_cells, self.augment_stream, self.augment_background_sharp)
+                           self.augment_background_cells, self.augment_stream, self.augment_background_sharp,
+                           self.augment_background_camouflage)
 
     def __post_init__(self):
         self.betas = tuple(float(b) for b in self.betas)

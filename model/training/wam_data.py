@@ -51,6 +51,7 @@ class WAMData:
     suite: schema.Suite = schema.GEOSEM  # the datasets' (their action and state)
     with_background: bool = False  # batches carry the current frame's background mask (augmentation)
     with_pixel_seg: bool = False  # and its classes for the pathway's segmentation loss (pixel_seg)
+    with_objects: bool = False  # and its object mask (the background augmentation's camouflage)
 
     def stats_dict(self) -> dict:
         """stats.json: normalization of actions, state and latents, and the split."""
@@ -67,7 +68,7 @@ class WAMData:
     def batch(self, starts) -> dict[str, np.ndarray]:
         return D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
                                 self.with_depth, self.with_seg, self.with_pixels, self.waypoints, self.with_background,
-                                self.with_pixel_seg)
+                                self.with_pixel_seg, self.with_objects)
 
     def val_starts(self, n: int) -> np.ndarray:
         """A fixed, evenly spaced set of held-out window starts (the same at every validation)."""
@@ -145,7 +146,8 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
         load_depth=need_depth,
         load_seg=need_seg,
         # stage 1 reads the object masks, and the pathway's segmentation loss them and the background's
-        load_objects=(cfg.ae_weight == "objects" and ae is None) or model_cfg.pixel_seg > 0,
+        load_objects=((cfg.ae_weight == "objects" and ae is None) or model_cfg.pixel_seg > 0
+                      or (cfg.augment.background_camouflage > 0 and bool(model_cfg.pixel_widths))),
         load_background=(cfg.augment.background > 0 and bool(model_cfg.pixel_widths)) or model_cfg.pixel_seg > 0,
     )
     train_eps, val_eps = D.split_episodes(store.num_episodes, cfg.val_fraction, cfg.seed)
@@ -172,7 +174,8 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
     data = WAMData(store, spec, norm, latents, text, train_eps, val_eps, need_depth, need_seg,
                    lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths), waypoints=waypoints,
                    with_background=cfg.augment.background > 0 and store.background is not None,
-                   with_pixel_seg=model_cfg.pixel_seg > 0, suite=schema.SUITES[model_cfg.suite])
+                   with_pixel_seg=model_cfg.pixel_seg > 0, suite=schema.SUITES[model_cfg.suite],
+                   with_objects=cfg.augment.background_camouflage > 0 and store.objects is not None)
     return data, ae, ae_psnr
 
 
