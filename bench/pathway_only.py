@@ -96,7 +96,8 @@ def main() -> None:
 
     def frames_of(store):
         """What `batch` reads from a dataset: (store, episode of each frame, text table, targets, ahead)."""
-        points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length)
+        points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length,
+                                         rotation=cfg.pixel_waypoint_rot)
         episode = np.repeat(np.arange(store.num_episodes), store.episode_length)
         return store, episode, encode_text(store.instructions), normalize_waypoints(points, *norm.action_center_half()), ahead
 

@@ -1,6 +1,7 @@
 """The waypoint targets (model/network/waypoints.py) on the scripted experts' own episodes of the
 longer tasks: multi-goal's grasp and place points come in the instruction's order, each bound to
-its object and container; pick-pour's grasp is the cup and its end the pour beside the bowl."""
+its object and container; pick-pour's grasp is the cup, its end the pour beside the bowl, and the orientation there the
+tilt toward the bowl."""
 
 from __future__ import annotations
 
@@ -72,3 +73,13 @@ def test_pick_pour_waypoints_are_the_cup_and_the_pour_beside_the_bowl():
     assert np.linalg.norm(pour[:2] - start[bowl, :2]) < S.BOWL_RADIUS
     assert pour[2] > start[bowl, 2] + S.BOWL_WALL_HEIGHT + 0.1  # held above the rim to pour
     assert ahead[:, 1].all()
+    # and its orientation: the tilt the expert pours with, to the side of the bowl's it stands on
+    from sim import experts as E
+    from sim.robot import rot6d
+    rotated, _ = waypoint_targets(actions, np.array([0]), np.array([len(actions)]), rotation=True)
+    np.testing.assert_array_equal(rotated[:, :6], points)
+    side = 1.0 if start[bowl, 1] < 0 else -1.0
+    tilt = E.rotx(side * E.POUR_TILT) @ E.rotz(np.pi / 2) @ E.TOP_DOWN
+    np.testing.assert_allclose(rotated[:, 6:], np.tile(rot6d(tilt), (len(actions), 1)), atol=1e-5)
+    wrong = E.rotx(-side * E.POUR_TILT) @ E.rotz(np.pi / 2) @ E.TOP_DOWN  # the other side's tilt
+    assert np.abs(rotated[0, 6:] - rot6d(wrong)).max() > 0.5

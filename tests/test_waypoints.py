@@ -362,3 +362,56 @@ def test_a_checkpoint_that_named_the_training_only_head_otherwise_loads_with_ide
     # its optimizer state follows the earlier parameter order: a resume is refused in one sentence
     with pytest.raises(ckpt.CheckpointError, match="cannot be resumed; its checkpoints still load"):
         ckpt.load_training_state(folder)
+
+
+def test_the_orientation_at_the_place_point_is_a_third_target_ahead_with_it():
+    a = _episode([0, 0, 1, 1, 0, 0])
+    a[:, 3:9] = np.arange(6)[:, None] + np.arange(6)[None] / 10  # each frame's rot6d names it
+    points, ahead = waypoint_targets(a, np.array([0]), np.array([6]))
+    rotated, same = waypoint_targets(a, np.array([0]), np.array([6]), rotation=True)
+    assert rotated.shape == (6, 12)
+    np.testing.assert_array_equal(rotated[:, :6], points)
+    np.testing.assert_array_equal(same, ahead)
+    np.testing.assert_array_equal(rotated[:4, 6:], np.tile(a[4, 3:9], (4, 1)))  # the release's orientation
+    np.testing.assert_array_equal(rotated[4:, 6:], np.tile(a[5, 3:9], (2, 1)))  # after it: the last action's
+    centre, half = np.arange(10, dtype=np.float32), np.full(10, 2.0, np.float32)
+    n = normalize_waypoints(rotated, centre, half)
+    np.testing.assert_allclose(n[:, :6], normalize_waypoints(points, centre, half))
+    np.testing.assert_allclose(n[:, 6:], (rotated[:, 6:] - centre[3:9]) / 2.0)
+    # the loss: the orientation counts as a third waypoint, weighted with the place point
+    from model.network.waypoints import WaypointHead
+    target, pred = torch.zeros(2, 12), torch.zeros(2, 12)
+    pred[:, 6:] = 1.0
+    both = torch.tensor([[True, True], [False, False]])
+    assert WaypointHead.prediction_loss(pred, target, both).item() == pytest.approx(1.0 / 3.0)
+    assert WaypointHead.prediction_loss(pred[:, :6], target[:, :6], both).item() == 0.0
+
+
+def test_a_rotation_head_predicts_and_feeds_twelve_coordinates():
+    torch.manual_seed(0)
+    cfg = config(pixel_widths=WIDTHS, pixel_waypoints=1.0, pixel_waypoint_input=True, pixel_relative=True,
+                 pixel_waypoint_rot=True)
+    model = randomize(GeoSemWAM(cfg), scale=0.05)
+    assert model.pixel_encoder.waypoint_proj.in_features == 12
+    pixels = inputs(cfg)["pixels"]
+    way = model.predict_waypoints(pixels)
+    assert way.shape == (len(pixels), 12)
+    batch = {**make_batch(cfg, B=len(pixels)), "pixels": pixels, "waypoints": torch.rand(len(pixels), 12) * 2 - 1,
+             "waypoints_ahead": torch.ones(len(pixels), 2, dtype=torch.bool)}
+    out = model(batch)
+    assert torch.isfinite(out["way"]) and out["way"] > 0
+    with pytest.raises(ValueError, match="pixel_waypoint_rot needs pixel_waypoints"):
+        config(pixel_widths=WIDTHS, pixel_waypoint_rot=True)
+
+
+def test_a_run_with_the_orientation_target_trains_and_deploys_its_head(tiny_dataset, tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = tiny_config(tiny_dataset, steps=2, ckpt_every=2, ae_steps=2)
+    cfg.model = type(cfg.model).from_dict({**cfg.model.to_dict(), "pixel_widths": WIDTHS, "pixel_waypoints": 1.0,
+                                           "pixel_waypoint_input": True, "pixel_relative": True,
+                                           "pixel_waypoint_rot": True})
+    T.run(run_dir, cfg, progress=False)
+    assert all(r["way"] > 0 for r in wam_records(run_dir))
+    policy = WAMPolicy(run_dir / "export")
+    assert policy.model.config.pixel_waypoint_rot
+    assert policy.act(_observation(tiny_dataset)).shape == (policy.chunk_size, 10)

@@ -245,18 +245,19 @@ class ModelConfig:
     # (`pixel_encoder.waypoint_head`) regresses the episode's next grasp and release positions
     # (from the demo's actions). 0 = off.
     pixel_waypoints: float = 0.0
-    # Whether only the waypoint loss trains the pathway's convolutions and keypoints (ours): the
-    # experts read them without passing their gradients back.
+    # Whether only the waypoint loss trains the pathway's convolutions and keypoints (ours).
     pixel_detach: bool = False
     # Whether the waypoint head's prediction is also an input (ours): one more context token, a
-    # linear map of the six predicted coordinates; the head then belongs to the deployed model.
+    # linear map of the predicted coordinates; the head then belongs to the deployed model.
     pixel_waypoint_input: bool = False
+    # Whether the waypoint head also regresses the commanded orientation (rot6d) at the place point
+    # (ours; pick-pour's tilt), with the positions (model/network/waypoints.py).
+    pixel_waypoint_rot: bool = False
     # Whether the action chunk's positions are offsets from the predicted waypoint (ours): the grasp
     # point while the gripper is open, the place point once closed (model/network/waypoints.py); the
     # prediction adds it back. Needs pixel_waypoint_input.
     pixel_relative: bool = False
-    # Whether the pathway's convolutions are FiLM-conditioned on the instruction (ours), so that
-    # its keypoints can find the object it names among others (model/network/pixel_encoder.py).
+    # Whether the pathway's convolutions are FiLM-conditioned on the instruction (ours; pixel_encoder.py).
     pixel_film: bool = False
     # A route from the world model into the pathway (ours): the pathway's last feature maps,
     # pooled to the token grid, are added to the video expert's current-frame tokens ("add", a
@@ -264,8 +265,7 @@ class ModelConfig:
     # depth and segmentation losses then train the convolutions the keypoints read; inference is
     # still one cached pass. "none": the two meet only in the experts' cross-attention.
     pixel_fuse: str = "none"
-    # The share of the world model's gradient that the fuse passes on into the pathway's
-    # convolutions (its forward pass is unchanged): below 1 the waypoint loss keeps the lead there.
+    # The share of the world model's gradient that the fuse passes on into the pathway's convolutions.
     pixel_fuse_grad: float = 1.0
     # The weight of the pathway's own segmentation loss (ours; a labelled arm: it reads the recorded
     # segmentation): per camera, a 1x1 map of its last feature maps to the current frame's background,

@@ -210,9 +210,9 @@ class PixelEncoder(nn.Module):
         self.proj = nn.ModuleList(nn.Linear(2 * k, dim) for _ in cfg.cameras)
         # The waypoint head (model/network/waypoints.py): training only, unless pixel_waypoint_input
         # makes its prediction one more token (through waypoint_proj).
-        self.waypoint_head = (WaypointHead(len(cfg.cameras) * 2 * k, rays=len(cfg.cameras) if cfg.pixel_waypoint_rays else 0)
-                              if cfg.pixel_waypoints else None)
-        self.waypoint_proj = nn.Linear(6, dim) if cfg.pixel_waypoint_input else None
+        self.waypoint_head = (WaypointHead(len(cfg.cameras) * 2 * k, rays=len(cfg.cameras) if cfg.pixel_waypoint_rays else 0,
+                                           rotation=cfg.pixel_waypoint_rot) if cfg.pixel_waypoints else None)
+        self.waypoint_proj = nn.Linear(12 if cfg.pixel_waypoint_rot else 6, dim) if cfg.pixel_waypoint_input else None
         # pixel_fuse: the last stage's feature maps, pooled to the video expert's token grid, become
         # (or are added to) its current-frame tokens, so that the world model's losses train the
         # convolutions the keypoints read (model/network/wam.py _video_parts).

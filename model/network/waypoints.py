@@ -1,6 +1,7 @@
 """Waypoint supervision of the pixel pathway (ours, not the paper's).
 
     points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length)  # (N, 6) m, (N, 2)
+    points, ahead = waypoint_targets(..., rotation=True)  # (N, 12): and the orientation at the place point
     head = WaypointHead(in_dim)                           # cfg.pixel_waypoints > 0
     loss = head.loss(keypoints, batch["waypoints"], batch["waypoints_ahead"])  # PixelEncoder.encode's keypoints
     loss = WaypointHead.prediction_loss(pred, batch["waypoints"], batch["waypoints_ahead"])  # a prediction made already
@@ -14,7 +15,10 @@ directly, localise the object to about 2 cm on held-out layouts within minutes o
 also asked, at every window, for the episode's next two waypoints: the TCP position of the next
 gripper close (the grasp) and of the release that follows (the place), read from the
 demonstration's own actions, each for as long as it lies ahead. No simulator label is involved:
-every variant has its actions, so `rgb` and `plain` can use it as much as `geosem`.
+every variant has its actions, so `rgb` and `plain` can use it as much as `geosem`. With
+`pixel_waypoint_rot` the head also regresses the commanded orientation (rot6d) at the place
+point: the tilt of pick-pour's pour, whose side depends on where the bowl stands; for a
+pick-and-place, the hand's pose at the release.
 
 The head lives in the pathway (`pixel_encoder.waypoint_head`, whatever the other flags). Like
 the dense heads of the paper it is training only (`GeoSemWAM.training_only_prefixes`), unless
@@ -40,36 +44,46 @@ GRIPPER_CLOSED = 0.5
 GRIPPER_DIM = 9
 
 
-def waypoint_targets(actions: np.ndarray, episode_start: np.ndarray, episode_length: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
+ROT = slice(3, 9)  # the action's rot6d columns (schema convention)
+
+
+def waypoint_targets(actions: np.ndarray, episode_start: np.ndarray, episode_length: np.ndarray,
+                     rotation: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Per frame t: (N, 6) float32 the commanded TCP positions (m, base frame) at the start of the
     first closed-gripper phase that has not ended by t (the grasp) and at its end (the release;
     the episode's last action when the gripper never reopens), and (N, 2) bool whether each is
     still ahead of t. Once the gripper holds the object its grasp point lies in the past and the
     image no longer shows it; after the last release neither is ahead: those entries are masked
-    (their positions are the last phase's, or the episode's last action)."""
-    out = np.empty((len(actions), 6), np.float32)
+    (their positions are the last phase's, or the episode's last action). With `rotation`, (N, 12):
+    then the commanded rot6d at the place point, ahead while the place point is."""
+    out = np.empty((len(actions), 12 if rotation else 6), np.float32)
     ahead = np.zeros((len(actions), 2), bool)
     for start, length in zip(np.asarray(episode_start), np.asarray(episode_length)):
         a = actions[start : start + length]
         closed = a[:, GRIPPER_DIM] >= GRIPPER_CLOSED
         edges = np.diff(closed.astype(np.int8), prepend=0, append=0)
         closes, opens = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # phase k: [closes[k], opens[k])
-        points = np.tile(a[-1, :3], (length, 2))
+        def pair(c: int, o: int) -> np.ndarray:
+            return np.concatenate([a[c, :3], a[o, :3]] + ([a[o, ROT]] if rotation else []))
+
+        points = np.tile(pair(length - 1, length - 1), (length, 1))
         mask = np.zeros((length, 2), bool)
         t = np.arange(length)
         # Walk the phases backwards so that the earliest unfinished phase wins for each frame.
         for c, o in zip(closes[::-1], opens[::-1]):
             before_end = t < o
-            points[before_end] = np.concatenate([a[c, :3], a[min(o, length - 1), :3]])
+            points[before_end] = pair(c, min(o, length - 1))
             mask[before_end] = np.stack([t[before_end] <= c, np.ones(before_end.sum(), bool)], axis=1)
         out[start : start + length], ahead[start : start + length] = points, mask
     return out, ahead
 
 
 def normalize_waypoints(points: np.ndarray, action_center: np.ndarray, action_half: np.ndarray) -> np.ndarray:
-    """(..., 6) metres -> the action normalization's [-1, 1] of the position dims, twice."""
+    """(..., 6) metres -> the action normalization's [-1, 1] of the position dims, twice; (..., 12)
+    also the rot6d's of the last six."""
     c, h = np.tile(action_center[:3], 2), np.tile(action_half[:3], 2)
+    if points.shape[-1] == 12:
+        c, h = np.concatenate([c, action_center[ROT]]), np.concatenate([h, action_half[ROT]])
     return ((points - c) / h).astype(np.float32)
 
 
@@ -79,9 +93,9 @@ OPEN_LEVEL = 0.8
 
 
 def action_reference(way: torch.Tensor, gripper: torch.Tensor) -> torch.Tensor:
-    """(B, 6) normalized grasp and place predictions, (B,) normalized gripper opening -> (B, 3):
+    """(B, 6 or 12) normalized grasp and place predictions, (B,) normalized gripper opening -> (B, 3):
     the grasp point while the gripper is open, the place point while it is closed."""
-    return torch.where((gripper < OPEN_LEVEL)[:, None], way[:, 3:], way[:, :3])
+    return torch.where((gripper < OPEN_LEVEL)[:, None], way[:, 3:6], way[:, :3])
 
 
 def shift_positions(actions: torch.Tensor, reference: torch.Tensor, sign: float) -> torch.Tensor:
@@ -96,7 +110,8 @@ def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
 
 
 class WaypointHead(nn.Module):
-    """(B, n_cameras * 2K) keypoint coordinates -> (B, 6) normalized grasp and place positions.
+    """(B, n_cameras * 2K) keypoint coordinates -> (B, 6) normalized grasp and place positions
+    (with `rotation`, (B, 12): and the rot6d at the place point).
 
     With `rays` (the number of cameras, pixel_waypoint_rays), each camera's keypoints also give
     the image coordinates at which that camera sees the grasp point, and the grasp point is where
@@ -104,9 +119,9 @@ class WaypointHead(nn.Module):
     carries to any table height, where the regression has only seen one. The place point is
     still regressed: while the object is carried it lies beside or behind the wrist camera."""
 
-    def __init__(self, in_dim: int, hidden: int = 256, rays: int = 0):
+    def __init__(self, in_dim: int, hidden: int = 256, rays: int = 0, rotation: bool = False):
         super().__init__()
-        self.net = _mlp(in_dim, hidden, 6)
+        self.net = _mlp(in_dim, hidden, 12 if rotation else 6)
         self.rays = nn.ModuleList(_mlp(in_dim // rays, hidden, 2) for _ in range(rays)) if rays else None
 
     def forward(self, keypoints: torch.Tensor, cameras: torch.Tensor | None = None,
@@ -132,7 +147,11 @@ class WaypointHead(nn.Module):
     @staticmethod
     def prediction_loss(pred: torch.Tensor, target: torch.Tensor, ahead: torch.Tensor) -> torch.Tensor:
         """Squared error per coordinate of a (B, 6) prediction, averaged over the waypoints still
-        ahead (`ahead` (B, 2)); 0 for a batch with none."""
-        err = (pred.float() - target.float()).pow(2).view(-1, 2, 3).mean(-1)  # (B, 2)
+        ahead (`ahead` (B, 2)); 0 for a batch with none. A (B, 12) one's orientation counts as a
+        third waypoint, ahead with the place point."""
+        sq = (pred.float() - target.float()).pow(2)
+        err = sq[:, :6].reshape(-1, 2, 3).mean(-1)  # (B, 2)
         w = ahead.to(err.dtype)
+        if sq.shape[-1] == 12:
+            err, w = torch.cat([err, sq[:, 6:].mean(-1, keepdim=True)], 1), torch.cat([w, w[:, 1:]], 1)
         return (err * w).sum() / w.sum().clamp_min(1.0)

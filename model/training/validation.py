@@ -142,6 +142,6 @@ def _waypoint_errors(model, b: dict, data: WAMData) -> tuple[np.ndarray, np.ndar
     pred = model.predict_waypoints(b["pixels"], model.instruction_vector(b["text"], b["text_mask"]), b["state"])
     pred, true = pred.float().cpu().numpy(), b["waypoints"].cpu().numpy()
     half = data.stats.action_center_half()[1][:3]
-    dist = np.linalg.norm((pred - true).reshape(-1, 2, 3) * half, axis=-1)  # (B, 2), normalized -> metres
+    dist = np.linalg.norm((pred - true)[:, :6].reshape(-1, 2, 3) * half, axis=-1)  # (B, 2), normalized -> metres
     ahead = b["waypoints_ahead"].cpu().numpy()
     return dist[ahead[:, 0], 0], dist[ahead[:, 1], 1]
