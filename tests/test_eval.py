@@ -13,7 +13,7 @@ from sim.evaluation.config import EvalConfig, plan_jobs
 from sim.evaluation.episode import EpisodeRecord, run_episode
 from sim.evaluation.evaluate import evaluate
 from sim.evaluation.log import EvalResumeError
-from sim.evaluation.stats import summarize, wilson_interval
+from sim.evaluation.stats import newcombe_diff, summarize, wilson_interval
 from sim.evaluation.table import format_table
 from sim.loop import Failure
 from sim.seeds import episode_seed, split_of
@@ -374,6 +374,13 @@ def test_table_has_a_row_per_policy_and_the_average(tmp_path):
     lo, hi = wilson_interval(1, 2)
     assert f"50 [{100 * lo:.0f},{100 * hi:.0f}]" in row_b and " 0 [0," in row_b
     assert row_b.split()[-2] == "25.0"  # the average: mean of 50% and 0%
+    # below, the second policy's difference from the first, cell by cell, with Newcombe's interval
+    at = lines.index("difference from ckpt-a, in points [95% Newcombe interval]:")
+    diff_b = lines[at + 1]
+    assert diff_b.startswith("ckpt-b")
+    expected = [newcombe_diff(2, 2, 1, 2), newcombe_diff(1, 2, 0, 2), newcombe_diff(3, 4, 1, 4)]  # base, d, pooled
+    assert diff_b.split()[1:] == [x for d, lo, hi in expected for x in (f"{100 * d:+.0f}", f"[{100 * lo:+.0f},{100 * hi:+.0f}]")]
+    assert "difference from" not in format_table(summary, [TASK], ["base", "d"], ["ckpt-a"])
 
 
 def test_cli_eval_expert_writes_records(tmp_path):

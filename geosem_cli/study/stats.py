@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import statistics
 
-from sim.evaluation.stats import wilson_interval  # the same interval as the eval table
+from sim.evaluation.stats import newcombe_diff, wilson_interval  # noqa: F401 (the eval table's, re-exported)
 
 Z95, Z80 = 1.96, 0.8416  # two-sided 95% test, 80% power
 
@@ -19,17 +19,6 @@ def successes(records: list[dict]) -> tuple[int, int]:
 def median(xs: list[float]) -> float | None:
     """The upper median (an observed value), None for no values."""
     return statistics.median_high(xs) if xs else None
-
-
-def newcombe_diff(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
-    """p2 - p1 and its 95% interval by Newcombe's hybrid score method (from the Wilson intervals)."""
-    p1, p2 = k1 / max(n1, 1), k2 / max(n2, 1)
-    l1, u1 = wilson_interval(k1, n1)
-    l2, u2 = wilson_interval(k2, n2)
-    d = p2 - p1
-    lo = d - math.sqrt((p2 - l2) ** 2 + (u1 - p1) ** 2)
-    hi = d + math.sqrt((u2 - p2) ** 2 + (p1 - l1) ** 2)
-    return d, lo, hi
 
 
 def episodes_needed(p1: float, p2: float) -> int | None:

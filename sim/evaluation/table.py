@@ -1,9 +1,11 @@
-"""The terminal table of an evaluation: policies x (task, scene) cells, then the average."""
+"""The terminal table of an evaluation: policies x (task, scene) cells, then the average; with
+several policies, each one's difference from the first, cell by cell."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable
 
+from sim.evaluation.stats import newcombe_diff
 from sim.metaworld_suite import GROUPS
 
 MAX_COLUMNS = 8  # more cells than this, all Meta-World's: the table shows its difficulty groups
@@ -31,15 +33,23 @@ def format_table(summary: dict, tasks: Iterable[str], scenes: Iterable[str], lab
         lo, hi = stats["ci95"]
         return f"{100 * stats['success_rate']:.{digits}f} [{100 * lo:.0f},{100 * hi:.0f}]"
 
-    rows = []
-    for label in labels:
+    def stats_of(label: str) -> list[dict | None]:
         s = summary.get(label, {"cells": {}, "average": None})
         if grouped:  # Meta-World's many tasks by DP3's difficulty groups (per task: eval_info.json)
-            row = [label] + [cell(s["groups"].get(g), 1) for g in groups] + [cell(s["average"], 1)]
-        else:
-            row = [label] + [cell(s["cells"].get(f"{t}/{sc}")) for t, sc in cols] + [cell(s["average"], 1)]
-        rows.append(row)
-    widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
+            return [s["groups"].get(g) for g in groups] + [s["average"]]
+        return [s["cells"].get(f"{t}/{sc}") for t, sc in cols] + [s["average"]]
+
+    def diff(a: dict | None, b: dict | None) -> str:
+        if not a or not b or not a["episodes"] or not b["episodes"]:
+            return "-"
+        d, lo, hi = newcombe_diff(a["successes"], a["episodes"], b["successes"], b["episodes"])
+        return f"{100 * d:+.0f} [{100 * lo:+.0f},{100 * hi:+.0f}]"
+
+    digits = [1 if grouped else 0] * (len(header) - 2) + [1]
+    rows = [[label] + [cell(st, k) for st, k in zip(stats_of(label), digits)] for label in labels]
+    first = stats_of(labels[0]) if labels else []
+    diffs = [[label] + [diff(a, b) for a, b in zip(first, stats_of(label))] for label in labels[1:]]
+    widths = [max(len(r[i]) for r in [header] + rows + diffs) for i in range(len(header))]
 
     def line(r):
         return "  ".join(x.rjust(w) if i else x.ljust(w) for i, (x, w) in enumerate(zip(r, widths)))
@@ -47,7 +57,11 @@ def format_table(summary: dict, tasks: Iterable[str], scenes: Iterable[str], lab
     rule = "-" * len(line(header))
     n = max((c["episodes"] for s in summary.values() for c in s["cells"].values()), default=0)
     note = f"success rate % [95% Wilson interval], up to {n} episodes per cell"
-    return "\n".join([line(header), rule] + [line(r) for r in rows] + [rule, note] + failure_lines(summary, labels))
+    out = [line(header), rule] + [line(r) for r in rows] + [rule, note]
+    if diffs:  # the pooled episodes' difference: the average's, when every cell has as many episodes
+        out += ["", f"difference from {labels[0]}, in points [95% Newcombe interval]:"]
+        out += [line(r) for r in diffs] + [""]
+    return "\n".join(out + failure_lines(summary, labels))
 
 
 def failure_lines(summary: dict, labels: Iterable[str]) -> list[str]:
