@@ -39,6 +39,7 @@ from model.network.config import make_config  # noqa: E402
 from model.training.overrides import parse_overrides  # noqa: E402
 from model.network.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
 from model.training.wam_data import calibrate_rig, encode_text  # noqa: E402
+from model.network.cameras import rot6d_matrix  # noqa: E402
 from model.network.waypoints import WaypointHead, normalize_waypoints, waypoint_targets  # noqa: E402
 
 PATHWAY = {"image_size": [64, 64], "aux_size": [32, 64], "pixel_widths": [32, 64, 64], "pixel_shift": 2,
@@ -115,13 +116,21 @@ def main() -> None:
         return (pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames]), back, state, classes,
                 objects)
 
-    def grasp_errors(frames, source=None):
+    def grasp_errors(frames, source=None, rotation=False):
+        """The grasp point's distances (m); with `rotation`, the angles (degrees) between the
+        predicted and the demo's orientation at the place point (pixel_waypoint_rot)."""
         errs = []
+        centre, scale = (torch.from_numpy(x[3:9]).float() for x in norm.action_center_half())
         with torch.no_grad():
             for i in range(0, len(frames), 256):
                 pixels, vec, target, _, _, state, _, _ = batch(frames[i: i + 256], source)
                 pred = enc.encode(pixels, instruction=vec, state=state)[2]
-                errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
+                if rotation:
+                    r = [rot6d_matrix(x[:, 6:] * scale + centre) for x in (pred, target)]
+                    cos = ((r[0].transpose(-1, -2) @ r[1]).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+                    errs.append(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).numpy())
+                else:
+                    errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
         return np.concatenate(errs)
 
     train_source = frames_of(store)
@@ -143,6 +152,9 @@ def main() -> None:
         enc.eval()
         e = grasp_errors(val)
         line = f"held-out grasp error median {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}% within 3 cm"
+        if cfg.pixel_waypoint_rot:
+            a = grasp_errors(val, rotation=True)
+            line += f", orientation at the place point {np.median(a):.1f} deg ({100 * np.mean(a < 30):.0f}% within 30)"
         for name, source in others:
             e = grasp_errors(np.flatnonzero(source[-1][:, 0]), source)
             line += f"; {name} {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}%"
