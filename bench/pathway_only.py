@@ -116,22 +116,21 @@ def main() -> None:
         return (pixels, vec, torch.from_numpy(way[frames]).float(), torch.from_numpy(ahead[frames]), back, state, classes,
                 objects)
 
-    def grasp_errors(frames, source=None, rotation=False):
-        """The grasp point's distances (m); with `rotation`, the angles (degrees) between the
-        predicted and the demo's orientation at the place point (pixel_waypoint_rot)."""
-        errs = []
+    def grasp_errors(frames, source=None):
+        """The grasp point's distances (m) and, with pixel_waypoint_rot, the angles (degrees)
+        between the predicted and the demo's orientation at the place point (else None)."""
+        errs, angles = [], []
         centre, scale = (torch.from_numpy(x[3:9]).float() for x in norm.action_center_half())
         with torch.no_grad():
             for i in range(0, len(frames), 256):
                 pixels, vec, target, _, _, state, _, _ = batch(frames[i: i + 256], source)
                 pred = enc.encode(pixels, instruction=vec, state=state)[2]
-                if rotation:
+                errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
+                if cfg.pixel_waypoint_rot:
                     r = [rot6d_matrix(x[:, 6:] * scale + centre) for x in (pred, target)]
                     cos = ((r[0].transpose(-1, -2) @ r[1]).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-                    errs.append(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).numpy())
-                else:
-                    errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
-        return np.concatenate(errs)
+                    angles.append(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).numpy())
+        return np.concatenate(errs), np.concatenate(angles) if angles else None
 
     train_source = frames_of(store)
     ahead = train_source[-1]
@@ -150,13 +149,12 @@ def main() -> None:
     t0 = time.perf_counter()
     def report(val):
         enc.eval()
-        e = grasp_errors(val)
+        e, a = grasp_errors(val)
         line = f"held-out grasp error median {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}% within 3 cm"
-        if cfg.pixel_waypoint_rot:
-            a = grasp_errors(val, rotation=True)
+        if a is not None:
             line += f", orientation at the place point {np.median(a):.1f} deg ({100 * np.mean(a < 30):.0f}% within 30)"
         for name, source in others:
-            e = grasp_errors(np.flatnonzero(source[-1][:, 0]), source)
+            e = grasp_errors(np.flatnonzero(source[-1][:, 0]), source)[0]
             line += f"; {name} {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}%"
         return line
 

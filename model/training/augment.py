@@ -23,9 +23,10 @@ of 1 to `background_cells` cells per side, upsampled bilinearly or by nearest ne
 `background_sharp` = p, a share p of the textures has its upsampled noise thresholded at a random
 level: the two colours at full contrast in hard-edged patches, so that edges and
 corners as strong as the object's own are everywhere behind it. With `background_camouflage` = q,
-a share q of the textures takes as its first colour that of a task object's pixel in the same view,
-drawn uniformly from the segmentation's object pixels and jittered by up to 0.08 per channel: a background with patches
-of the object's colour, so that colour alone does not find it. Nothing of it is drawn from the
+a share q of the textures takes as its first colour that of a task object's pixel in the same
+view, drawn uniformly from the segmentation's object pixels and jittered by up to 0.08 per
+channel: a background with patches of the object's colour, so that colour alone does not find
+it. Nothing of it is drawn from the
 evaluation scenes' mats. It runs first, so the jitter and the convolution apply on top.
 
 The draws come from their own generator, seeded by (training seed, step): the same step of two
