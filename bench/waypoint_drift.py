@@ -6,7 +6,7 @@ For a run whose waypoint head is deployed (`pixel_waypoint_input`), replays the 
 seeds of `eval_info.json` through the evaluation's own loop and prints, per episode, the
 horizontal distances from the target object of: the head's grasp point on the first frame, the
 head's grasp point at the first gripper close, and the TCP at that close; then their heights above
-the object's centre (signed, so that a head that misjudges a table it never saw, scene d, shows
+the object's centre, and that of the position the closing action commands (signed, so that a head that misjudges a table it never saw, scene d, shows
 as a shift here and not in the horizontal error); then the medians over the successes and the
 failures. A head that is right on the first frame but drifts as the arm
 approaches (the gripper hides the object from the third camera; the wrist view alone does not
@@ -38,7 +38,7 @@ class _HeadAtClose(LoopHooks):
 
     def __init__(self, env, policy: WAMPolicy):
         self.env, self.policy = env, policy
-        self.first = self.at_close = self.tcp = None
+        self.first = self.at_close = self.tcp = self.command = None
         self.trace = []  # (TCP, the head's grasp point) per control step until the first close
 
     def _grasp_point(self, obs) -> np.ndarray:
@@ -56,7 +56,7 @@ class _HeadAtClose(LoopHooks):
         if self.first is None:
             self.first = point
         if action[9] >= GRIPPER_CLOSED:
-            self.at_close, self.tcp = point, tcp
+            self.at_close, self.tcp, self.command = point, tcp, np.asarray(action[:3], float).copy()
 
 
 def main(argv=None) -> None:
@@ -91,19 +91,19 @@ def main(argv=None) -> None:
                   f"at {(head[i, 2] - target[2]) * 100:+.1f} cm; at the end the TCP at {(tcp[-1, 2] - target[2]) * 100:+.1f} cm")
             continue
         d = [float(np.linalg.norm((p - target)[:2])) for p in (hook.first, hook.at_close, hook.tcp)]
-        dz = [float(p[2] - target[2]) for p in (hook.at_close, hook.tcp)]
+        dz = [float(p[2] - target[2]) for p in (hook.at_close, hook.tcp, hook.command)]
         rows.append((ok, *d, *dz))
         print(f"seed {r['seed']}: {'succeeded' if ok else 'failed   '}  head on the first frame {d[0] * 100:4.1f} cm, "
               f"head at the close {d[1] * 100:4.1f} cm, TCP at the close {d[2] * 100:4.1f} cm from the object; "
-              f"heights above it: head {dz[0] * 100:+5.1f} cm, TCP {dz[1] * 100:+5.1f} cm")
-    table = np.array(rows, dtype=float).reshape(-1, 6)
+              f"heights above it: head {dz[0] * 100:+5.1f} cm, TCP {dz[1] * 100:+5.1f} cm, commanded {dz[2] * 100:+5.1f} cm")
+    table = np.array(rows, dtype=float).reshape(-1, 7)
     for ok, name in ((1.0, "successes"), (0.0, "failures")):
         sel = table[table[:, 0] == ok]
         if len(sel):
-            first, close, tcp, head_z, tcp_z = np.median(sel[:, 1:], axis=0) * 100
+            first, close, tcp, head_z, tcp_z, cmd_z = np.median(sel[:, 1:], axis=0) * 100
             print(f"{name} ({len(sel)}), medians: head on the first frame {first:.1f} cm, at the close {close:.1f} cm, "
                   f"TCP at the close {tcp:.1f} cm; heights above the object at the close: head {head_z:+.1f} cm, "
-                  f"TCP {tcp_z:+.1f} cm")
+                  f"TCP {tcp_z:+.1f} cm, commanded {cmd_z:+.1f} cm")
 
 
 if __name__ == "__main__":
