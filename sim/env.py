@@ -194,6 +194,15 @@ class PandaEnv:
     def in_container(self, obj: int, container: int) -> bool:
         return inside_container(self.object_pos(obj), self.object_pos(container)) and not self.touching_fingers(obj)
 
+    def goals_met(self) -> tuple[int, int] | None:
+        """(goals whose object lies in its container now, goals), or None for a pour (its success
+        counts balls, not goals)."""
+        self._require_episode()
+        ep = self.episode
+        if ep.cup is not None:
+            return None
+        return sum(self.in_container(g.obj, g.container) for g in ep.goals), len(ep.goals)
+
     def balls_in_bowl(self) -> int:
         ep = self.episode
         bowl = [i for i, o in enumerate(ep.layout.objects) if o.kind == "bowl"][0]

@@ -72,6 +72,7 @@ class LoopResult:
     limit: int
     reason: Reason | None = None  # None on success; what went wrong in the scene (sim.outcome)
     close_offset: float | None = None  # TCP to the nearest target at the first close (m; sim.outcome)
+    goals: tuple[int, int] | None = None  # (goals met at the end, goals): env.goals_met(), where it has them
     act_s: list = field(default_factory=list)  # per policy call, measured around act()
     env_s: float = 0.0  # inside reset and step (physics, IK, rendering)
 
@@ -162,6 +163,8 @@ def run_loop(
         elif not result.success:
             result.failure, result.message = Failure.NO_SUCCESS, str(Failure.NO_SUCCESS)
     result.close_offset = watch.close_offset
+    goals_met = getattr(env, "goals_met", None)
+    result.goals = goals_met() if goals_met is not None else None
     if result.failure is not None:
         result.reason = watch.classify(env, diverged=result.failure in (Failure.DIVERGED, Failure.NON_FINITE_ACTIONS))
     return result

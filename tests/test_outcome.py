@@ -140,3 +140,39 @@ def test_a_grasp_closed_away_from_the_object_shows_its_distance(tmp_path):
         assert abs(r["close_offset_m"] - float(np.linalg.norm((tcp - obj)[:2]))) < 0.01
     median = float(np.median([r["close_offset_m"] for r in records]))
     assert f"missed grasps closed a median {100 * median:.1f} cm from the object" in result.table
+
+
+def test_a_multi_goal_episode_counts_the_goals_it_met():
+    env = small_env("multi-goal")
+
+    def first_goal_only(ex):
+        goal = ex.env.episode.goals[0]
+        yield from pick_and_place(ex, goal.obj, goal.container)
+        yield from ex.hold(30)
+
+    result = run(env, first_goal_only)
+    n = len(env.episode.goals)
+    assert n > 1 and not result.success
+    assert result.goals == (1, n)
+    pour = small_env("pick-pour")
+    pour.reset(episode_seed(0, 0, "train"))
+    assert pour.goals_met() is None  # a pour counts balls, not goals
+
+
+def test_the_table_reports_the_share_of_goals_met():
+    from sim.evaluation.episode import EpisodeRecord
+    from sim.evaluation.stats import summarize
+    from sim.evaluation.table import format_table
+
+    def record(seed, met, goals, task="multi-goal"):
+        return EpisodeRecord(policy="p", task=task, scene="base", index=seed, seed=seed, success=met == goals,
+                             steps=10, failure=None if met == goals else "step limit (10) reached",
+                             goals_met=met, goals=goals)
+
+    records = [record(0, 3, 3), record(1, 1, 3), record(2, 0, 2), record(3, 1, 1, task="easy-pick")]
+    summary = summarize(records)
+    share = summary["p"]["cells"]["multi-goal/base"]["goals_met_share"]
+    assert abs(share - (1 + 1 / 3 + 0) / 3) < 1e-9
+    assert summary["p"]["cells"]["easy-pick/base"]["goals_met_share"] is None  # one goal: success says it all
+    table = format_table(summary, ["multi-goal", "easy-pick"], ["base"], ["p"])
+    assert "goals met per episode, p: multi-goal/base 44%" in table

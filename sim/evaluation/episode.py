@@ -34,6 +34,10 @@ class EpisodeRecord:
     reason: str | None = None  # None on success; what went wrong in the scene (a sim.outcome.Reason)
     # horizontal TCP-to-target distance at the first close command (m); None if it never closed
     close_offset_m: float | None = None
+    # goals met at the episode's end and its goals (multi-goal has several); None for a pour, or
+    # in files written before they were recorded
+    goals_met: int | None = None
+    goals: int | None = None
     instruction: str = ""
     inferences: int = 0
     latency_ms_mean: float | None = None  # per policy call, measured around act()
@@ -112,6 +116,8 @@ def run_episode(
         failure=result.message,
         reason=result.reason.value if result.reason is not None else None,
         close_offset_m=result.close_offset,
+        goals_met=result.goals[0] if result.goals is not None else None,
+        goals=result.goals[1] if result.goals is not None else None,
         instruction=str(getattr(env, "instruction", "")),
         inferences=len(lat_ms),
         latency_ms_mean=float(np.mean(lat_ms)) if lat_ms else None,

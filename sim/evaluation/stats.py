@@ -52,6 +52,7 @@ class Cell:
     failures: dict = field(default_factory=dict)
     reasons: dict = field(default_factory=dict)
     missed_offsets: list = field(default_factory=list)  # close_offset_m of the missed grasps
+    goal_shares: list = field(default_factory=list)  # goals met / goals, of the episodes with several goals
 
     def add(self, r: EpisodeRecord) -> None:
         self.n += 1
@@ -66,6 +67,8 @@ class Cell:
             self.reasons[r.reason] = self.reasons.get(r.reason, 0) + 1
         if r.reason == "missed grasp" and r.close_offset_m is not None:
             self.missed_offsets.append(r.close_offset_m)
+        if r.goals is not None and r.goals > 1 and r.goals_met is not None:
+            self.goal_shares.append(r.goals_met / r.goals)
 
     def as_dict(self) -> dict:
         lo, hi = wilson_interval(self.successes, self.n)
@@ -80,6 +83,8 @@ class Cell:
             "reasons": dict(sorted(self.reasons.items(), key=lambda kv: (-kv[1], kv[0]))),
             "missed_grasp_offset_m_median": (float(statistics.median(self.missed_offsets))
                                              if self.missed_offsets else None),
+            # the mean share of goals met per episode, over the episodes with several goals (multi-goal)
+            "goals_met_share": float(np.mean(self.goal_shares)) if self.goal_shares else None,
         }
 
 

@@ -61,7 +61,19 @@ def format_table(summary: dict, tasks: Iterable[str], scenes: Iterable[str], lab
     if diffs:  # the pooled episodes' difference: the average's, when every cell has as many episodes
         out += ["", f"difference from {labels[0]}, in points [95% Newcombe interval]:"]
         out += [line(r) for r in diffs] + [""]
-    return "\n".join(out + failure_lines(summary, labels))
+    return "\n".join(out + goal_lines(summary, labels) + failure_lines(summary, labels))
+
+
+def goal_lines(summary: dict, labels: Iterable[str]) -> list[str]:
+    """One line per policy with episodes of several goals (multi-goal): the mean share of its
+    goals met per episode, per cell that has them."""
+    out = []
+    for label in labels:
+        cells = summary.get(label, {}).get("cells", {})
+        shares = [f"{k} {100 * c['goals_met_share']:.0f}%" for k, c in cells.items() if c.get("goals_met_share") is not None]
+        if shares:
+            out.append(f"goals met per episode, {label}: " + ", ".join(shares))
+    return out
 
 
 def failure_lines(summary: dict, labels: Iterable[str]) -> list[str]:
