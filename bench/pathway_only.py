@@ -33,12 +33,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from model.training import data as D  # noqa: E402
-from model.training.augment import AugmentSpec, augment_pixels  # noqa: E402
+from model.training.augment import AugmentSpec, augment_pixels, generator  # noqa: E402
+from model.training.recolor import Recolorer  # noqa: E402
 from model.training.autoencoder_stage import mosaic_to_tensor  # noqa: E402
 from model.network.config import make_config  # noqa: E402
 from model.training.overrides import parse_overrides  # noqa: E402
 from model.network.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
-from model.training.wam_data import calibrate_rig, encode_text  # noqa: E402
+from model.training.wam_data import RECOLOR_DRAWS, calibrate_rig, encode_text  # noqa: E402
 from model.network.cameras import rot6d_matrix  # noqa: E402
 from model.network.waypoints import WaypointHead, normalize_waypoints, waypoint_targets  # noqa: E402
 
@@ -64,6 +65,8 @@ def main() -> None:
     ap.add_argument("--augment-background-sharp", type=float, default=0.0, help="train.augment_background_sharp")
     ap.add_argument("--augment-background-camouflage", type=float, default=0.0,
                     help="train.augment_background_camouflage (reads the recorded segmentation)")
+    ap.add_argument("--augment-recolor", type=float, default=0.0,
+                    help="train.augment_recolor: the stream's objects and instruction recoloured (reads the instance ids)")
     ap.add_argument("--augment-stream", action="store_true",
                     help="train.augment_stream: the augmented copy beside the clean batch, the mean of both losses")
     ap.add_argument("--from-run", type=Path, metavar="RUN",
@@ -74,7 +77,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     spec = AugmentSpec(args.augment_color, args.augment_color_share, args.augment_conv, args.augment_background,
                        args.augment_background_cells, args.augment_stream, args.augment_background_sharp,
-                       args.augment_background_camouflage)
+                       args.augment_background_camouflage, args.augment_recolor)
     torch.manual_seed(args.seed)
     if args.from_run:
         from model.training import checkpoint as ckpt
@@ -85,12 +88,15 @@ def main() -> None:
     else:
         cfg = make_config("tiny", "geosem", **{**PATHWAY, **parse_overrides(args.set)})
 
-    def load(path, background=False, objects=False):
+    def load(path, background=False, objects=False, instances=False):
         return D.load_frames([path], require=(), image_size=cfg.image_size, aux_size=cfg.aux_size,
-                             load_depth=False, load_seg=False, load_objects=objects, load_background=background)
+                             load_depth=False, load_seg=False, load_objects=objects, load_background=background,
+                             load_instances=instances)
 
     seg_weight = float(cfg.pixel_seg) if not args.from_run else 0.0
-    store = load(args.data, spec.background > 0 or seg_weight > 0, seg_weight > 0 or spec.background_camouflage > 0)
+    store = load(args.data, spec.background > 0 or seg_weight > 0, seg_weight > 0 or spec.background_camouflage > 0,
+                 spec.recolor > 0)
+    recolor = Recolorer(store, spec.recolor) if spec.recolor > 0 else None
     train_eps, val_eps = D.split_episodes(store.num_episodes, 0.1, 0)
     norm = D.compute_stats(store, train_eps)
     half = norm.action_center_half()[1][:3]
@@ -162,11 +168,19 @@ def main() -> None:
         print(f"{args.from_run}: {report(val)}", flush=True)
     for step in range(1, args.steps + 1):
         enc.train()
-        pixels, vec, target, mask, back, state, classes, objects = batch(rng.choice(train, args.batch_size))
-        aug = augment_pixels(pixels, spec, args.seed, step, len(cfg.cameras), back, objects)
+        frames = rng.choice(train, args.batch_size)
+        pixels, vec, target, mask, back, state, classes, objects = batch(frames)
+        source, vec_aug = pixels, vec
+        if recolor is not None:  # the stream's source recoloured, with its permuted instructions (recolor.py)
+            eps = train_source[1][frames]
+            texts = [store.instructions[i] for i in store.episode_instruction[eps]]
+            rc, tokens, tmask = recolor(pixels.numpy(), frames, eps, texts, generator(args.seed, step, tag=RECOLOR_DRAWS))
+            source = torch.from_numpy(rc)
+            vec_aug = instruction_vector(torch.from_numpy(tokens), torch.from_numpy(tmask)) if cfg.pixel_film else None
+        aug = augment_pixels(source, spec, args.seed, step, len(cfg.cameras), back, objects) if spec.active else source
         seg_losses = [{}, {}]
         seg = classes if seg_weight > 0 else None
-        loss = WaypointHead.prediction_loss(enc.encode(aug, instruction=vec, state=state, seg=seg, losses=seg_losses[0])[2],
+        loss = WaypointHead.prediction_loss(enc.encode(aug, instruction=vec_aug, state=state, seg=seg, losses=seg_losses[0])[2],
                                             target, mask)
         if spec.stream:  # the clean batch beside its augmented copy (SVEA)
             clean = enc.encode(pixels, instruction=vec, state=state, seg=seg, losses=seg_losses[1])[2]

@@ -262,7 +262,7 @@ def episode_names(data) -> list[str]:
 def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
     """Check a dataset file against the schema and return its description.
 
-    require: modalities that must be present ("depth", "seg", "rgb"); a missing one raises
+    require: modalities that must be present ("depth", "seg", "instance", "rgb"); a missing one raises
     SchemaError naming it. Everything else in the schema must be present and well-typed.
     """
     import h5py
@@ -334,10 +334,11 @@ def validate(path: str | Path, require: tuple[str, ...] = ()) -> DatasetInfo:
             lengths.append(T)
         has_depth = all(f"{c}_depth" in present for c in cameras)
         has_seg = all(f"{c}_seg" in present for c in cameras)
+        has_instance = all(f"{c}_instance" in present for c in cameras)
         for need in require:
-            ok = {"depth": has_depth, "seg": has_seg, "rgb": True}.get(need)
+            ok = {"depth": has_depth, "seg": has_seg, "instance": has_instance, "rgb": True}.get(need)
             if ok is None:
-                raise ValueError(f"unknown modality {need!r}; expected one of depth, seg, rgb")
+                raise ValueError(f"unknown modality {need!r}; expected one of depth, seg, instance, rgb")
             if not ok:
                 raise SchemaError(f"{path} has no {need} observations for every camera, which this run needs")
         return DatasetInfo(

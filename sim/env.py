@@ -194,6 +194,14 @@ class PandaEnv:
     def in_container(self, obj: int, container: int) -> bool:
         return inside_container(self.object_pos(obj), self.object_pos(container)) and not self.touching_fingers(obj)
 
+    def object_table(self) -> list[dict]:
+        """Per object of the layout, in order: its kind, colour name, the colour's RGB and its
+        MuJoCo body id (the instance id its pixels carry): what a recorded episode keeps of its
+        layout (data/demo_i attrs "objects"), so training can tell its objects apart by pixel."""
+        self._require_episode()
+        return [{"kind": o.kind, "color": o.color, "rgb": [float(c) for c in S.COLORS[o.color]], "body": int(b)}
+                for o, b in zip(self.episode.layout.objects, self._obj_bodies)]
+
     def goals_met(self) -> tuple[int, int] | None:
         """(goals whose object lies in its container now, goals), or None for a pour (its success
         counts balls, not goals)."""

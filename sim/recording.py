@@ -77,6 +77,9 @@ def record_episode(env, seed: int, index: int = 0, base_seed: int = 0) -> Episod
         "episode_index": int(index),
         "base_seed": int(base_seed),
     }
+    objects = getattr(env, "object_table", None)  # our scenes' layouts (not Meta-World's)
+    if objects is not None:
+        attrs["objects"] = json.dumps(objects())
     intr = {c: env.intrinsics[c].tolist() for c in env.config.cameras}
     return EpisodeRecord(stacked, np.stack(demo.actions).astype(np.float32), attrs, intr)
 

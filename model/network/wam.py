@@ -333,7 +333,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         aug = {}
         _, keypoints, way, _ = self.pixel_encoder.encode(batch["pixels_aug"], state=batch["state"], losses=aug,
                                                          seg=batch.get("pixel_seg") if self.config.pixel_seg else None,
-                                                         instruction=self.instruction_vector(batch["text"], batch["text_mask"]))
+                                                         instruction=self.instruction_vector(  # recolor.py's words
+                                                             batch.get("text_aug", batch["text"]), batch.get("text_aug_mask", batch["text_mask"])))
         path_losses.update({f"{k}_aug": v for k, v in aug.items()})
         return WaypointHead.prediction_loss(self._waypoint_prediction(keypoints, way), batch["waypoints"],
                                             batch["waypoints_ahead"])

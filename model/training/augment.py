@@ -64,13 +64,16 @@ class AugmentSpec:
     stream: bool = False
     background_sharp: float = 0.0  # share of the textures thresholded to two full-contrast colours
     background_camouflage: float = 0.0  # share of the textures with the objects' own colour as one of theirs
+    recolor: float = 0.0  # share of the stream recoloured with its instruction (recolor.py; needs stream)
 
     def __post_init__(self):
         if not (math.isfinite(self.color) and 0.0 <= self.color < 1.0):
             raise ValueError(f"augment_color ({self.color}) must be in [0, 1)")
         if not 1 <= self.background_cells <= 256:
             raise ValueError(f"augment_background_cells ({self.background_cells}) must be in [1, 256]")
-        for name in ("color_share", "conv", "background", "background_sharp", "background_camouflage"):
+        if self.recolor > 0 and not self.stream:
+            raise ValueError(f"augment_recolor ({self.recolor}) recolours the second stream: it needs augment_stream=true")
+        for name in ("color_share", "conv", "background", "background_sharp", "background_camouflage", "recolor"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"augment_{name} ({v}) must be in [0, 1]")
@@ -80,9 +83,9 @@ class AugmentSpec:
         return (self.color > 0 and self.color_share > 0) or self.conv > 0 or self.background > 0
 
 
-def generator(seed: int, step: int) -> torch.Generator:
-    """The augmentation's own generator for one step of one run."""
-    state = np.random.SeedSequence([int(seed), int(step), 0xA06]).generate_state(2, np.uint64)
+def generator(seed: int, step: int, tag: int = 0xA06) -> torch.Generator:
+    """The augmentation's own generator for one step of one run (`tag`: another stream of draws)."""
+    state = np.random.SeedSequence([int(seed), int(step), int(tag)]).generate_state(2, np.uint64)
     return torch.Generator().manual_seed(int(state[0] >> np.uint64(1)))
 
 
@@ -218,6 +221,8 @@ def augment_batch(batch: dict, spec: AugmentSpec, seed: int, step: int, cameras:
     """A training batch's pixels augmented in place, at its step: they are replaced, or with
     `spec.stream` joined by the augmented copy `pixels_aug`; its background and object masks are consumed."""
     background, objects = batch.pop("background", None), batch.pop("objects", None)
-    if "pixels" in batch and spec.active:
-        aug = augment_pixels(batch["pixels"], spec, seed, step, cameras, background, objects)
+    recolored = batch.pop("pixels_recolored", None)  # the stream's source with recolouring (WAMData.batch)
+    if "pixels" in batch and (spec.active or recolored is not None):
+        source = batch["pixels"] if recolored is None else recolored
+        aug = augment_pixels(source, spec, seed, step, cameras, background, objects) if spec.active else source
         batch["pixels_aug" if spec.stream else "pixels"] = aug

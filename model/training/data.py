@@ -32,6 +32,7 @@ from geosem_common import schema
 from geosem_common.lifetime import partial_path
 from geosem_common.outputs import disk_writes, write_atomic
 from model.network.preprocess import aux_map_size, mosaic_images, mosaic_maps
+from model.training.recolor import object_index, object_table
 from model.training.sampling import EpochSampler  # noqa: F401  (re-exported: D.EpochSampler)
 
 # A dimension whose range over the training data is below this is treated as constant: it
@@ -55,6 +56,8 @@ class FrameStore:
     background: (N, Hm, Wm) bool    pixels of the scene behind the task (schema.BACKGROUND_CLASSES:
                                     empty background, table, mat) at the mosaic's resolution, or
                                     None (only the background augmentation reads it)
+    object_index: (N, Hm, Wm) int8  the layout's object at each pixel (-1 none), and episode_objects
+                                    each episode's object table, or None (recolor.py reads them)
     state:   (N, S) float32         schema.state_vector order
     actions: (N, A) float32         schema action convention
     """
@@ -73,6 +76,8 @@ class FrameStore:
     control_hz: float
     objects: np.ndarray | None = None
     background: np.ndarray | None = None
+    object_index: np.ndarray | None = None
+    episode_objects: list[list[dict]] | None = None
 
     @property
     def num_episodes(self) -> int:
@@ -124,6 +129,7 @@ def load_frames(
     load_seg: bool = True,
     load_objects: bool = False,
     load_background: bool = False,
+    load_instances: bool = False,
 ) -> FrameStore:
     """Read every episode of every file into one FrameStore.
 
@@ -131,16 +137,18 @@ def load_frames(
     aux_size: (Ho, Wo) of the whole depth/seg mosaic the auxiliary heads predict. Depth and
     segmentation are only read when the caller asks (a variant without heads never pays for them);
     load_objects adds the object masks at the mosaic's resolution, for stage 1's object weighting;
-    load_background the background masks there, for the background augmentation (model/training/augment.py).
+    load_background the background masks there, for the background augmentation (model/training/augment.py);
+    load_instances the object per pixel there and the episodes' object tables (model/training/recolor.py).
     Mosaics come from model.network.preprocess, the same code the policy runs on live observations.
     """
     infos = validate_datasets([Path(p) for p in paths],
-                              require=tuple(require) + (("seg",) if load_objects or load_background else ()))
+                              require=tuple(require) + (("seg",) if load_objects or load_background else ())
+                              + (("instance",) if load_instances else ()))
     cameras = infos[0].cameras
     with_depth = load_depth and all(i.has_depth for i in infos)
     with_seg = load_seg and all(i.has_seg for i in infos)
     map_size = aux_map_size(aux_size, len(cameras)) if aux_size is not None else None
-    rgb, depth, seg, state, actions, objects, background = [], [], [], [], [], [], []
+    rgb, depth, seg, state, actions, objects, background, index, tables = [], [], [], [], [], [], [], [], []
     suite = schema.SUITES[infos[0].suite]
     object_ids = [suite.class_names.index(c) for c in suite.object_classes]
     background_ids = [suite.class_names.index(c) for c in suite.background_classes]
@@ -172,6 +180,11 @@ def load_frames(
                                 objects.append(np.isin(s, object_ids))  # (T, H, n*W)
                             if load_background:
                                 background.append(np.isin(s, background_ids))  # (T, H, n*W)
+                        if load_instances:
+                            size = (m.shape[-2], m.shape[-1] // len(cameras))
+                            tables.append(object_table(g.attrs, f"{info.path}: {name}"))
+                            ids = mosaic_maps([obs[f"{c}_instance"][()] for c in cameras], size, "seg", cameras)
+                            index.append(object_index(ids.numpy(), tables[-1]))  # (T, H, n*W)
                         state.append(schema.state_vector({k: obs[k][()] for k in suite.state_keys}, suite.state_keys))
                         actions.append(np.asarray(g["actions"][()], np.float32))
                     except OSError as e:
@@ -200,6 +213,8 @@ def load_frames(
         control_hz=infos[0].control_hz,
         objects=np.concatenate(objects) if load_objects else None,
         background=np.concatenate(background) if load_background else None,
+        object_index=np.concatenate(index) if load_instances else None,
+        episode_objects=tables if load_instances else None,
     )
 
 

@@ -79,6 +79,9 @@ class TrainConfig:
     # True: the augmented pixels are a second stream beside the clean ones, read by the pathway's
     # waypoint loss only (SVEA); False: they replace the batch's pixels.
     augment_stream: bool = False
+    # The share of the second stream recoloured, objects and the instruction's colour words by one
+    # permutation of the colour names (model/training/recolor.py; a labelled arm: instance ids).
+    augment_recolor: float = 0.0
     ema_decay: float = 0.999
     seed: int = 0
     val_fraction: float = 0.1
@@ -111,7 +114,7 @@ class TrainConfig:
         """The augmentation of the pixels (model/training/augment.py)."""
         return AugmentSpec(self.augment_color, self.augment_color_share, self.augment_conv, self.augment_background,
                            self.augment_background_cells, self.augment_stream, self.augment_background_sharp,
-                           self.augment_background_camouflage)
+                           self.augment_background_camouflage, self.augment_recolor)
 
     def __post_init__(self):
         self.betas = tuple(float(b) for b in self.betas)

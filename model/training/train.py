@@ -207,7 +207,7 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
 def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, device) -> tuple[float, dict | None]:
     """One step on the next batch; returns the gradient norm before clipping and, on a step the
     gradient conflict is measured, its record."""
-    batch = to_torch(data.batch(t.sampler.next()), device)
+    batch = to_torch(data.batch(t.sampler.next(), step=t.step + 1), device)
     augment_batch(batch, cfg.augment, cfg.seed, t.step + 1, len(t.wam.config.cameras))  # the same for every variant
     out = forward_backward(t.model, t.opt, batch, dist, cfg.amp, t.conflict, t.step + 1)
     if out is None:

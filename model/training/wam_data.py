@@ -15,9 +15,11 @@ import torch
 
 from geosem_common import schema
 from model.training import data as D
+from model.training.augment import generator
 from model.network.autoencoder import ImageAutoencoder
 from model.training.autoencoder_stage import mosaic_to_tensor, train_autoencoder
 from model.training.distributed import Dist
+from model.training.recolor import Recolorer
 from model.training.rng import seed_everything
 from model.training.runconfig import RunConfig
 from model.training.runlog import MetricsLog
@@ -26,6 +28,7 @@ from model.network.text import TextEncoder
 from model.network.waypoints import normalize_waypoints, waypoint_targets
 from model.probe.depth import depth_prior
 
+RECOLOR_DRAWS = 0x5EC0  # the recolouring's own stream of draws (augment.generator's tag)
 PRIOR_WINDOWS = 1024  # training windows the mean-depth prior is taken over
 
 
@@ -52,6 +55,8 @@ class WAMData:
     with_background: bool = False  # batches carry the current frame's background mask (augmentation)
     with_pixel_seg: bool = False  # and its classes for the pathway's segmentation loss (pixel_seg)
     with_objects: bool = False  # and its object mask (the background augmentation's camouflage)
+    recolor: Recolorer | None = None  # training batches carry a recoloured copy (recolor.py)
+    seed: int = 0  # the training seed: the recolouring's draws come from (seed, step)
 
     def stats_dict(self) -> dict:
         """stats.json: normalization of actions, state and latents, and the split."""
@@ -65,10 +70,20 @@ class WAMData:
             "split": {"train": [names[i] for i in self.train_eps], "val": [names[i] for i in self.val_eps]},
         }
 
-    def batch(self, starts) -> dict[str, np.ndarray]:
-        return D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
-                                self.with_depth, self.with_seg, self.with_pixels, self.waypoints, self.with_background,
-                                self.with_pixel_seg, self.with_objects)
+    def batch(self, starts, step: int | None = None) -> dict[str, np.ndarray]:
+        """The batch of windows at `starts`; a training step's (`step` given) also carries, with
+        `recolor`, the recoloured copy of its frames and their permuted instructions
+        ("pixels_recolored", "text_aug", "text_aug_mask"), the second stream's source."""
+        batch = D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
+                                 self.with_depth, self.with_seg, self.with_pixels, self.waypoints, self.with_background,
+                                 self.with_pixel_seg, self.with_objects)
+        if self.recolor is not None and step is not None:
+            starts = np.asarray(starts, np.int64)
+            episodes = np.searchsorted(self.store.episode_start, starts, side="right") - 1
+            texts = [self.store.instructions[i] for i in self.store.episode_instruction[episodes]]
+            batch["pixels_recolored"], batch["text_aug"], batch["text_aug_mask"] = self.recolor(
+                batch["pixels"], starts, episodes, texts, generator(self.seed, step, tag=RECOLOR_DRAWS))
+        return batch
 
     def val_starts(self, n: int) -> np.ndarray:
         """A fixed, evenly spaced set of held-out window starts (the same at every validation)."""
@@ -149,6 +164,7 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
         load_objects=((cfg.ae_weight == "objects" and ae is None) or model_cfg.pixel_seg > 0
                       or (cfg.augment.background_camouflage > 0 and bool(model_cfg.pixel_widths))),
         load_background=(cfg.augment.background > 0 and bool(model_cfg.pixel_widths)) or model_cfg.pixel_seg > 0,
+        load_instances=cfg.augment.recolor > 0 and bool(model_cfg.pixel_widths),
     )
     train_eps, val_eps = D.split_episodes(store.num_episodes, cfg.val_fraction, cfg.seed)
     norm = D.NormStats.from_dict(stats) if stats else D.compute_stats(store, train_eps)
@@ -176,7 +192,9 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
                    lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths), waypoints=waypoints,
                    with_background=cfg.augment.background > 0 and store.background is not None,
                    with_pixel_seg=model_cfg.pixel_seg > 0, suite=schema.SUITES[model_cfg.suite],
-                   with_objects=cfg.augment.background_camouflage > 0 and store.objects is not None)
+                   with_objects=cfg.augment.background_camouflage > 0 and store.objects is not None,
+                   recolor=Recolorer(store, cfg.augment.recolor) if store.object_index is not None else None,
+                   seed=cfg.seed)
     return data, ae, ae_psnr
 
 
