@@ -87,6 +87,10 @@ class FrameStore:
     def num_frames(self) -> int:
         return len(self.state)
 
+    def episode_of(self, frames) -> np.ndarray:
+        """(B,) int64 the episode of each global frame (episodes are contiguous, sorted by start)."""
+        return np.searchsorted(self.episode_start, np.asarray(frames, np.int64), side="right") - 1
+
     def frames_of(self, episode_ids) -> np.ndarray:
         """Global frame indices of the given episodes, in order."""
         ids = np.asarray(episode_ids, np.int64)
@@ -173,15 +177,14 @@ def load_frames(
                         if with_seg:
                             s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], map_size, "seg", cameras)
                             seg.append(s.numpy().astype(np.uint8))  # (T, Ho, Wo) class ids
+                        size = (m.shape[-2], m.shape[-1] // len(cameras))  # per camera, as the images
                         if load_objects or load_background:
-                            size = (m.shape[-2], m.shape[-1] // len(cameras))  # per camera, as the images
                             s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], size, "seg", cameras).numpy()
                             if load_objects:
                                 objects.append(np.isin(s, object_ids))  # (T, H, n*W)
                             if load_background:
                                 background.append(np.isin(s, background_ids))  # (T, H, n*W)
                         if load_instances:
-                            size = (m.shape[-2], m.shape[-1] // len(cameras))
                             tables.append(object_table(g.attrs, f"{info.path}: {name}"))
                             ids = mosaic_maps([obs[f"{c}_instance"][()] for c in cameras], size, "seg", cameras)
                             index.append(object_index(ids.numpy(), tables[-1]))  # (T, H, n*W)
@@ -324,8 +327,7 @@ def window_index(store: FrameStore, starts: np.ndarray, spec: WindowSpec) -> dic
     Returns frames (B, K), frame_mask (B, K), act (B, H), action_mask (B, H), episode (B,).
     """
     starts = np.asarray(starts, np.int64)
-    # episode of each start: episodes are contiguous and sorted by start
-    ep = np.searchsorted(store.episode_start, starts, side="right") - 1
+    ep = store.episode_of(starts)
     last = store.episode_start[ep] + store.episode_length[ep] - 1  # (B,)
     fut = starts[:, None] + spec.frame_offsets[None, :]  # (B, K)
     act = starts[:, None] + np.arange(spec.chunk)[None, :]  # (B, H)

@@ -1,6 +1,6 @@
 """Instruction-consistent recolouring: new colour pairings of the same demos, for grounding (ours).
 
-    index = object_index(obs, attrs, cameras, size)         # (T, H, n*W) int8: the object per pixel
+    index = object_index(instances, object_table(attrs, where))   # (..., H, W) int8: the object per pixel
     recolor = Recolorer(store, share=0.5)                   # store.object_index, store.episode_objects
     pixels, text, mask = recolor(batch_pixels, starts, episodes, instructions, generator(seed, step))
 

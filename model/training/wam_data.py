@@ -79,7 +79,7 @@ class WAMData:
                                  self.with_pixel_seg, self.with_objects)
         if self.recolor is not None and step is not None:
             starts = np.asarray(starts, np.int64)
-            episodes = np.searchsorted(self.store.episode_start, starts, side="right") - 1
+            episodes = self.store.episode_of(starts)
             texts = [self.store.instructions[i] for i in self.store.episode_instruction[episodes]]
             batch["pixels_recolored"], batch["text_aug"], batch["text_aug_mask"] = self.recolor(
                 batch["pixels"], starts, episodes, texts, generator(self.seed, step, tag=RECOLOR_DRAWS))
