@@ -206,3 +206,9 @@ def test_rays_and_robust_are_the_pathway_recipe_with_their_levers():
     assert imagenet == {**seg, "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600}
     assert RECIPES["robust-height"].overrides == {**imagenet, "model.state_height": "waypoint"}
     assert RECIPES["robust-sharp"].overrides == {**RECIPES["robust-height"].overrides, "train.augment_background_sharp": 0.5}
+
+
+def test_grounded_is_the_pathway_recipe_with_the_instruction_levers_and_the_tilt():
+    assert RECIPES["grounded"].overrides == {**RECIPES["pathway"].overrides, "model.pixel_film": True,
+                                             "model.pixel_waypoint_rot": True, "train.augment_recolor": 1.0,
+                                             "train.augment_stream": True}

@@ -47,6 +47,8 @@ ROBUST: dict[str, object] = {**PATHWAY, "model.pixel_waypoint_rays": True, "trai
 ROBUST_SEG: dict[str, object] = {**ROBUST, "model.pixel_widths": (64, 128, 128), "model.pixel_seg": 0.1,
                                  "model.dense.depth_prior_offset": True}
 ROBUST_IMAGENET: dict[str, object] = {**ROBUST_SEG, "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600}
+GROUNDED: dict[str, object] = {**PATHWAY, "model.pixel_film": True, "model.pixel_waypoint_rot": True,
+                                "train.augment_recolor": 1.0, "train.augment_stream": True}
 
 # Named recipes. Measured runs (scripts/demo.sh's command on 200 easy-pick demos at 64 px,
 # tiny geosem, seed 0, 2 CPU cores; docs/history.md, "3200 steps, inside 45 minutes"):
@@ -123,6 +125,17 @@ RECIPES: dict[str, Recipe] = {
         "robust-sharp",
         "robust-height, half of its random backgrounds sharp two-colour cells (uses the segmentation; 36% on the checker mat)",
         {**ROBUST_IMAGENET, "model.state_height": "waypoint", "train.augment_background_sharp": 0.5},
+    ),
+    # One recipe for every task of the suite (docs/results.md, "One recipe for the suite"): the
+    # pathway recipe with its convolutions FiLM-conditioned on the instruction, the waypoint head
+    # also regressing the orientation at the place point (pick-pour's tilt; for a pick-and-place,
+    # the hand's pose at the release), and beside every clean batch a recoloured copy whose
+    # instruction names the permuted colours (train.augment_recolor: the pathway must read which
+    # colour the words name). The recolouring reads the recorded instance ids: a labelled arm.
+    "grounded": Recipe(
+        "grounded",
+        "pathway, instruction-conditioned, with recoloured copies whose words follow the colours, and the pour's tilt (uses the instance ids)",
+        GROUNDED,
     ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
     # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
