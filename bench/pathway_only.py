@@ -17,12 +17,15 @@ grasp point from the demo's on the held-out frames and the share within 3 cm; wi
 same on every grasp-ahead frame of each further dataset (e.g. demos collected on scene b1, which
 the pathway never trained on), normalized with the training data's statistics. With `--set
 pixel_seg=W` the pathway's own segmentation loss (a labelled arm) is added at weight W, on both
-streams, as GeoSemWAM.loss adds it.
+streams, as GeoSemWAM.loss adds it. On a task of several grasps (multi-goal) the held-out error is
+also split by the grasp the frame heads for (the first, the second, ...: the holds the gripper
+has completed, waypoints.grasp_phases, which `pixel_film_phases` also reads).
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -41,7 +44,7 @@ from model.training.overrides import parse_overrides  # noqa: E402
 from model.network.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
 from model.training.wam_data import RECOLOR_DRAWS, calibrate_rig, encode_text  # noqa: E402
 from model.network.cameras import rot6d_matrix  # noqa: E402
-from model.network.waypoints import WaypointHead, normalize_waypoints, waypoint_targets  # noqa: E402
+from model.network.waypoints import WaypointHead, grasp_phases, normalize_waypoints, waypoint_targets  # noqa: E402
 
 PATHWAY = {"image_size": [64, 64], "aux_size": [32, 64], "pixel_widths": [32, 64, 64], "pixel_shift": 2,
            "pixel_waypoints": 1.0, "pixel_detach": True, "pixel_waypoint_input": True}
@@ -69,6 +72,9 @@ def main() -> None:
                     help="train.augment_recolor: the stream's objects and instruction recoloured (reads the instance ids)")
     ap.add_argument("--augment-stream", action="store_true",
                     help="train.augment_stream: the augmented copy beside the clean batch, the mean of both losses")
+    ap.add_argument("--oracle-clauses", action="store_true",
+                    help="a diagnostic, multi-goal's template only: FiLM reads the clause of the frame's grasp phase alone "
+                         "('put the A in the B'), encoded on its own, instead of the whole instruction")
     ap.add_argument("--from-run", type=Path, metavar="RUN",
                     help="measure the pathway of a trained run (its EMA weights; --set and --steps ignored)")
     ap.add_argument("--eval", action="append", default=[], type=Path, metavar="DATA",
@@ -102,17 +108,29 @@ def main() -> None:
     half = norm.action_center_half()[1][:3]
 
     def frames_of(store):
-        """What `batch` reads from a dataset: (store, episode of each frame, text table, targets, ahead)."""
+        """What `batch` reads from a dataset: (store, episode of each frame, text table, targets,
+        grasp phase, ahead)."""
         points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length,
                                          rotation=cfg.pixel_waypoint_rot)
         episode = np.repeat(np.arange(store.num_episodes), store.episode_length)
-        return store, episode, encode_text(store.instructions), normalize_waypoints(points, *norm.action_center_half()), ahead
+        return (store, episode, encode_text(store.instructions), normalize_waypoints(points, *norm.action_center_half()),
+                grasp_phases(store.state[:, cfg.gripper_column], store.episode_start, store.episode_length), ahead)
+
+    def film_vector(tokens, mask, phase):
+        """What the FiLM-conditioned pathway reads: the tokens' mean, or their pooling per grasp phase."""
+        if not cfg.pixel_film:
+            return None
+        if enc.instruction_pool is not None:
+            return enc.instruction_pool(tokens, mask, torch.from_numpy(phase))
+        return instruction_vector(tokens, mask)
 
     def batch(frames, source=None):
-        st, episode, text, way, ahead = source or train_source
+        st, episode, text, way, phases, ahead = source or train_source
         instr = st.episode_instruction[episode[frames]]
-        vec = (instruction_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]))
-               if cfg.pixel_film else None)  # what the FiLM-conditioned pathway reads
+        if args.oracle_clauses:  # the row of (instruction, phase)'s clause in the clause table
+            instr = clause_row[instr, np.minimum(phases[frames], clause_row.shape[1] - 1)]
+            text = clause_text
+        vec = film_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]), phases[frames])
         pixels = mosaic_to_tensor(st.rgb[frames], "cpu")
         back = torch.from_numpy(st.background[frames]) if st.background is not None else None
         state = torch.from_numpy(norm.normalize_state(st.state[frames]))  # what pixel_waypoint_rays reads
@@ -138,7 +156,13 @@ def main() -> None:
                     angles.append(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).numpy())
         return np.concatenate(errs), np.concatenate(angles) if angles else None
 
+    if args.oracle_clauses:  # multi-goal's "put P1, P2 and P3": clause k is "put Pk"
+        clauses = [["put " + p for p in re.split(r", | and ", t[len("put "):])] for t in store.instructions]
+        table = sorted({c for cs in clauses for c in cs})
+        clause_row = np.array([[table.index(cs[min(k, len(cs) - 1)]) for k in range(3)] for cs in clauses])
+        clause_text = encode_text(table)
     train_source = frames_of(store)
+    phase = train_source[4]
     ahead = train_source[-1]
     others = [(path.stem, frames_of(load(path))) for path in args.eval]
     train, val = (f[ahead[f, 0]] for f in (store.frames_of(train_eps), store.frames_of(val_eps)))
@@ -157,6 +181,10 @@ def main() -> None:
         enc.eval()
         e, a = grasp_errors(val)
         line = f"held-out grasp error median {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}% within 3 cm"
+        k = phase[val]
+        if k.max() > 0:  # several grasps per episode: the error per grasp the frame heads for
+            line += " (" + ", ".join(f"grasp {i + 1}: {100 * np.median(e[k == i]):.2f} cm"
+                                     for i in range(k.max() + 1) if (k == i).any()) + ")"
         if a is not None:
             line += f", orientation at the place point {np.median(a):.1f} deg ({100 * np.mean(a < 30):.0f}% within 30)"
         for name, source in others:
@@ -174,9 +202,11 @@ def main() -> None:
         if recolor is not None:  # the stream's source recoloured, with its permuted instructions (recolor.py)
             eps = train_source[1][frames]
             texts = [store.instructions[i] for i in store.episode_instruction[eps]]
+            if args.oracle_clauses:
+                texts = [table[clause_row[i, min(k, 2)]] for i, k in zip(store.episode_instruction[eps], phase[frames])]
             rc, tokens, tmask = recolor(pixels.numpy(), frames, eps, texts, generator(args.seed, step, tag=RECOLOR_DRAWS))
             source = torch.from_numpy(rc)
-            vec_aug = instruction_vector(torch.from_numpy(tokens), torch.from_numpy(tmask)) if cfg.pixel_film else None
+            vec_aug = film_vector(torch.from_numpy(tokens), torch.from_numpy(tmask), phase[frames])
         aug = augment_pixels(source, spec, args.seed, step, len(cfg.cameras), back, objects) if spec.active else source
         seg_losses = [{}, {}]
         seg = classes if seg_weight > 0 else None

@@ -37,7 +37,7 @@ ADDED = {"model.pixel_backbone": "conv", "model.pixel_fuse": "none", "train.augm
          "model.pixel_waypoint_rays": False, "model.pixel_fuse_grad": 1.0,
          "model.dense.depth_prior_offset": False, "model.pixel_seg": 0.0, "model.pixel_seg_gate": False,
          "model.state_height": "absolute", "model.suite": "geosem",
-         "model.pixel_waypoint_rot": False, "train.augment_recolor": 0.0}
+         "model.pixel_waypoint_rot": False, "train.augment_recolor": 0.0, "model.pixel_film_phases": 0}
 # scripts/demo.sh's training command before the recipe named it (its --seed and --out apart).
 DEMO_ARGS = ["--steps", "3200", "--batch-size", "64", "image_size=[64,64]", "aux_size=[32,64]",
              "pixel_widths=[32,64,64]", "pixel_shift=2", "pixel_waypoints=1", "pixel_detach=true",
@@ -126,7 +126,7 @@ def test_an_unknown_recipe_is_refused_in_one_sentence_that_lists_the_names(cli, 
     lines = [line for line in text.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ")
     assert "'fast' is not one of " + ", ".join(repr(n) for n in RECIPES) in lines[0]
-    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, robust-imagenet, robust-height, robust-sharp, paper$"):
+    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, robust-imagenet, robust-height, robust-sharp, grounded, paper$"):
         resolve_run_config([data], "geosem", "tiny", recipe="fast")
 
 

@@ -245,13 +245,11 @@ class ModelConfig:
     # (`pixel_encoder.waypoint_head`) regresses the episode's next grasp and release positions
     # (from the demo's actions). 0 = off.
     pixel_waypoints: float = 0.0
-    # Whether only the waypoint loss trains the pathway's convolutions and keypoints (ours).
-    pixel_detach: bool = False
+    pixel_detach: bool = False  # whether only the waypoint loss trains the pathway's convolutions and keypoints (ours)
     # Whether the waypoint head's prediction is also an input (ours): one more context token, a
     # linear map of the predicted coordinates; the head then belongs to the deployed model.
     pixel_waypoint_input: bool = False
-    # Whether the waypoint head also regresses the commanded orientation (rot6d) at the place point
-    # (ours; pick-pour's tilt), with the positions (model/network/waypoints.py).
+    # Whether the waypoint head also regresses the orientation (rot6d) at the place point (ours; waypoints.py).
     pixel_waypoint_rot: bool = False
     # Whether the action chunk's positions are offsets from the predicted waypoint (ours): the grasp
     # point while the gripper is open, the place point once closed (model/network/waypoints.py); the
@@ -259,6 +257,8 @@ class ModelConfig:
     pixel_relative: bool = False
     # Whether the pathway's convolutions are FiLM-conditioned on the instruction (ours; pixel_encoder.py).
     pixel_film: bool = False
+    # >0: FiLM reads the tokens attention-pooled by a query per grasp phase, up to this many (ours; else their mean).
+    pixel_film_phases: int = 0
     # A route from the world model into the pathway (ours): the pathway's last feature maps,
     # pooled to the token grid, are added to the video expert's current-frame tokens ("add", a
     # zero-initialised map) or replace the frozen latent's there ("replace"). The future video,

@@ -21,7 +21,14 @@ conditions its image encoder so): a linear map of the instruction's sentence vec
 mean of its MiniLM token states, the pooling MiniLM's sentence embedding uses) gives a per-channel
 scale and shift after each GroupNorm (on the ImageNet backbone: after its stem's normalization
 and each kept block), zero at initialisation (the unconditioned pathway). The keypoints can then
-find the object the instruction names among others (multi-pick).
+find the object the instruction names among others (multi-pick). A mean says little of the order
+of a sentence's clauses, and multi-goal names its goals in order: with `pixel_film_phases` = P
+the vector is an attention pooling of the token states instead (`InstructionPool`), its query
+learned per grasp phase (0 while heading for the episode's first grasp, 1 for the second, ..., up
+to P - 1: the number of grasps the gripper has closed and released so far; in training read
+from the demo's actions, at inference counted by the policy from the gripper commands it sent),
+its keys the tokens' states plus a learned embedding of their position. Its queries start at
+zero: uniform weights, the mean.
 With `pixel_waypoints` > 0 the pathway also holds the waypoint head (`waypoint_head`,
 model/network/waypoints.py) that reads its keypoints, so the head's parameters have one name
 whatever the other flags: training only unless `pixel_waypoint_input` makes its prediction one
@@ -48,6 +55,28 @@ def instruction_vector(text: torch.Tensor, text_mask: torch.Tensor) -> torch.Ten
     """(B, L, Dt) token states, (B, L) bool -> (B, Dt): their mean over the unpadded tokens."""
     m = text_mask.to(text.dtype)[..., None]
     return (text * m).sum(1) / m.sum(1).clamp_min(1.0)
+
+
+class InstructionPool(nn.Module):
+    """The instruction's token states attention-pooled by a learned query per grasp phase
+    (pixel_film_phases; see the module's doc): (B, L, Dt), (B, L) bool, (B,) long -> (B, Dt)."""
+
+    def __init__(self, dim: int, phases: int, max_tokens: int = 64):
+        super().__init__()
+        self.phases = phases
+        self.query = nn.Parameter(torch.zeros(phases, dim))  # zero: uniform weights, the masked mean
+        self.key = nn.Linear(dim, dim, bias=False)
+        self.position = nn.Parameter(torch.zeros(max_tokens, dim))
+
+    def forward(self, text: torch.Tensor, text_mask: torch.Tensor, phase: torch.Tensor) -> torch.Tensor:
+        L = text.shape[1]
+        if L > self.position.shape[0]:
+            raise ValueError(f"the instruction has {L} tokens; this pooling embeds at most {self.position.shape[0]}")
+        q = self.query[phase.long().clamp(0, self.phases - 1)]  # (B, Dt)
+        keys = self.key(text) + self.position[:L].to(text.dtype)  # (B, L, Dt)
+        logits = (keys * q[:, None].to(text.dtype)).sum(-1) / keys.shape[-1] ** 0.5
+        weights = logits.masked_fill(~text_mask.bool(), float("-inf")).softmax(-1)  # (B, L)
+        return (weights[..., None] * text).sum(1)
 
 
 def _groups(channels: int) -> int:
@@ -231,6 +260,8 @@ class PixelEncoder(nn.Module):
                           if cfg.pixel_seg > 0 else None)
         # pixel_seg_gate: the keypoints attend only where that head sees the object or the robot
         self.seg_gate = cfg.pixel_seg_gate
+        # pixel_film_phases: the FiLM vector pooled per grasp phase (constructed last: the other inits stay put)
+        self.instruction_pool = InstructionPool(dim, cfg.pixel_film_phases) if cfg.pixel_film_phases else None
 
     def forward(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None,
                 state: torch.Tensor | None = None) -> torch.Tensor:

@@ -78,6 +78,42 @@ def waypoint_targets(actions: np.ndarray, episode_start: np.ndarray, episode_len
     return out, ahead
 
 
+# The grasp phase (pixel_film_phases; pixel_encoder.InstructionPool) is read from the gripper's
+# opening (the schema's metres, 0 .. 0.08): below OPENING_OPEN the gripper is closed, and a closed
+# spell counts as a hold once it reopens if its narrowest observed opening stayed at or above
+# OPENING_HOLD (the fingers closed on an object, not on nothing: a missed grasp is not a step done).
+OPENING_OPEN, OPENING_HOLD = 0.07, 0.01
+
+
+class GraspPhase:
+    """The holds completed so far, from the gripper openings (m) observed in order: per frame of
+    a demo (`grasp_phases`), per call of a policy (model/policy/policy.py)."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        self.count, self.narrowest = 0, None
+
+    def update(self, opening: float) -> int:
+        if opening < OPENING_OPEN:
+            self.narrowest = opening if self.narrowest is None else min(self.narrowest, opening)
+        elif self.narrowest is not None:  # reopened: a hold if it closed on something
+            self.count += int(self.narrowest >= OPENING_HOLD)
+            self.narrowest = None
+        return self.count
+
+
+def grasp_phases(opening: np.ndarray, episode_start: np.ndarray, episode_length: np.ndarray) -> np.ndarray:
+    """(N,) gripper openings (m) of the frames of whole episodes -> (N,) int64: per frame, the
+    holds its episode has completed up to and including it (GraspPhase)."""
+    out = np.zeros(len(opening), np.int64)
+    for start, length in zip(np.asarray(episode_start), np.asarray(episode_length)):
+        counter = GraspPhase()
+        out[start: start + length] = [counter.update(float(o)) for o in opening[start: start + length]]
+    return out
+
+
 def normalize_waypoints(points: np.ndarray, action_center: np.ndarray, action_half: np.ndarray) -> np.ndarray:
     """(..., 6) metres -> the action normalization's [-1, 1] of the position dims, twice; (..., 12)
     also the rot6d's of the last six."""

@@ -40,6 +40,7 @@ from model.network.dpt import dense_predictions
 from model.network.preprocess import observation_mosaic
 from model.network.text import TextEncoder
 from model.network.wam import GeoSemWAM
+from model.network.waypoints import GraspPhase
 
 class WAMPolicy:
     modalities = ("rgb",)  # what act() reads of the images (geosem_common/policy.py): the cameras' RGB
@@ -74,6 +75,8 @@ class WAMPolicy:
         # What depends on the instruction alone, or on the schedule alone, computed once: the
         # weights are frozen, so these are constants of the deployed model.
         self._contexts: dict[str, dict] = {}
+        # pixel_film_phases: the holds completed so far this episode, from the observed gripper opening
+        self._phase = GraspPhase()
         self._plan: dict | None = None
         self._last_inputs: dict | None = None
         self._last_aux: dict | None = None
@@ -89,6 +92,7 @@ class WAMPolicy:
         identically whichever worker runs it and whatever ran before it."""
         self._last_inputs = None
         self._last_aux = None
+        self._phase.reset()
         if seed is not None:
             self._gen = torch.Generator(device=self.device).manual_seed(int(seed))
 
@@ -131,8 +135,14 @@ class WAMPolicy:
         text, mask = self.instruction_states(instruction)
         if instruction not in self._contexts:
             self._contexts[instruction] = self.model.instruction_context(text, mask)
+        context = self._contexts[instruction]
+        if self.model_cfg.pixel_film_phases:  # the pathway's FiLM vector for this episode's grasp phase
+            phase = self._phase.update(float(np.asarray(observation["gripper_opening"]).reshape(-1)[0]))
+            with torch.inference_mode():
+                vector = self.model.instruction_vector(text, mask, torch.tensor([phase], device=self.device))
+            context = {**context, "instruction": vector}
         return {"latent0": latent0, "state": torch.from_numpy(state).to(self.device), "text": text, "text_mask": mask,
-                "context": self._contexts[instruction], "pixels": img if self.model.pixel_encoder is not None else None}
+                "context": context, "pixels": img if self.model.pixel_encoder is not None else None}
 
     def instruction_states(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, L, Dt), (1, L) token states of an instruction, encoded once and cached."""
@@ -161,6 +171,7 @@ class WAMPolicy:
         self.compile_s = time.perf_counter() - t0
         self._contexts.pop(_BLANK_INSTRUCTION, None), self._text.pop(_BLANK_INSTRUCTION, None)
         self._last_inputs, self.last_latency_s = None, None
+        self._phase.reset()
 
     @property
     def last_aux(self) -> dict | None:

@@ -25,7 +25,7 @@ from model.training.runconfig import RunConfig
 from model.training.runlog import MetricsLog
 from model.network.cameras import calibration_from_dataset
 from model.network.text import TextEncoder
-from model.network.waypoints import normalize_waypoints, waypoint_targets
+from model.network.waypoints import grasp_phases, normalize_waypoints, waypoint_targets
 from model.probe.depth import depth_prior
 
 RECOLOR_DRAWS = 0x5EC0  # the recolouring's own stream of draws (augment.generator's tag)
@@ -57,6 +57,7 @@ class WAMData:
     with_objects: bool = False  # and its object mask (the background augmentation's camouflage)
     recolor: Recolorer | None = None  # training batches carry a recoloured copy (recolor.py)
     seed: int = 0  # the training seed: the recolouring's draws come from (seed, step)
+    phases: np.ndarray | None = None  # (N,) the grasp phase per frame (pixel_film_phases; waypoints.grasp_phases)
 
     def stats_dict(self) -> dict:
         """stats.json: normalization of actions, state and latents, and the split."""
@@ -77,6 +78,8 @@ class WAMData:
         batch = D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
                                  self.with_depth, self.with_seg, self.with_pixels, self.waypoints, self.with_background,
                                  self.with_pixel_seg, self.with_objects)
+        if self.phases is not None:
+            batch["phase"] = self.phases[np.asarray(starts, np.int64)]
         if self.recolor is not None and step is not None:
             starts = np.asarray(starts, np.int64)
             episodes = self.store.episode_of(starts)
@@ -194,8 +197,13 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
                    with_pixel_seg=model_cfg.pixel_seg > 0, suite=schema.SUITES[model_cfg.suite],
                    with_objects=cfg.augment.background_camouflage > 0 and store.objects is not None,
                    recolor=Recolorer(store, cfg.augment.recolor) if store.object_index is not None else None,
-                   seed=cfg.seed)
+                   seed=cfg.seed, phases=phases_of(store, model_cfg) if model_cfg.pixel_film_phases else None)
     return data, ae, ae_psnr
+
+
+def phases_of(store: D.FrameStore, model_cfg) -> np.ndarray:
+    """(N,) the grasp phase of every frame, from the recorded gripper opening (waypoints.grasp_phases)."""
+    return grasp_phases(store.state[:, model_cfg.gripper_column], store.episode_start, store.episode_length)
 
 
 def calibrate_from_data(wam, config: RunConfig, data: WAMData) -> None:
