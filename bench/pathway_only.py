@@ -43,6 +43,7 @@ from model.network.config import make_config  # noqa: E402
 from model.training.overrides import parse_overrides  # noqa: E402
 from model.network.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
 from model.training.wam_data import RECOLOR_DRAWS, calibrate_rig, encode_text  # noqa: E402
+from model.network.text import TextEncoder  # noqa: E402
 from model.network.cameras import rot6d_matrix  # noqa: E402
 from model.network.waypoints import WaypointHead, grasp_phases, normalize_waypoints, waypoint_targets  # noqa: E402
 
@@ -116,12 +117,13 @@ def main() -> None:
         return (store, episode, encode_text(store.instructions), normalize_waypoints(points, *norm.action_center_half()),
                 grasp_phases(store.state[:, cfg.gripper_column], store.episode_start, store.episode_length), ahead)
 
-    def film_vector(tokens, mask, phase):
-        """What the FiLM-conditioned pathway reads: the tokens' mean, or their pooling per grasp phase."""
+    def film_vector(tokens, mask, phase, clause=None):
+        """What the FiLM-conditioned pathway reads: the tokens' mean, or their pooling per grasp
+        phase over its clause (B, L) bool."""
         if not cfg.pixel_film:
             return None
         if enc.instruction_pool is not None:
-            return enc.instruction_pool(tokens, mask, torch.from_numpy(phase))
+            return enc.instruction_pool(tokens, mask, torch.from_numpy(phase), torch.from_numpy(clause))
         return instruction_vector(tokens, mask)
 
     def batch(frames, source=None):
@@ -130,7 +132,9 @@ def main() -> None:
         if args.oracle_clauses:  # the row of (instruction, phase)'s clause in the clause table
             instr = clause_row[instr, np.minimum(phases[frames], clause_row.shape[1] - 1)]
             text = clause_text
-        vec = film_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]), phases[frames])
+        k = np.minimum(phases[frames], max(cfg.pixel_film_phases - 1, 0))
+        clause = clause_table[instr, :, k] if cfg.pixel_film_phases and not args.oracle_clauses else None
+        vec = film_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]), k, clause)
         pixels = mosaic_to_tensor(st.rgb[frames], "cpu")
         back = torch.from_numpy(st.background[frames]) if st.background is not None else None
         state = torch.from_numpy(norm.normalize_state(st.state[frames]))  # what pixel_waypoint_rays reads
@@ -161,6 +165,8 @@ def main() -> None:
         table = sorted({c for cs in clauses for c in cs})
         clause_row = np.array([[table.index(cs[min(k, len(cs) - 1)]) for k in range(3)] for cs in clauses])
         clause_text = encode_text(table)
+    clause_table = (TextEncoder().clause_masks(store.instructions, cfg.pixel_film_phases).numpy()
+                    if cfg.pixel_film_phases else None)  # (I, L, P), what `geosem train` batches carry
     train_source = frames_of(store)
     phase = train_source[4]
     ahead = train_source[-1]
@@ -204,9 +210,11 @@ def main() -> None:
             texts = [store.instructions[i] for i in store.episode_instruction[eps]]
             if args.oracle_clauses:
                 texts = [table[clause_row[i, min(k, 2)]] for i, k in zip(store.episode_instruction[eps], phase[frames])]
-            rc, tokens, tmask = recolor(pixels.numpy(), frames, eps, texts, generator(args.seed, step, tag=RECOLOR_DRAWS))
+            k = np.minimum(phase[frames], max(cfg.pixel_film_phases - 1, 0))
+            rc, tokens, tmask, clause = recolor(pixels.numpy(), frames, eps, texts, generator(args.seed, step, tag=RECOLOR_DRAWS),
+                                                k if cfg.pixel_film_phases else None)
             source = torch.from_numpy(rc)
-            vec_aug = film_vector(torch.from_numpy(tokens), torch.from_numpy(tmask), phase[frames])
+            vec_aug = film_vector(torch.from_numpy(tokens), torch.from_numpy(tmask), k, clause)
         aug = augment_pixels(source, spec, args.seed, step, len(cfg.cameras), back, objects) if spec.active else source
         seg_losses = [{}, {}]
         seg = classes if seg_weight > 0 else None

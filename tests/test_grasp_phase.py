@@ -57,6 +57,25 @@ def test_the_pool_starts_as_the_masked_mean_and_its_phases_then_read_differently
     assert torch.equal(pool(text, mask, torch.full((3,), 9)), pool(text, mask, torch.full((3,), 2)))  # clipped
 
 
+def test_an_instruction_parts_into_its_clauses_at_commas_and_ands():
+    from model.network.text import TextEncoder
+
+    enc = TextEncoder()
+    texts = ["put the pink cube in the white bowl, the cyan cylinder in the black bowl and the red cube in the blue bowl",
+             "pick up the red cube"]
+    masks = enc.clause_masks(texts, 4)
+    states, real = enc(texts)
+    assert masks.shape == (*real.shape, 4) and not (masks & ~real[..., None]).any()
+    ids = enc.tokenizer(texts, padding=True)["input_ids"]
+
+    def words(i, k):
+        return enc.tokenizer.decode([ids[i][j] for j in range(masks.shape[1]) if masks[i, j, k]])
+
+    assert [words(0, k) for k in range(4)] == ["put the pink cube in the white bowl", "the cyan cylinder in the black bowl",
+                                                "the red cube in the blue bowl", "the red cube in the blue bowl"]
+    assert {words(1, k) for k in range(4)} == {"pick up the red cube"}
+
+
 def test_pixel_film_phases_needs_pixel_film():
     base = {"pixel_widths": (8, 8), "pixel_waypoints": 1.0}
     with pytest.raises(ValueError, match="needs pixel_film"):
@@ -81,27 +100,31 @@ def test_a_run_with_phases_trains_on_them_and_its_policy_counts_them(tiny_datase
     real = W.GeoSemWAM.forward
 
     def spy(self, batch):
-        seen.append(batch["phase"].clone())
+        seen.append((batch["phase"].clone(), batch["text_clause"].clone(), batch["text_mask"].clone()))
         return real(self, batch)
 
     monkeypatch.setattr(W.GeoSemWAM, "forward", spy)
     T.run(tmp_path / "run", cfg, progress=False)
     monkeypatch.setattr(W.GeoSemWAM, "forward", real)
-    assert seen and all(p.dtype == torch.long for p in seen)
+    assert seen and all(p.dtype == torch.long for p, _, _ in seen)
+    # each window's clause: some of its instruction's tokens, never padding
+    assert all(c.any(1).all() and not (c & ~m).any() for _, c, m in seen)
 
     policy = WAMPolicy(tmp_path / "run", seed=0)
     with torch.no_grad():  # queries that tell the phases apart, so that the vector shows which one was read
         policy.model.pixel_encoder.instruction_pool.query.normal_()
     h, w = policy.model_cfg.image_size
     obs = {f"{c}_rgb": np.zeros((h, w, 3), np.uint8) for c in policy.cameras}
-    obs.update({k: np.zeros(n, np.float32) for k, n in policy.suite.state_dims}, instruction="put the red cube in the blue bowl")
+    obs.update({k: np.zeros(n, np.float32) for k, n in policy.suite.state_dims},
+               instruction="put the red cube in the blue bowl and the green cube in the white bowl")
     text, mask = policy.instruction_states(obs["instruction"])
+    clauses = policy._text_encoder.clause_masks([obs["instruction"]], 3)
 
     def vector_for(opening):
         return policy.encode_observation({**obs, "gripper_opening": np.array([opening], np.float32)})["context"]["instruction"]
 
     def expected(phase):
-        return policy.model.instruction_vector(text, mask, torch.tensor([phase]))
+        return policy.model.instruction_vector(text, mask, torch.tensor([phase]), clauses[:, :, phase])
 
     assert torch.allclose(vector_for(0.08), expected(0))
     vector_for(0.04)

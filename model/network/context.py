@@ -51,10 +51,11 @@ class ContextMixin:
         """Every block's cross-attention keys and values of both experts."""
         return [{"video": blk.video.context_kv(ctx_v), "action": blk.action.context_kv(ctx_a)} for blk in self.blocks]
 
-    def instruction_vector(self, text, text_mask, phase=None) -> torch.Tensor | None:
+    def instruction_vector(self, text, text_mask, phase=None, clause=None) -> torch.Tensor | None:
         """The sentence vector (B, Dt) the FiLM-conditioned pixel pathway reads (pixel_film), the
         mean of the unpadded token states; None without pixel_film. With pixel_film_phases, their
-        pooling for the grasp phase (B,) long (waypoints.GraspPhase; None: the first phase, 0)."""
+        pooling for the grasp phase (B,) long (waypoints.GraspPhase; None: the first phase, 0)
+        over its clause (B, L) bool (TextEncoder.clause_masks; None: every token)."""
         if not self.config.pixel_film:
             return None
         pool = self.pixel_encoder.instruction_pool
@@ -62,7 +63,7 @@ class ContextMixin:
             return instruction_vector(text, text_mask)
         if phase is None:
             phase = torch.zeros(text.shape[0], dtype=torch.long, device=text.device)
-        return pool(text, text_mask, phase)
+        return pool(text, text_mask, phase, clause)
 
     @torch.no_grad()
     def instruction_context(self, text, text_mask) -> dict:

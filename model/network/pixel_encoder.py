@@ -25,10 +25,12 @@ find the object the instruction names among others (multi-pick). A mean says lit
 of a sentence's clauses, and multi-goal names its goals in order: with `pixel_film_phases` = P
 the vector is an attention pooling of the token states instead (`InstructionPool`), its query
 learned per grasp phase (0 while heading for the episode's first grasp, 1 for the second, ..., up
-to P - 1: the number of grasps the gripper has closed and released so far; in training read
-from the demo's actions, at inference counted by the policy from the gripper commands it sent),
-its keys the tokens' states plus a learned embedding of their position. Its queries start at
-zero: uniform weights, the mean.
+to P - 1: the holds the gripper has completed so far, waypoints.GraspPhase, read from the
+gripper's opening per frame in training and per call by the policy), over the tokens of the
+phase's clause only (the instruction split at its commas and "and"s, TextEncoder.clause_masks:
+"put the A in the B, the C in the D and ..." names goal k in clause k), its keys the tokens'
+states plus a learned embedding of their position. Its queries start at zero: uniform weights,
+the clause's mean.
 With `pixel_waypoints` > 0 the pathway also holds the waypoint head (`waypoint_head`,
 model/network/waypoints.py) that reads its keypoints, so the head's parameters have one name
 whatever the other flags: training only unless `pixel_waypoint_input` makes its prediction one
@@ -59,7 +61,8 @@ def instruction_vector(text: torch.Tensor, text_mask: torch.Tensor) -> torch.Ten
 
 class InstructionPool(nn.Module):
     """The instruction's token states attention-pooled by a learned query per grasp phase
-    (pixel_film_phases; see the module's doc): (B, L, Dt), (B, L) bool, (B,) long -> (B, Dt)."""
+    (pixel_film_phases; see the module's doc): (B, L, Dt), (B, L) bool, (B,) long and the
+    phase's clause (B, L) bool (None: every token) -> (B, Dt)."""
 
     def __init__(self, dim: int, phases: int, max_tokens: int = 64):
         super().__init__()
@@ -68,14 +71,16 @@ class InstructionPool(nn.Module):
         self.key = nn.Linear(dim, dim, bias=False)
         self.position = nn.Parameter(torch.zeros(max_tokens, dim))
 
-    def forward(self, text: torch.Tensor, text_mask: torch.Tensor, phase: torch.Tensor) -> torch.Tensor:
+    def forward(self, text: torch.Tensor, text_mask: torch.Tensor, phase: torch.Tensor,
+                clause: torch.Tensor | None = None) -> torch.Tensor:
         L = text.shape[1]
         if L > self.position.shape[0]:
             raise ValueError(f"the instruction has {L} tokens; this pooling embeds at most {self.position.shape[0]}")
         q = self.query[phase.long().clamp(0, self.phases - 1)]  # (B, Dt)
         keys = self.key(text) + self.position[:L].to(text.dtype)  # (B, L, Dt)
         logits = (keys * q[:, None].to(text.dtype)).sum(-1) / keys.shape[-1] ** 0.5
-        weights = logits.masked_fill(~text_mask.bool(), float("-inf")).softmax(-1)  # (B, L)
+        keep = text_mask.bool() if clause is None else text_mask.bool() & clause.bool()
+        weights = logits.masked_fill(~keep, float("-inf")).softmax(-1)  # (B, L)
         return (weights[..., None] * text).sum(1)
 
 

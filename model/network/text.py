@@ -18,6 +18,9 @@ from pathlib import Path
 import torch
 
 HIDDEN_SIZE = 384
+# Where an instruction's clauses part (TextEncoder.clause_masks): "put the A in the B, the C in the D
+# and the E in the F" is three; "pick up the A and put it in the B" two, of one goal.
+CLAUSE_BREAKS = (",", ";", ".", "and", "then")
 
 
 def default_model_path() -> Path:
@@ -88,3 +91,28 @@ class TextEncoder:
         return states, mask
 
     encode = __call__
+
+    def clause_masks(self, texts: Sequence[str], clauses: int) -> torch.Tensor:
+        """(N, L, clauses) bool, positions aligned with `__call__`'s states for the same texts: per
+        clause k, its tokens. A text splits into clauses at the tokens of CLAUSE_BREAKS (a comma,
+        "and", "then", ...; the breaks and the special tokens belong to none); clause k >= a text's
+        count repeats its last clause, and a text without breaks is one clause."""
+        tok = self.tokenizer(list(texts), padding=True, truncation=True, max_length=self.max_length)
+        L = max(sum(m) for m in tok["attention_mask"])
+        out = torch.zeros(len(texts), L, clauses, dtype=torch.bool)
+        special = set(self.tokenizer.all_special_ids)
+        breaks = set(self.tokenizer.convert_tokens_to_ids(list(CLAUSE_BREAKS)))
+        for i, (ids, m) in enumerate(zip(tok["input_ids"], tok["attention_mask"])):
+            spans, current = [], []
+            for j, (t, real) in enumerate(zip(ids, m)):
+                if not real or t in special:
+                    continue
+                if t in breaks:
+                    spans, current = (spans + [current]) if current else spans, []
+                else:
+                    current.append(j)
+            spans = spans + [current] if current else spans
+            for k in range(clauses):
+                if spans:
+                    out[i, spans[min(k, len(spans) - 1)], k] = True
+        return out

@@ -77,6 +77,7 @@ class WAMPolicy:
         self._contexts: dict[str, dict] = {}
         # pixel_film_phases: the holds completed so far this episode, from the observed gripper opening
         self._phase = GraspPhase()
+        self._clauses: dict[str, torch.Tensor] = {}  # instruction -> (1, L, phases) its clauses
         self._plan: dict | None = None
         self._last_inputs: dict | None = None
         self._last_aux: dict | None = None
@@ -136,10 +137,14 @@ class WAMPolicy:
         if instruction not in self._contexts:
             self._contexts[instruction] = self.model.instruction_context(text, mask)
         context = self._contexts[instruction]
-        if self.model_cfg.pixel_film_phases:  # the pathway's FiLM vector for this episode's grasp phase
-            phase = self._phase.update(float(np.asarray(observation["gripper_opening"]).reshape(-1)[0]))
+        phases = self.model_cfg.pixel_film_phases
+        if phases:  # the pathway's FiLM vector for this episode's grasp phase, over its clause
+            phase = min(self._phase.update(float(np.asarray(observation["gripper_opening"]).reshape(-1)[0])), phases - 1)
+            if instruction not in self._clauses:
+                self._clauses[instruction] = self._text_encoder.clause_masks([instruction], phases).to(self.device)
             with torch.inference_mode():
-                vector = self.model.instruction_vector(text, mask, torch.tensor([phase], device=self.device))
+                vector = self.model.instruction_vector(text, mask, torch.tensor([phase], device=self.device),
+                                                       self._clauses[instruction][:, :, phase])
             context = {**context, "instruction": vector}
         return {"latent0": latent0, "state": torch.from_numpy(state).to(self.device), "text": text, "text_mask": mask,
                 "context": context, "pixels": img if self.model.pixel_encoder is not None else None}

@@ -120,10 +120,17 @@ class Recolorer:
                 for t, p in zip(texts, perms)]
 
     def __call__(self, pixels: np.ndarray, frames: np.ndarray, episodes: np.ndarray, texts: list[str],
-                 gen: torch.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The recoloured pixels (B, 3, H, nW), and the permuted instructions' token states
-        (B, L, Dt) float32 and mask (B, L) bool."""
+                 gen: torch.Generator, phases: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """The recoloured pixels (B, 3, H, nW), the permuted instructions' token states (B, L, Dt)
+        float32 and mask (B, L) bool, and given the samples' grasp phases (B,) (pixel_film_phases),
+        each permuted instruction's clause of its phase (B, L) bool (TextEncoder.clause_masks;
+        a colour's word may take another number of tokens), else None."""
         perms = self.draw(len(frames), gen)
-        states, mask = self.encoder(self.instructions(texts, perms))
+        new = self.instructions(texts, perms)
+        states, mask = self.encoder(new)
+        clause = None
+        if phases is not None:
+            clause = self.encoder.clause_masks(new, int(phases.max()) + 1)[np.arange(len(new)), :, phases].numpy()
         return (self.recolor_pixels(pixels, frames, episodes, perms), states.float().cpu().numpy(),
-                mask.bool().cpu().numpy())
+                mask.bool().cpu().numpy(), clause)

@@ -139,7 +139,7 @@ def _add_absrel(acc: dict, pred: np.ndarray, gt: np.ndarray, cameras) -> None:
 def _waypoint_errors(model, b: dict, data: WAMData) -> tuple[np.ndarray, np.ndarray]:
     """Distances (m) of the waypoint head's grasp and place positions from the demo's, over the
     windows where each is still ahead."""
-    pred = model.predict_waypoints(b["pixels"], model.instruction_vector(b["text"], b["text_mask"], b.get("phase")), b["state"])
+    pred = model.predict_waypoints(b["pixels"], model.instruction_vector(b["text"], b["text_mask"], b.get("phase"), b.get("text_clause")), b["state"])
     pred, true = pred.float().cpu().numpy(), b["waypoints"].cpu().numpy()
     half = data.stats.action_center_half()[1][:3]
     dist = np.linalg.norm((pred - true)[:, :6].reshape(-1, 2, 3) * half, axis=-1)  # (B, 2), normalized -> metres

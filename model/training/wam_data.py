@@ -58,6 +58,7 @@ class WAMData:
     recolor: Recolorer | None = None  # training batches carry a recoloured copy (recolor.py)
     seed: int = 0  # the training seed: the recolouring's draws come from (seed, step)
     phases: np.ndarray | None = None  # (N,) the grasp phase per frame (pixel_film_phases; waypoints.grasp_phases)
+    clauses: np.ndarray | None = None  # (I, L, P) each instruction's clauses (TextEncoder.clause_masks)
 
     def stats_dict(self) -> dict:
         """stats.json: normalization of actions, state and latents, and the split."""
@@ -78,14 +79,19 @@ class WAMData:
         batch = D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
                                  self.with_depth, self.with_seg, self.with_pixels, self.waypoints, self.with_background,
                                  self.with_pixel_seg, self.with_objects)
-        if self.phases is not None:
-            batch["phase"] = self.phases[np.asarray(starts, np.int64)]
+        starts = np.asarray(starts, np.int64)
+        phase = None
+        if self.phases is not None:  # pixel_film_phases: each window's grasp phase and its clause
+            phase = np.minimum(self.phases[starts], self.clauses.shape[2] - 1)
+            batch["phase"] = phase
+            batch["text_clause"] = self.clauses[self.store.episode_instruction[self.store.episode_of(starts)], :, phase]
         if self.recolor is not None and step is not None:
-            starts = np.asarray(starts, np.int64)
             episodes = self.store.episode_of(starts)
             texts = [self.store.instructions[i] for i in self.store.episode_instruction[episodes]]
-            batch["pixels_recolored"], batch["text_aug"], batch["text_aug_mask"] = self.recolor(
-                batch["pixels"], starts, episodes, texts, generator(self.seed, step, tag=RECOLOR_DRAWS))
+            batch["pixels_recolored"], batch["text_aug"], batch["text_aug_mask"], clause = self.recolor(
+                batch["pixels"], starts, episodes, texts, generator(self.seed, step, tag=RECOLOR_DRAWS), phase)
+            if clause is not None:
+                batch["text_aug_clause"] = clause
         return batch
 
     def val_starts(self, n: int) -> np.ndarray:
@@ -197,7 +203,9 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
                    with_pixel_seg=model_cfg.pixel_seg > 0, suite=schema.SUITES[model_cfg.suite],
                    with_objects=cfg.augment.background_camouflage > 0 and store.objects is not None,
                    recolor=Recolorer(store, cfg.augment.recolor) if store.object_index is not None else None,
-                   seed=cfg.seed, phases=phases_of(store, model_cfg) if model_cfg.pixel_film_phases else None)
+                   seed=cfg.seed, phases=phases_of(store, model_cfg) if model_cfg.pixel_film_phases else None,
+                   clauses=(TextEncoder().clause_masks(store.instructions, model_cfg.pixel_film_phases).numpy()
+                            if model_cfg.pixel_film_phases else None))
     return data, ae, ae_psnr
 
 
