@@ -25,7 +25,6 @@ has completed, waypoints.grasp_phases, which `pixel_film_phases` also reads).
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 from pathlib import Path
@@ -73,9 +72,6 @@ def main() -> None:
                     help="train.augment_recolor: the stream's objects and instruction recoloured (reads the instance ids)")
     ap.add_argument("--augment-stream", action="store_true",
                     help="train.augment_stream: the augmented copy beside the clean batch, the mean of both losses")
-    ap.add_argument("--oracle-clauses", action="store_true",
-                    help="a diagnostic, multi-goal's template only: FiLM reads the clause of the frame's grasp phase alone "
-                         "('put the A in the B'), encoded on its own, instead of the whole instruction")
     ap.add_argument("--from-run", type=Path, metavar="RUN",
                     help="measure the pathway of a trained run (its EMA weights; --set and --steps ignored)")
     ap.add_argument("--eval", action="append", default=[], type=Path, metavar="DATA",
@@ -117,24 +113,19 @@ def main() -> None:
         return (store, episode, encode_text(store.instructions), normalize_waypoints(points, *norm.action_center_half()),
                 grasp_phases(store.state[:, cfg.gripper_column], store.episode_start, store.episode_length), ahead)
 
-    def film_vector(tokens, mask, phase, clause=None):
-        """What the FiLM-conditioned pathway reads: the tokens' mean, or their pooling per grasp
-        phase over its clause (B, L) bool."""
+    def film_vector(tokens, mask, film=None):
+        """What the FiLM-conditioned pathway reads: the tokens' mean, or (pixel_film_phases) the
+        given clause vectors (B, Dt)."""
         if not cfg.pixel_film:
             return None
-        if enc.instruction_pool is not None:
-            return enc.instruction_pool(tokens, mask, torch.from_numpy(phase), torch.from_numpy(clause))
-        return instruction_vector(tokens, mask)
+        return torch.from_numpy(film) if film is not None else instruction_vector(tokens, mask)
 
     def batch(frames, source=None):
         st, episode, text, way, phases, ahead = source or train_source
         instr = st.episode_instruction[episode[frames]]
-        if args.oracle_clauses:  # the row of (instruction, phase)'s clause in the clause table
-            instr = clause_row[instr, np.minimum(phases[frames], clause_row.shape[1] - 1)]
-            text = clause_text
         k = np.minimum(phases[frames], max(cfg.pixel_film_phases - 1, 0))
-        clause = clause_table[instr, :, k] if cfg.pixel_film_phases and not args.oracle_clauses else None
-        vec = film_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]), k, clause)
+        film = films_of(st)[instr, k] if cfg.pixel_film_phases else None
+        vec = film_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]), film)
         pixels = mosaic_to_tensor(st.rgb[frames], "cpu")
         back = torch.from_numpy(st.background[frames]) if st.background is not None else None
         state = torch.from_numpy(norm.normalize_state(st.state[frames]))  # what pixel_waypoint_rays reads
@@ -160,13 +151,14 @@ def main() -> None:
                     angles.append(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).numpy())
         return np.concatenate(errs), np.concatenate(angles) if angles else None
 
-    if args.oracle_clauses:  # multi-goal's "put P1, P2 and P3": clause k is "put Pk"
-        clauses = [["put " + p for p in re.split(r", | and ", t[len("put "):])] for t in store.instructions]
-        table = sorted({c for cs in clauses for c in cs})
-        clause_row = np.array([[table.index(cs[min(k, len(cs) - 1)]) for k in range(3)] for cs in clauses])
-        clause_text = encode_text(table)
-    clause_table = (TextEncoder().clause_masks(store.instructions, cfg.pixel_film_phases).numpy()
-                    if cfg.pixel_film_phases else None)  # (I, L, P), what `geosem train` batches carry
+    film_tables: dict[int, np.ndarray] = {}
+
+    def films_of(st):
+        """(I, P, Dt) the clause vectors of a dataset's instructions, what `geosem train` batches carry."""
+        if id(st) not in film_tables:
+            film_tables[id(st)] = TextEncoder().clause_vectors(st.instructions, cfg.pixel_film_phases).float().numpy()
+        return film_tables[id(st)]
+
     train_source = frames_of(store)
     phase = train_source[4]
     ahead = train_source[-1]
@@ -208,13 +200,11 @@ def main() -> None:
         if recolor is not None:  # the stream's source recoloured, with its permuted instructions (recolor.py)
             eps = train_source[1][frames]
             texts = [store.instructions[i] for i in store.episode_instruction[eps]]
-            if args.oracle_clauses:
-                texts = [table[clause_row[i, min(k, 2)]] for i, k in zip(store.episode_instruction[eps], phase[frames])]
             k = np.minimum(phase[frames], max(cfg.pixel_film_phases - 1, 0))
-            rc, tokens, tmask, clause = recolor(pixels.numpy(), frames, eps, texts, generator(args.seed, step, tag=RECOLOR_DRAWS),
+            rc, tokens, tmask, film = recolor(pixels.numpy(), frames, eps, texts, generator(args.seed, step, tag=RECOLOR_DRAWS),
                                                 k if cfg.pixel_film_phases else None)
             source = torch.from_numpy(rc)
-            vec_aug = film_vector(torch.from_numpy(tokens), torch.from_numpy(tmask), k, clause)
+            vec_aug = film_vector(torch.from_numpy(tokens), torch.from_numpy(tmask), film)
         aug = augment_pixels(source, spec, args.seed, step, len(cfg.cameras), back, objects) if spec.active else source
         seg_losses = [{}, {}]
         seg = classes if seg_weight > 0 else None

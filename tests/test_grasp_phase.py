@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from model.network.config import make_config
-from model.network.pixel_encoder import InstructionPool, instruction_vector
+from model.network.pixel_encoder import instruction_vector
 from model.network.waypoints import GRIPPER_DIM, GraspPhase, grasp_phases
 
 torch.set_num_threads(1)
@@ -40,40 +40,19 @@ def test_the_phases_of_a_scripted_multi_goal_episode_step_at_each_release(tiny_d
             assert phase[r + 3] == k + 1
 
 
-def test_the_pool_starts_as_the_masked_mean_and_its_phases_then_read_differently():
-    torch.manual_seed(0)
-    text, mask = torch.randn(3, 7, 16), torch.ones(3, 7, dtype=torch.bool)
-    mask[1, 4:] = False
-    pool = InstructionPool(16, phases=3)
-    zero = torch.zeros(3, dtype=torch.long)
-    assert torch.allclose(pool(text, mask, zero), instruction_vector(text, mask), atol=1e-6)
-    with torch.no_grad():
-        pool.query.normal_()
-    first, second = pool(text, mask, zero), pool(text, mask, torch.ones(3, dtype=torch.long))
-    assert not torch.allclose(first, second)
-    padded = text.clone()
-    padded[1, 4:] = 100.0  # padding never enters
-    assert torch.allclose(pool(padded, mask, zero)[1], first[1])
-    assert torch.equal(pool(text, mask, torch.full((3,), 9)), pool(text, mask, torch.full((3,), 2)))  # clipped
+def test_an_instruction_parts_into_its_clauses_and_each_is_encoded_on_its_own():
+    from model.network.text import TextEncoder, split_clauses
 
-
-def test_an_instruction_parts_into_its_clauses_at_commas_and_ands():
-    from model.network.text import TextEncoder
-
+    text = "put the pink cube in the white bowl, the cyan cylinder in the black bowl and the red cube in the blue bowl"
+    assert split_clauses(text) == ["put the pink cube in the white bowl", "the cyan cylinder in the black bowl",
+                                   "the red cube in the blue bowl"]
+    assert split_clauses("pick up the red cube") == ["pick up the red cube"]
     enc = TextEncoder()
-    texts = ["put the pink cube in the white bowl, the cyan cylinder in the black bowl and the red cube in the blue bowl",
-             "pick up the red cube"]
-    masks = enc.clause_masks(texts, 4)
-    states, real = enc(texts)
-    assert masks.shape == (*real.shape, 4) and not (masks & ~real[..., None]).any()
-    ids = enc.tokenizer(texts, padding=True)["input_ids"]
-
-    def words(i, k):
-        return enc.tokenizer.decode([ids[i][j] for j in range(masks.shape[1]) if masks[i, j, k]])
-
-    assert [words(0, k) for k in range(4)] == ["put the pink cube in the white bowl", "the cyan cylinder in the black bowl",
-                                                "the red cube in the blue bowl", "the red cube in the blue bowl"]
-    assert {words(1, k) for k in range(4)} == {"pick up the red cube"}
+    films = enc.clause_vectors([text, "pick up the red cube"], 4)
+    assert films.shape == (2, 4, 384)
+    for k, clause in enumerate(split_clauses(text)):
+        assert torch.allclose(films[0, k], instruction_vector(*enc([clause]))[0], atol=1e-5)
+    assert torch.equal(films[0, 3], films[0, 2]) and torch.equal(films[1, 0], films[1, 3])  # the last one repeats
 
 
 def test_pixel_film_phases_needs_pixel_film():
@@ -100,34 +79,28 @@ def test_a_run_with_phases_trains_on_them_and_its_policy_counts_them(tiny_datase
     real = W.GeoSemWAM.forward
 
     def spy(self, batch):
-        seen.append((batch["phase"].clone(), batch["text_clause"].clone(), batch["text_mask"].clone()))
+        seen.append((batch["phase"].clone(), batch["film"].clone()))
         return real(self, batch)
 
     monkeypatch.setattr(W.GeoSemWAM, "forward", spy)
     T.run(tmp_path / "run", cfg, progress=False)
     monkeypatch.setattr(W.GeoSemWAM, "forward", real)
-    assert seen and all(p.dtype == torch.long for p, _, _ in seen)
-    # each window's clause: some of its instruction's tokens, never padding
-    assert all(c.any(1).all() and not (c & ~m).any() for _, c, m in seen)
+    assert seen and all(p.dtype == torch.long and f.shape == (len(p), 384) for p, f in seen)
 
     policy = WAMPolicy(tmp_path / "run", seed=0)
-    with torch.no_grad():  # queries that tell the phases apart, so that the vector shows which one was read
-        policy.model.pixel_encoder.instruction_pool.query.normal_()
     h, w = policy.model_cfg.image_size
     obs = {f"{c}_rgb": np.zeros((h, w, 3), np.uint8) for c in policy.cameras}
     obs.update({k: np.zeros(n, np.float32) for k, n in policy.suite.state_dims},
                instruction="put the red cube in the blue bowl and the green cube in the white bowl")
-    text, mask = policy.instruction_states(obs["instruction"])
-    clauses = policy._text_encoder.clause_masks([obs["instruction"]], 3)
+    films = policy._text_encoder.clause_vectors([obs["instruction"]], 3)
 
     def vector_for(opening):
         return policy.encode_observation({**obs, "gripper_opening": np.array([opening], np.float32)})["context"]["instruction"]
 
-    def expected(phase):
-        return policy.model.instruction_vector(text, mask, torch.tensor([phase]), clauses[:, :, phase])
-
-    assert torch.allclose(vector_for(0.08), expected(0))
+    assert torch.equal(vector_for(0.08), films[:, 0])
     vector_for(0.04)
-    assert torch.allclose(vector_for(0.08), expected(1)) and not torch.allclose(expected(1), expected(0))
+    assert torch.equal(vector_for(0.08), films[:, 1]) and not torch.equal(films[:, 1], films[:, 0])
     policy.reset(seed=0)
-    assert torch.allclose(vector_for(0.08), expected(0))
+    assert torch.equal(vector_for(0.08), films[:, 0])
+    chunk = policy.act({**obs, "gripper_opening": np.array([0.08], np.float32)})
+    assert chunk.shape == (policy.chunk_size, 10) and np.isfinite(chunk).all()

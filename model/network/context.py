@@ -51,26 +51,22 @@ class ContextMixin:
         """Every block's cross-attention keys and values of both experts."""
         return [{"video": blk.video.context_kv(ctx_v), "action": blk.action.context_kv(ctx_a)} for blk in self.blocks]
 
-    def instruction_vector(self, text, text_mask, phase=None, clause=None) -> torch.Tensor | None:
+    def instruction_vector(self, text, text_mask, film=None) -> torch.Tensor | None:
         """The sentence vector (B, Dt) the FiLM-conditioned pixel pathway reads (pixel_film), the
-        mean of the unpadded token states; None without pixel_film. With pixel_film_phases, their
-        pooling for the grasp phase (B,) long (waypoints.GraspPhase; None: the first phase, 0)
-        over its clause (B, L) bool (TextEncoder.clause_masks; None: every token)."""
+        mean of the unpadded token states; None without pixel_film. With pixel_film_phases, `film`:
+        the vector of each sample's clause for its grasp phase (TextEncoder.clause_vectors), which
+        the caller gives (the batch's "film", the policy's); the analysis passes that do not carry
+        it (the dense heads' validation, imagine) read the whole sentence's mean instead."""
         if not self.config.pixel_film:
             return None
-        pool = self.pixel_encoder.instruction_pool
-        if pool is None:
-            return instruction_vector(text, text_mask)
-        if phase is None:
-            phase = torch.zeros(text.shape[0], dtype=torch.long, device=text.device)
-        return pool(text, text_mask, phase, clause)
+        return film if film is not None and self.config.pixel_film_phases else instruction_vector(text, text_mask)
 
     @torch.no_grad()
     def instruction_context(self, text, text_mask) -> dict:
         """What the deployable path computes from the instruction alone, once per instruction:
         both experts' per-block cross-attention keys and values of the instruction tokens, their
         key-padding mask (B, 1, 1, L) and the `instruction_vector` (None without pixel_film; with
-        pixel_film_phases, the first phase's, which a caller that counts the phase replaces)."""
+        pixel_film_phases, the whole sentence's, which the policy replaces by its phase's clause)."""
         kv = self._context_kv(self.video_text(text), self.action_text(text))
         # Nothing padded (one instruction): no key-padding mask at all, which halves the cost
         # of the small cross-attentions (measured); the check is once per instruction.

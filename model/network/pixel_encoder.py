@@ -21,16 +21,14 @@ conditions its image encoder so): a linear map of the instruction's sentence vec
 mean of its MiniLM token states, the pooling MiniLM's sentence embedding uses) gives a per-channel
 scale and shift after each GroupNorm (on the ImageNet backbone: after its stem's normalization
 and each kept block), zero at initialisation (the unconditioned pathway). The keypoints can then
-find the object the instruction names among others (multi-pick). A mean says little of the order
-of a sentence's clauses, and multi-goal names its goals in order: with `pixel_film_phases` = P
-the vector is an attention pooling of the token states instead (`InstructionPool`), its query
-learned per grasp phase (0 while heading for the episode's first grasp, 1 for the second, ..., up
-to P - 1: the holds the gripper has completed so far, waypoints.GraspPhase, read from the
-gripper's opening per frame in training and per call by the policy), over the tokens of the
-phase's clause only (the instruction split at its commas and "and"s, TextEncoder.clause_masks:
-"put the A in the B, the C in the D and ..." names goal k in clause k), its keys the tokens'
-states plus a learned embedding of their position. Its queries start at zero: uniform weights,
-the clause's mean.
+find the object the instruction names among others (multi-pick). A mean over a whole sentence
+says little of which of its clauses comes first, and multi-goal names its goals in order: with
+`pixel_film_phases` = P the vector is instead the mean of the token states of one clause, encoded
+on its own (text.split_clauses: "put the A in the B, the C in the D and ..." names goal k in
+clause k), the clause of the grasp phase (0 while heading for the episode's first grasp, 1 for
+the second, ..., up to P - 1: the holds the gripper has completed so far, waypoints.GraspPhase,
+read from the gripper's opening per frame in training and per call by the policy). The batch
+carries it ("film"; model/training/wam_data.py), the policy computes it (model/policy/policy.py).
 With `pixel_waypoints` > 0 the pathway also holds the waypoint head (`waypoint_head`,
 model/network/waypoints.py) that reads its keypoints, so the head's parameters have one name
 whatever the other flags: training only unless `pixel_waypoint_input` makes its prediction one
@@ -57,31 +55,6 @@ def instruction_vector(text: torch.Tensor, text_mask: torch.Tensor) -> torch.Ten
     """(B, L, Dt) token states, (B, L) bool -> (B, Dt): their mean over the unpadded tokens."""
     m = text_mask.to(text.dtype)[..., None]
     return (text * m).sum(1) / m.sum(1).clamp_min(1.0)
-
-
-class InstructionPool(nn.Module):
-    """The instruction's token states attention-pooled by a learned query per grasp phase
-    (pixel_film_phases; see the module's doc): (B, L, Dt), (B, L) bool, (B,) long and the
-    phase's clause (B, L) bool (None: every token) -> (B, Dt)."""
-
-    def __init__(self, dim: int, phases: int, max_tokens: int = 64):
-        super().__init__()
-        self.phases = phases
-        self.query = nn.Parameter(torch.zeros(phases, dim))  # zero: uniform weights, the masked mean
-        self.key = nn.Linear(dim, dim, bias=False)
-        self.position = nn.Parameter(torch.zeros(max_tokens, dim))
-
-    def forward(self, text: torch.Tensor, text_mask: torch.Tensor, phase: torch.Tensor,
-                clause: torch.Tensor | None = None) -> torch.Tensor:
-        L = text.shape[1]
-        if L > self.position.shape[0]:
-            raise ValueError(f"the instruction has {L} tokens; this pooling embeds at most {self.position.shape[0]}")
-        q = self.query[phase.long().clamp(0, self.phases - 1)]  # (B, Dt)
-        keys = self.key(text) + self.position[:L].to(text.dtype)  # (B, L, Dt)
-        logits = (keys * q[:, None].to(text.dtype)).sum(-1) / keys.shape[-1] ** 0.5
-        keep = text_mask.bool() if clause is None else text_mask.bool() & clause.bool()
-        weights = logits.masked_fill(~keep, float("-inf")).softmax(-1)  # (B, L)
-        return (weights[..., None] * text).sum(1)
 
 
 def _groups(channels: int) -> int:
@@ -265,8 +238,6 @@ class PixelEncoder(nn.Module):
                           if cfg.pixel_seg > 0 else None)
         # pixel_seg_gate: the keypoints attend only where that head sees the object or the robot
         self.seg_gate = cfg.pixel_seg_gate
-        # pixel_film_phases: the FiLM vector pooled per grasp phase (constructed last: the other inits stay put)
-        self.instruction_pool = InstructionPool(dim, cfg.pixel_film_phases) if cfg.pixel_film_phases else None
 
     def forward(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None,
                 state: torch.Tensor | None = None) -> torch.Tensor:

@@ -12,14 +12,15 @@ encoded once and cached.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
 HIDDEN_SIZE = 384
-# Where an instruction's clauses part (TextEncoder.clause_masks): "put the A in the B, the C in the D
-# and the E in the F" is three; "pick up the A and put it in the B" two, of one goal.
+# Where an instruction's clauses part (split_clauses): "put the A in the B, the C in the D and the E
+# in the F" is three; "pick up the A and put it in the B" two, of one goal.
 CLAUSE_BREAKS = (",", ";", ".", "and", "then")
 
 
@@ -92,27 +93,21 @@ class TextEncoder:
 
     encode = __call__
 
-    def clause_masks(self, texts: Sequence[str], clauses: int) -> torch.Tensor:
-        """(N, L, clauses) bool, positions aligned with `__call__`'s states for the same texts: per
-        clause k, its tokens. A text splits into clauses at the tokens of CLAUSE_BREAKS (a comma,
-        "and", "then", ...; the breaks and the special tokens belong to none); clause k >= a text's
-        count repeats its last clause, and a text without breaks is one clause."""
-        tok = self.tokenizer(list(texts), padding=True, truncation=True, max_length=self.max_length)
-        L = max(sum(m) for m in tok["attention_mask"])
-        out = torch.zeros(len(texts), L, clauses, dtype=torch.bool)
-        special = set(self.tokenizer.all_special_ids)
-        breaks = set(self.tokenizer.convert_tokens_to_ids(list(CLAUSE_BREAKS)))
-        for i, (ids, m) in enumerate(zip(tok["input_ids"], tok["attention_mask"])):
-            spans, current = [], []
-            for j, (t, real) in enumerate(zip(ids, m)):
-                if not real or t in special:
-                    continue
-                if t in breaks:
-                    spans, current = (spans + [current]) if current else spans, []
-                else:
-                    current.append(j)
-            spans = spans + [current] if current else spans
-            for k in range(clauses):
-                if spans:
-                    out[i, spans[min(k, len(spans) - 1)], k] = True
-        return out
+    def clause_vectors(self, texts: Sequence[str], clauses: int) -> torch.Tensor:
+        """(N, clauses, dim): per text and clause k, the mean of the token states of its k-th
+        clause (`split_clauses`), encoded on its own; k >= a text's count repeats its last."""
+        parts = [split_clauses(t) for t in texts]
+        flat = sorted({c for p in parts for c in p})
+        states, mask = self(flat)
+        m = mask.to(states.dtype)[..., None]
+        means = (states * m).sum(1) / m.sum(1).clamp_min(1.0)  # (n, dim), instruction_vector's mean
+        row = {c: i for i, c in enumerate(flat)}
+        index = torch.tensor([[row[p[min(k, len(p) - 1)]] for k in range(clauses)] for p in parts])
+        return means[index]  # (N, clauses, dim)
+
+
+def split_clauses(text: str) -> list[str]:
+    """An instruction's clauses: the text split at CLAUSE_BREAKS ("put the A in the B, the C in the
+    D and the E in the F" -> three); one clause when it has none."""
+    parts = [p.strip() for p in re.split(r"\s*(?:[,;.]|\band\b|\bthen\b)\s*", text)]
+    return [p for p in parts if p] or [text]

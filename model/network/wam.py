@@ -270,8 +270,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         # The pathway runs once: its tokens feed the experts, its keypoints the waypoint head.
         path_losses = {}
         pixel_tokens, keypoints, way, grid = (self.pixel_encoder.encode(
-            batch.get("pixels"), instruction=self.instruction_vector(
-                batch["text"], batch["text_mask"], batch.get("phase"), batch.get("text_clause")),
+            batch.get("pixels"), instruction=self.instruction_vector(batch["text"], batch["text_mask"], batch.get("film")),
             state=batch["state"], seg=batch.get("pixel_seg") if cfg.pixel_seg else None, losses=path_losses)
             if self.pixel_encoder is not None else (None,) * 4)
         way = self._waypoint_prediction(keypoints, way)
@@ -335,8 +334,8 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         _, keypoints, way, _ = self.pixel_encoder.encode(batch["pixels_aug"], state=batch["state"], losses=aug,
                                                          seg=batch.get("pixel_seg") if self.config.pixel_seg else None,
                                                          instruction=self.instruction_vector(  # recolor.py's words
-                                                             batch.get("text_aug", batch["text"]), batch.get("text_aug_mask", batch["text_mask"]), batch.get("phase"),
-                                                             batch.get("text_aug_clause", batch.get("text_clause"))))
+                                                             batch.get("text_aug", batch["text"]), batch.get("text_aug_mask", batch["text_mask"]),
+                                                             batch.get("film_aug", batch.get("film"))))
         path_losses.update({f"{k}_aug": v for k, v in aug.items()})
         return WaypointHead.prediction_loss(self._waypoint_prediction(keypoints, way), batch["waypoints"],
                                             batch["waypoints_ahead"])

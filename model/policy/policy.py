@@ -77,7 +77,7 @@ class WAMPolicy:
         self._contexts: dict[str, dict] = {}
         # pixel_film_phases: the holds completed so far this episode, from the observed gripper opening
         self._phase = GraspPhase()
-        self._clauses: dict[str, torch.Tensor] = {}  # instruction -> (1, L, phases) its clauses
+        self._films: dict[str, torch.Tensor] = {}  # instruction -> (1, phases, Dt) its clause vectors
         self._plan: dict | None = None
         self._last_inputs: dict | None = None
         self._last_aux: dict | None = None
@@ -138,14 +138,11 @@ class WAMPolicy:
             self._contexts[instruction] = self.model.instruction_context(text, mask)
         context = self._contexts[instruction]
         phases = self.model_cfg.pixel_film_phases
-        if phases:  # the pathway's FiLM vector for this episode's grasp phase, over its clause
+        if phases:  # the pathway's FiLM vector: the clause of this episode's grasp phase
             phase = min(self._phase.update(float(np.asarray(observation["gripper_opening"]).reshape(-1)[0])), phases - 1)
-            if instruction not in self._clauses:
-                self._clauses[instruction] = self._text_encoder.clause_masks([instruction], phases).to(self.device)
-            with torch.inference_mode():
-                vector = self.model.instruction_vector(text, mask, torch.tensor([phase], device=self.device),
-                                                       self._clauses[instruction][:, :, phase])
-            context = {**context, "instruction": vector}
+            if instruction not in self._films:
+                self._films[instruction] = self._text_encoder.clause_vectors([instruction], phases).to(self.device)
+            context = {**context, "instruction": self._films[instruction][:, phase]}
         return {"latent0": latent0, "state": torch.from_numpy(state).to(self.device), "text": text, "text_mask": mask,
                 "context": context, "pixels": img if self.model.pixel_encoder is not None else None}
 

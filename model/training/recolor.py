@@ -124,13 +124,14 @@ class Recolorer:
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         """The recoloured pixels (B, 3, H, nW), the permuted instructions' token states (B, L, Dt)
         float32 and mask (B, L) bool, and given the samples' grasp phases (B,) (pixel_film_phases),
-        each permuted instruction's clause of its phase (B, L) bool (TextEncoder.clause_masks;
-        a colour's word may take another number of tokens), else None."""
+        each permuted instruction's clause vector for its phase (B, Dt) float32
+        (TextEncoder.clause_vectors), else None."""
         perms = self.draw(len(frames), gen)
         new = self.instructions(texts, perms)
         states, mask = self.encoder(new)
-        clause = None
+        film = None
         if phases is not None:
-            clause = self.encoder.clause_masks(new, int(phases.max()) + 1)[np.arange(len(new)), :, phases].numpy()
+            film = self.encoder.clause_vectors(new, int(phases.max()) + 1)[np.arange(len(new)), phases]
+            film = film.float().cpu().numpy()
         return (self.recolor_pixels(pixels, frames, episodes, perms), states.float().cpu().numpy(),
-                mask.bool().cpu().numpy(), clause)
+                mask.bool().cpu().numpy(), film)

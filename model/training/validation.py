@@ -64,7 +64,10 @@ def validate(model, data: WAMData, cfg, device) -> dict:
             out = model(b)
             for k, v in loss_terms(out).items():
                 sums[k] = sums.get(k, 0.0) + v * len(s)
-            pred = model.predict_actions(b["latents"][:, 0], b["state"], b["text"], b["text_mask"],
+            context = model.instruction_context(b["text"], b["text_mask"])
+            if "film" in b:  # pixel_film_phases: the clause vector of each window's grasp phase
+                context["instruction"] = b["film"]
+            pred = model.predict_actions(b["latents"][:, 0], b["state"], context=context,
                                          pixels=b.get("pixels"))  # (B, H, A)
             pred = data.stats.unnormalize_actions(pred.float().cpu().numpy())
             true = data.stats.unnormalize_actions(b["actions"].cpu().numpy())
@@ -139,7 +142,7 @@ def _add_absrel(acc: dict, pred: np.ndarray, gt: np.ndarray, cameras) -> None:
 def _waypoint_errors(model, b: dict, data: WAMData) -> tuple[np.ndarray, np.ndarray]:
     """Distances (m) of the waypoint head's grasp and place positions from the demo's, over the
     windows where each is still ahead."""
-    pred = model.predict_waypoints(b["pixels"], model.instruction_vector(b["text"], b["text_mask"], b.get("phase"), b.get("text_clause")), b["state"])
+    pred = model.predict_waypoints(b["pixels"], model.instruction_vector(b["text"], b["text_mask"], b.get("film")), b["state"])
     pred, true = pred.float().cpu().numpy(), b["waypoints"].cpu().numpy()
     half = data.stats.action_center_half()[1][:3]
     dist = np.linalg.norm((pred - true)[:, :6].reshape(-1, 2, 3) * half, axis=-1)  # (B, 2), normalized -> metres

@@ -58,7 +58,7 @@ class WAMData:
     recolor: Recolorer | None = None  # training batches carry a recoloured copy (recolor.py)
     seed: int = 0  # the training seed: the recolouring's draws come from (seed, step)
     phases: np.ndarray | None = None  # (N,) the grasp phase per frame (pixel_film_phases; waypoints.grasp_phases)
-    clauses: np.ndarray | None = None  # (I, L, P) each instruction's clauses (TextEncoder.clause_masks)
+    films: np.ndarray | None = None  # (I, P, Dt) each instruction's clause vectors (TextEncoder.clause_vectors)
 
     def stats_dict(self) -> dict:
         """stats.json: normalization of actions, state and latents, and the split."""
@@ -81,17 +81,17 @@ class WAMData:
                                  self.with_pixel_seg, self.with_objects)
         starts = np.asarray(starts, np.int64)
         phase = None
-        if self.phases is not None:  # pixel_film_phases: each window's grasp phase and its clause
-            phase = np.minimum(self.phases[starts], self.clauses.shape[2] - 1)
+        if self.phases is not None:  # pixel_film_phases: each window's grasp phase and its clause's vector
+            phase = np.minimum(self.phases[starts], self.films.shape[1] - 1)
             batch["phase"] = phase
-            batch["text_clause"] = self.clauses[self.store.episode_instruction[self.store.episode_of(starts)], :, phase]
+            batch["film"] = self.films[self.store.episode_instruction[self.store.episode_of(starts)], phase]
         if self.recolor is not None and step is not None:
             episodes = self.store.episode_of(starts)
             texts = [self.store.instructions[i] for i in self.store.episode_instruction[episodes]]
-            batch["pixels_recolored"], batch["text_aug"], batch["text_aug_mask"], clause = self.recolor(
+            batch["pixels_recolored"], batch["text_aug"], batch["text_aug_mask"], film = self.recolor(
                 batch["pixels"], starts, episodes, texts, generator(self.seed, step, tag=RECOLOR_DRAWS), phase)
-            if clause is not None:
-                batch["text_aug_clause"] = clause
+            if film is not None:
+                batch["film_aug"] = film
         return batch
 
     def val_starts(self, n: int) -> np.ndarray:
@@ -204,8 +204,8 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
                    with_objects=cfg.augment.background_camouflage > 0 and store.objects is not None,
                    recolor=Recolorer(store, cfg.augment.recolor) if store.object_index is not None else None,
                    seed=cfg.seed, phases=phases_of(store, model_cfg) if model_cfg.pixel_film_phases else None,
-                   clauses=(TextEncoder().clause_masks(store.instructions, model_cfg.pixel_film_phases).numpy()
-                            if model_cfg.pixel_film_phases else None))
+                   films=(TextEncoder().clause_vectors(store.instructions, model_cfg.pixel_film_phases).float().numpy()
+                          if model_cfg.pixel_film_phases else None))
     return data, ae, ae_psnr
 
 
