@@ -1,8 +1,6 @@
-"""The grasp phase (waypoints.GraspPhase) and the FiLM vector pooled per phase (pixel_film_phases)."""
+"""The grasp phase (waypoints.GraspPhase) and the clause FiLM reads for it (pixel_film_phases)."""
 
 from __future__ import annotations
-
-import json
 
 import numpy as np
 import pytest

@@ -257,7 +257,7 @@ class ModelConfig:
     pixel_relative: bool = False
     # Whether the pathway's convolutions are FiLM-conditioned on the instruction (ours; pixel_encoder.py).
     pixel_film: bool = False
-    # >0: FiLM reads the tokens attention-pooled by a query per grasp phase, up to this many (ours; else their mean).
+    # >0: FiLM reads the instruction's clause of the grasp phase, up to this many (ours; pixel_encoder.py).
     pixel_film_phases: int = 0
     # A route from the world model into the pathway (ours): the pathway's last feature maps,
     # pooled to the token grid, are added to the video expert's current-frame tokens ("add", a

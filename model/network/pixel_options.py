@@ -50,8 +50,10 @@ def check_pixel_pathway(cfg) -> None:
         raise ValueError("pixel_relative needs pixel_waypoint_input (the deployed waypoint head)")
     if cfg.pixel_film and not cfg.pixel_widths:
         raise ValueError("pixel_film needs the pixel pathway (pixel_widths)")
-    if cfg.pixel_film_phases < 0 or (cfg.pixel_film_phases and not cfg.pixel_film):
-        raise ValueError(f"pixel_film_phases ({cfg.pixel_film_phases}) must be >= 0, and needs pixel_film")
+    if cfg.pixel_film_phases < 0:
+        raise ValueError(f"pixel_film_phases ({cfg.pixel_film_phases}) must be >= 0")
+    if cfg.pixel_film_phases and not cfg.pixel_film:
+        raise ValueError("pixel_film_phases needs pixel_film (it chooses what FiLM reads)")
     if cfg.pixel_keypoints < 1:
         raise ValueError(f"pixel_keypoints ({cfg.pixel_keypoints}) must be positive")
     if cfg.pixel_waypoint_rays and not cfg.pixel_waypoint_input:

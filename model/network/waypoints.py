@@ -78,7 +78,7 @@ def waypoint_targets(actions: np.ndarray, episode_start: np.ndarray, episode_len
     return out, ahead
 
 
-# The grasp phase (pixel_film_phases; pixel_encoder.InstructionPool) is read from the gripper's
+# The grasp phase (pixel_film_phases: FiLM reads that clause; pixel_encoder.py) is read from the gripper's
 # opening (the schema's metres, 0 .. 0.08): below OPENING_OPEN the gripper is closed, and a closed
 # spell counts as a hold once it reopens if its narrowest observed opening stayed at or above
 # OPENING_HOLD (the fingers closed on an object, not on nothing: a missed grasp is not a step done).
