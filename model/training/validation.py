@@ -64,11 +64,11 @@ def validate(model, data: WAMData, cfg, device) -> dict:
             out = model(b)
             for k, v in loss_terms(out).items():
                 sums[k] = sums.get(k, 0.0) + v * len(s)
-            context = model.instruction_context(b["text"], b["text_mask"])
+            context = None
             if "film" in b:  # pixel_film_phases: the clause vector of each window's grasp phase
-                context["instruction"] = b["film"]
-            pred = model.predict_actions(b["latents"][:, 0], b["state"], context=context,
-                                         pixels=b.get("pixels"))  # (B, H, A)
+                context = {**model.instruction_context(b["text"], b["text_mask"]), "instruction": b["film"]}
+            pred = model.predict_actions(b["latents"][:, 0], b["state"], b["text"], b["text_mask"],
+                                         context=context, pixels=b.get("pixels"))  # (B, H, A)
             pred = data.stats.unnormalize_actions(pred.float().cpu().numpy())
             true = data.stats.unnormalize_actions(b["actions"].cpu().numpy())
             m = b["action_mask"].cpu().numpy()  # (B, H)
