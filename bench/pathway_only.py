@@ -41,10 +41,9 @@ from model.training.autoencoder_stage import mosaic_to_tensor  # noqa: E402
 from model.network.config import make_config  # noqa: E402
 from model.training.overrides import parse_overrides  # noqa: E402
 from model.network.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
-from model.training.wam_data import RECOLOR_DRAWS, calibrate_rig, encode_text  # noqa: E402
-from model.network.text import TextEncoder  # noqa: E402
+from model.training.wam_data import RECOLOR_DRAWS, calibrate_rig, clause_films, encode_text, phases_of  # noqa: E402
 from model.network.cameras import rot6d_matrix  # noqa: E402
-from model.network.waypoints import WaypointHead, grasp_phases, normalize_waypoints, waypoint_targets  # noqa: E402
+from model.network.waypoints import WaypointHead, normalize_waypoints, waypoint_targets  # noqa: E402
 
 PATHWAY = {"image_size": [64, 64], "aux_size": [32, 64], "pixel_widths": [32, 64, 64], "pixel_shift": 2,
            "pixel_waypoints": 1.0, "pixel_detach": True, "pixel_waypoint_input": True}
@@ -111,7 +110,7 @@ def main() -> None:
                                          rotation=cfg.pixel_waypoint_rot)
         episode = np.repeat(np.arange(store.num_episodes), store.episode_length)
         return (store, episode, encode_text(store.instructions), normalize_waypoints(points, *norm.action_center_half()),
-                grasp_phases(store.state[:, cfg.gripper_column], store.episode_start, store.episode_length), ahead)
+                phases_of(store, cfg), ahead)
 
     def film_vector(tokens, mask, film=None):
         """What the FiLM-conditioned pathway reads: the tokens' mean, or (pixel_film_phases) the
@@ -156,7 +155,7 @@ def main() -> None:
     def films_of(st):
         """(I, P, Dt) the clause vectors of a dataset's instructions, what `geosem train` batches carry."""
         if id(st) not in film_tables:
-            film_tables[id(st)] = TextEncoder().clause_vectors(st.instructions, cfg.pixel_film_phases).float().numpy()
+            film_tables[id(st)] = clause_films(st, cfg)
         return film_tables[id(st)]
 
     train_source = frames_of(store)

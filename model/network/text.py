@@ -22,6 +22,7 @@ HIDDEN_SIZE = 384
 # Where an instruction's clauses part (split_clauses): "put the A in the B, the C in the D and the E
 # in the F" is three; "pick up the A and put it in the B" two, of one goal.
 CLAUSE_BREAKS = (",", ";", ".", "and", "then")
+_CLAUSE_SPLIT = re.compile("|".join(rf"\b{re.escape(b)}\b" if b.isalpha() else re.escape(b) for b in CLAUSE_BREAKS))
 
 
 def default_model_path() -> Path:
@@ -98,9 +99,9 @@ class TextEncoder:
         clause (`split_clauses`), encoded on its own; k >= a text's count repeats its last."""
         parts = [split_clauses(t) for t in texts]
         flat = sorted({c for p in parts for c in p})
-        states, mask = self(flat)
-        m = mask.to(states.dtype)[..., None]
-        means = (states * m).sum(1) / m.sum(1).clamp_min(1.0)  # (n, dim), instruction_vector's mean
+        from .pixel_encoder import instruction_vector  # the mean FiLM reads of a whole instruction
+
+        means = instruction_vector(*self(flat))  # (n, dim)
         row = {c: i for i, c in enumerate(flat)}
         index = torch.tensor([[row[p[min(k, len(p) - 1)]] for k in range(clauses)] for p in parts])
         return means[index]  # (N, clauses, dim)
@@ -109,5 +110,5 @@ class TextEncoder:
 def split_clauses(text: str) -> list[str]:
     """An instruction's clauses: the text split at CLAUSE_BREAKS ("put the A in the B, the C in the
     D and the E in the F" -> three); one clause when it has none."""
-    parts = [p.strip() for p in re.split(r"\s*(?:[,;.]|\band\b|\bthen\b)\s*", text)]
+    parts = [p.strip() for p in _CLAUSE_SPLIT.split(text)]
     return [p for p in parts if p] or [text]

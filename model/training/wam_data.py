@@ -81,12 +81,12 @@ class WAMData:
                                  self.with_pixel_seg, self.with_objects)
         starts = np.asarray(starts, np.int64)
         phase = None
+        episodes = self.store.episode_of(starts)
         if self.phases is not None:  # pixel_film_phases: each window's grasp phase and its clause's vector
             phase = np.minimum(self.phases[starts], self.films.shape[1] - 1)
             batch["phase"] = phase
-            batch["film"] = self.films[self.store.episode_instruction[self.store.episode_of(starts)], phase]
+            batch["film"] = self.films[self.store.episode_instruction[episodes], phase]
         if self.recolor is not None and step is not None:
-            episodes = self.store.episode_of(starts)
             texts = [self.store.instructions[i] for i in self.store.episode_instruction[episodes]]
             batch["pixels_recolored"], batch["text_aug"], batch["text_aug_mask"], film = self.recolor(
                 batch["pixels"], starts, episodes, texts, generator(self.seed, step, tag=RECOLOR_DRAWS), phase)
@@ -204,14 +204,18 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
                    with_objects=cfg.augment.background_camouflage > 0 and store.objects is not None,
                    recolor=Recolorer(store, cfg.augment.recolor) if store.object_index is not None else None,
                    seed=cfg.seed, phases=phases_of(store, model_cfg) if model_cfg.pixel_film_phases else None,
-                   films=(TextEncoder().clause_vectors(store.instructions, model_cfg.pixel_film_phases).float().numpy()
-                          if model_cfg.pixel_film_phases else None))
+                   films=clause_films(store, model_cfg) if model_cfg.pixel_film_phases else None)
     return data, ae, ae_psnr
 
 
 def phases_of(store: D.FrameStore, model_cfg) -> np.ndarray:
     """(N,) the grasp phase of every frame, from the recorded gripper opening (waypoints.grasp_phases)."""
     return grasp_phases(store.state[:, model_cfg.gripper_column], store.episode_start, store.episode_length)
+
+
+def clause_films(store: D.FrameStore, model_cfg) -> np.ndarray:
+    """(I, P, Dt) float32 the clause vectors of every instruction of the store (TextEncoder.clause_vectors)."""
+    return TextEncoder().clause_vectors(store.instructions, model_cfg.pixel_film_phases).float().numpy()
 
 
 def calibrate_from_data(wam, config: RunConfig, data: WAMData) -> None:
