@@ -185,8 +185,9 @@ MOUTH_OFFSET = 0.012  # grasp just under the rim (pad half height 9 mm): the bal
 POUR_HEIGHT = 0.16  # TCP above the bowl rim while pouring; lower poses put joint 6 at its limit
 
 
-def script_pour(ex: ScriptedExpert):
-    """Grasp the cup just under its rim from above, hold it beside the bowl centre, tilt it sideways.
+def script_pour(ex: ScriptedExpert, grasp_depth: float = MOUTH_OFFSET):
+    """Grasp the cup just under its rim from above (`grasp_depth` below it), hold it beside the
+    bowl centre, tilt it sideways.
 
     The hand is turned so that the fingers close along world x, and the tilt is a rotation about
     world x, i.e. about the finger axis: the mouth then swings out between the fingers, not into
@@ -198,7 +199,7 @@ def script_pour(ex: ScriptedExpert):
     cup = env.object_pos(ep.cup)
     bowl = [i for i, o in enumerate(ep.layout.objects) if o.kind == "bowl"][0]
     bowl_pos = env.object_pos(bowl)
-    grasp_z = cup[2] + S.CUP_HEIGHT - MOUTH_OFFSET
+    grasp_z = cup[2] + S.CUP_HEIGHT - grasp_depth
     rot = rotz(np.pi / 2) @ TOP_DOWN  # joint 7 near -0.8 rad, far from its limits
     safe_z = max(ex.pos[2], ep.layout.mat_top + 0.2)
     yield from ex.move([ex.pos[0], ex.pos[1], safe_z])
