@@ -30,7 +30,7 @@ from model.network.waypoints import GRIPPER_CLOSED  # noqa: E402
 from model.policy.policy import WAMPolicy  # noqa: E402
 from sim import scene as S  # noqa: E402
 from sim.env import make_env  # noqa: E402
-from sim.experts import MOUTH_OFFSET  # noqa: E402
+from sim.experts import MOUTH_OFFSET, POUR_GRASP_DEPTH  # noqa: E402
 from sim.loop import LoopHooks, run_loop  # noqa: E402
 
 
@@ -73,7 +73,7 @@ class _Pour(LoopHooks):
         span = env.data.geom_xpos[self.tips[0]] - env.data.geom_xpos[self.tips[1]]
         across = float(np.degrees(np.arccos(abs(span @ axis) / (np.linalg.norm(span) + 1e-9))))
         tcp = env.tcp_pose()[0].copy()
-        below_rim = S.CUP_HEIGHT - float((mat.T @ (tcp - base))[2])  # along the cup's axis; the expert's: MOUTH_OFFSET
+        below_rim = S.CUP_HEIGHT - float((mat.T @ (tcp - base))[2])  # along the cup's axis; the expert's: POUR_GRASP_DEPTH
         self.rows.append((tcp, tilt, float(axis[1]), min(tips), below_rim, across))
         mouth = base + S.CUP_HEIGHT * axis
         for b in ep.balls:
@@ -124,7 +124,7 @@ def main(argv=None) -> None:
               f"{100 * off:4.1f} cm from the expert's standing point, {100 * height:+5.1f} cm above the rim; the nearer finger tip {100 * tip[k]:.1f} cm from the cup's axis "
               f"({'inside' if tip[k] < S.CUP_RADIUS - S.CUP_WALL else 'outside'} its wall), the cup's axis "
               f"{across[k]:.0f} deg from the fingers' line (the expert's: 90), the TCP "
-              f"{100 * below[k]:.1f} cm below the rim along it (the expert's grasp: {100 * MOUTH_OFFSET:.1f}); "
+              f"{100 * below[k]:.1f} cm below the rim along it (the expert's grasp: {100 * POUR_GRASP_DEPTH:.1f}); "
               f"{len(env.episode.balls) - len(hook.left)} balls still in the cup; at the first close the TCP "
               f"{100 * close_tcp:.1f} cm below the rim, the head's grasp point {100 * close_head:.1f}")
         if args.trace and hook.close_step is not None:
@@ -146,7 +146,7 @@ def main(argv=None) -> None:
                   f"{100 * height:+.1f} cm above the rim; balls out of the cup {sel[:, 6].sum():.0f}, "
                   f"of them spilled outside the bowl's radius {sel[:, 7].sum():.0f}; at the first close the TCP "
                   f"{100 * np.nanmedian(sel[:, 8]):.1f} cm below the rim, the head's grasp point "
-                  f"{100 * np.nanmedian(sel[:, 9]):.1f} (the expert grasps {100 * MOUTH_OFFSET:.1f})")
+                  f"{100 * np.nanmedian(sel[:, 9]):.1f} (the expert grasps {100 * POUR_GRASP_DEPTH:.1f})")
 
 
 if __name__ == "__main__":

@@ -181,13 +181,17 @@ def roty(a: float) -> np.ndarray:
 
 
 POUR_TILT = np.deg2rad(115.0)  # past 90 degrees the cup's wall slopes down and the balls roll out
-MOUTH_OFFSET = 0.012  # grasp just under the rim (pad half height 9 mm): the balls pass the palm
+MOUTH_OFFSET = 0.012  # the stand's offset from the bowl centre, beyond 1 cm
+# The TCP closes 6 mm under the rim (pad half height 9 mm: the pads' top 3 mm above it, the balls
+# pass the palm). bench/pour_depth.py: the pour holds from 0.6 to 2.2 cm and fails at 2.7, so a
+# grasp this high leaves a policy 1.6 cm of depth error (1.0 at the 1.2 cm grasp used before).
+POUR_GRASP_DEPTH = 0.006
 POUR_HEIGHT = 0.16  # TCP above the bowl rim while pouring; lower poses put joint 6 at its limit
 
 
-def script_pour(ex: ScriptedExpert, grasp_depth: float = MOUTH_OFFSET):
+def script_pour(ex: ScriptedExpert, grasp_depth: float = POUR_GRASP_DEPTH, tilt: float = POUR_TILT):
     """Grasp the cup just under its rim from above (`grasp_depth` below it), hold it beside the
-    bowl centre, tilt it sideways.
+    bowl centre, tilt it sideways by `tilt` radians.
 
     The hand is turned so that the fingers close along world x, and the tilt is a rotation about
     world x, i.e. about the finger axis: the mouth then swings out between the fingers, not into
@@ -213,7 +217,7 @@ def script_pour(ex: ScriptedExpert, grasp_depth: float = MOUTH_OFFSET):
     side = 1.0 if bowl_pos[1] < 0 else -1.0  # +1: stand at +y of the bowl, mouth swings to -y
     stand = [bowl_pos[0], bowl_pos[1] + side * (MOUTH_OFFSET + 0.01), pour_z]
     yield from ex.move(stand, speed=FAST, settle=2)
-    tilted = rotx(side * POUR_TILT) @ rot
+    tilted = rotx(side * tilt) @ rot
     yield from ex.move(stand, tilted, speed=FAST)
     yield from ex.hold(25)
 

@@ -69,12 +69,14 @@ def test_pick_pour_waypoints_are_the_cup_and_the_pour_beside_the_bowl():
     bowl = next(i for i, o in enumerate(episode.layout.objects) if o.kind == "bowl")
     assert np.linalg.norm(grasp[:2] - start[episode.cup, :2]) < 0.01
     assert grasp[2] > start[episode.cup, 2]  # under the rim, above the cup's centre
+    from sim import experts as E
+    rim = start[episode.cup, 2] + S.CUP_HEIGHT
+    assert abs(rim - E.POUR_GRASP_DEPTH - grasp[2]) < 0.003  # the expert's depth under the rim
     np.testing.assert_array_equal(pour, actions[-1, :3])
     assert np.linalg.norm(pour[:2] - start[bowl, :2]) < S.BOWL_RADIUS
     assert pour[2] > start[bowl, 2] + S.BOWL_WALL_HEIGHT + 0.1  # held above the rim to pour
     assert ahead[:, 1].all()
     # and its orientation: the tilt the expert pours with, to the side of the bowl's it stands on
-    from sim import experts as E
     from sim.robot import rot6d
     rotated, _ = waypoint_targets(actions, np.array([0]), np.array([len(actions)]), rotation=True)
     np.testing.assert_array_equal(rotated[:, :6], points)
