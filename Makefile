@@ -32,7 +32,7 @@ demo: $(PY)
 	bash scripts/demo.sh
 
 bench: $(PY)
-	for f in $(filter-out bench/ae_object_error.py bench/action_error.py bench/object_position_probe.py bench/rollout_trace.py bench/image_policy.py bench/kill_points.py bench/waypoint_drift.py bench/state_height.py bench/pathway_only.py bench/dense_heads.py bench/keypoint_maps.py,$(wildcard bench/*.py)); do echo "== $$f"; $(PY) $$f; done  # ae_object_error, action_error and rollout_trace, waypoint_drift and state_height need a trained run, object_position_probe a dataset, image_policy a dataset (about an hour); kill_points (about 25 min) runs alone; pathway_only a dataset; dense_heads and keypoint_maps a trained run
+	for f in $(filter-out bench/ae_object_error.py bench/action_error.py bench/object_position_probe.py bench/rollout_trace.py bench/image_policy.py bench/kill_points.py bench/waypoint_drift.py bench/state_height.py bench/pathway_only.py bench/dense_heads.py bench/keypoint_maps.py bench/pour_replay.py,$(wildcard bench/*.py)); do echo "== $$f"; $(PY) $$f; done  # ae_object_error, action_error and rollout_trace, waypoint_drift and state_height need a trained run, object_position_probe a dataset, image_policy a dataset (about an hour); kill_points (about 25 min) runs alone; pathway_only a dataset; dense_heads, keypoint_maps and pour_replay a trained run
 
 study: $(PY)
 	$(VENV)/bin/geosem study
