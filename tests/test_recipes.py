@@ -126,7 +126,7 @@ def test_an_unknown_recipe_is_refused_in_one_sentence_that_lists_the_names(cli, 
     lines = [line for line in text.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ")
     assert "'fast' is not one of " + ", ".join(repr(n) for n in RECIPES) in lines[0]
-    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, robust-imagenet, robust-height, robust-sharp, grounded, paper$"):
+    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, robust-imagenet, robust-height, robust-sharp, grounded, grounded-sharp, paper$"):
         resolve_run_config([data], "geosem", "tiny", recipe="fast")
 
 
@@ -206,6 +206,12 @@ def test_rays_and_robust_are_the_pathway_recipe_with_their_levers():
     assert imagenet == {**seg, "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600}
     assert RECIPES["robust-height"].overrides == {**imagenet, "model.state_height": "waypoint"}
     assert RECIPES["robust-sharp"].overrides == {**RECIPES["robust-height"].overrides, "train.augment_background_sharp": 0.5}
+
+
+def test_grounded_sharp_is_robust_sharp_with_the_instruction_levers_on_the_clauses():
+    assert RECIPES["grounded-sharp"].overrides == {**RECIPES["robust-sharp"].overrides, "model.pixel_film": True,
+                                                   "model.pixel_film_phases": 3, "model.pixel_waypoint_rot": True,
+                                                   "train.augment_recolor": 1.0}
 
 
 def test_grounded_is_the_pathway_recipe_with_the_instruction_levers_and_the_tilt():

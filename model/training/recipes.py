@@ -49,6 +49,8 @@ ROBUST_SEG: dict[str, object] = {**ROBUST, "model.pixel_widths": (64, 128, 128),
 ROBUST_IMAGENET: dict[str, object] = {**ROBUST_SEG, "model.pixel_backbone": "efficientnet-lite0", "train.steps": 2600}
 GROUNDED: dict[str, object] = {**PATHWAY, "model.pixel_film": True, "model.pixel_waypoint_rot": True,
                                 "train.augment_recolor": 1.0, "train.augment_stream": True}
+ROBUST_SHARP: dict[str, object] = {**ROBUST_IMAGENET, "model.state_height": "waypoint",
+                                   "train.augment_background_sharp": 0.5}
 
 # Named recipes. Measured runs (scripts/demo.sh's command on 200 easy-pick demos at 64 px,
 # tiny geosem, seed 0, 2 CPU cores; docs/history.md, "3200 steps, inside 45 minutes"):
@@ -124,7 +126,7 @@ RECIPES: dict[str, Recipe] = {
     "robust-sharp": Recipe(
         "robust-sharp",
         "robust-height, half of its random backgrounds sharp two-colour cells (uses the segmentation; 36% on the checker mat)",
-        {**ROBUST_IMAGENET, "model.state_height": "waypoint", "train.augment_background_sharp": 0.5},
+        ROBUST_SHARP,
     ),
     # One recipe for every task of the suite (docs/results.md, "One recipe for the suite"): the
     # pathway recipe with its convolutions FiLM-conditioned on the instruction, the waypoint head
@@ -136,6 +138,18 @@ RECIPES: dict[str, Recipe] = {
         "grounded",
         "pathway, instruction-conditioned, with recoloured copies whose words follow the colours, and the pour's tilt (uses the instance ids)",
         GROUNDED,
+    ),
+    # robust-sharp with grounded's instruction levers: FiLM on the clause of the grasp phase
+    # (pixel_film_phases=3), the orientation at the place point, and the recoloured stream, whose
+    # copies also get the random backgrounds. Tiny geosem, seed 0: easy-pick from 200 base demos,
+    # base 48/50 = 96% [87, 99], b1 31/50 = 62% [48, 74], b2 31/50 = 62% [48, 74], d 45/50 = 90%
+    # [79, 96] (robust-sharp: 98, 58, 36, 90); multi-goal from 500 demos 3/50 = 6% [2, 16], goals
+    # met 23% (grounded from 200: 0/50, 11%).
+    "grounded-sharp": Recipe(
+        "grounded-sharp",
+        "robust-sharp, instruction-conditioned on the clause of each grasp, with recoloured copies and the pour's tilt (uses the segmentation and instance ids)",
+        {**ROBUST_SHARP, "model.pixel_film": True, "model.pixel_film_phases": 3, "model.pixel_waypoint_rot": True,
+         "train.augment_recolor": 1.0},
     ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
     # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
