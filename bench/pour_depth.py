@@ -31,8 +31,8 @@ from sim.seeds import episode_seed  # noqa: E402
 
 
 class _Expert:
-    """The pour script with its grasp `depth` below the rim and its `tilt` (radians), built anew on each reset (after the
-    episode's layout exists)."""
+    """The pour script with its grasp `depth` below the rim and its `tilt` (radians), built anew
+    on each reset (after the episode's layout exists)."""
 
     def __init__(self, env, depth: float, tilt: float):
         self.env, self.script, self.expert = env, partial(script_pour, grasp_depth=depth, tilt=tilt), None

@@ -30,7 +30,7 @@ from model.network.waypoints import GRIPPER_CLOSED  # noqa: E402
 from model.policy.policy import WAMPolicy  # noqa: E402
 from sim import scene as S  # noqa: E402
 from sim.env import make_env  # noqa: E402
-from sim.experts import MOUTH_OFFSET, POUR_GRASP_DEPTH  # noqa: E402
+from sim.experts import POUR_GRASP_DEPTH, POUR_STAND_OFFSET  # noqa: E402
 from sim.loop import LoopHooks, run_loop  # noqa: E402
 
 
@@ -52,12 +52,7 @@ class _Pour(LoopHooks):
         rim = env.object_pos(env.episode.cup)[2] + S.CUP_HEIGHT
         head = float("nan")
         if self.policy.model_cfg.pixel_waypoint_input:  # the deployed head's grasp point
-            inputs = self.policy.encode_observation(obs)
-            with torch.inference_mode():
-                way = self.policy.model.predict_waypoints(inputs["pixels"], inputs["context"]["instruction"],
-                                                          inputs["state"])[0].float().cpu().numpy()
-            centre, half = self.policy.stats.action_center_half()
-            head = rim - float(way[2] * half[2] + centre[2])
+            head = rim - float(self.policy.grasp_point(obs)[2])
         self.close = (rim - float(env.tcp_pose()[0][2]), head)
         self.close_step = step
 
@@ -106,7 +101,7 @@ def main(argv=None) -> None:
         bowl = next(i for i, o in enumerate(env.episode.layout.objects) if o.kind == "bowl")
         bowl_pos = env.object_pos(bowl)
         side = 1.0 if bowl_pos[1] < 0 else -1.0  # as the expert chooses it
-        stand = bowl_pos[:2] + np.array([0.0, side * (MOUTH_OFFSET + 0.01)])
+        stand = bowl_pos[:2] + np.array([0.0, side * POUR_STAND_OFFSET])
         hook = _Pour(env, bowl_pos, policy)
         ok = run_loop(env, r["seed"], policy, hooks=hook).success
         balls = env.balls_in_bowl()

@@ -41,17 +41,10 @@ class _HeadAtClose(LoopHooks):
         self.first = self.at_close = self.tcp = self.command = None
         self.trace = []  # (TCP, the head's grasp point) per control step until the first close
 
-    def _grasp_point(self, obs) -> np.ndarray:
-        inputs = self.policy.encode_observation(obs)
-        with torch.inference_mode():
-            way = self.policy.model.predict_waypoints(inputs["pixels"], inputs["context"]["instruction"], inputs["state"])[0].float().cpu().numpy()
-        centre, half = self.policy.stats.action_center_half()
-        return way[:3] * half[:3] + centre[:3]
-
     def applying(self, step, obs, action):
         if self.at_close is not None:
             return
-        point, tcp = self._grasp_point(obs), self.env.tcp_pose()[0].copy()  # one pathway pass per step
+        point, tcp = self.policy.grasp_point(obs), self.env.tcp_pose()[0].copy()  # one pathway pass per step
         self.trace.append((tcp, point))
         if self.first is None:
             self.first = point

@@ -181,7 +181,7 @@ def roty(a: float) -> np.ndarray:
 
 
 POUR_TILT = np.deg2rad(115.0)  # past 90 degrees the cup's wall slopes down and the balls roll out
-MOUTH_OFFSET = 0.012  # the stand's offset from the bowl centre, beyond 1 cm
+POUR_STAND_OFFSET = 0.022  # the TCP's offset from the bowl centre (along y) while it pours
 # The TCP closes 6 mm under the rim (pad half height 9 mm: the pads' top 3 mm above it, the balls
 # pass the palm). bench/pour_depth.py: the pour holds from 0.6 to 2.2 cm and fails at 2.7, so a
 # grasp this high leaves a policy 1.6 cm of depth error (1.0 at the 1.2 cm grasp used before).
@@ -215,7 +215,7 @@ def script_pour(ex: ScriptedExpert, grasp_depth: float = POUR_GRASP_DEPTH, tilt:
     yield from ex.move([cup[0], cup[1], pour_z], speed=SLOW)
     # Stand on the side of the bowl nearer the workspace centre line; the mouth swings over it.
     side = 1.0 if bowl_pos[1] < 0 else -1.0  # +1: stand at +y of the bowl, mouth swings to -y
-    stand = [bowl_pos[0], bowl_pos[1] + side * (MOUTH_OFFSET + 0.01), pour_z]
+    stand = [bowl_pos[0], bowl_pos[1] + side * POUR_STAND_OFFSET, pour_z]
     yield from ex.move(stand, speed=FAST, settle=2)
     tilted = rotx(side * tilt) @ rot
     yield from ex.move(stand, tilted, speed=FAST)

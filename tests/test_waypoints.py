@@ -415,3 +415,11 @@ def test_a_run_with_the_orientation_target_trains_and_deploys_its_head(tiny_data
     policy = WAMPolicy(run_dir / "export")
     assert policy.model.config.pixel_waypoint_rot
     assert policy.act(_observation(tiny_dataset)).shape == (policy.chunk_size, 10)
+    # the head's grasp point in metres is what the training's normalization maps to the head's output
+    obs = _observation(tiny_dataset)
+    x = policy.encode_observation(obs)
+    way = policy.model.predict_waypoints(x["pixels"], x["context"]["instruction"], x["state"])[0, :3].numpy()
+    grasp = policy.grasp_point(obs)
+    assert grasp.shape == (3,)
+    np.testing.assert_allclose(normalize_waypoints(np.tile(grasp, 2), *policy.stats.action_center_half())[:3], way,
+                               rtol=1e-5, atol=1e-6)

@@ -6,6 +6,7 @@
     full = policy.predict_chunk(observation)    # (H, ACTION_DIM), the whole predicted chunk
     policy.last_latency_s                       # seconds inside the last act / predict_chunk
     policy.last_aux                             # {"depth": (K, Ho, Wo) m, "seg": (K, Ho, Wo)} or None
+    policy.grasp_point(observation)             # (3,) m, the waypoint head's grasp point (a pathway model)
     WAMPolicy("runs/geosem", compile=True)      # the same numbers through torch.compile (inductor)
 
 One call: mosaic the cameras (model.network.preprocess, as in training), encode with the frozen
@@ -145,6 +146,15 @@ class WAMPolicy:
             context = {**context, "instruction": self._films[instruction][:, phase]}
         return {"latent0": latent0, "state": torch.from_numpy(state).to(self.device), "text": text, "text_mask": mask,
                 "context": context, "pixels": img if self.model.pixel_encoder is not None else None}
+
+    def grasp_point(self, observation: dict) -> np.ndarray:
+        """(3,) metres: the waypoint head's grasp point for this observation, in the action
+        convention's frame (a diagnostic beside act: the benches read where the head puts it)."""
+        inputs = self.encode_observation(observation)
+        with torch.inference_mode():
+            way = self.model.predict_waypoints(inputs["pixels"], inputs["context"]["instruction"], inputs["state"])
+        centre, half = self.stats.action_center_half()
+        return way[0, :3].float().cpu().numpy() * half[:3] + centre[:3]
 
     def instruction_states(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, L, Dt), (1, L) token states of an instruction, encoded once and cached."""
