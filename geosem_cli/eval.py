@@ -51,7 +51,7 @@ def inspect_checkpoints(paths: list[str], device: str) -> tuple[dict, list[str]]
     return found, notes
 
 
-def load_policies(summaries: dict, device: str, workers: int, compile: bool = False) -> dict:
+def load_policies(summaries: dict, device: str, workers: int, compile: bool = False, grasp_hold: float = 0.0) -> dict:
     """Load every checkpoint once here (workers build their own copy from a picklable factory;
     in-process, the loaded one is reused). Returns label -> factory."""
     from model.policy.policy import WAMPolicy  # torch: only when there are checkpoints to load
@@ -59,11 +59,11 @@ def load_policies(summaries: dict, device: str, workers: int, compile: bool = Fa
     factories = {}
     for path in summaries:
         with as_user_error():
-            loaded = WAMPolicy(path, device=device, compile=compile and workers <= 1)
+            loaded = WAMPolicy(path, device=device, compile=compile and workers <= 1, grasp_hold=grasp_hold)
         if loaded.compile_s is not None:
             typer.echo(f"{path}: compiled the inference graphs in {loaded.compile_s:.1f} s")
         factories[path] = (Prebuilt(loaded) if workers <= 1
-                           else functools.partial(WAMPolicy, path, device=device, compile=compile))
+                           else functools.partial(WAMPolicy, path, device=device, compile=compile, grasp_hold=grasp_hold))
     return factories
 
 
@@ -92,6 +92,7 @@ def eval_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
     rerun: bool = typer.Option(False, "--rerun", help="Evaluate again a checkpoint whose content changed since --out recorded it."),
     compile: bool = typer.Option(False, "--compile", help="Run inference through torch.compile (same actions, faster; compiles once per process, minutes the first time)."),
+    grasp_hold: float = typer.Option(0.0, "--grasp-hold", help="Hold the waypoint head's grasp point once the TCP is within this many metres of it, until the gripper closes (0 = off; docs/model.md)."),
 ) -> None:
     """Evaluate policies in closed loop and print a success table with 95% intervals."""
     with user_errors(), contextlib.ExitStack() as held:
@@ -132,6 +133,7 @@ def eval_command(
                 max_steps=max_steps,
                 videos=videos,
                 threads=threads,
+                grasp_hold=grasp_hold,
             )
         info: dict[str, dict] = {EXPERT: describe_policy(None, None)} if policy == EXPERT else {}
         info.update({path: describe(path, s, n_action_steps) for path, s in summaries.items()})
@@ -148,7 +150,7 @@ def eval_command(
             torch.set_num_threads(threads)
         config.workers = cap_workers(config.workers)
         factories: dict[str, object] = {EXPERT: EXPERT} if policy == EXPERT else {}
-        factories.update(load_policies(summaries, device, config.workers, compile))
+        factories.update(load_policies(summaries, device, config.workers, compile, grasp_hold))
 
         try:
             result = evaluate(config, factories, out, policy_info=info, progress=progress, rerun=rerun)

@@ -211,6 +211,18 @@ def test_resume_refuses_another_protocol(tmp_path):
         evaluate(_short(episodes=1, scenes=("base",), n_action_steps=3), {EXPERT: EXPERT}, tmp_path, progress=False)
 
 
+def test_the_grasp_hold_is_part_of_the_protocol_and_older_files_read_as_without_it(tmp_path):
+    evaluate(_short(episodes=1, scenes=("base",)), {EXPERT: EXPERT}, tmp_path, progress=False)
+    path = tmp_path / "eval_info.json"
+    saved = json.loads(path.read_text())
+    assert saved["protocol"]["grasp_hold"] == 0.0
+    del saved["protocol"]["grasp_hold"]  # a file written before the setting existed
+    path.write_text(json.dumps(saved))
+    evaluate(_short(episodes=1, scenes=("base",)), {EXPERT: EXPERT}, tmp_path, progress=False)
+    with pytest.raises(EvalResumeError, match="grasp_hold=0.0 there but 0.04 now"):
+        evaluate(_short(episodes=1, scenes=("base",), grasp_hold=0.04), {EXPERT: EXPERT}, tmp_path, progress=False)
+
+
 # --- failures ------------------------------------------------------------------------------------
 
 

@@ -423,3 +423,34 @@ def test_a_run_with_the_orientation_target_trains_and_deploys_its_head(tiny_data
     assert grasp.shape == (3,)
     np.testing.assert_allclose(normalize_waypoints(np.tile(grasp, 2), *policy.stats.action_center_half())[:3], way,
                                rtol=1e-5, atol=1e-6)
+
+
+def test_the_grasp_hold_keeps_the_point_from_where_the_tcp_came_near_until_the_gripper_closes(tiny_dataset, tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = tiny_config(tiny_dataset, steps=2, ckpt_every=2, ae_steps=2)
+    cfg.model = type(cfg.model).from_dict({**cfg.model.to_dict(), "pixel_widths": WIDTHS, "pixel_waypoints": 1.0,
+                                           "pixel_waypoint_input": True, "pixel_relative": True})
+    T.run(run_dir, cfg, progress=False)
+    first, later = _observation(tiny_dataset), _observation(tiny_dataset)
+    later["third_rgb"] = np.ascontiguousarray(later["third_rgb"][::-1])  # another picture: another grasp point
+    free = WAMPolicy(run_dir / "export")
+    own_first, own_later = free.grasp_point(first), free.grasp_point(later)
+    assert np.abs(own_first - own_later).max() > 1e-4
+
+    held = WAMPolicy(run_dir / "export", grasp_hold=100.0)  # every TCP is near: held after the first call
+    held.act(first)
+    np.testing.assert_allclose(held.grasp_point(later), own_first, atol=1e-6)
+    chunk = held.act(later)
+    assert not np.allclose(chunk, free.act(later), atol=1e-5)  # the experts were given the held point
+    closed = {**later, "gripper_opening": np.zeros(1, np.float32)}
+    held.act(closed)  # the gripper closes: released, the head again
+    np.testing.assert_allclose(held.grasp_point(later), own_later, atol=1e-6)
+    held.act(first)
+    held.reset()
+    np.testing.assert_allclose(held.grasp_point(later), own_later, atol=1e-6)
+
+    never = WAMPolicy(run_dir / "export", grasp_hold=1e-9)  # no TCP that near: the head's point throughout
+    never.act(first)
+    np.testing.assert_allclose(never.grasp_point(later), own_later, atol=1e-6)
+    with pytest.raises(ValueError, match="without compile"):
+        WAMPolicy(run_dir / "export", grasp_hold=0.04, compile=True)

@@ -8,6 +8,7 @@
     policy.last_aux                             # {"depth": (K, Ho, Wo) m, "seg": (K, Ho, Wo)} or None
     policy.grasp_point(observation)             # (3,) m, the waypoint head's grasp point (a pathway model)
     WAMPolicy("runs/geosem", compile=True)      # the same numbers through torch.compile (inductor)
+    WAMPolicy("runs/geosem", grasp_hold=0.04)   # the grasp point held once the TCP is within 4 cm of it
 
 One call: mosaic the cameras (model.network.preprocess, as in training), encode with the frozen
 autoencoder and normalize the latent, normalize the state, look up the cached instruction
@@ -19,6 +20,14 @@ compile=True runs the encoder and the sampling loop (GeoSemWAM.sample_actions) a
 on a blank observation (`compile_s` holds the seconds it took; inductor caches the code on disk,
 so a later process with the same model shapes takes a fraction of it); the instruction length is
 a symbolic dimension, so a new instruction does not compile again.
+
+grasp_hold = r (m; 0 = off, a pathway model with a waypoint input): once the TCP comes within r
+horizontally of the head's grasp point with the gripper open, that grasp point is held, in place of
+the head's, for every input it feeds (the waypoint token, `pixel_relative`'s reference,
+`state_height`), until the gripper closes; the next grasp phase starts from the head again. As the
+arm comes in, it hides the object from the third camera and the wrist camera sees mostly the
+mat: on a mat the head never saw, its point drifts by centimetres on the way (docs/history.md,
+"`grounded-sharp` at a second seed, and holding the grasp point").
 
 The auxiliary heads' future depth / segmentation are not on this path; `last_aux` computes them
 for the last observation when it is read (deploy-sim shows them), and only when the checkpoint
@@ -41,13 +50,13 @@ from model.network.dpt import dense_predictions
 from model.network.preprocess import observation_mosaic
 from model.network.text import TextEncoder
 from model.network.wam import GeoSemWAM
-from model.network.waypoints import GraspPhase
+from model.network.waypoints import OPENING_OPEN, GraspPhase
 
 class WAMPolicy:
     modalities = ("rgb",)  # what act() reads of the images (geosem_common/policy.py): the cameras' RGB
 
     def __init__(self, path, device: str = "cpu", steps: int | None = None, seed: int | None = None,
-                 compile: bool = False):
+                 compile: bool = False, grasp_hold: float = 0.0):
         self.path = str(path)
         self.device = torch.device(device)
         loaded = ckpt.load(Path(path), map_location="cpu")
@@ -85,6 +94,11 @@ class WAMPolicy:
         self.last_latency_s: float | None = None
         self._encode, self._sample = self.autoencoder.encode_normalized, self.model.sample_actions
         self.compile_s: float | None = None  # seconds the construction spent compiling (compile=True)
+        self.grasp_hold = float(grasp_hold)
+        self._held: torch.Tensor | None = None  # (3,) the normalized grasp point held (grasp_hold)
+        self._head_way: torch.Tensor | None = None  # (B, W) the head's own output in the last call
+        if self.grasp_hold:
+            self._hook_grasp_hold(compile)
         if compile:
             self._compile()
 
@@ -95,6 +109,7 @@ class WAMPolicy:
         self._last_inputs = None
         self._last_aux = None
         self._phase.reset()
+        self._held, self._head_way = None, None
         if seed is not None:
             self._gen = torch.Generator(device=self.device).manual_seed(int(seed))
 
@@ -118,6 +133,8 @@ class WAMPolicy:
                                 inputs["pixels"])  # (1, H, A) normalized
         chunk = self.stats.unnormalize_actions(pred[0].float().cpu().numpy())  # (H, A)
         self._last_inputs, self._last_aux = inputs, None
+        if self.grasp_hold:
+            self._update_grasp_hold(observation)
         self.last_latency_s = time.perf_counter() - t0
         return chunk.astype(np.float32)
 
@@ -155,6 +172,40 @@ class WAMPolicy:
             way = self.model.predict_waypoints(inputs["pixels"], inputs["context"]["instruction"], inputs["state"])
         centre, half = self.stats.action_center_half()
         return way[0, :3].float().cpu().numpy() * half[:3] + centre[:3]
+
+    def _hook_grasp_hold(self, compile: bool) -> None:
+        """grasp_hold: the waypoint head's output passes through a hook that puts the held grasp
+        point in place of the head's."""
+        head = self.model.waypoints()
+        if head is None or not self.model_cfg.pixel_waypoint_input:
+            raise ValueError("grasp_hold needs a pixel pathway whose waypoint head feeds the experts (pixel_waypoint_input)")
+        if compile:
+            raise ValueError("grasp_hold changes the graph between calls: it runs without compile")
+        if self.grasp_hold < 0:
+            raise ValueError(f"grasp_hold must be >= 0 m, got {self.grasp_hold}")
+
+        def hold(module, args, way):
+            self._head_way = way.detach().clone()
+            if self._held is None:
+                return way
+            way = way.clone()
+            way[:, :3] = self._held.to(way)
+            return way
+
+        head.register_forward_hook(hold)
+
+    def _update_grasp_hold(self, observation: dict) -> None:
+        """After a call: release the held point once the gripper closes; hold the head's point once
+        the TCP is within grasp_hold of it horizontally with the gripper open."""
+        opening = float(np.asarray(observation["gripper_opening"]).reshape(-1)[0])
+        if opening < OPENING_OPEN:
+            self._held = None
+        elif self._held is None and self._head_way is not None:
+            centre, half = self.stats.action_center_half()
+            grasp = self._head_way[0, :3].float().cpu().numpy() * half[:3] + centre[:3]
+            tcp = np.asarray(observation["ee_pos"], np.float64).reshape(-1)[:3]
+            if np.hypot(*(grasp[:2] - tcp[:2])) < self.grasp_hold:
+                self._held = self._head_way[0, :3].clone()
 
     def instruction_states(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, L, Dt), (1, L) token states of an instruction, encoded once and cached."""

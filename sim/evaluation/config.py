@@ -25,6 +25,7 @@ class EvalConfig:
     max_steps: int | None = None  # override of the per-task step limit (None = the task's own)
     videos: int = 0  # mp4 of the first N episodes of every (policy, task, scene)
     threads: int | None = None  # torch/OpenMP threads per worker; None = the cores shared among workers
+    grasp_hold: float = 0.0  # checkpoints: hold the grasp point within this many m of the TCP (WAMPolicy); 0 = off
 
     def __post_init__(self):
         self.tasks = tuple(t for name in self.tasks for t in task_list(name))  # a task set: its tasks
@@ -52,6 +53,8 @@ class EvalConfig:
             raise ValueError(f"videos ({self.videos}) must be >= 0")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads ({self.threads}) must be >= 1")
+        if self.grasp_hold < 0:
+            raise ValueError(f"grasp_hold ({self.grasp_hold}) must be >= 0 m")
 
     def protocol(self) -> dict:
         """The settings two evaluations must share for their episodes to be pooled on resume."""
@@ -60,6 +63,7 @@ class EvalConfig:
             "n_action_steps": self.n_action_steps,
             "resolution": self.resolution,
             "max_steps": self.max_steps,
+            "grasp_hold": self.grasp_hold,
         }
 
 

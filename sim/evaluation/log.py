@@ -25,6 +25,8 @@ EVAL_INFO_VERSION = 1
 _CONFIG_ON_DISK = {"scenes": "variants"}
 
 # What eval_info.json's "policies" section keeps of a policy when it has it ("variant": the model variant).
+# Protocol settings added later, and their value for a file written before they existed.
+PROTOCOL_DEFAULTS = {"grasp_hold": 0.0}
 POLICY_FIELDS = ("chunk_size", "n_action_steps", "resolution", "variant", "preset", "step")
 
 
@@ -103,7 +105,7 @@ class EvalLog:
             raise EvalResumeError(
                 f"{self.path} has format version {data.get('version')}, expected {EVAL_INFO_VERSION}; use another --out"
             )
-        old = data.get("protocol", {})
+        old = {**PROTOCOL_DEFAULTS, **data.get("protocol", {})}
         new = self.config.protocol()
         diff = {k: (old.get(k), v) for k, v in new.items() if old.get(k) != v}
         if diff:
