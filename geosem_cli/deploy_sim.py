@@ -11,7 +11,7 @@ import typer
 from geosem_cli.errors import UserError, as_user_error, user_errors
 from geosem_cli.paths import check_output_file
 from geosem_common.outputs import DiskFull
-from geosem_common.policy import EXPERT, check_n_action_steps
+from geosem_common.policy import EXPERT, check_grasp_hold, check_n_action_steps
 from geosem_common.schema import DEFAULT_RESOLUTION
 from sim.deploy import DeployLogger, limit_simulation_threads, run_deploy, split_cores
 from sim.policy_server import PolicyServer, PolicyServerError
@@ -35,6 +35,7 @@ def deploy_command(
     device: str = typer.Option("cpu", "--device", help="Torch device for the policy server."),
     threads: int = typer.Option(None, "--threads", help="Torch threads of the policy server (default: the cores less one, which the simulation keeps)."),
     compile: bool = typer.Option(False, "--compile", help="Serve the policy through torch.compile (same actions, lower latency; the server compiles before the episode starts)."),
+    grasp_hold: float = typer.Option(0.0, "--grasp-hold", help="Hold the waypoint head's grasp point once the TCP is within this many metres of it, until the gripper closes (0 = off; as geosem eval's)."),
 ) -> None:
     """Deploy a policy on the simulated robot and report its outcome, latency and loop jitter."""
     with user_errors():
@@ -51,6 +52,8 @@ def deploy_command(
             raise UserError(f"--threads must be >= 1, got {threads}")
         if max_steps is not None and max_steps < 1:
             raise UserError(f"--max-steps must be >= 1, got {max_steps}")
+        if grasp_hold < 0:
+            raise UserError(f"--grasp-hold must be >= 0 m, got {grasp_hold}")
         if rrd is not None:
             check_output_file(rrd, "--rrd", suffix=".rrd")
         if resolution is not None:
@@ -73,12 +76,14 @@ def deploy_command(
                     check_device(device)
                     s = summary(checkpoint)  # refused here, before a server process starts
                     check_n_action_steps(n_action_steps, s.chunk_size)
+                    check_grasp_hold(grasp_hold, s)
                 if resolution is not None and resolution != s.resolution:
                     raise UserError(f"--resolution {resolution} differs from the checkpoint's {s.resolution}")
 
                 policy_threads, sim_threads = split_cores(threads)
                 limit_simulation_threads(sim_threads)
-                server = PolicyServer(functools.partial(WAMPolicy, checkpoint, device=device, compile=compile),
+                server = PolicyServer(functools.partial(WAMPolicy, checkpoint, device=device, compile=compile,
+                                                        grasp_hold=grasp_hold),
                                       threads=policy_threads, start_timeout_s=1800.0 if compile else 300.0)
                 try:
                     with as_user_error():  # a bad checkpoint raises its own CheckpointError here

@@ -13,7 +13,7 @@ from geosem_cli.errors import UserError, as_user_error, user_errors
 from geosem_cli.limits import cap_workers
 from geosem_cli.paths import check_output_dir
 from geosem_common.outputs import OutputLock
-from geosem_common.policy import EXPERT, Prebuilt, check_n_action_steps, default_n_action_steps
+from geosem_common.policy import EXPERT, Prebuilt, check_grasp_hold, check_n_action_steps, default_n_action_steps
 from geosem_common.schema import DEFAULT_RESOLUTION
 from sim.evaluation.config import EvalConfig
 from sim.evaluation.evaluate import evaluate
@@ -122,6 +122,7 @@ def eval_command(
         with as_user_error():
             for s in summaries.values():
                 check_n_action_steps(n_action_steps, s.chunk_size)
+                check_grasp_hold(grasp_hold, s)
             config = EvalConfig(
                 tasks=tuple(split_list(task)),
                 scenes=tuple(split_list([scene])),

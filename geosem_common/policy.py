@@ -117,3 +117,11 @@ def check_n_action_steps(n_action_steps: int | None, chunk_size: int) -> None:
     """Refuse an n_action_steps a policy of this chunk size cannot honour (ValueError, one sentence)."""
     if n_action_steps is not None and not 1 <= n_action_steps <= chunk_size:
         raise ValueError(f"n_action_steps ({n_action_steps}) must be in [1, chunk_size ({chunk_size})]")
+
+
+def check_grasp_hold(grasp_hold: float, s) -> None:
+    """A ValueError when a grasp hold (WAMPolicy's grasp_hold) is asked of a checkpoint whose
+    experts read no grasp point; s: its checkpoint summary (model.training.checkpoint.summary)."""
+    if grasp_hold and not s.waypoint_input:
+        raise ValueError(f"{s.folder} has no waypoint head feeding its experts (pixel_waypoint_input): "
+                         "grasp_hold needs a pixel pathway with one")

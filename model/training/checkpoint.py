@@ -296,6 +296,7 @@ class Summary:
     variant: str
     preset: str
     step: int | None  # None for an export
+    waypoint_input: bool = False  # a pixel pathway whose waypoint head feeds the experts (grasp_hold)
 
 
 def step_of(folder: Path) -> int | None:
@@ -313,7 +314,8 @@ def summary(path: Path) -> Summary:
     check_layout(config, cfg.cameras, cfg.action_dim, cfg.state_dim)
     resolution = int(config.get("layout", {}).get("resolution", cfg.image_size)[0])
     return Summary(folder, fingerprint(folder), resolution, int(cfg.chunk_size),
-                   str(config.get("variant", cfg.variant)), str(config.get("preset", cfg.preset)), step_of(folder))
+                   str(config.get("variant", cfg.variant)), str(config.get("preset", cfg.preset)), step_of(folder),
+                   bool(cfg.pixel_widths and cfg.pixel_waypoints and cfg.pixel_waypoint_input))
 
 
 @dataclass
