@@ -7,8 +7,9 @@ seeds of `eval_info.json` through the evaluation's own loop and prints, per epis
 horizontal distances from the target object of: the head's grasp point on the first frame, the
 head's grasp point at the first gripper close, and the TCP at that close; then their heights above
 the object's centre, and that of the position the closing action commands (signed, so that a head that misjudges a table it never saw, scene d, shows
-as a shift here and not in the horizontal error); then the medians over the successes and the
-failures. A head that is right on the first frame but drifts as the arm
+as a shift here and not in the horizontal error), and for a cube the hand's yaw off the cube's
+faces at the close (a cube is grasped across two faces; a round object at any yaw); then the
+medians over the successes and the failures. A head that is right on the first frame but drifts as the arm
 approaches (the gripper hides the object from the third camera; the wrist view alone does not
 say where it is in the world) shows as a small first number and a large second one.
 """
@@ -30,6 +31,7 @@ import torch  # noqa: E402
 from model.policy.policy import WAMPolicy  # noqa: E402
 from model.network.waypoints import GRIPPER_CLOSED  # noqa: E402
 from sim.env import make_env  # noqa: E402
+from sim.experts import TOP_DOWN  # noqa: E402
 from sim.loop import LoopHooks, run_loop  # noqa: E402
 
 
@@ -38,18 +40,30 @@ class _HeadAtClose(LoopHooks):
 
     def __init__(self, env, policy: WAMPolicy):
         self.env, self.policy = env, policy
-        self.first = self.at_close = self.tcp = self.command = None
+        self.first = self.at_close = self.tcp = self.command = self.hand = None
         self.trace = []  # (TCP, the head's grasp point) per control step until the first close
 
     def applying(self, step, obs, action):
         if self.at_close is not None:
             return
-        point, tcp = self.policy.grasp_point(obs), self.env.tcp_pose()[0].copy()  # one pathway pass per step
+        (tcp, hand), point = self.env.tcp_pose(), self.policy.grasp_point(obs)  # one pathway pass per step
         self.trace.append((tcp, point))
         if self.first is None:
             self.first = point
         if action[9] >= GRIPPER_CLOSED:
             self.at_close, self.tcp, self.command = point, tcp, np.asarray(action[:3], float).copy()
+            self.hand = hand
+
+
+def face_yaw_error(env, obj: int, hand: np.ndarray) -> float | None:
+    """Degrees between the hand's yaw and the nearest face-aligned yaw of a cube (in [-45, 45]);
+    None for a round object, which any yaw grasps."""
+    if env.episode.layout.objects[obj].kind != "cube":
+        return None
+    mat = env.object_mat(obj)
+    yaw = float(np.arctan2(*(hand @ TOP_DOWN.T)[[1, 0], 0]))
+    cube = float(np.arctan2(mat[1, 0], mat[0, 0]))
+    return float(np.degrees((yaw - cube + np.pi / 4) % (np.pi / 2) - np.pi / 4))
 
 
 def main(argv=None) -> None:
@@ -69,7 +83,7 @@ def main(argv=None) -> None:
         raise SystemExit(f"error: {args.eval_info} has no episode in scene {args.scene!r}")
     episodes = episodes[: args.seeds]
     env = make_env(episodes[0]["task"], args.scene, policy.resolution)
-    rows = []
+    rows, yaws = [], []
     for r in episodes:
         env.reset(r["seed"])
         target = env.object_pos(env.episode.goals[0].obj).copy()
@@ -86,9 +100,13 @@ def main(argv=None) -> None:
         d = [float(np.linalg.norm((p - target)[:2])) for p in (hook.first, hook.at_close, hook.tcp)]
         dz = [float(p[2] - target[2]) for p in (hook.at_close, hook.tcp, hook.command)]
         rows.append((ok, *d, *dz))
+        yaw = face_yaw_error(env, env.episode.goals[0].obj, hook.hand)
         print(f"seed {r['seed']}: {'succeeded' if ok else 'failed   '}  head on the first frame {d[0] * 100:4.1f} cm, "
               f"head at the close {d[1] * 100:4.1f} cm, TCP at the close {d[2] * 100:4.1f} cm from the object; "
-              f"heights above it: head {dz[0] * 100:+5.1f} cm, TCP {dz[1] * 100:+5.1f} cm, commanded {dz[2] * 100:+5.1f} cm")
+              f"heights above it: head {dz[0] * 100:+5.1f} cm, TCP {dz[1] * 100:+5.1f} cm, commanded {dz[2] * 100:+5.1f} cm"
+              + (f"; a cube, the hand {yaw:+5.1f} deg off its faces" if yaw is not None else "; round"))
+        if yaw is not None:
+            yaws.append((ok, abs(yaw)))
     table = np.array(rows, dtype=float).reshape(-1, 7)
     for ok, name in ((1.0, "successes"), (0.0, "failures")):
         sel = table[table[:, 0] == ok]
@@ -97,6 +115,10 @@ def main(argv=None) -> None:
             print(f"{name} ({len(sel)}), medians: head on the first frame {first:.1f} cm, at the close {close:.1f} cm, "
                   f"TCP at the close {tcp:.1f} cm; heights above the object at the close: head {head_z:+.1f} cm, "
                   f"TCP {tcp_z:+.1f} cm, commanded {cmd_z:+.1f} cm")
+        cube = [y for o, y in yaws if o == ok]
+        if cube:
+            print(f"  their cubes ({len(cube)}): the hand a median {np.median(cube):.1f} deg off the faces at the close "
+                  f"(at most {max(cube):.1f})")
 
 
 if __name__ == "__main__":
