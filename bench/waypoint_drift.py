@@ -31,7 +31,7 @@ import torch  # noqa: E402
 from model.policy.policy import WAMPolicy  # noqa: E402
 from model.network.waypoints import GRIPPER_CLOSED  # noqa: E402
 from sim.env import make_env  # noqa: E402
-from sim.experts import TOP_DOWN  # noqa: E402
+from sim.experts import TOP_DOWN, face_angle, yaw_of  # noqa: E402
 from sim.loop import LoopHooks, run_loop  # noqa: E402
 
 
@@ -60,10 +60,7 @@ def face_yaw_error(env, obj: int, hand: np.ndarray) -> float | None:
     None for a round object, which any yaw grasps."""
     if env.episode.layout.objects[obj].kind != "cube":
         return None
-    mat = env.object_mat(obj)
-    yaw = float(np.arctan2(*(hand @ TOP_DOWN.T)[[1, 0], 0]))
-    cube = float(np.arctan2(mat[1, 0], mat[0, 0]))
-    return float(np.degrees((yaw - cube + np.pi / 4) % (np.pi / 2) - np.pi / 4))
+    return float(np.degrees(face_angle(yaw_of(hand @ TOP_DOWN.T) - yaw_of(env.object_mat(obj)))))
 
 
 def main(argv=None) -> None:

@@ -75,6 +75,16 @@ def _finger_clearance(env, obj: int, yaw: float) -> float:
     return min(gaps)
 
 
+def yaw_of(mat: np.ndarray) -> float:
+    """The yaw (rad) of a rotation matrix: the angle of its x axis in the world's xy plane."""
+    return float(np.arctan2(mat[1, 0], mat[0, 0]))
+
+
+def face_angle(a: float) -> float:
+    """An angle (rad) folded into [-pi/4, pi/4): a cube looks the same every quarter turn."""
+    return (a + np.pi / 4) % (np.pi / 2) - np.pi / 4
+
+
 def grasp_yaw(env, obj: int) -> float:
     """Hand yaw for a top-down grasp: across two faces of a cube, clear of the neighbours.
 
@@ -84,8 +94,7 @@ def grasp_yaw(env, obj: int) -> float:
     next to the target was the expert's main failure in multi-object scenes.
     """
     if env.episode.layout.objects[obj].kind == "cube":
-        mat = env.object_mat(obj)
-        base = (float(np.arctan2(mat[1, 0], mat[0, 0])) + np.pi / 4) % (np.pi / 2) - np.pi / 4
+        base = face_angle(yaw_of(env.object_mat(obj)))
         candidates = [base, base + np.pi / 2 if base < 0 else base - np.pi / 2]
     else:
         candidates = list(np.linspace(-np.pi / 2, np.pi / 2, 7))

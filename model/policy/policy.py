@@ -170,19 +170,22 @@ class WAMPolicy:
         inputs = self.encode_observation(observation)
         with torch.inference_mode():
             way = self.model.predict_waypoints(inputs["pixels"], inputs["context"]["instruction"], inputs["state"])
+        return self._grasp_metres(way)
+
+    def _grasp_metres(self, way: torch.Tensor) -> np.ndarray:
+        """(B, W) the head's normalized output -> (3,) the first sample's grasp point in metres."""
         centre, half = self.stats.action_center_half()
         return way[0, :3].float().cpu().numpy() * half[:3] + centre[:3]
 
     def _hook_grasp_hold(self, compile: bool) -> None:
         """grasp_hold: the waypoint head's output passes through a hook that puts the held grasp
         point in place of the head's."""
-        head = self.model.waypoints()
-        if head is None or not self.model_cfg.pixel_waypoint_input:
+        if self.grasp_hold < 0:
+            raise ValueError(f"grasp_hold must be >= 0 m, got {self.grasp_hold}")
+        if not self.model_cfg.pixel_waypoint_input:  # which implies the head (model/network/pixel_options.py)
             raise ValueError("grasp_hold needs a pixel pathway whose waypoint head feeds the experts (pixel_waypoint_input)")
         if compile:
             raise ValueError("grasp_hold changes the graph between calls: it runs without compile")
-        if self.grasp_hold < 0:
-            raise ValueError(f"grasp_hold must be >= 0 m, got {self.grasp_hold}")
 
         def hold(module, args, way):
             self._head_way = way.detach().clone()
@@ -192,7 +195,7 @@ class WAMPolicy:
             way[:, :3] = self._held.to(way)
             return way
 
-        head.register_forward_hook(hold)
+        self.model.waypoints().register_forward_hook(hold)
 
     def _update_grasp_hold(self, observation: dict) -> None:
         """After a call: release the held point once the gripper closes; hold the head's point once
@@ -201,8 +204,7 @@ class WAMPolicy:
         if opening < OPENING_OPEN:
             self._held = None
         elif self._held is None and self._head_way is not None:
-            centre, half = self.stats.action_center_half()
-            grasp = self._head_way[0, :3].float().cpu().numpy() * half[:3] + centre[:3]
+            grasp = self._grasp_metres(self._head_way)
             tcp = np.asarray(observation["ee_pos"], np.float64).reshape(-1)[:3]
             if np.hypot(*(grasp[:2] - tcp[:2])) < self.grasp_hold:
                 self._held = self._head_way[0, :3].clone()

@@ -315,7 +315,7 @@ def summary(path: Path) -> Summary:
     resolution = int(config.get("layout", {}).get("resolution", cfg.image_size)[0])
     return Summary(folder, fingerprint(folder), resolution, int(cfg.chunk_size),
                    str(config.get("variant", cfg.variant)), str(config.get("preset", cfg.preset)), step_of(folder),
-                   bool(cfg.pixel_widths and cfg.pixel_waypoints and cfg.pixel_waypoint_input))
+                   bool(cfg.pixel_waypoint_input))
 
 
 @dataclass
