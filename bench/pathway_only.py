@@ -107,7 +107,7 @@ def main() -> None:
         """What `batch` reads from a dataset: (store, episode of each frame, text table, targets,
         grasp phase, ahead)."""
         points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length,
-                                         rotation=cfg.pixel_waypoint_rot)
+                                         rotation=cfg.pixel_waypoint_rot, yaw=cfg.pixel_waypoint_yaw)
         episode = np.repeat(np.arange(store.num_episodes), store.episode_length)
         return (store, episode, encode_text(store.instructions), normalize_waypoints(points, *norm.action_center_half()),
                 phases_of(store, cfg), ahead)
@@ -136,8 +136,9 @@ def main() -> None:
 
     def grasp_errors(frames, source=None):
         """The grasp point's distances (m) and, with pixel_waypoint_rot, the angles (degrees)
-        between the predicted and the demo's orientation at the place point (else None)."""
-        errs, angles = [], []
+        between the predicted and the demo's orientation at the place point (else None); with
+        pixel_waypoint_yaw, a third: the folded grasp yaw's error (degrees, modulo a quarter turn)."""
+        errs, angles, yaws = [], [], []
         centre, scale = (torch.from_numpy(x[3:9]).float() for x in norm.action_center_half())
         with torch.no_grad():
             for i in range(0, len(frames), 256):
@@ -145,10 +146,14 @@ def main() -> None:
                 pred = enc.encode(pixels, instruction=vec, state=state)[2]
                 errs.append(np.linalg.norm((pred - target)[:, :3].numpy() * half, axis=-1))
                 if cfg.pixel_waypoint_rot:
-                    r = [rot6d_matrix(x[:, 6:] * scale + centre) for x in (pred, target)]
+                    r = [rot6d_matrix(x[:, 6:12] * scale + centre) for x in (pred, target)]
                     cos = ((r[0].transpose(-1, -2) @ r[1]).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
                     angles.append(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).numpy())
-        return np.concatenate(errs), np.concatenate(angles) if angles else None
+                if cfg.pixel_waypoint_yaw:  # the angle between the (cos 4y, sin 4y) pairs, over 4
+                    turn = torch.atan2(pred[:, -1], pred[:, -2]) - torch.atan2(target[:, -1], target[:, -2])
+                    yaws.append(torch.rad2deg(torch.atan2(turn.sin(), turn.cos()).abs() / 4).numpy())
+        return (np.concatenate(errs), np.concatenate(angles) if angles else None,
+                np.concatenate(yaws) if yaws else None)
 
     film_tables: dict[int, np.ndarray] = {}
 
@@ -176,7 +181,7 @@ def main() -> None:
     t0 = time.perf_counter()
     def report(val):
         enc.eval()
-        e, a = grasp_errors(val)
+        e, a, y = grasp_errors(val)
         line = f"held-out grasp error median {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}% within 3 cm"
         k = phase[val]
         if k.max() > 0:  # several grasps per episode: the error per grasp the frame heads for
@@ -184,6 +189,8 @@ def main() -> None:
                                      for i in range(k.max() + 1) if (k == i).any()) + ")"
         if a is not None:
             line += f", orientation at the place point {np.median(a):.1f} deg ({100 * np.mean(a < 30):.0f}% within 30)"
+        if y is not None:
+            line += f", grasp yaw {np.median(y):.1f} deg off ({100 * np.mean(y < 10):.0f}% within 10)"
         for name, source in others:
             e = grasp_errors(np.flatnonzero(source[-1][:, 0]), source)[0]
             line += f"; {name} {100 * np.median(e):.2f} cm, {100 * np.mean(e < 0.03):.0f}%"

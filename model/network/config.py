@@ -171,11 +171,9 @@ class DenseHeadConfig:
     taps: tuple[int, ...] = ()
     features: int = 16
     reassemble_channels: tuple[int, ...] = (16, 32, 48, 64)  # per tap, fine to coarse (DPT: 96..768)
-    # Which noise levels the dense losses supervise (the paper says nothing; ours): the heads read
-    # the future tokens at the sampled video noise level s, whose median is 0.83 at shift 5, so
-    # most of their targets are asked from nearly pure noise. "none": every sample, as the paper's
-    # loss reads; "linear": each sample weighted by 1 - s; "threshold": only samples with
-    # s < gate_threshold. Weighted means over the batch, so the loss scale stays comparable.
+    # Which noise levels the dense losses supervise (ours): the heads read the future tokens at the
+    # sampled noise level s (median 0.83 at shift 5). "none": every sample, as the paper's loss
+    # reads; "linear": each weighted by 1 - s; "threshold": only s < gate_threshold. Weighted means.
     gate: str = "none"
     gate_threshold: float = 0.5
     # The geometry head's output offset (ours): False, none (the paper's head); True, a fixed
@@ -247,10 +245,12 @@ class ModelConfig:
     pixel_waypoints: float = 0.0
     pixel_detach: bool = False  # whether only the waypoint loss trains the pathway's convolutions and keypoints (ours)
     # Whether the waypoint head's prediction is also an input (ours): one more context token, a
-    # linear map of the predicted coordinates; the head then belongs to the deployed model.
+    # linear map of the prediction; the head then belongs to the deployed model.
     pixel_waypoint_input: bool = False
-    # Whether the waypoint head also regresses the orientation (rot6d) at the place point (ours; waypoints.py).
+    # Whether the waypoint head also regresses the orientation (rot6d) at the place point, and the hand's
+    # yaw at the grasp folded by a quarter turn (ours; waypoints.py).
     pixel_waypoint_rot: bool = False
+    pixel_waypoint_yaw: bool = False
     # Whether the action chunk's positions are offsets from the predicted waypoint (ours): the grasp
     # point while the gripper is open, the place point once closed (model/network/waypoints.py); the
     # prediction adds it back. Needs pixel_waypoint_input.

@@ -46,7 +46,7 @@ from .config import ModelConfig
 from .layers import film_stage
 from .pretrained import CHANNELS as PRETRAINED_CHANNELS
 from .pretrained import EfficientNetLite0Stages
-from .waypoints import WaypointHead
+from .waypoints import WaypointHead, waypoint_width
 
 SEG_CLASSES = 3  # pixel_seg's classes: 0 the background (schema.BACKGROUND_CLASSES), 1 an object, 2 the robot
 
@@ -218,8 +218,10 @@ class PixelEncoder(nn.Module):
         # The waypoint head (model/network/waypoints.py): training only, unless pixel_waypoint_input
         # makes its prediction one more token (through waypoint_proj).
         self.waypoint_head = (WaypointHead(len(cfg.cameras) * 2 * k, rays=len(cfg.cameras) if cfg.pixel_waypoint_rays else 0,
-                                           rotation=cfg.pixel_waypoint_rot) if cfg.pixel_waypoints else None)
-        self.waypoint_proj = nn.Linear(12 if cfg.pixel_waypoint_rot else 6, dim) if cfg.pixel_waypoint_input else None
+                                           rotation=cfg.pixel_waypoint_rot, yaw=cfg.pixel_waypoint_yaw)
+                              if cfg.pixel_waypoints else None)
+        self.waypoint_proj = (nn.Linear(waypoint_width(cfg.pixel_waypoint_rot, cfg.pixel_waypoint_yaw), dim)
+                              if cfg.pixel_waypoint_input else None)
         # pixel_fuse: the last stage's feature maps, pooled to the video expert's token grid, become
         # (or are added to) its current-frame tokens, so that the world model's losses train the
         # convolutions the keypoints read (model/network/wam.py _video_parts).

@@ -44,6 +44,8 @@ def check_pixel_pathway(cfg) -> None:
         raise ValueError("pixel_detach needs pixel_waypoints > 0: nothing else would train the pathway")
     if cfg.pixel_waypoint_rot and cfg.pixel_waypoints <= 0:
         raise ValueError("pixel_waypoint_rot needs pixel_waypoints > 0 (the waypoint head)")
+    if cfg.pixel_waypoint_yaw and cfg.pixel_waypoints <= 0:
+        raise ValueError("pixel_waypoint_yaw needs pixel_waypoints > 0 (the waypoint head)")
     if cfg.pixel_waypoint_input and cfg.pixel_waypoints <= 0:
         raise ValueError("pixel_waypoint_input needs pixel_waypoints > 0 (the waypoint head)")
     if cfg.pixel_relative and not cfg.pixel_waypoint_input:

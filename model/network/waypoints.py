@@ -2,6 +2,7 @@
 
     points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length)  # (N, 6) m, (N, 2)
     points, ahead = waypoint_targets(..., rotation=True)  # (N, 12): and the orientation at the place point
+    points, ahead = waypoint_targets(..., yaw=True)       # (N, 8) or (N, 14): and the hand's yaw at the grasp
     head = WaypointHead(in_dim)                           # cfg.pixel_waypoints > 0
     loss = head.loss(keypoints, batch["waypoints"], batch["waypoints_ahead"])  # PixelEncoder.encode's keypoints
     loss = WaypointHead.prediction_loss(pred, batch["waypoints"], batch["waypoints_ahead"])  # a prediction made already
@@ -18,7 +19,10 @@ demonstration's own actions, each for as long as it lies ahead. No simulator lab
 every variant has its actions, so `rgb` and `plain` can use it as much as `geosem`. With
 `pixel_waypoint_rot` the head also regresses the commanded orientation (rot6d) at the place
 point: the tilt of pick-pour's pour, whose side depends on where the bowl stands; for a
-pick-and-place, the hand's pose at the release.
+pick-and-place, the hand's pose at the release. With `pixel_waypoint_yaw` it also regresses the
+hand's yaw at the grasp, as (cos 4y, sin 4y): folded by a quarter turn, so that a cube, which the
+demos grasp across two faces from either of its face-aligned yaws, has one continuous target
+where the commanded yaw jumps by 90 degrees (at 45 degrees); a round object's is its grasp's.
 
 The head lives in the pathway (`pixel_encoder.waypoint_head`, whatever the other flags). Like
 the dense heads of the paper it is training only (`GeoSemWAM.training_only_prefixes`), unless
@@ -45,18 +49,42 @@ GRIPPER_DIM = 9
 
 
 ROT = slice(3, 9)  # the action's rot6d columns (schema convention)
+YAW_WIDTH = 2  # (cos 4y, sin 4y) of the hand's yaw y at the grasp (pixel_waypoint_yaw), the targets' last columns
+
+
+def waypoint_width(rotation: bool = False, yaw: bool = False) -> int:
+    """The width of a waypoint target or prediction: grasp and place positions (6), the rot6d at
+    the place point (6, `rotation`), the folded yaw at the grasp (YAW_WIDTH, `yaw`)."""
+    return 6 + 6 * bool(rotation) + YAW_WIDTH * bool(yaw)
+
+
+def waypoint_parts(width: int) -> tuple[bool, bool]:
+    """(rotation, yaw) of a waypoint width (`waypoint_width`'s inverse)."""
+    for rotation in (False, True):
+        for yaw in (False, True):
+            if waypoint_width(rotation, yaw) == width:
+                return rotation, yaw
+    raise ValueError(f"no waypoint layout is {width} wide")
+
+
+def folded_yaw(rot6d: np.ndarray) -> np.ndarray:
+    """(..., 6) commanded orientations -> (..., 2) (cos 4y, sin 4y) of the hand's yaw y (the angle
+    of its x axis in the base's xy plane: the first rot6d column's)."""
+    y = np.arctan2(rot6d[..., 1], rot6d[..., 0])
+    return np.stack([np.cos(4 * y), np.sin(4 * y)], axis=-1)
 
 
 def waypoint_targets(actions: np.ndarray, episode_start: np.ndarray, episode_length: np.ndarray,
-                     rotation: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                     rotation: bool = False, yaw: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Per frame t: (N, 6) float32 the commanded TCP positions (m, base frame) at the start of the
     first closed-gripper phase that has not ended by t (the grasp) and at its end (the release;
     the episode's last action when the gripper never reopens), and (N, 2) bool whether each is
     still ahead of t. Once the gripper holds the object its grasp point lies in the past and the
     image no longer shows it; after the last release neither is ahead: those entries are masked
     (their positions are the last phase's, or the episode's last action). With `rotation`, (N, 12):
-    then the commanded rot6d at the place point, ahead while the place point is."""
-    out = np.empty((len(actions), 12 if rotation else 6), np.float32)
+    then the commanded rot6d at the place point, ahead while the place point is. With `yaw`, last:
+    the folded yaw (`folded_yaw`) of the commanded orientation at the grasp, ahead with the grasp."""
+    out = np.empty((len(actions), waypoint_width(rotation, yaw)), np.float32)
     ahead = np.zeros((len(actions), 2), bool)
     for start, length in zip(np.asarray(episode_start), np.asarray(episode_length)):
         a = actions[start : start + length]
@@ -64,7 +92,8 @@ def waypoint_targets(actions: np.ndarray, episode_start: np.ndarray, episode_len
         edges = np.diff(closed.astype(np.int8), prepend=0, append=0)
         closes, opens = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)  # phase k: [closes[k], opens[k])
         def pair(c: int, o: int) -> np.ndarray:
-            return np.concatenate([a[c, :3], a[o, :3]] + ([a[o, ROT]] if rotation else []))
+            return np.concatenate([a[c, :3], a[o, :3]] + ([a[o, ROT]] if rotation else [])
+                                  + ([folded_yaw(a[c, ROT])] if yaw else []))
 
         points = np.tile(pair(length - 1, length - 1), (length, 1))
         mask = np.zeros((length, 2), bool)
@@ -116,10 +145,13 @@ def grasp_phases(opening: np.ndarray, episode_start: np.ndarray, episode_length:
 
 def normalize_waypoints(points: np.ndarray, action_center: np.ndarray, action_half: np.ndarray) -> np.ndarray:
     """(..., 6) metres -> the action normalization's [-1, 1] of the position dims, twice; (..., 12)
-    also the rot6d's of the last six."""
+    also the rot6d's of the place point; a folded yaw (already in [-1, 1]) is kept as it is."""
+    rotation, yaw = waypoint_parts(points.shape[-1])
     c, h = np.tile(action_center[:3], 2), np.tile(action_half[:3], 2)
-    if points.shape[-1] == 12:
+    if rotation:
         c, h = np.concatenate([c, action_center[ROT]]), np.concatenate([h, action_half[ROT]])
+    if yaw:
+        c, h = np.concatenate([c, np.zeros(YAW_WIDTH)]), np.concatenate([h, np.ones(YAW_WIDTH)])
     return ((points - c) / h).astype(np.float32)
 
 
@@ -147,7 +179,8 @@ def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
 
 class WaypointHead(nn.Module):
     """(B, n_cameras * 2K) keypoint coordinates -> (B, 6) normalized grasp and place positions
-    (with `rotation`, (B, 12): and the rot6d at the place point).
+    (with `rotation`, (B, 12): and the rot6d at the place point; with `yaw`, 2 more: the folded
+    yaw at the grasp).
 
     With `rays` (the number of cameras, pixel_waypoint_rays), each camera's keypoints also give
     the image coordinates at which that camera sees the grasp point, and the grasp point is where
@@ -155,9 +188,9 @@ class WaypointHead(nn.Module):
     carries to any table height, where the regression has only seen one. The place point is
     still regressed: while the object is carried it lies beside or behind the wrist camera."""
 
-    def __init__(self, in_dim: int, hidden: int = 256, rays: int = 0, rotation: bool = False):
+    def __init__(self, in_dim: int, hidden: int = 256, rays: int = 0, rotation: bool = False, yaw: bool = False):
         super().__init__()
-        self.net = _mlp(in_dim, hidden, 12 if rotation else 6)
+        self.net = _mlp(in_dim, hidden, waypoint_width(rotation, yaw))
         self.rays = nn.ModuleList(_mlp(in_dim // rays, hidden, 2) for _ in range(rays)) if rays else None
 
     def forward(self, keypoints: torch.Tensor, cameras: torch.Tensor | None = None,
@@ -184,10 +217,13 @@ class WaypointHead(nn.Module):
     def prediction_loss(pred: torch.Tensor, target: torch.Tensor, ahead: torch.Tensor) -> torch.Tensor:
         """Squared error per coordinate of a (B, 6) prediction, averaged over the waypoints still
         ahead (`ahead` (B, 2)); 0 for a batch with none. A (B, 12) one's orientation counts as a
-        third waypoint, ahead with the place point."""
+        third waypoint, ahead with the place point; a folded yaw as one more, ahead with the grasp."""
         sq = (pred.float() - target.float()).pow(2)
+        rotation, yaw = waypoint_parts(sq.shape[-1])
         err = sq[:, :6].reshape(-1, 2, 3).mean(-1)  # (B, 2)
         w = ahead.to(err.dtype)
-        if sq.shape[-1] == 12:
-            err, w = torch.cat([err, sq[:, 6:].mean(-1, keepdim=True)], 1), torch.cat([w, w[:, 1:]], 1)
+        if rotation:
+            err, w = torch.cat([err, sq[:, 6:12].mean(-1, keepdim=True)], 1), torch.cat([w, w[:, 1:2]], 1)
+        if yaw:
+            err, w = torch.cat([err, sq[:, -YAW_WIDTH:].mean(-1, keepdim=True)], 1), torch.cat([w, w[:, :1]], 1)
         return (err * w).sum() / w.sum().clamp_min(1.0)

@@ -195,7 +195,7 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
     waypoints = None
     if model_cfg.pixel_waypoints > 0:
         points, ahead = waypoint_targets(store.actions, store.episode_start, store.episode_length,
-                                         rotation=model_cfg.pixel_waypoint_rot)
+                                         rotation=model_cfg.pixel_waypoint_rot, yaw=model_cfg.pixel_waypoint_yaw)
         waypoints = (normalize_waypoints(points, *norm.action_center_half()), ahead)
     data = WAMData(store, spec, norm, latents, text, train_eps, val_eps, need_depth, need_seg,
                    lat_mean, lat_std, with_pixels=bool(model_cfg.pixel_widths), waypoints=waypoints,
