@@ -21,6 +21,7 @@ from sim.seeds import episode_seed
 from test_model_wam import make_batch, randomize
 from test_pixel_pathway import WIDTHS, config, inputs
 from test_task_waypoints import expert_episode
+from test_train_loop import wam_records
 from test_waypoints import _episode, _observation
 
 torch.set_num_threads(1)
@@ -123,6 +124,8 @@ def test_a_run_with_the_yaw_target_trains_and_deploys_its_head(tiny_dataset, tmp
                                            "pixel_waypoint_input": True, "pixel_relative": True,
                                            "pixel_waypoint_yaw": True})
     T.run(tmp_path / "run", cfg, progress=False)
+    val = [r for r in wam_records(tmp_path / "run", split="val") if "val_waypoint_yaw_err_deg" in r]
+    assert val and all(0.0 <= r["val_waypoint_yaw_err_deg"] <= 45.0 for r in val)
     policy = WAMPolicy(tmp_path / "run" / "export")
     assert policy.model.config.pixel_waypoint_yaw
     assert policy.act(_observation(tiny_dataset)).shape == (policy.chunk_size, 10)

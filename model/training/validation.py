@@ -50,7 +50,7 @@ def validate(model, data: WAMData, cfg, device) -> dict:
     absrel = {c: [0.0, 0] for c in ("all",) + tuple(cams)}
     prior_absrel = {c: [0.0, 0] for c in cams}
     prior = depth_prior_of(data, cfg.seed) if model.dense is not None and data.with_depth else None
-    grasp_err, place_err = [], []
+    grasp_err, place_err, yaw_err = [], [], []
     n_cls = len(schema.CLASS_NAMES)
     inter, union = np.zeros(n_cls), np.zeros(n_cls)
     # ours: position, rot6d, gripper; Meta-World's: a move, the gripper effort
@@ -78,9 +78,10 @@ def validate(model, data: WAMData, cfg, device) -> dict:
             grip_acc += ((pred[..., grip] > closed) == (true[..., grip] > closed))[m].sum()
             n_act += int(m.sum())
             if model.waypoints() is not None:
-                g, p = _waypoint_errors(model, b, data)
+                g, p, y = _waypoint_errors(model, b, data)
                 grasp_err.append(g)
                 place_err.append(p)
+                yaw_err.append(y)
             fut = b["latents"][:, 1:]
             level = torch.full((len(s),), DENSE_LEVEL, device=fut.device, dtype=fut.dtype)
             noisy = flow.interpolate(fut, torch.randn_like(fut), level)
@@ -112,6 +113,8 @@ def validate(model, data: WAMData, cfg, device) -> dict:
         for name, errs in (("grasp", np.concatenate(grasp_err)), ("place", np.concatenate(place_err))):
             if len(errs):
                 metrics[f"val_waypoint_{name}_err_m"] = float(np.median(errs))
+        if model.config.pixel_waypoint_yaw and len(yaws := np.concatenate(yaw_err)):
+            metrics["val_waypoint_yaw_err_deg"] = float(np.median(yaws))
     for name, (total, count) in absrel.items():
         if count:
             metrics["val_depth_absrel" if name == "all" else f"val_depth_absrel_{name}"] = float(total / count)
@@ -139,12 +142,17 @@ def _add_absrel(acc: dict, pred: np.ndarray, gt: np.ndarray, cameras) -> None:
                 acc[key][1] += int(m.sum())
 
 
-def _waypoint_errors(model, b: dict, data: WAMData) -> tuple[np.ndarray, np.ndarray]:
+def _waypoint_errors(model, b: dict, data: WAMData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Distances (m) of the waypoint head's grasp and place positions from the demo's, over the
-    windows where each is still ahead."""
+    windows where each is still ahead, and with pixel_waypoint_yaw the grasp yaw's error (degrees,
+    modulo a quarter turn: the angle between the folded pairs, over 4) where the grasp is ahead."""
     pred = model.predict_waypoints(b["pixels"], model.instruction_vector(b["text"], b["text_mask"], b.get("film")), b["state"])
     pred, true = pred.float().cpu().numpy(), b["waypoints"].cpu().numpy()
     half = data.stats.action_center_half()[1][:3]
     dist = np.linalg.norm((pred - true)[:, :6].reshape(-1, 2, 3) * half, axis=-1)  # (B, 2), normalized -> metres
     ahead = b["waypoints_ahead"].cpu().numpy()
-    return dist[ahead[:, 0], 0], dist[ahead[:, 1], 1]
+    yaw = np.zeros(0)
+    if model.config.pixel_waypoint_yaw:
+        turn = np.arctan2(pred[:, -1], pred[:, -2]) - np.arctan2(true[:, -1], true[:, -2])
+        yaw = np.degrees(np.abs(np.arctan2(np.sin(turn), np.cos(turn))) / 4)[ahead[:, 0]]
+    return dist[ahead[:, 0], 0], dist[ahead[:, 1], 1], yaw
