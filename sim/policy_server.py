@@ -209,6 +209,13 @@ class PolicyServer:
         self.address = msg["address"]
         return self
 
+    def _ask_to_close(self, timeout_s: float) -> None:
+        try:
+            with PolicyClient(self.address, self.authkey, timeout_s=timeout_s) as c:
+                c.close_server()
+        except (OSError, EOFError, PolicyServerError):
+            pass
+
     def client(self, timeout_s: float | None = None) -> PolicyClient:
         if self.address is None:
             raise PolicyServerError("the policy server is not running; call start() first")
@@ -224,13 +231,15 @@ class PolicyServer:
             c.close()
         self._clients.clear()
         if self.address is not None and self.process.is_alive():
-            try:
-                with self.client(timeout_s=timeout_s) as c:
-                    c.close_server()
-            except (OSError, EOFError, PolicyServerError):
-                pass
-        self.process.join(timeout_s)
-        if self.process.is_alive():
+            # Asked to close within timeout_s, then terminated. The request runs beside this thread:
+            # the connection's handshake has no timeout, and a server still busy with a connection
+            # nobody closes (a client interrupted while it connected, its socket held by the
+            # traceback) would never answer it.
+            polite = threading.Thread(target=self._ask_to_close, args=(timeout_s,), daemon=True)
+            polite.start()
+            polite.join(timeout_s)
+            self.process.join(timeout_s if not polite.is_alive() else 0)
+        if self.process.is_alive():  # never started, or did not close when asked: nothing to wait for
             self.process.terminate()
             self.process.join(timeout_s)
         if self._ready is not None:
@@ -258,7 +267,11 @@ class PolicyClient:
         self.last_latency_s: float | None = None
         self.last_roundtrip_s: float | None = None
         self.last_aux: dict | None = None
-        hello = self._request({"op": "hello"})
+        try:
+            hello = self._request({"op": "hello"})
+        except BaseException:  # an interrupt too: the server serves one connection and would wait on this one
+            self.conn.close()
+            raise
         if hello.get("version") != PROTOCOL_VERSION:
             raise PolicyServerError(f"server speaks protocol {hello.get('version')}, this client {PROTOCOL_VERSION}")
         self.info = hello["info"]

@@ -115,6 +115,28 @@ def test_server_reports_a_failing_policy_as_its_own_exception():
         PolicyServer(BrokenFactory(), start_timeout_s=60).start()
 
 
+def test_stop_ends_a_server_held_by_a_connection_that_never_finishes_its_handshake():
+    """A client interrupted while it connected leaves its socket open (the traceback holds it) and
+    the server waiting in that handshake: the close request could never be served, and stop()
+    (which deploy-sim runs on its way out of a SIGTERM) must still end the server."""
+    import socket
+    import threading
+
+    server = PolicyServer(ReachPolicy).start()
+    process = server.process
+    stuck = socket.create_connection(server.address)  # connected, never answers the challenge
+    try:
+        stopping = threading.Thread(target=server.stop, kwargs={"timeout_s": 1.0}, daemon=True)
+        stopping.start()
+        stopping.join(30)
+        assert not stopping.is_alive(), "stop() waited on a server that cannot answer"
+        assert not process.is_alive() and server.process is None
+    finally:
+        stuck.close()
+        if process.is_alive():
+            process.kill()
+
+
 def test_server_rejects_unknown_requests_and_clients_without_the_key():
     reply = handle(ReachPolicy(), {"op": "teleport"})
     assert not reply["ok"] and "unknown request 'teleport'" in reply["error"]
