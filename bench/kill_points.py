@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 GRACE_S = 5.0
+HANG_S = 120.0  # a signalled command still running after this long hangs
 ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 TINY = ["image_size=[32,32]", "aux_size=[16,32]", "depth=2", "video_dim=32", "video_ffn=64", "action_dim_model=32",
         "action_ffn=64", "heads=2", "head_dim=16", "chunk_size=8", "future_frames=2", "frame_stride=4",
@@ -74,7 +75,8 @@ def run(cmd, timeout=600) -> subprocess.CompletedProcess:
 
 
 def kill_at(cmd, delay_s: float, sig: int) -> tuple[int, int | None]:
-    """Start cmd, signal its process after delay_s (unless it ended); (survivors, its exit code)."""
+    """Start cmd, signal its process after delay_s (unless it ended); (survivors, its exit code).
+    One still running HANG_S after the signal counts as a survivor (exit code None) and is killed."""
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     end = time.monotonic() + delay_s
@@ -86,7 +88,15 @@ def kill_at(cmd, delay_s: float, sig: int) -> tuple[int, int | None]:
         return 0, proc.returncode  # finished before the kill point: nothing to count
     family |= descendants(proc.pid)
     proc.send_signal(sig)
-    proc.wait(120)
+    try:
+        proc.wait(HANG_S)
+    except subprocess.TimeoutExpired:  # it hangs: counted as surviving with its family, then killed
+        family |= descendants(proc.pid) | {proc.pid}
+        survivors = running(family)
+        for p in survivors:
+            os.kill(p, signal.SIGKILL)
+        proc.wait()
+        return len(survivors), None
     deadline = time.monotonic() + GRACE_S
     while running(family) and time.monotonic() < deadline:
         time.sleep(0.1)

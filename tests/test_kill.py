@@ -122,6 +122,18 @@ def test_a_worker_exits_when_its_parent_dies():
     assert wait_until(lambda: not alive({child}), GRACE_S)
 
 
+IGNORES_SIGTERM = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print(flush=True); time.sleep(600)"
+
+
+def test_a_command_that_hangs_after_the_signal_counts_as_surviving_and_is_killed(monkeypatch):
+    sys.path.insert(0, str(Path(__file__).parent.parent / "bench"))
+    import kill_points
+
+    monkeypatch.setattr(kill_points, "HANG_S", 1.0)
+    survivors, code = kill_points.kill_at([sys.executable, "-c", IGNORES_SIGTERM], 1.0, signal.SIGTERM)
+    assert survivors == 1 and code is None
+
+
 def test_one_random_kill_per_long_job_leaves_no_process_and_no_corrupt_output(tmp_path, tiny_dataset, tiny_run,
                                                                              monkeypatch):
     """The light version of bench/kill_points.py (10 points per job there): train, eval and
