@@ -29,6 +29,7 @@ import os
 import re
 import shutil
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -93,10 +94,20 @@ def sigterm_as_interrupt():
         yield
         return
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    hook = sys.unraisablehook
+
+    def quiet(unraisable):
+        # Python drops an interrupt raised in a weakref callback or __del__ and prints it with a
+        # traceback; one of ours is still pending (raise_if_interrupted raises it), so say nothing.
+        if not (isinstance(unraisable.exc_value, KeyboardInterrupt) and _pending.is_set()):
+            hook(unraisable)
+
+    sys.unraisablehook = quiet
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+        sys.unraisablehook = hook
         _pending.clear()
 
 

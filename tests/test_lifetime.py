@@ -39,6 +39,25 @@ def test_a_sigterm_whose_interrupt_was_dropped_is_raised_by_the_next_check():
         raise_if_interrupted()  # raised once only
 
 
+def test_a_dropped_sigterm_prints_nothing_and_other_unraisables_still_reach_the_hook(monkeypatch):
+    seen = []
+    monkeypatch.setattr("sys.unraisablehook", seen.append)
+    with sigterm_as_interrupt():
+        _lose_a_sigterm()
+        assert seen == []  # no "Exception ignored ... Traceback" on the user's terminal
+        with pytest.raises(KeyboardInterrupt):
+            raise_if_interrupted()
+
+        class Noisy:
+            def __del__(self):
+                raise ValueError("not an interrupt")
+
+        Noisy()
+        assert [type(u.exc_value) for u in seen] == [ValueError]
+    import sys
+    assert sys.unraisablehook == seen.append  # restored after the block
+
+
 def test_an_interrupt_that_arrived_is_not_raised_twice():
     with sigterm_as_interrupt():
         with pytest.raises(KeyboardInterrupt):
