@@ -90,20 +90,17 @@ def kill_at(cmd, delay_s: float, sig: int) -> tuple[int, int | None]:
     proc.send_signal(sig)
     try:
         proc.wait(HANG_S)
-    except subprocess.TimeoutExpired:  # it hangs: counted as surviving with its family, then killed
+        code, deadline = proc.returncode, time.monotonic() + GRACE_S
+    except subprocess.TimeoutExpired:  # it hangs: a survivor itself, with no grace left for its family
         family |= descendants(proc.pid) | {proc.pid}
-        survivors = running(family)
-        for p in survivors:
-            os.kill(p, signal.SIGKILL)
-        proc.wait()
-        return len(survivors), None
-    deadline = time.monotonic() + GRACE_S
+        code, deadline = None, time.monotonic()
     while running(family) and time.monotonic() < deadline:
         time.sleep(0.1)
     survivors = running(family)
     for p in survivors:  # leave the machine clean for the next point
         os.kill(p, signal.SIGKILL)
-    return len(survivors), proc.returncode
+    proc.wait()
+    return len(survivors), code
 
 
 def partials(folder: Path) -> list[str]:

@@ -43,7 +43,8 @@ from model.training.overrides import parse_overrides  # noqa: E402
 from model.network.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
 from model.training.wam_data import RECOLOR_DRAWS, calibrate_rig, clause_films, encode_text, phases_of  # noqa: E402
 from model.network.cameras import rot6d_matrix  # noqa: E402
-from model.network.waypoints import WaypointHead, normalize_waypoints, waypoint_targets  # noqa: E402
+from model.network.waypoints import (YAW_WIDTH, WaypointHead, folded_yaw_error, normalize_waypoints,  # noqa: E402
+                                     waypoint_targets)
 
 PATHWAY = {"image_size": [64, 64], "aux_size": [32, 64], "pixel_widths": [32, 64, 64], "pixel_shift": 2,
            "pixel_waypoints": 1.0, "pixel_detach": True, "pixel_waypoint_input": True}
@@ -149,9 +150,8 @@ def main() -> None:
                     r = [rot6d_matrix(x[:, 6:12] * scale + centre) for x in (pred, target)]
                     cos = ((r[0].transpose(-1, -2) @ r[1]).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
                     angles.append(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).numpy())
-                if cfg.pixel_waypoint_yaw:  # the angle between the (cos 4y, sin 4y) pairs, over 4
-                    turn = torch.atan2(pred[:, -1], pred[:, -2]) - torch.atan2(target[:, -1], target[:, -2])
-                    yaws.append(torch.rad2deg(torch.atan2(turn.sin(), turn.cos()).abs() / 4).numpy())
+                if cfg.pixel_waypoint_yaw:
+                    yaws.append(folded_yaw_error(pred[:, -YAW_WIDTH:].numpy(), target[:, -YAW_WIDTH:].numpy()))
         return (np.concatenate(errs), np.concatenate(angles) if angles else None,
                 np.concatenate(yaws) if yaws else None)
 

@@ -11,7 +11,7 @@ import torch
 
 from fakes import state_only_env, tiny_config
 from model.network.wam import GeoSemWAM
-from model.network.waypoints import (WaypointHead, folded_yaw, normalize_waypoints, waypoint_parts, waypoint_targets,
+from model.network.waypoints import (WaypointHead, folded_yaw, folded_yaw_error, normalize_waypoints, waypoint_parts, waypoint_targets,
                                      waypoint_width)
 from model.policy.policy import WAMPolicy
 from model.training import train as T
@@ -56,6 +56,9 @@ def test_the_grasp_yaw_is_the_commanded_yaw_at_the_close_folded_by_a_quarter_tur
     # across a cube's diagonal the commanded yaw jumps by 90 degrees; the target does not move
     np.testing.assert_allclose(folded_yaw(rot6d(_rotz(44.0))), folded_yaw(rot6d(_rotz(-46.0))), atol=1e-6)
     np.testing.assert_allclose(folded_yaw(rot6d(_rotz(30.0))), folded_yaw(rot6d(_rotz(120.0))), atol=1e-6)
+    # its error is an angle modulo a quarter turn
+    yaws = folded_yaw(np.stack([rot6d(_rotz(d)) for d in (44.0, -46.0, 10.0, 20.0, 0.0, 45.0)]))
+    np.testing.assert_allclose(folded_yaw_error(yaws[0::2], yaws[1::2]), [0.0, 10.0, 45.0], atol=1e-4)
     # the normalization leaves it as it is and maps the rest as before
     centre, half = np.arange(10, dtype=np.float32), np.full(10, 2.0, np.float32)
     n = normalize_waypoints(both, centre, half)

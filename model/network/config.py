@@ -247,8 +247,8 @@ class ModelConfig:
     # Whether the waypoint head's prediction is also an input (ours): one more context token, a
     # linear map of the prediction; the head then belongs to the deployed model.
     pixel_waypoint_input: bool = False
-    # Whether the waypoint head also regresses the orientation (rot6d) at the place point, and the hand's
-    # yaw at the grasp folded by a quarter turn (ours; waypoints.py).
+    # Whether the waypoint head also regresses the orientation (rot6d) at the place point (_rot), and
+    # the hand's yaw at the grasp folded by a quarter turn (_yaw) (ours; waypoints.py).
     pixel_waypoint_rot: bool = False
     pixel_waypoint_yaw: bool = False
     # Whether the action chunk's positions are offsets from the predicted waypoint (ours): the grasp

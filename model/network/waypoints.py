@@ -74,6 +74,13 @@ def folded_yaw(rot6d: np.ndarray) -> np.ndarray:
     return np.stack([np.cos(4 * y), np.sin(4 * y)], axis=-1)
 
 
+def folded_yaw_error(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(..., 2) predicted and target folded yaws -> (...,) the yaw error in degrees, modulo a
+    quarter turn: the angle between the (cos 4y, sin 4y) pairs, over 4 (0 .. 45)."""
+    turn = np.arctan2(pred[..., 1], pred[..., 0]) - np.arctan2(target[..., 1], target[..., 0])
+    return np.degrees(np.abs(np.arctan2(np.sin(turn), np.cos(turn))) / 4)
+
+
 def waypoint_targets(actions: np.ndarray, episode_start: np.ndarray, episode_length: np.ndarray,
                      rotation: bool = False, yaw: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Per frame t: (N, 6) float32 the commanded TCP positions (m, base frame) at the start of the

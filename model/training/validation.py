@@ -20,6 +20,7 @@ import torch
 from geosem_common import schema
 from model.network import flow
 from model.network.dpt import dense_predictions
+from model.network.waypoints import YAW_WIDTH, folded_yaw_error
 from model.probe.samples import valid_depth
 from model.training.wam_data import WAMData, depth_prior_of, to_torch
 
@@ -153,6 +154,5 @@ def _waypoint_errors(model, b: dict, data: WAMData) -> tuple[np.ndarray, np.ndar
     ahead = b["waypoints_ahead"].cpu().numpy()
     yaw = np.zeros(0)
     if model.config.pixel_waypoint_yaw:
-        turn = np.arctan2(pred[:, -1], pred[:, -2]) - np.arctan2(true[:, -1], true[:, -2])
-        yaw = np.degrees(np.abs(np.arctan2(np.sin(turn), np.cos(turn))) / 4)[ahead[:, 0]]
+        yaw = folded_yaw_error(pred[:, -YAW_WIDTH:], true[:, -YAW_WIDTH:])[ahead[:, 0]]
     return dist[ahead[:, 0], 0], dist[ahead[:, 1], 1], yaw
