@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from geosem_common import schema
-from geosem_common.lifetime import partial_path, remove_stale_partials
+from geosem_common.lifetime import interrupts_deferred, partial_path, remove_stale_partials
 from geosem_common.outputs import DiskFull, OutputLock, disk_writes, full_disk_errno
 from geosem_common.policy import EXPERT
 from sim.loop import LoopHooks, run_loop
@@ -178,6 +178,11 @@ class DatasetWriter:
     disk raises DiskFull, with the temporary file removed and PATH as it was.
     """
 
+    # Every method that calls into h5py runs with Ctrl-C and SIGTERM deferred to its return, the
+    # objects it made freed included: a KeyboardInterrupt raised inside _SpaceGuard's callbacks is
+    # a failed write to the HDF5 library, and the file's close then crashes (measured: exit -11 in
+    # 2 of 40 collections sent SIGTERM). The deferred interrupt is raised as the method returns.
+    @interrupts_deferred()
     def __init__(self, path: str | Path, resolution: int, cameras: tuple[str, ...], mode: str = "w",
                  suite: schema.Suite = schema.GEOSEM):
         if mode not in ("w", "a"):
@@ -259,6 +264,7 @@ class DatasetWriter:
         added = self.count - self.start_count
         return (self.guard.size - self.start_size) / added if added > 0 else None
 
+    @interrupts_deferred()
     def existing_indices(self, task: str, scene: str, base_seed: int) -> list[int]:
         """Episode indices already in the file for this task, scene and base seed."""
         out = []
@@ -269,6 +275,7 @@ class DatasetWriter:
                 out.append(int(a.get("episode_index", -1)))
         return out
 
+    @interrupts_deferred()
     def add(self, rec: EpisodeRecord) -> None:
         if self._intrinsics is None:
             self._intrinsics = rec.intrinsics
@@ -304,6 +311,7 @@ class DatasetWriter:
         self.total_steps += T
         self.check_space()
 
+    @interrupts_deferred()
     def close(self) -> Path:
         """Write the dataset attributes, flush, and move the file into place."""
         a = self.data.attrs
@@ -340,6 +348,7 @@ class DatasetWriter:
         for name, demos in schema.split_masks(self.count).items():
             mask.create_dataset(name, data=np.array(demos, dtype="S"))
 
+    @interrupts_deferred()
     def abort(self) -> None:
         """Remove the temporary file (PATH stays as it was) and release PATH."""
         try:

@@ -101,3 +101,58 @@ def test_an_interrupt_after_the_loops_last_check_is_raised_when_the_block_ends()
             for _ in range(10_000):
                 pass
     raise_if_interrupted()
+
+
+SIGNAL_IN_A_WRITE = r"""
+import os, signal, sys
+import numpy as np
+sys.path.insert(0, sys.argv[2])
+from fakes import synthetic_episode
+from geosem_common import schema
+from geosem_common.lifetime import sigterm_as_interrupt
+from sim import recording
+
+state = {"armed": False, "signalled": 0}
+write = recording._SpaceGuard.write
+
+def write_then_signal(self, data):
+    if state["armed"]:  # HDF5 calls this; the handler runs here, inside its write
+        state["armed"] = False
+        state["signalled"] += 1
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(10_000):
+            pass
+    return write(self, data)
+
+recording._SpaceGuard.write = write_then_signal
+rng = np.random.default_rng(0)
+writer = recording.DatasetWriter(sys.argv[1], 16, schema.CAMERAS)
+writer.add(synthetic_episode(0, 6, 16, rng))
+with sigterm_as_interrupt():
+    try:
+        state["armed"] = True
+        writer.add(synthetic_episode(1, 6, 16, rng))
+        print("not interrupted")
+    except KeyboardInterrupt:
+        print(f"interrupted after {writer.count} episodes, {state['signalled']} signal")
+writer.close()
+"""
+
+
+def test_a_sigterm_inside_an_hdf5_write_waits_until_the_episode_is_written(tmp_path):
+    """The HDF5 library calls the writer's file object from C: an interrupt raised in there is a
+    failed write to it, and closing the file afterwards crashed the process (exit -11)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from geosem_common.schema import validate
+
+    out = tmp_path / "d.hdf5"
+    tests = str(Path(__file__).parent)
+    done = subprocess.run([sys.executable, "-c", SIGNAL_IN_A_WRITE, str(out), tests], capture_output=True,
+                          text=True, timeout=120, cwd=Path(tests).parent)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "interrupted after 2 episodes, 1 signal"
+    assert "Exception ignored" not in done.stderr and "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert len(validate(out).episodes) == 2
