@@ -5,11 +5,15 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import weakref
+from pathlib import Path
 
 import pytest
 
 from geosem_common.lifetime import interrupt_handled, interrupts_deferred, raise_if_interrupted, sigterm_as_interrupt
+from geosem_common.schema import validate
 
 
 class _Thing:
@@ -54,7 +58,6 @@ def test_a_dropped_sigterm_prints_nothing_and_other_unraisables_still_reach_the_
 
         Noisy()
         assert [type(u.exc_value) for u in seen] == [ValueError]
-    import sys
     assert sys.unraisablehook == seen.append  # restored after the block
 
 
@@ -142,12 +145,6 @@ writer.close()
 def test_a_sigterm_inside_an_hdf5_write_waits_until_the_episode_is_written(tmp_path):
     """The HDF5 library calls the writer's file object from C: an interrupt raised in there is a
     failed write to it, and closing the file afterwards crashed the process (exit -11)."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    from geosem_common.schema import validate
-
     out = tmp_path / "d.hdf5"
     tests = str(Path(__file__).parent)
     done = subprocess.run([sys.executable, "-c", SIGNAL_IN_A_WRITE, str(out), tests], capture_output=True,

@@ -11,8 +11,8 @@ import torch
 
 from fakes import state_only_env, tiny_config
 from model.network.wam import GeoSemWAM
-from model.network.waypoints import (WaypointHead, folded_yaw, folded_yaw_error, normalize_waypoints, waypoint_parts, waypoint_targets,
-                                     waypoint_width)
+from model.network.waypoints import (WaypointHead, folded_yaw, folded_yaw_error, normalize_waypoints, waypoint_parts,
+                                     waypoint_targets, waypoint_width)
 from model.policy.policy import WAMPolicy
 from model.training import train as T
 from sim import experts as E
