@@ -274,10 +274,10 @@ class ModelConfig:
     # Whether the keypoints attend only where that head sees the object or the robot (ours; needs
     # pixel_seg): its detached log p(not background) joins every keypoint map's logits; then deployed.
     pixel_seg_gate: bool = False
-    # The pathway's per-camera features (ours): "conv", its own stride-2 convolutions
-    # (pixel_widths); "efficientnet-lite0", the early ImageNet stages of EfficientNet-Lite0 from a
-    # registry package, fine-tuned, or "-frozen" (model/network/pretrained.py).
+    # The pathway's per-camera features (ours): "conv", its own stride-2 convolutions (pixel_widths);
+    # "efficientnet-lite0", EfficientNet-Lite0's early ImageNet stages, fine-tuned, or "-frozen" (pretrained.py).
     pixel_backbone: str = "conv"
+    pixel_depth: bool = False  # whether the pathway also reads depth (ours; an RGB-D arm, pixel_encoder.py)
     # Whether the grasp point is triangulated (ours): each camera's keypoints give where it sees
     # the point, and the calibrated cameras' rays through them meet at it (model/network/cameras.py).
     # Needs pixel_waypoint_input and the TCP pose in the state.

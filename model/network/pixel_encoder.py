@@ -29,6 +29,11 @@ clause k), the clause of the grasp phase (0 while heading for the episode's firs
 the second, ..., up to P - 1: the holds the gripper has completed so far, waypoints.GraspPhase,
 read from the gripper's opening per frame in training and per call by the policy). The batch
 carries it ("film"; model/training/wam_data.py), the policy computes it (model/policy/policy.py).
+`pixel_depth` makes the pathway an RGB-D encoder (a labelled arm: the paper's model sees RGB
+only): the cameras' depth (preprocess.depth_input, log metres) is a fourth input channel, shifted
+with the image; the augmentations change the RGB alone (a replaced background keeps its
+geometry). The conv backbone reads it as one more input channel, the ImageNet one through a
+zero-initialised convolution added to its stem's (pretrained.py).
 With `pixel_waypoints` > 0 the pathway also holds the waypoint head (`waypoint_head`,
 model/network/waypoints.py) that reads its keypoints, so the head's parameters have one name
 whatever the other flags: training only unless `pixel_waypoint_input` makes its prediction one
@@ -85,9 +90,10 @@ class SpatialSoftmax(nn.Module):
         return expected.flip(-1)  # (x, y)
 
 
-def conv_features(widths: tuple[int, ...]) -> nn.Sequential:
-    """Stride-2 3x3 convolutions with GroupNorm and GELU over RGB + (y, x) coordinates (5 channels)."""
-    layers, c_in = [], 3 + 2
+def conv_features(widths: tuple[int, ...], depth: bool = False) -> nn.Sequential:
+    """Stride-2 3x3 convolutions with GroupNorm and GELU over RGB (and with `depth` the depth
+    channel) + (y, x) coordinates (5 or 6 channels)."""
+    layers, c_in = [], 3 + int(depth) + 2
     for c in widths:
         layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(_groups(c), c), nn.GELU()]
         c_in = c
@@ -118,9 +124,10 @@ def film_projection(widths: tuple[int, ...], text_dim: int) -> nn.Linear | None:
 
 
 def with_coords(x: torch.Tensor) -> torch.Tensor:
-    """(B, 3, H, W) in [0, 1] -> (B, 5, H, W): RGB in [-1, 1] and the pixel coordinates."""
+    """(B, 3, H, W) in [0, 1] -> (B, 5, H, W): RGB in [-1, 1] and the pixel coordinates; a fourth
+    input channel (pixel_depth's, already scaled) is kept as it is, before the coordinates."""
     B, _, H, W = x.shape
-    return torch.cat([x * 2.0 - 1.0, _coords(H, W, x).expand(B, -1, -1, -1)], dim=1)
+    return torch.cat([x[:, :3] * 2.0 - 1.0, x[:, 3:], _coords(H, W, x).expand(B, -1, -1, -1)], dim=1)
 
 
 def _film(proj: nn.Linear | None, instruction: torch.Tensor | None) -> torch.Tensor | None:
@@ -132,17 +139,18 @@ def _film(proj: nn.Linear | None, instruction: torch.Tensor | None) -> torch.Ten
 
 
 class CameraEncoder(nn.Module):
-    """(B, 3, H, W) in [0, 1] (and the instruction vector (B, text_dim) with FiLM) -> (B, 2K)
-    keypoint coordinates of one camera."""
+    """(B, 3, H, W) in [0, 1] (with `depth`, (B, 4, H, W): the depth channel last) (and the
+    instruction vector (B, text_dim) with FiLM) -> (B, 2K) keypoint coordinates of one camera."""
 
-    def __init__(self, widths: tuple[int, ...], keypoints: int, text_dim: int = 0, backbone: str = "conv"):
+    def __init__(self, widths: tuple[int, ...], keypoints: int, text_dim: int = 0, backbone: str = "conv",
+                 depth: bool = False):
         super().__init__()
         self.pretrained = backbone != "conv"
         if self.pretrained:  # ImageNet stages in place of the convolutions (model/network/pretrained.py)
-            self.features = EfficientNetLite0Stages(frozen=backbone.endswith("-frozen"))
+            self.features = EfficientNetLite0Stages(frozen=backbone.endswith("-frozen"), depth=depth)
             self.film = film_projection(self.features.stage_channels, text_dim)
         else:
-            self.features = conv_features(widths)
+            self.features = conv_features(widths, depth)
             self.film = film_projection(widths, text_dim)
         self.keypoints = nn.Conv2d(feature_channels(widths, backbone), keypoints, 1)
         self.softmax = SpatialSoftmax()
@@ -213,7 +221,9 @@ class PixelEncoder(nn.Module):
         k, dim, film = cfg.pixel_keypoints, cfg.text_dim, cfg.text_dim if cfg.pixel_film else 0
         # Construction order is init order (PyTorch's default init draws module by module from the
         # global generator): encoders, token maps, head, head token map, so a seed's weights stay put.
-        self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k, film, cfg.pixel_backbone) for _ in cfg.cameras)
+        self.channels = 3 + int(cfg.pixel_depth)  # RGB, and pixel_depth's channel (preprocess.depth_input)
+        self.encoders = nn.ModuleList(CameraEncoder(cfg.pixel_widths, k, film, cfg.pixel_backbone, cfg.pixel_depth)
+                                      for _ in cfg.cameras)
         self.proj = nn.ModuleList(nn.Linear(2 * k, dim) for _ in cfg.cameras)
         # The waypoint head (model/network/waypoints.py): training only, unless pixel_waypoint_input
         # makes its prediction one more token (through waypoint_proj).
@@ -243,7 +253,8 @@ class PixelEncoder(nn.Module):
 
     def forward(self, pixels: torch.Tensor | None, dtype=None, instruction: torch.Tensor | None = None,
                 state: torch.Tensor | None = None) -> torch.Tensor:
-        """pixels (B, 3, H, n*W) -> (B, n (+ 1), Dt): one token per camera in mosaic order (and
+        """pixels (B, 3, H, n*W), with pixel_depth (B, 4, H, n*W) (the depth channel last,
+        preprocess.depth_input) -> (B, n (+ 1), Dt): one token per camera in mosaic order (and
         the predicted waypoints' with pixel_waypoint_input), at the text width. instruction: the
         sentence vector (B, text_dim) of `instruction_vector`, needed with pixel_film only; state:
         the normalized robot state (B, S), needed with pixel_waypoint_rays only."""
@@ -262,6 +273,9 @@ class PixelEncoder(nn.Module):
         loss goes into losses["pixel_seg"]."""
         if pixels is None:
             raise ValueError("this model has a pixel pathway (pixel_widths): pass the current frame's pixels")
+        if pixels.shape[1] != self.channels:
+            raise ValueError(f"this pixel pathway reads {self.channels} channels (RGB{' and depth' if self.channels > 3 else ''}), "
+                             f"got {pixels.shape[1]}")
         views = pixels.to(dtype or pixels.dtype).chunk(self.cameras, dim=-1)  # n x (B, 3, H, W)
         if seg is not None:  # the classes ride along as a fourth channel, so that they shift with the image
             views = [torch.cat([v, s[:, None].to(v.dtype)], 1) for v, s in zip(views, seg.chunk(self.cameras, dim=-1))]
@@ -269,8 +283,8 @@ class PixelEncoder(nn.Module):
         if self.training and self.shift > 0:
             views, moved = zip(*(shift_with_offset(v, self.shift) for v in views))
             moved = torch.stack(moved, dim=1)
-        labels = None if seg is None else [v[:, 3].round().long() for v in views]  # n x (B, H, W)
-        views = views if seg is None else [v[:, :3] for v in views]
+        labels = None if seg is None else [v[:, -1].round().long() for v in views]  # n x (B, H, W)
+        views = views if seg is None else [v[:, :-1] for v in views]
         grids = [] if self.fuse_proj is not None or labels is not None else None
         gates = self.seg_heads if self.seg_gate else [None] * self.cameras
         points = [enc(v, instruction, grids, gate) for enc, v, gate in zip(self.encoders, views, gates)]  # n x (B, 2K)

@@ -20,6 +20,8 @@ def check_pixel_pathway(cfg) -> None:
     if cfg.suite != "geosem" and (cfg.pixel_waypoints or cfg.pixel_relative):
         raise ValueError(f"pixel_waypoints and pixel_relative read our absolute TCP-pose actions; the {cfg.suite} "
                          "suite's actions are not poses: train it with `--recipe paper`")
+    if cfg.pixel_depth and not cfg.pixel_widths:
+        raise ValueError("pixel_depth needs the pixel pathway (pixel_widths): it is the pathway's input")
     if cfg.pixel_fuse != "none" and not cfg.pixel_widths:
         raise ValueError("pixel_fuse needs the pixel pathway (pixel_widths)")
     cfg.pixel_seg = float(cfg.pixel_seg)

@@ -147,3 +147,20 @@ def normalize_depth(depth_m: torch.Tensor, depth_range: tuple[float, float] = DE
 def denormalize_depth(depth_n: torch.Tensor, depth_range: tuple[float, float] = DEPTH_RANGE) -> torch.Tensor:
     near, far = depth_range
     return depth_n.clamp(0.0, 1.0) * (far - near) + near
+
+
+# The pixel pathway's depth channel (pixel_depth): log depth, so that a few centimetres of relief
+# read alike near the wrist camera and across the table; 0 at 0.5 m, about +-1 per factor 1.65.
+def depth_input(depth_m: torch.Tensor, depth_range: tuple[float, float] = DEPTH_RANGE) -> torch.Tensor:
+    return 2.0 * torch.log(depth_m.float().clamp(*depth_range) / 0.5)
+
+
+def observation_depth(observation: Mapping, size: tuple[int, int], cameras: Sequence[str] = CAMERAS) -> torch.Tensor:
+    """A raw observation's `{camera}_depth` maps -> (1, 1, H, n*W) `depth_input` mosaic at the
+    per-camera image size: what `data.load_frames(load_pixel_depth=True)` stores for a dataset."""
+    missing = [f"{c}_depth" for c in cameras if f"{c}_depth" not in observation]
+    if missing:
+        raise KeyError(f"observation lacks {missing} (this model's pixel pathway reads depth); it has {sorted(observation)}")
+    maps = [np.asarray(observation[f"{c}_depth"], np.float32) for c in cameras]
+    maps = [m[..., 0] if m.ndim == 3 and m.shape[-1] == 1 else m for m in maps]
+    return depth_input(mosaic_maps(maps, size, "depth", cameras))[None, None]

@@ -39,9 +39,10 @@ def weights_path() -> str:
 
 
 class EfficientNetLite0Stages(nn.Module):
-    """(B, 3, H, W) in [0, 1] -> (B, 40, ceil(H / 8), ceil(W / 8)) ImageNet features."""
+    """(B, 3, H, W) in [0, 1] (and with `depth` a fourth channel) -> (B, 40, ceil(H / 8), ceil(W / 8))
+    ImageNet features."""
 
-    def __init__(self, frozen: bool = False, pretrained: bool = True):
+    def __init__(self, frozen: bool = False, pretrained: bool = True, depth: bool = False):
         super().__init__()
         from efficientnet_lite_pytorch import EfficientNet
 
@@ -57,6 +58,15 @@ class EfficientNetLite0Stages(nn.Module):
         if frozen:
             self.requires_grad_(False)
             self.train(False)
+        # depth: a zero-initialised convolution of the depth channel, added to the stem's (the same
+        # kernel, stride and "same" padding), so that training starts from the RGB backbone; it
+        # trains even when the backbone is frozen.
+        self.depth_stem = None
+        if depth:
+            conv = self.stem[0]
+            self.depth_stem = nn.Sequential(nn.ZeroPad2d(tuple(conv.static_padding.padding)),
+                                            nn.Conv2d(1, conv.out_channels, conv.kernel_size, conv.stride, bias=False))
+            nn.init.zeros_(self.depth_stem[1].weight)
 
     def train(self, mode: bool = True):
         super().train(mode and not self.frozen)  # a frozen backbone keeps its BatchNorm statistics
@@ -71,7 +81,12 @@ class EfficientNetLite0Stages(nn.Module):
         """film (B, 2 * sum(stage_channels)) or None: per stage a per-channel (scale, shift),
         applied as h * (1 + scale) + shift to the stem's normalized output (before its
         activation) and to each block's output."""
-        h, film = film_stage(self.stem((x - self.mean) / self.std), film)
+        rgb = (x[:, :3] - self.mean) / self.std
+        if self.depth_stem is None:
+            h = self.stem(rgb)
+        else:  # x (B, 4, H, W): RGB and the depth channel (preprocess.depth_input)
+            h = self.stem[1](self.stem[0](rgb) + self.depth_stem(x[:, 3:4]))
+        h, film = film_stage(h, film)
         h = self.act(h)
         for block in self.blocks:
             h, film = film_stage(block(h), film)

@@ -47,7 +47,7 @@ from model.training import checkpoint as ckpt
 from model.network.autoencoder import ImageAutoencoder
 from model.training.data import NormStats
 from model.network.dpt import dense_predictions
-from model.network.preprocess import observation_mosaic
+from model.network.preprocess import observation_depth, observation_mosaic
 from model.network.text import TextEncoder
 from model.network.wam import GeoSemWAM
 from model.network.waypoints import OPENING_OPEN, GraspPhase
@@ -65,6 +65,8 @@ class WAMPolicy:
         self.model_cfg = ckpt.model_config(loaded.config, loaded.folder)
         ckpt.check_layout(loaded.config, self.model_cfg.cameras, self.model_cfg.action_dim, self.model_cfg.state_dim)
         self.suite = schema.SUITES[self.model_cfg.suite]  # the action and state it was trained on
+        if self.model_cfg.pixel_depth:  # an RGB-D pathway reads the cameras' depth too
+            self.modalities = ("rgb", "depth")
         self.model, self.has_aux = _build_model(self.model_cfg, loaded.model, loaded.folder)
         self.model.to(self.device).eval()
         self.autoencoder = _build_autoencoder(self.model_cfg, loaded.autoencoder, loaded.folder).to(self.device).eval()
@@ -142,7 +144,8 @@ class WAMPolicy:
     def encode_observation(self, observation: dict) -> dict[str, torch.Tensor]:
         """Observation -> the network's inputs: latent0 (1, C, h, w), state (1, S), text, text_mask,
         the instruction's cross-attention context (GeoSemWAM.instruction_context) and pixels
-        (1, 3, H, nW), the mosaic, for a model with a pixel pathway (else None)."""
+        (1, 3, H, nW), the mosaic (with pixel_depth (1, 4, H, nW), its depth channel last), for a
+        model with a pixel pathway (else None)."""
         missing = [k for k in self.suite.state_keys if k not in observation]
         if missing or "instruction" not in observation:
             raise KeyError(f"observation lacks {missing + ([] if 'instruction' in observation else ['instruction'])}")
@@ -161,8 +164,11 @@ class WAMPolicy:
             if instruction not in self._films:
                 self._films[instruction] = self._text_encoder.clause_vectors([instruction], phases).to(self.device)
             context = {**context, "instruction": self._films[instruction][:, phase]}
+        pixels = img if self.model.pixel_encoder is not None else None
+        if self.model_cfg.pixel_depth:  # (1, 4, H, nW): the pathway's depth channel last
+            pixels = torch.cat([img, observation_depth(observation, self.model_cfg.image_size, self.cameras).to(img)], 1)
         return {"latent0": latent0, "state": torch.from_numpy(state).to(self.device), "text": text, "text_mask": mask,
-                "context": context, "pixels": img if self.model.pixel_encoder is not None else None}
+                "context": context, "pixels": pixels}
 
     def grasp_point(self, observation: dict) -> np.ndarray:
         """(3,) metres: the waypoint head's grasp point for this observation, in the action

@@ -185,11 +185,13 @@ def _views(x: torch.Tensor, cameras: int) -> torch.Tensor:
 def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int, cameras: int = 2,
                    background: torch.Tensor | None = None, objects: torch.Tensor | None = None) -> torch.Tensor:
     """(B, 3, H, cameras * W) mosaic in [0, 1] -> the augmented mosaic (a new tensor; the input
-    is untouched). background: (B, H, cameras * W) bool, the pixels the background augmentation
+    is untouched); channels after the third (pixel_depth's) pass through. background: (B, H, cameras * W) bool, the pixels the background augmentation
     may replace (needed when it is on); objects: the same for the task objects' pixels (needed by
     its camouflage). Deterministic in (spec, seed, step, the inputs)."""
     if not spec.active:
         return pixels
+    if pixels.shape[1] > 3:  # the pixel pathway's depth channel (pixel_depth): the geometry stays as it is
+        return torch.cat([augment_pixels(pixels[:, :3], spec, seed, step, cameras, background, objects), pixels[:, 3:]], 1)
     g = generator(seed, step)
     B, C, H, W = pixels.shape
     out = _views(pixels, cameras).clone()

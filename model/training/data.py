@@ -31,7 +31,7 @@ import torch
 from geosem_common import schema
 from geosem_common.lifetime import partial_path
 from geosem_common.outputs import disk_writes, write_atomic
-from model.network.preprocess import aux_map_size, mosaic_images, mosaic_maps
+from model.network.preprocess import aux_map_size, depth_input, mosaic_images, mosaic_maps
 from model.training.recolor import object_index, object_table
 from model.training.sampling import EpochSampler  # noqa: F401  (re-exported: D.EpochSampler)
 
@@ -78,6 +78,7 @@ class FrameStore:
     background: np.ndarray | None = None
     object_index: np.ndarray | None = None
     episode_objects: list[list[dict]] | None = None
+    pixel_depth: np.ndarray | None = None  # (N, Hm, Wm) float32 preprocess.depth_input at the mosaic's resolution
 
     @property
     def num_episodes(self) -> int:
@@ -134,6 +135,7 @@ def load_frames(
     load_objects: bool = False,
     load_background: bool = False,
     load_instances: bool = False,
+    load_pixel_depth: bool = False,
 ) -> FrameStore:
     """Read every episode of every file into one FrameStore.
 
@@ -142,17 +144,18 @@ def load_frames(
     segmentation are only read when the caller asks (a variant without heads never pays for them);
     load_objects adds the object masks at the mosaic's resolution, for stage 1's object weighting;
     load_background the background masks there, for the background augmentation (model/training/augment.py);
-    load_instances the object per pixel there and the episodes' object tables (model/training/recolor.py).
+    load_instances the object per pixel there and the episodes' object tables (model/training/recolor.py);
+    load_pixel_depth the depth there as the pixel pathway reads it (pixel_depth; preprocess.depth_input).
     Mosaics come from model.network.preprocess, the same code the policy runs on live observations.
     """
     infos = validate_datasets([Path(p) for p in paths],
                               require=tuple(require) + (("seg",) if load_objects or load_background else ())
-                              + (("instance",) if load_instances else ()))
+                              + (("instance",) if load_instances else ()) + (("depth",) if load_pixel_depth else ()))
     cameras = infos[0].cameras
     with_depth = load_depth and all(i.has_depth for i in infos)
     with_seg = load_seg and all(i.has_seg for i in infos)
     map_size = aux_map_size(aux_size, len(cameras)) if aux_size is not None else None
-    rgb, depth, seg, state, actions, objects, background, index, tables = [], [], [], [], [], [], [], [], []
+    rgb, depth, seg, state, actions, objects, background, index, tables, pdepth = [], [], [], [], [], [], [], [], [], []
     suite = schema.SUITES[infos[0].suite]
     object_ids = [suite.class_names.index(c) for c in suite.object_classes]
     background_ids = [suite.class_names.index(c) for c in suite.background_classes]
@@ -184,6 +187,9 @@ def load_frames(
                                 objects.append(np.isin(s, object_ids))  # (T, H, n*W)
                             if load_background:
                                 background.append(np.isin(s, background_ids))  # (T, H, n*W)
+                        if load_pixel_depth:
+                            d = mosaic_maps([schema.depth_frames(obs[f"{c}_depth"][()]) for c in cameras], size, "depth", cameras)
+                            pdepth.append(depth_input(d).numpy())  # (T, H, n*W)
                         if load_instances:
                             tables.append(object_table(g.attrs, f"{info.path}: {name}"))
                             ids = mosaic_maps([obs[f"{c}_instance"][()] for c in cameras], size, "seg", cameras)
@@ -218,6 +224,7 @@ def load_frames(
         background=np.concatenate(background) if load_background else None,
         object_index=np.concatenate(index) if load_instances else None,
         episode_objects=tables if load_instances else None,
+        pixel_depth=np.concatenate(pdepth) if load_pixel_depth else None,
     )
 
 
@@ -392,6 +399,7 @@ def assemble_batch(
     with_background: bool = False,
     with_pixel_seg: bool = False,
     with_objects: bool = False,
+    with_pixel_depth: bool = False,
 ) -> dict[str, np.ndarray]:
     """The batch of docs/architecture.md for windows starting at `starts`, as numpy arrays;
     with_pixels adds the current frame's mosaic (the pixel pathway's input), `waypoints` (the
@@ -399,7 +407,7 @@ def assemble_batch(
     frame's rows, with_background the current frame's background mask (B, H, nW) bool,
     with_pixel_seg its classes for the pathway's segmentation loss (B, H, nW) int64: 0 the
     background, 1 an object, 2 the robot (model/network/pixel_encoder.py), with_objects its task
-    objects' mask (B, H, nW) bool."""
+    objects' mask (B, H, nW) bool, with_pixel_depth the depth channel as the pixels' fourth (pixel_depth)."""
     w = window_index(store, starts, spec)
     cur = np.asarray(starts, np.int64)[:, None]  # (B, 1)
     frames = np.concatenate([cur, w["frames"]], axis=1)  # (B, 1+K)
@@ -419,6 +427,8 @@ def assemble_batch(
         batch["seg"] = store.seg[w["frames"]].astype(np.int64)  # (B, K, Ho, Wo)
     if with_pixels:  # as the autoencoder's input: (B, 3, H, nW) float in [0, 1]
         batch["pixels"] = store.rgb[cur[:, 0]].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
+        if with_pixel_depth:  # (B, 4, H, nW): the augmentations change the first three only
+            batch["pixels"] = np.concatenate([batch["pixels"], store.pixel_depth[cur[:, 0]][:, None]], axis=1)
     if with_background:
         batch["background"] = store.background[cur[:, 0]]  # (B, H, nW) bool
     if with_objects:

@@ -97,7 +97,8 @@ class Recolorer:
     def recolor_pixels(self, pixels: np.ndarray, frames: np.ndarray, episodes: np.ndarray,
                        perms: np.ndarray) -> np.ndarray:
         """(B, 3, H, nW) float pixels in [0, 1] of the global `frames` (B,), of `episodes` (B,) ->
-        their copy with each object's albedo replaced by its permuted colour's."""
+        their copy with each object's albedo replaced by its permuted colour's; channels after the
+        third (pixel_depth's) are kept."""
         out = pixels.copy()
         index = self.store.object_index[frames]  # (B, H, nW)
         for b in range(len(frames)):
@@ -109,9 +110,9 @@ class Recolorer:
                     continue
                 src = self.names.index(o["color"])
                 dst = self.rgb[perms[b, src]]
-                lum = np.tensordot(_LUMA, out[b][:, mask], axes=1)  # (n,)
+                lum = np.tensordot(_LUMA, out[b][:3, mask], axes=1)  # (n,)
                 gain = lum / max(float(_LUMA @ self.rgb[src]), 0.05)
-                out[b][:, mask] = np.clip(gain[None] * dst[:, None], 0.0, 1.0)
+                out[b][:3, mask] = np.clip(gain[None] * dst[:, None], 0.0, 1.0)
         return out
 
     def instructions(self, texts: list[str], perms: np.ndarray) -> list[str]:

@@ -78,7 +78,8 @@ class WAMData:
         ("pixels_recolored", "text_aug", "text_aug_mask"), the second stream's source."""
         batch = D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
                                  self.with_depth, self.with_seg, self.with_pixels, self.waypoints, self.with_background,
-                                 self.with_pixel_seg, self.with_objects)
+                                 self.with_pixel_seg, self.with_objects,
+                                 with_pixel_depth=self.with_pixels and self.store.pixel_depth is not None)
         starts = np.asarray(starts, np.int64)
         phase = None
         episodes = self.store.episode_of(starts)
@@ -174,6 +175,7 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
                       or (cfg.augment.background_camouflage > 0 and bool(model_cfg.pixel_widths))),
         load_background=(cfg.augment.background > 0 and bool(model_cfg.pixel_widths)) or model_cfg.pixel_seg > 0,
         load_instances=cfg.augment.recolor > 0 and bool(model_cfg.pixel_widths),
+        load_pixel_depth=model_cfg.pixel_depth,
     )
     train_eps, val_eps = D.split_episodes(store.num_episodes, cfg.val_fraction, cfg.seed)
     norm = D.NormStats.from_dict(stats) if stats else D.compute_stats(store, train_eps)
