@@ -127,7 +127,7 @@ def test_an_unknown_recipe_is_refused_in_one_sentence_that_lists_the_names(cli, 
     lines = [line for line in text.splitlines() if line.strip()]
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ")
     assert "'fast' is not one of " + ", ".join(repr(n) for n in RECIPES) in lines[0]
-    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, robust-imagenet, robust-height, robust-sharp, grounded, grounded-sharp, paper$"):
+    with pytest.raises(ConfigError, match=r"^unknown recipe 'fast'; expected one of pathway, rays, robust, robust-seg, robust-imagenet, robust-height, robust-sharp, grounded, grounded-sharp, grounded-rgbd, paper$"):
         resolve_run_config([data], "geosem", "tiny", recipe="fast")
 
 
@@ -213,6 +213,10 @@ def test_grounded_sharp_is_robust_sharp_with_the_instruction_levers_on_the_claus
     assert RECIPES["grounded-sharp"].overrides == {**RECIPES["robust-sharp"].overrides, "model.pixel_film": True,
                                                    "model.pixel_film_phases": 3, "model.pixel_waypoint_rot": True,
                                                    "train.augment_recolor": 1.0}
+
+
+def test_grounded_rgbd_is_grounded_sharp_reading_the_cameras_depth():
+    assert RECIPES["grounded-rgbd"].overrides == {**RECIPES["grounded-sharp"].overrides, "model.pixel_depth": True}
 
 
 def test_grounded_is_the_pathway_recipe_with_the_instruction_levers_and_the_tilt():

@@ -51,6 +51,8 @@ GROUNDED: dict[str, object] = {**PATHWAY, "model.pixel_film": True, "model.pixel
                                 "train.augment_recolor": 1.0, "train.augment_stream": True}
 ROBUST_SHARP: dict[str, object] = {**ROBUST_IMAGENET, "model.state_height": "waypoint",
                                    "train.augment_background_sharp": 0.5}
+GROUNDED_SHARP: dict[str, object] = {**ROBUST_SHARP, "model.pixel_film": True, "model.pixel_film_phases": 3,
+                                     "model.pixel_waypoint_rot": True, "train.augment_recolor": 1.0}
 
 # Named recipes. Measured runs (scripts/demo.sh's command on 200 easy-pick demos at 64 px,
 # tiny geosem, seed 0, 2 CPU cores; docs/history.md, "3200 steps, inside 45 minutes"):
@@ -148,8 +150,15 @@ RECIPES: dict[str, Recipe] = {
     "grounded-sharp": Recipe(
         "grounded-sharp",
         "robust-sharp, instruction-conditioned on the clause of each grasp, with recoloured copies and the pour's tilt (uses the segmentation and instance ids)",
-        {**ROBUST_SHARP, "model.pixel_film": True, "model.pixel_film_phases": 3, "model.pixel_waypoint_rot": True,
-         "train.augment_recolor": 1.0},
+        GROUNDED_SHARP,
+    ),
+    # grounded-sharp with the cameras' depth as the pathway's fourth input channel (model.pixel_depth):
+    # an RGB-D arm, labelled (the paper's model sees RGB only). Tiny geosem, seed 0, easy-pick from
+    # 200 base demos: base 49/50 = 98%, b1 42/50 = 84%, b2 37/50 = 74%, d 43/50 = 86% (docs/history.md).
+    "grounded-rgbd": Recipe(
+        "grounded-rgbd",
+        "grounded-sharp with the cameras' depth as the pathway's fourth channel: an RGB-D arm (uses depth at inference)",
+        {**GROUNDED_SHARP, "model.pixel_depth": True},
     ),
     # The paper's path: no pixel pathway, the current frame enters only as the frozen latent; the
     # preset's sizes and training defaults as they are. Its tiny policies reach for where objects
