@@ -19,7 +19,9 @@ the pathway never trained on), normalized with the training data's statistics. W
 pixel_seg=W` the pathway's own segmentation loss (a labelled arm) is added at weight W, on both
 streams, as GeoSemWAM.loss adds it. On a task of several grasps (multi-goal) the held-out error is
 also split by the grasp the frame heads for (the first, the second, ...: the holds the gripper
-has completed, waypoints.grasp_phases, which `pixel_film_phases` also reads).
+has completed, waypoints.grasp_phases, which `pixel_film_phases` also reads). With `--from-run` of
+an RGB-D run (`pixel_depth`), `--drop rgb` or `--drop depth` measures the trained head with one
+of its inputs emptied: how much it reads each.
 """
 
 from __future__ import annotations
@@ -72,6 +74,8 @@ def main() -> None:
                     help="train.augment_recolor: the stream's objects and instruction recoloured (reads the instance ids)")
     ap.add_argument("--augment-stream", action="store_true",
                     help="train.augment_stream: the augmented copy beside the clean batch, the mean of both losses")
+    ap.add_argument("--drop", choices=("rgb", "depth"), default=None,
+                    help="with an RGB-D pathway (pixel_depth): measure with the RGB set to grey, or the depth to one value")
     ap.add_argument("--from-run", type=Path, metavar="RUN",
                     help="measure the pathway of a trained run (its EMA weights; --set and --steps ignored)")
     ap.add_argument("--eval", action="append", default=[], type=Path, metavar="DATA",
@@ -94,7 +98,7 @@ def main() -> None:
     def load(path, background=False, objects=False, instances=False):
         return D.load_frames([path], require=(), image_size=cfg.image_size, aux_size=cfg.aux_size,
                              load_depth=False, load_seg=False, load_objects=objects, load_background=background,
-                             load_instances=instances)
+                             load_instances=instances, load_pixel_depth=cfg.pixel_depth)
 
     seg_weight = float(cfg.pixel_seg) if not args.from_run else 0.0
     store = load(args.data, spec.background > 0 or seg_weight > 0, seg_weight > 0 or spec.background_camouflage > 0,
@@ -127,6 +131,11 @@ def main() -> None:
         film = films_of(st)[instr, k] if cfg.pixel_film_phases else None
         vec = film_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]), film)
         pixels = mosaic_to_tensor(st.rgb[frames], "cpu")
+        if cfg.pixel_depth:  # the RGB-D pathway's fourth channel, as data.assemble_batch appends it
+            depth = torch.from_numpy(st.pixel_depth[frames])[:, None]
+            if args.drop == "depth":  # one value everywhere: the training frames' mean
+                depth = torch.full_like(depth, float(store.pixel_depth.mean()))
+            pixels = torch.cat([torch.full_like(pixels, 0.5) if args.drop == "rgb" else pixels, depth], 1)
         back = torch.from_numpy(st.background[frames]) if st.background is not None else None
         state = torch.from_numpy(norm.normalize_state(st.state[frames]))  # what pixel_waypoint_rays reads
         classes = (torch.from_numpy(np.where(st.background[frames], 0, np.where(st.objects[frames], 1, 2)))

@@ -153,8 +153,9 @@ RECIPES: dict[str, Recipe] = {
         GROUNDED_SHARP,
     ),
     # grounded-sharp with the cameras' depth as the pathway's fourth input channel (model.pixel_depth):
-    # an RGB-D arm, labelled (the paper's model sees RGB only). Tiny geosem, seed 0, easy-pick from
-    # 200 base demos: base 49/50 = 98%, b1 42/50 = 84%, b2 37/50 = 74%, d 43/50 = 86% (docs/history.md).
+    # an RGB-D arm, labelled (the paper's model sees RGB only). Tiny geosem, easy-pick from 200 base
+    # demos, seed 0: base 98%, b1 84%, b2 74%, d 86%; seed 1: 90, 18, 36, 84 (docs/history.md): over
+    # both seeds level with grounded-sharp.
     "grounded-rgbd": Recipe(
         "grounded-rgbd",
         "grounded-sharp with the cameras' depth as the pathway's fourth channel: an RGB-D arm (uses depth at inference)",
