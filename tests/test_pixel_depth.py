@@ -5,24 +5,14 @@ channel from a live observation (and asks the simulator for depth)."""
 
 from __future__ import annotations
 
-import json
-
-import h5py
-import numpy as np
 import pytest
 import torch
 
-from fakes import tiny_config
 from model.network.preprocess import depth_input, mosaic_maps
 from model.network.pretrained import EfficientNetLite0Stages
 from model.network.wam import GeoSemWAM
-from model.policy.policy import WAMPolicy
-from model.training import train as T
 from model.training.augment import AugmentSpec, augment_pixels
-from model.training.distributed import Dist
-from model.training.runconfig import RunConfig
-from model.training.wam_data import prepare_data, to_torch
-from test_pixel_pathway import WIDTHS, config, inputs
+from test_pixel_pathway import WIDTHS, config, inputs, trained_frame
 from test_pretrained import fixed_image
 
 torch.set_num_threads(1)
@@ -96,27 +86,12 @@ def test_the_augmentations_change_the_colours_and_leave_the_depth():
 
 
 def test_a_run_stores_the_depth_channel_and_the_policy_builds_the_same_one_live(tiny_dataset, tmp_path):
-    run_dir = tmp_path / "run"
-    cfg = tiny_config(tiny_dataset, steps=4, ckpt_every=4, ae_steps=4)
-    cfg.model = type(cfg.model).from_dict({**cfg.model.to_dict(), "pixel_widths": WIDTHS, "pixel_depth": True,
-                                           "pixel_waypoints": 1.0, "pixel_detach": True})
-    T.run(run_dir, cfg, progress=False)
-    policy = WAMPolicy(run_dir, steps=2, seed=0)
-    assert policy.modalities == ("rgb", "depth")
-
-    saved = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-    data, _, _ = prepare_data(saved, [tiny_dataset], run_dir, Dist(), stats=None, ae=policy.autoencoder,
-                              progress=False, reuse_stats=True)
-    with h5py.File(tiny_dataset) as f:
-        g = f["data"]["demo_1"]
-        obs = {k: g["obs"][k][5] for k in g["obs"]}
-        obs["instruction"] = str(g.attrs["instruction"])
-    frame = int(data.store.episode_start[1]) + 5
-    batch = to_torch(data.batch(np.array([frame])), "cpu")
-    assert batch["pixels"].shape[1] == 4
-    size = saved.model.image_size
-    recorded = depth_input(mosaic_maps([obs[f"{c}_depth"][..., 0] for c in saved.model.cameras], size, "depth",
-                                       saved.model.cameras))
+    policy, obs, batch = trained_frame(tiny_dataset, tmp_path / "run", pixel_widths=WIDTHS, pixel_depth=True,
+                                       pixel_waypoints=1.0, pixel_detach=True)
+    assert policy.modalities == ("rgb", "depth") and batch["pixels"].shape[1] == 4
+    cfg = policy.model_cfg
+    recorded = depth_input(mosaic_maps([obs[f"{c}_depth"][..., 0] for c in cfg.cameras], cfg.image_size, "depth",
+                                       cfg.cameras))
     torch.testing.assert_close(batch["pixels"][0, 3], recorded, rtol=0, atol=0)
     live = policy.encode_observation(obs)["pixels"]
     torch.testing.assert_close(live[:, 3], batch["pixels"][:, 3], rtol=0, atol=0)

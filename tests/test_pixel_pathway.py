@@ -143,24 +143,28 @@ def test_pixel_widths_must_fit_the_image():
         config(pixel_widths=(8,) * 6)  # 2^6 > 32 px
 
 
-def test_training_reaches_the_pathway_and_the_policy_feeds_it_the_training_pixels(tiny_dataset, tmp_path):
-    run_dir = tmp_path / "run"
-    cfg = tiny_config(tiny_dataset, steps=4, ckpt_every=4, ae_steps=4)
-    cfg.model = type(cfg.model).from_dict({**cfg.model.to_dict(), "pixel_widths": WIDTHS})
+def trained_frame(dataset, run_dir, **model):
+    """Train a tiny run with these model options for 4 steps; its policy, one recorded observation
+    (frame 5 of demo_1) and the training batch of that frame."""
+    cfg = tiny_config(dataset, steps=4, ckpt_every=4, ae_steps=4)
+    cfg.model = type(cfg.model).from_dict({**cfg.model.to_dict(), **model})
     T.run(run_dir, cfg, progress=False)
-    policy = WAMPolicy(run_dir)
-
+    policy = WAMPolicy(run_dir, steps=2, seed=0)
     saved = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-    data, _, _ = prepare_data(saved, [tiny_dataset], run_dir, Dist(), stats=None, ae=policy.autoencoder,
+    data, _, _ = prepare_data(saved, [dataset], run_dir, Dist(), stats=None, ae=policy.autoencoder,
                               progress=False, reuse_stats=True)
     import h5py
 
-    with h5py.File(tiny_dataset) as f:
+    with h5py.File(dataset) as f:
         g = f["data"]["demo_1"]
         obs = {k: g["obs"][k][5] for k in g["obs"]}
         obs["instruction"] = str(g.attrs["instruction"])
     frame = int(data.store.episode_start[1]) + 5
-    batch = to_torch(data.batch(np.array([frame])), "cpu")
+    return policy, obs, to_torch(data.batch(np.array([frame])), "cpu")
+
+
+def test_training_reaches_the_pathway_and_the_policy_feeds_it_the_training_pixels(tiny_dataset, tmp_path):
+    policy, obs, batch = trained_frame(tiny_dataset, tmp_path / "run", pixel_widths=WIDTHS)
     live = policy.encode_observation(obs)["pixels"]
     # the training mosaic is kept as uint8: rounding is the only difference
     np.testing.assert_allclose(live.numpy(), batch["pixels"].numpy(), atol=1.01 / 255)
