@@ -29,7 +29,8 @@ from model.training.autoencoder_stage import mosaic_to_tensor  # noqa: E402
 
 
 def attention(encoder, view: torch.Tensor, gate) -> torch.Tensor:
-    """(B, 3, H, W) one camera's frames -> (B, h, w): the mean of its keypoints' softmax maps."""
+    """(B, 3, H, W) one camera's frames (B, 4, H, W with pixel_depth) -> (B, h, w): the mean of its
+    keypoints' softmax maps."""
     f = encoder.features(view) if encoder.pretrained else run_features(encoder.features, with_coords(view), None)
     logits = encoder.keypoints(f)
     bias = foreground_log_prob(gate, f)
@@ -69,15 +70,17 @@ def main() -> None:
     bands = []
     for path in args.data:
         store = D.load_frames([path], require=(), image_size=cfg.image_size, aux_size=cfg.aux_size,
-                              load_depth=False, load_seg=False)
+                              load_depth=False, load_seg=False, load_pixel_depth=cfg.pixel_depth)
         frames = store.episode_start[: args.episodes]
         pixels = mosaic_to_tensor(store.rgb[frames], "cpu")
+        if cfg.pixel_depth:  # an RGB-D pathway's fourth channel, as data.assemble_batch appends it
+            pixels = torch.cat([pixels, torch.from_numpy(store.pixel_depth[frames])[:, None]], 1)
         tiles = []
         with torch.no_grad():
             for encoder, gate, view in zip(enc.encoders, gates, pixels.chunk(enc.cameras, dim=-1)):
                 heat = attention(encoder, view, gate).numpy()
                 for b in range(len(frames)):
-                    image = (255 * view[b].permute(1, 2, 0).numpy()).round().astype(np.uint8)
+                    image = (255 * view[b, :3].permute(1, 2, 0).numpy()).round().astype(np.uint8)
                     tiles.append(np.concatenate([image, overlay(image, heat[b])], 0))
         band = np.concatenate(tiles, 1)
         label = np.full((14, band.shape[1], 3), 255, np.uint8)
