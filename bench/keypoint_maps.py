@@ -25,7 +25,6 @@ import torch  # noqa: E402
 from model.network.pixel_encoder import PixelEncoder, foreground_log_prob, run_features, with_coords  # noqa: E402
 from model.training import checkpoint as ckpt  # noqa: E402
 from model.training import data as D  # noqa: E402
-from model.training.autoencoder_stage import mosaic_to_tensor  # noqa: E402
 
 
 def attention(encoder, view: torch.Tensor, gate) -> torch.Tensor:
@@ -72,9 +71,7 @@ def main() -> None:
         store = D.load_frames([path], require=(), image_size=cfg.image_size, aux_size=cfg.aux_size,
                               load_depth=False, load_seg=False, load_pixel_depth=cfg.pixel_depth)
         frames = store.episode_start[: args.episodes]
-        pixels = mosaic_to_tensor(store.rgb[frames], "cpu")
-        if cfg.pixel_depth:  # an RGB-D pathway's fourth channel, as data.assemble_batch appends it
-            pixels = torch.cat([pixels, torch.from_numpy(store.pixel_depth[frames])[:, None]], 1)
+        pixels = torch.from_numpy(store.pathway_pixels(frames))  # with pixel_depth, the depth channel last
         tiles = []
         with torch.no_grad():
             for encoder, gate, view in zip(enc.encoders, gates, pixels.chunk(enc.cameras, dim=-1)):

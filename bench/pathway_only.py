@@ -39,7 +39,6 @@ import torch  # noqa: E402
 from model.training import data as D  # noqa: E402
 from model.training.augment import AugmentSpec, augment_pixels, generator  # noqa: E402
 from model.training.recolor import Recolorer  # noqa: E402
-from model.training.autoencoder_stage import mosaic_to_tensor  # noqa: E402
 from model.network.config import make_config  # noqa: E402
 from model.training.overrides import parse_overrides  # noqa: E402
 from model.network.pixel_encoder import PixelEncoder, instruction_vector  # noqa: E402
@@ -130,12 +129,11 @@ def main() -> None:
         k = np.minimum(phases[frames], max(cfg.pixel_film_phases - 1, 0))
         film = films_of(st)[instr, k] if cfg.pixel_film_phases else None
         vec = film_vector(torch.from_numpy(text.tokens[instr]).float(), torch.from_numpy(text.mask[instr]), film)
-        pixels = mosaic_to_tensor(st.rgb[frames], "cpu")
-        if cfg.pixel_depth:  # the RGB-D pathway's fourth channel, as data.assemble_batch appends it
-            depth = torch.from_numpy(st.pixel_depth[frames])[:, None]
-            if args.drop == "depth":  # one value everywhere: the training frames' mean
-                depth = torch.full_like(depth, float(store.pixel_depth.mean()))
-            pixels = torch.cat([torch.full_like(pixels, 0.5) if args.drop == "rgb" else pixels, depth], 1)
+        pixels = torch.from_numpy(st.pathway_pixels(frames))  # with pixel_depth, the depth channel last
+        if cfg.pixel_depth and args.drop == "rgb":
+            pixels[:, :3] = 0.5
+        elif cfg.pixel_depth and args.drop == "depth":  # one value everywhere: the training frames' mean
+            pixels[:, 3:] = float(store.pixel_depth.mean())
         back = torch.from_numpy(st.background[frames]) if st.background is not None else None
         state = torch.from_numpy(norm.normalize_state(st.state[frames]))  # what pixel_waypoint_rays reads
         classes = (torch.from_numpy(np.where(st.background[frames], 0, np.where(st.objects[frames], 1, 2)))

@@ -88,6 +88,12 @@ class FrameStore:
     def num_frames(self) -> int:
         return len(self.state)
 
+    def pathway_pixels(self, frames) -> np.ndarray:
+        """(B, 3, H, nW) float32 in [0, 1], these frames' mosaic as the pixel pathway reads it; with the
+        depth loaded (pixel_depth), (B, 4, H, nW): its channel last, which the augmentations leave alone."""
+        rgb = self.rgb[frames].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
+        return rgb if self.pixel_depth is None else np.concatenate([rgb, self.pixel_depth[frames][:, None]], axis=1)
+
     def episode_of(self, frames) -> np.ndarray:
         """(B,) int64 the episode of each global frame (episodes are contiguous, sorted by start)."""
         return np.searchsorted(self.episode_start, np.asarray(frames, np.int64), side="right") - 1
@@ -173,10 +179,10 @@ def load_frames(
                         m = mosaic_images(views, size=image_size, cameras=cameras)  # (T, 3, H, n*W) in [0, 1]
                         # kept as uint8 HWC: exact when the dataset is already at image_size
                         rgb.append((m * 255).round_().to(torch.uint8).permute(0, 2, 3, 1).numpy())  # (T, H, n*W, 3)
+                        if with_depth or load_pixel_depth:  # read once, for the heads' targets and the pathway's input
+                            dviews = [schema.depth_frames(obs[f"{c}_depth"][()]) for c in cameras]
                         if with_depth:
-                            d = mosaic_maps([schema.depth_frames(obs[f"{c}_depth"][()]) for c in cameras], map_size,
-                                            "depth", cameras)
-                            depth.append(d.numpy().astype(np.float32))  # (T, Ho, Wo) m
+                            depth.append(mosaic_maps(dviews, map_size, "depth", cameras).numpy().astype(np.float32))  # (T, Ho, Wo) m
                         if with_seg:
                             s = mosaic_maps([obs[f"{c}_seg"][()] for c in cameras], map_size, "seg", cameras)
                             seg.append(s.numpy().astype(np.uint8))  # (T, Ho, Wo) class ids
@@ -188,8 +194,7 @@ def load_frames(
                             if load_background:
                                 background.append(np.isin(s, background_ids))  # (T, H, n*W)
                         if load_pixel_depth:
-                            d = mosaic_maps([schema.depth_frames(obs[f"{c}_depth"][()]) for c in cameras], size, "depth", cameras)
-                            pdepth.append(depth_input(d).numpy())  # (T, H, n*W)
+                            pdepth.append(depth_input(mosaic_maps(dviews, size, "depth", cameras)).numpy())  # (T, H, n*W)
                         if load_instances:
                             tables.append(object_table(g.attrs, f"{info.path}: {name}"))
                             ids = mosaic_maps([obs[f"{c}_instance"][()] for c in cameras], size, "seg", cameras)
@@ -399,7 +404,6 @@ def assemble_batch(
     with_background: bool = False,
     with_pixel_seg: bool = False,
     with_objects: bool = False,
-    with_pixel_depth: bool = False,
 ) -> dict[str, np.ndarray]:
     """The batch of docs/architecture.md for windows starting at `starts`, as numpy arrays;
     with_pixels adds the current frame's mosaic (the pixel pathway's input), `waypoints` (the
@@ -407,7 +411,7 @@ def assemble_batch(
     frame's rows, with_background the current frame's background mask (B, H, nW) bool,
     with_pixel_seg its classes for the pathway's segmentation loss (B, H, nW) int64: 0 the
     background, 1 an object, 2 the robot (model/network/pixel_encoder.py), with_objects its task
-    objects' mask (B, H, nW) bool, with_pixel_depth the depth channel as the pixels' fourth (pixel_depth)."""
+    objects' mask (B, H, nW) bool."""
     w = window_index(store, starts, spec)
     cur = np.asarray(starts, np.int64)[:, None]  # (B, 1)
     frames = np.concatenate([cur, w["frames"]], axis=1)  # (B, 1+K)
@@ -425,10 +429,8 @@ def assemble_batch(
         batch["depth"] = store.depth[w["frames"]]  # (B, K, Ho, Wo)
     if with_seg:
         batch["seg"] = store.seg[w["frames"]].astype(np.int64)  # (B, K, Ho, Wo)
-    if with_pixels:  # as the autoencoder's input: (B, 3, H, nW) float in [0, 1]
-        batch["pixels"] = store.rgb[cur[:, 0]].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
-        if with_pixel_depth:  # (B, 4, H, nW): the augmentations change the first three only
-            batch["pixels"] = np.concatenate([batch["pixels"], store.pixel_depth[cur[:, 0]][:, None]], axis=1)
+    if with_pixels:  # (B, 3, H, nW) float in [0, 1], as the autoencoder's input (+ the depth channel)
+        batch["pixels"] = store.pathway_pixels(cur[:, 0])
     if with_background:
         batch["background"] = store.background[cur[:, 0]]  # (B, H, nW) bool
     if with_objects:

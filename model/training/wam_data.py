@@ -78,8 +78,7 @@ class WAMData:
         ("pixels_recolored", "text_aug", "text_aug_mask"), the second stream's source."""
         batch = D.assemble_batch(self.store, starts, self.spec, self.stats, self.latents, self.text,
                                  self.with_depth, self.with_seg, self.with_pixels, self.waypoints, self.with_background,
-                                 self.with_pixel_seg, self.with_objects,
-                                 with_pixel_depth=self.with_pixels and self.store.pixel_depth is not None)
+                                 self.with_pixel_seg, self.with_objects)
         starts = np.asarray(starts, np.int64)
         phase = None
         episodes = self.store.episode_of(starts)
