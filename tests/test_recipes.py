@@ -38,7 +38,7 @@ ADDED = {"model.pixel_backbone": "conv", "model.pixel_fuse": "none", "train.augm
          "model.dense.depth_prior_offset": False, "model.pixel_seg": 0.0, "model.pixel_seg_gate": False,
          "model.state_height": "absolute", "model.suite": "geosem",
          "model.pixel_waypoint_rot": False, "train.augment_recolor": 0.0, "model.pixel_film_phases": 0,
-         "model.pixel_waypoint_yaw": False, "model.pixel_depth": False}
+         "model.pixel_waypoint_yaw": False, "model.pixel_depth": False, "train.augment_experts": 0.0}
 # scripts/demo.sh's training command before the recipe named it (its --seed and --out apart).
 DEMO_ARGS = ["--steps", "3200", "--batch-size", "64", "image_size=[64,64]", "aux_size=[32,64]",
              "pixel_widths=[32,64,64]", "pixel_shift=2", "pixel_waypoints=1", "pixel_detach=true",

@@ -75,15 +75,17 @@ class LossWeights:
 
     def __post_init__(self):
         for name in ("rgb", "geo", "sem", "act"):
-            v = float(getattr(self, name))
-            if v < 0:
-                raise ValueError(f"loss weight lambda_{name} ({v}) must be >= 0")
-            setattr(self, name, v)
+            setattr(self, name, float(getattr(self, name)))
+            if getattr(self, name) < 0:
+                raise ValueError(f"loss weight lambda_{name} ({getattr(self, name)}) must be >= 0")
         self.future_fraction = float(self.future_fraction)
         if not 0.0 < self.future_fraction <= 1.0:
             raise ValueError(f"loss.future_fraction ({self.future_fraction}) must be in (0, 1]")
         if self.act == 0:
             raise ValueError("loss weight lambda_act (0.0) must be > 0: the model is a policy")
+
+    def future_samples(self, batch: int) -> int:  # how many of a batch, the first ones, carry the future frames
+        return batch if self.future_fraction == 1 else max(1, round(self.future_fraction * batch))
 
     @property
     def uses_future(self) -> bool:
@@ -132,11 +134,9 @@ class FlowConfig:
     action_bell_weight: bool = False
 
     def __post_init__(self):
-        for name in ("video_shift", "action_shift", "sample_shift"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"flow {name} ({getattr(self, name)}) must be > 0")
-        if self.sample_steps < 1:
-            raise ValueError(f"flow sample_steps ({self.sample_steps}) must be >= 1")
+        for name, low in (("video_shift", 0), ("action_shift", 0), ("sample_shift", 0), ("sample_steps", 0.5)):
+            if getattr(self, name) <= low:
+                raise ValueError(f"flow {name} ({getattr(self, name)}) must be {'>= 1' if low else '> 0'}")
 
 
 DENSE_GATES = ("none", "linear", "threshold")

@@ -284,7 +284,7 @@ class GeoSemWAM(ContextMixin, AnalysisMixin, nn.Module):
         if w.uses_future:
             if K < 1 or K > cfg.future_frames:
                 raise ValueError(f"batch has {K} future frames; this model needs 1..{cfg.future_frames}")
-            b = B if w.future_fraction == 1 else max(1, round(w.future_fraction * B))  # the samples with FUT
+            b = w.future_samples(B)  # the samples with FUT
             s_v = flow.sample_levels(b, cfg.flow.video_shift, device=dev)
             z_fut = lat[:b, 1:]
             eps_v = torch.randn_like(z_fut)

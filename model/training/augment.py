@@ -38,6 +38,14 @@ With `stream` the augmented copy does not replace the batch's pixels: it is a se
 them (SVEA, Hansen et al. 2021), `batch["pixels_aug"]`, that only the pixel pathway's waypoint loss
 reads (GeoSemWAM.loss: the mean of the clean and the augmented images' losses). The experts and
 the world model's losses see the clean frame, and learning on it keeps its full weight.
+
+With `experts` = p the experts see augmented frames too: of the samples that carry no future
+frame (those after the first `future_fraction` of the batch, the same samples in every variant), a
+share p has its current frame replaced, for the whole forward, by a copy augmented as above (its
+own draws; no recolouring, so the words still fit), and its stage-1 latent by the autoencoder's
+encoding of that copy. The cached latents are the clean frames'; without this the action expert
+never reads a background but the demos' own in the latent's tokens or the pathway's. The world
+model's losses never see a replaced frame: its samples are the first ones, left clean.
 """
 
 from __future__ import annotations
@@ -65,6 +73,7 @@ class AugmentSpec:
     background_sharp: float = 0.0  # share of the textures thresholded to two full-contrast colours
     background_camouflage: float = 0.0  # share of the textures with the objects' own colour as one of theirs
     recolor: float = 0.0  # share of the stream recoloured with its instruction (recolor.py; needs stream)
+    experts: float = 0.0  # share of the action-only samples whose frame and latent the experts read augmented
 
     def __post_init__(self):
         if not (math.isfinite(self.color) and 0.0 <= self.color < 1.0):
@@ -73,7 +82,10 @@ class AugmentSpec:
             raise ValueError(f"augment_background_cells ({self.background_cells}) must be in [1, 256]")
         if self.recolor > 0 and not self.stream:
             raise ValueError(f"augment_recolor ({self.recolor}) recolours the second stream: it needs augment_stream=true")
-        for name in ("color_share", "conv", "background", "background_sharp", "background_camouflage", "recolor"):
+        if self.experts > 0 and not self.active:
+            raise ValueError(f"augment_experts ({self.experts}) needs an augmentation to apply (background, color or conv)")
+        for name in ("color_share", "conv", "background", "background_sharp", "background_camouflage", "recolor",
+                     "experts"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"augment_{name} ({v}) must be in [0, 1]")
@@ -183,16 +195,18 @@ def _views(x: torch.Tensor, cameras: int) -> torch.Tensor:
 
 
 def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int, cameras: int = 2,
-                   background: torch.Tensor | None = None, objects: torch.Tensor | None = None) -> torch.Tensor:
+                   background: torch.Tensor | None = None, objects: torch.Tensor | None = None,
+                   tag: int = 0xA06) -> torch.Tensor:
     """(B, 3, H, cameras * W) mosaic in [0, 1] -> the augmented mosaic (a new tensor; the input
     is untouched); channels after the third (pixel_depth's) pass through. background: (B, H, cameras * W) bool, the pixels the background augmentation
     may replace (needed when it is on); objects: the same for the task objects' pixels (needed by
-    its camouflage). Deterministic in (spec, seed, step, the inputs)."""
+    its camouflage). Deterministic in (spec, seed, step, tag, the inputs)."""
     if not spec.active:
         return pixels
     if pixels.shape[1] > 3:  # the pixel pathway's depth channel (pixel_depth): the geometry stays as it is
-        return torch.cat([augment_pixels(pixels[:, :3], spec, seed, step, cameras, background, objects), pixels[:, 3:]], 1)
-    g = generator(seed, step)
+        return torch.cat([augment_pixels(pixels[:, :3], spec, seed, step, cameras, background, objects, tag),
+                          pixels[:, 3:]], 1)
+    g = generator(seed, step, tag)
     B, C, H, W = pixels.shape
     out = _views(pixels, cameras).clone()
     if spec.background > 0:
@@ -219,12 +233,44 @@ def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int
     return out.reshape(B, cameras, C, H, W // cameras).permute(0, 2, 3, 1, 4).reshape(B, C, H, W)
 
 
-def augment_batch(batch: dict, spec: AugmentSpec, seed: int, step: int, cameras: int) -> None:
+def augment_batch(batch: dict, spec: AugmentSpec, seed: int, step: int, cameras: int, encode=None,
+                  future: int = 0) -> None:
     """A training batch's pixels augmented in place, at its step: they are replaced, or with
-    `spec.stream` joined by the augmented copy `pixels_aug`; its background and object masks are consumed."""
+    `spec.stream` joined by the augmented copy `pixels_aug`; its background and object masks are
+    consumed. With `spec.experts`, `encode` ((N, 3, H, W) in [0, 1] -> (N, C, h, w) normalized
+    latents, the frozen stage 1) re-encodes the frames `augment_experts` replaces after the first
+    `future` samples."""
     background, objects = batch.pop("background", None), batch.pop("objects", None)
     recolored = batch.pop("pixels_recolored", None)  # the stream's source with recolouring (WAMData.batch)
     if "pixels" in batch and (spec.active or recolored is not None):
         source = batch["pixels"] if recolored is None else recolored
         aug = augment_pixels(source, spec, seed, step, cameras, background, objects) if spec.active else source
         batch["pixels_aug" if spec.stream else "pixels"] = aug
+    if spec.experts > 0 and "pixels" in batch:
+        augment_experts(batch, spec, seed, step, cameras, encode, future, background, objects)
+
+
+EXPERT_DRAWS = 0xE8  # the experts' copies' own stream of draws (generator's tag)
+
+
+def augment_experts(batch: dict, spec: AugmentSpec, seed: int, step: int, cameras: int, encode, future: int,
+                    background: torch.Tensor | None = None, objects: torch.Tensor | None = None) -> torch.Tensor:
+    """Replaces in place the current frame ("pixels") and its latent (batch["latents"][:, 0]) of
+    a share `spec.experts` of the samples after the first `future` by an augmented copy and its
+    encoding (module docstring); returns the (B,) bool of the samples replaced."""
+    pixels = batch["pixels"]
+    g = generator(seed, step, EXPERT_DRAWS)
+    pick = _chosen(len(pixels), spec.experts, g)
+    pick[:future] = False
+    rows = pick.nonzero()[:, 0].to(pixels.device)
+    if len(rows) == 0:
+        return pick
+    take = (lambda m: None if m is None else m[rows])
+    copy = augment_pixels(pixels[rows], spec, seed, step, cameras, take(background), take(objects), EXPERT_DRAWS)
+    with torch.no_grad():
+        z = encode(copy[:, :3])
+    batch["pixels"] = pixels.index_copy(0, rows, copy)
+    latents = batch["latents"].clone()
+    latents[rows, 0] = z.to(latents)
+    batch["latents"] = latents
+    return pick

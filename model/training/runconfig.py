@@ -82,6 +82,10 @@ class TrainConfig:
     # The share of the second stream recoloured, objects and the instruction's colour words by one
     # permutation of the colour names (model/training/recolor.py; a labelled arm: instance ids).
     augment_recolor: float = 0.0
+    # The share of the samples without future frames whose current frame the experts (and the
+    # pathway) read augmented, its stage-1 latent re-encoded (augment.py, "experts"; needs
+    # model.loss.future_fraction < 1).
+    augment_experts: float = 0.0
     ema_decay: float = 0.999
     seed: int = 0
     val_fraction: float = 0.1
@@ -114,7 +118,7 @@ class TrainConfig:
         """The augmentation of the pixels (model/training/augment.py)."""
         return AugmentSpec(self.augment_color, self.augment_color_share, self.augment_conv, self.augment_background,
                            self.augment_background_cells, self.augment_stream, self.augment_background_sharp,
-                           self.augment_background_camouflage, self.augment_recolor)
+                           self.augment_background_camouflage, self.augment_recolor, self.augment_experts)
 
     def __post_init__(self):
         self.betas = tuple(float(b) for b in self.betas)
@@ -248,6 +252,9 @@ class RunConfig:
                                  f"{d['variant']} trains {', '.join(objectives)} alone")
             if train.pathway_lr > 0 and not model.pixel_widths:
                 raise ValueError("pathway_lr needs the pixel pathway (pixel_widths)")
+            if train.augment_experts > 0 and (model.loss.future_fraction == 1 or not model.pixel_widths):
+                raise ValueError("augment_experts augments the samples without future frames: it needs the pixel "
+                                 "pathway and model.loss.future_fraction < 1")
             layout = Layout(**d["layout"]) if d.get("layout") else None
             return cls(d["variant"], d["preset"], list(d["data"]), model, train, layout, recipe)
         except KeyError as e:

@@ -182,14 +182,13 @@ def _build_training(config: RunConfig, cfg: TrainConfig, data: WAMData, device, 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_at(s, cfg.steps, cfg.warmup_frac))
     ema = EMA(wam, cfg.ema_decay)
     sampler = D.EpochSampler(data.store.frames_of(data.train_eps), cfg.batch_size, cfg.seed, dist.rank, dist.world)
-    step = 0
+    step = 0 if state is None else int(state["step"])
     if state is not None:
         wam.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         ema.load_state_dict(state["ema"])
         sampler.load_state_dict(state["sampler"])
-        step = int(state["step"])
         set_rng_state(state["rng"][dist.rank] if isinstance(state["rng"], list) else state["rng"])
     else:
         # different noise per rank; rank 0 of a DDP run draws what a single process draws
@@ -208,7 +207,8 @@ def _optimizer_step(t: _Training, data: WAMData, cfg: TrainConfig, dist: Dist, d
     """One step on the next batch; returns the gradient norm before clipping and, on a step the
     gradient conflict is measured, its record."""
     batch = to_torch(data.batch(t.sampler.next(), step=t.step + 1), device)
-    augment_batch(batch, cfg.augment, cfg.seed, t.step + 1, len(t.wam.config.cameras))  # the same for every variant
+    augment_batch(batch, cfg.augment, cfg.seed, t.step + 1, len(t.wam.config.cameras),  # the same for every variant
+                  data.encode_frames, t.wam.config.loss.future_samples(len(batch["actions"])))
     out = forward_backward(t.model, t.opt, batch, dist, cfg.amp, t.conflict, t.step + 1)
     if out is None:
         where = f"the last good checkpoint is {t.folder}" if t.folder else "no checkpoint was written yet"

@@ -59,6 +59,7 @@ class WAMData:
     seed: int = 0  # the training seed: the recolouring's draws come from (seed, step)
     phases: np.ndarray | None = None  # (N,) the grasp phase per frame (pixel_film_phases; waypoints.grasp_phases)
     films: np.ndarray | None = None  # (I, P, Dt) each instruction's clause vectors (TextEncoder.clause_vectors)
+    autoencoder: ImageAutoencoder | None = None  # the frozen stage 1 (encode_frames)
 
     def stats_dict(self) -> dict:
         """stats.json: normalization of actions, state and latents, and the split."""
@@ -93,6 +94,12 @@ class WAMData:
             if film is not None:
                 batch["film_aug"] = film
         return batch
+
+    @torch.no_grad()
+    def encode_frames(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, nW) mosaics in [0, 1] -> (N, C, h, w) their stage-1 latents, normalized as
+        the cached ones are (augment.augment_experts' re-encoding)."""
+        return self.autoencoder.normalize(self.autoencoder.encode(pixels))
 
     def val_starts(self, n: int) -> np.ndarray:
         """A fixed, evenly spaced set of held-out window starts (the same at every validation)."""
@@ -205,7 +212,7 @@ def prepare_data(run_config: RunConfig, data_paths, run_dir: Path | None, dist: 
                    with_objects=cfg.augment.background_camouflage > 0 and store.objects is not None,
                    recolor=Recolorer(store, cfg.augment.recolor) if store.object_index is not None else None,
                    seed=cfg.seed, phases=phases_of(store, model_cfg) if model_cfg.pixel_film_phases else None,
-                   films=clause_films(store, model_cfg) if model_cfg.pixel_film_phases else None)
+                   films=clause_films(store, model_cfg) if model_cfg.pixel_film_phases else None, autoencoder=ae)
     return data, ae, ae_psnr
 
 
