@@ -75,16 +75,18 @@ class LossWeights:
 
     def __post_init__(self):
         for name in ("rgb", "geo", "sem", "act"):
-            setattr(self, name, float(getattr(self, name)))
-            if getattr(self, name) < 0:
-                raise ValueError(f"loss weight lambda_{name} ({getattr(self, name)}) must be >= 0")
+            v = float(getattr(self, name))
+            if v < 0:
+                raise ValueError(f"loss weight lambda_{name} ({v}) must be >= 0")
+            setattr(self, name, v)
         self.future_fraction = float(self.future_fraction)
         if not 0.0 < self.future_fraction <= 1.0:
             raise ValueError(f"loss.future_fraction ({self.future_fraction}) must be in (0, 1]")
         if self.act == 0:
             raise ValueError("loss weight lambda_act (0.0) must be > 0: the model is a policy")
 
-    def future_samples(self, batch: int) -> int:  # how many of a batch, the first ones, carry the future frames
+    def future_samples(self, batch: int) -> int:
+        """How many of a batch's samples, the first ones, carry the future frames (when a future loss is on)."""
         return batch if self.future_fraction == 1 else max(1, round(self.future_fraction * batch))
 
     @property
@@ -134,9 +136,11 @@ class FlowConfig:
     action_bell_weight: bool = False
 
     def __post_init__(self):
-        for name, low in (("video_shift", 0), ("action_shift", 0), ("sample_shift", 0), ("sample_steps", 0.5)):
-            if getattr(self, name) <= low:
-                raise ValueError(f"flow {name} ({getattr(self, name)}) must be {'>= 1' if low else '> 0'}")
+        for name in ("video_shift", "action_shift", "sample_shift"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"flow {name} ({getattr(self, name)}) must be > 0")
+        if self.sample_steps < 1:
+            raise ValueError(f"flow sample_steps ({self.sample_steps}) must be >= 1")
 
 
 DENSE_GATES = ("none", "linear", "threshold")
@@ -306,14 +310,10 @@ class ModelConfig:
         self.cameras = tuple(self.cameras)
         self.image_size = _pair(self.image_size, "image_size")
         self.aux_size = _pair(self.aux_size, "aux_size")
-        if isinstance(self.autoencoder, dict):
-            self.autoencoder = AutoencoderConfig(**self.autoencoder)
-        if isinstance(self.dense, dict):
-            self.dense = DenseHeadConfig(**self.dense)
-        if isinstance(self.flow, dict):
-            self.flow = FlowConfig(**self.flow)
-        if isinstance(self.loss, dict):
-            self.loss = LossWeights(**self.loss)
+        for name, section in (("autoencoder", AutoencoderConfig), ("dense", DenseHeadConfig), ("flow", FlowConfig),
+                              ("loss", LossWeights)):
+            if isinstance(getattr(self, name), dict):  # a nested section given as a dict (a config.json)
+                setattr(self, name, section(**getattr(self, name)))
         self.pixel_widths = tuple(int(c) for c in self.pixel_widths)
         if not 0.0 <= self.state_dropout < 1.0:
             raise ValueError(f"state_dropout ({self.state_dropout}) must be in [0, 1)")
