@@ -68,8 +68,10 @@ def test_off_the_batch_is_untouched_and_the_options_are_checked():
     assert torch.equal(batch["latents"], before["latents"]) and torch.equal(batch["pixels"], before["pixels"])
     with pytest.raises(ValueError, match="augment_experts .* needs an augmentation"):
         TrainConfig(augment_experts=0.5)
+    with pytest.raises(ValueError, match="augment_experts .* needs augment_stream=true"):
+        TrainConfig(augment_background=1.0, augment_experts=0.5)
     with pytest.raises(ValueError, match="augment_experts"):
-        TrainConfig(augment_background=1.0, augment_experts=1.5)
+        TrainConfig(augment_background=1.0, augment_stream=True, augment_experts=1.5)
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +81,7 @@ def data(tmp_path_factory):
 
 def test_a_run_needs_action_only_samples(data):
     with pytest.raises(ConfigError, match="future_fraction < 1"):
-        pathway_config(data, augment_background=1.0, augment_experts=0.5)
+        pathway_config(data, augment_background=1.0, augment_stream=True, augment_experts=0.5)
 
 
 def experts_config(data, variant="geosem"):

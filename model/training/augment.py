@@ -84,6 +84,8 @@ class AugmentSpec:
             raise ValueError(f"augment_recolor ({self.recolor}) recolours the second stream: it needs augment_stream=true")
         if self.experts > 0 and not self.active:
             raise ValueError(f"augment_experts ({self.experts}) needs an augmentation to apply (background, color or conv)")
+        if self.experts > 0 and not self.stream:  # else the batch's pixels are augmented already, and again
+            raise ValueError(f"augment_experts ({self.experts}) augments clean frames: it needs augment_stream=true")
         for name in ("color_share", "conv", "background", "background_sharp", "background_camouflage", "recolor",
                      "experts"):
             v = getattr(self, name)
@@ -95,7 +97,10 @@ class AugmentSpec:
         return (self.color > 0 and self.color_share > 0) or self.conv > 0 or self.background > 0
 
 
-def generator(seed: int, step: int, tag: int = 0xA06) -> torch.Generator:
+PIXEL_DRAWS = 0xA06  # the augmentation's own stream of draws (generator's default tag)
+
+
+def generator(seed: int, step: int, tag: int = PIXEL_DRAWS) -> torch.Generator:
     """The augmentation's own generator for one step of one run (`tag`: another stream of draws)."""
     state = np.random.SeedSequence([int(seed), int(step), int(tag)]).generate_state(2, np.uint64)
     return torch.Generator().manual_seed(int(state[0] >> np.uint64(1)))
@@ -196,7 +201,7 @@ def _views(x: torch.Tensor, cameras: int) -> torch.Tensor:
 
 def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int, cameras: int = 2,
                    background: torch.Tensor | None = None, objects: torch.Tensor | None = None,
-                   tag: int = 0xA06) -> torch.Tensor:
+                   tag: int = PIXEL_DRAWS) -> torch.Tensor:
     """(B, 3, H, cameras * W) mosaic in [0, 1] -> the augmented mosaic (a new tensor; the input
     is untouched); channels after the third (pixel_depth's) pass through. background: (B, H, cameras * W) bool, the pixels the background augmentation
     may replace (needed when it is on); objects: the same for the task objects' pixels (needed by

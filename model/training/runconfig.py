@@ -84,7 +84,7 @@ class TrainConfig:
     augment_recolor: float = 0.0
     # The share of the samples without future frames whose current frame the experts (and the
     # pathway) read augmented, its stage-1 latent re-encoded (augment.py, "experts"; needs
-    # model.loss.future_fraction < 1).
+    # augment_stream and model.loss.future_fraction < 1).
     augment_experts: float = 0.0
     ema_decay: float = 0.999
     seed: int = 0
