@@ -36,6 +36,7 @@ def deploy_command(
     threads: int = typer.Option(None, "--threads", help="Torch threads of the policy server (default: the cores less one, which the simulation keeps)."),
     compile: bool = typer.Option(False, "--compile", help="Serve the policy through torch.compile (same actions, lower latency; the server compiles before the episode starts)."),
     grasp_hold: float = typer.Option(0.0, "--grasp-hold", help="Hold the waypoint head's grasp point once the TCP is within this many metres of it, until the gripper closes (0 = off; as geosem eval's)."),
+    grasp_hold_from: float = typer.Option(0.0, "--grasp-hold-from", help="With --grasp-hold: hold the median of the head's points since the TCP came within this many metres of them (as geosem eval's)."),
 ) -> None:
     """Deploy a policy on the simulated robot and report its outcome, latency and loop jitter."""
     with user_errors():
@@ -54,6 +55,8 @@ def deploy_command(
             raise UserError(f"--max-steps must be >= 1, got {max_steps}")
         if grasp_hold < 0:
             raise UserError(f"--grasp-hold must be >= 0 m, got {grasp_hold}")
+        if grasp_hold_from and not grasp_hold_from > grasp_hold > 0:
+            raise UserError(f"--grasp-hold-from ({grasp_hold_from} m) must be beyond a --grasp-hold > 0 (got {grasp_hold} m)")
         if rrd is not None:
             check_output_file(rrd, "--rrd", suffix=".rrd")
         if resolution is not None:
@@ -83,7 +86,7 @@ def deploy_command(
                 policy_threads, sim_threads = split_cores(threads)
                 limit_simulation_threads(sim_threads)
                 server = PolicyServer(functools.partial(WAMPolicy, checkpoint, device=device, compile=compile,
-                                                        grasp_hold=grasp_hold),
+                                                        grasp_hold=grasp_hold, grasp_hold_from=grasp_hold_from),
                                       threads=policy_threads, start_timeout_s=1800.0 if compile else 300.0)
                 try:
                     with as_user_error():  # a bad checkpoint raises its own CheckpointError here

@@ -51,19 +51,20 @@ def inspect_checkpoints(paths: list[str], device: str) -> tuple[dict, list[str]]
     return found, notes
 
 
-def load_policies(summaries: dict, device: str, workers: int, compile: bool = False, grasp_hold: float = 0.0) -> dict:
+def load_policies(summaries: dict, device: str, workers: int, compile: bool = False, hold: dict | None = None) -> dict:
     """Load every checkpoint once here (workers build their own copy from a picklable factory;
-    in-process, the loaded one is reused). Returns label -> factory."""
+    in-process, the loaded one is reused). hold: the grasp hold's options (EvalConfig.hold).
+    Returns label -> factory."""
     from model.policy.policy import WAMPolicy  # torch: only when there are checkpoints to load
 
     factories = {}
     for path in summaries:
         with as_user_error():
-            loaded = WAMPolicy(path, device=device, compile=compile and workers <= 1, grasp_hold=grasp_hold)
+            loaded = WAMPolicy(path, device=device, compile=compile and workers <= 1, **(hold or {}))
         if loaded.compile_s is not None:
             typer.echo(f"{path}: compiled the inference graphs in {loaded.compile_s:.1f} s")
         factories[path] = (Prebuilt(loaded) if workers <= 1
-                           else functools.partial(WAMPolicy, path, device=device, compile=compile, grasp_hold=grasp_hold))
+                           else functools.partial(WAMPolicy, path, device=device, compile=compile, **(hold or {})))
     return factories
 
 
@@ -93,6 +94,7 @@ def eval_command(
     rerun: bool = typer.Option(False, "--rerun", help="Evaluate again a checkpoint whose content changed since --out recorded it."),
     compile: bool = typer.Option(False, "--compile", help="Run inference through torch.compile (same actions, faster; compiles once per process, minutes the first time)."),
     grasp_hold: float = typer.Option(0.0, "--grasp-hold", help="Hold the waypoint head's grasp point once the TCP is within this many metres of it, until the gripper closes (0 = off; docs/model.md)."),
+    grasp_hold_from: float = typer.Option(0.0, "--grasp-hold-from", help="With --grasp-hold: hold the median of the head's points since the TCP came within this many metres of them (0 = off: the point of that moment)."),
 ) -> None:
     """Evaluate policies in closed loop and print a success table with 95% intervals."""
     with user_errors(), contextlib.ExitStack() as held:
@@ -135,6 +137,7 @@ def eval_command(
                 videos=videos,
                 threads=threads,
                 grasp_hold=grasp_hold,
+                grasp_hold_from=grasp_hold_from,
             )
         info: dict[str, dict] = {EXPERT: describe_policy(None, None)} if policy == EXPERT else {}
         info.update({path: describe(path, s, n_action_steps) for path, s in summaries.items()})
@@ -151,7 +154,7 @@ def eval_command(
             torch.set_num_threads(threads)
         config.workers = cap_workers(config.workers)
         factories: dict[str, object] = {EXPERT: EXPERT} if policy == EXPERT else {}
-        factories.update(load_policies(summaries, device, config.workers, compile, grasp_hold))
+        factories.update(load_policies(summaries, device, config.workers, compile, config.hold()))
 
         try:
             result = evaluate(config, factories, out, policy_info=info, progress=progress, rerun=rerun)

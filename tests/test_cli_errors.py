@@ -188,6 +188,7 @@ CASES = [
     ("eval {run} --task easy-pick --episodes 0", "episodes (0) must be >= 1"),
     ("eval --policy expert --task easy-pick --grasp-hold -1", "grasp_hold (-1.0) must be >= 0 m"),
     ("eval {run} --task easy-pick --grasp-hold 0.05", "has no waypoint head feeding its experts"),
+    ("eval --policy expert --task easy-pick --grasp-hold 0.06 --grasp-hold-from 0.05", "must be beyond a grasp_hold > 0"),
     # --- probe ---
     ("probe {run} --data {d24} --out p", "was trained on 16x16 images"),
     ("probe {run} --data missing.hdf5 --out p", "does not exist"),
@@ -222,6 +223,7 @@ CASES = [
     ("deploy-sim --policy expert --task easy-pick --max-steps 0", "--max-steps must be >= 1"),
     ("deploy-sim --policy expert --task easy-pick --grasp-hold -0.1", "--grasp-hold must be >= 0 m"),
     ("deploy-sim {run} --task easy-pick --grasp-hold 0.05", "has no waypoint head feeding its experts"),
+    ("deploy-sim --policy expert --task easy-pick --grasp-hold-from 0.1", "must be beyond a --grasp-hold > 0"),
     ("deploy-sim --policy expert --task easy-pick --resolution 8", "resolution (8) must be between"),
     ("deploy-sim --policy expert --task easy-pick --rrd x.txt", "--rrd must name a .rrd file"),
     ("deploy-sim --policy expert --task easy-pick --rrd " + UNWRITABLE + ".rrd", "does not take new files"),

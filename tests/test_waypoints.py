@@ -454,3 +454,26 @@ def test_the_grasp_hold_keeps_the_point_from_where_the_tcp_came_near_until_the_g
     np.testing.assert_allclose(never.grasp_point(later), own_later, atol=1e-6)
     with pytest.raises(ValueError, match="without compile"):
         WAMPolicy(run_dir / "export", grasp_hold=0.04, compile=True)
+
+    # grasp_hold_from: the point held is the median of the head's points over the approach
+    images = (first["third_rgb"], first["third_rgb"][::-1], first["third_rgb"][:, ::-1])
+    frames = [{**first, "third_rgb": np.ascontiguousarray(im)} for im in images]
+    for frame, off in zip(frames, (0.2, 0.2, 0.0)):  # within 0.5 m of the head's point twice, then within 0.05
+        frame["ee_pos"] = (free.grasp_point(frame) + [off, 0.0, 0.0]).astype(np.float32)
+    points = np.stack([free.grasp_point(frame) for frame in frames])
+    assert np.abs(points[2] - points[:2]).max() > 1e-4
+    voted = WAMPolicy(run_dir / "export", grasp_hold=0.05, grasp_hold_from=0.5)
+    for frame in frames[:2]:
+        voted.act(frame)
+        np.testing.assert_allclose(voted.grasp_point(frame), free.grasp_point(frame), atol=1e-6)  # not held yet
+    voted.act(frames[2])
+    np.testing.assert_allclose(voted.grasp_point(later), np.median(points, axis=0), atol=1e-5)
+    at_once = WAMPolicy(run_dir / "export", grasp_hold=0.05)
+    for frame in frames:
+        at_once.act(frame)
+    np.testing.assert_allclose(at_once.grasp_point(later), points[2], atol=1e-6)  # without it: the last point
+    voted.act({**frames[2], "gripper_opening": np.zeros(1, np.float32)})  # closed: the votes are dropped too
+    voted.act(frames[2])
+    np.testing.assert_allclose(voted.grasp_point(later), points[2], atol=1e-6)
+    with pytest.raises(ValueError, match="must be beyond a grasp_hold > 0"):
+        WAMPolicy(run_dir / "export", grasp_hold=0.05, grasp_hold_from=0.04)

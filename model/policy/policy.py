@@ -9,6 +9,7 @@
     policy.grasp_point(observation)             # (3,) m, the waypoint head's grasp point (a pathway model)
     WAMPolicy("runs/geosem", compile=True)      # the same numbers through torch.compile (inductor)
     WAMPolicy("runs/geosem", grasp_hold=0.04)   # the grasp point held once the TCP is within 4 cm of it
+    WAMPolicy("runs/geosem", grasp_hold=0.06, grasp_hold_from=0.15)  # held at 6 cm: the median since 15 cm
 
 One call: mosaic the cameras (model.network.preprocess, as in training), encode with the frozen
 autoencoder and normalize the latent, normalize the state, look up the cached instruction
@@ -28,6 +29,11 @@ the head's, for every input it feeds (the waypoint token, `pixel_relative`'s ref
 arm comes in, it hides the object from the third camera and the wrist camera sees mostly the
 mat: on a mat the head never saw, its point drifts by centimetres on the way (docs/history.md,
 "`grounded-sharp` at a second seed, and holding the grasp point").
+
+grasp_hold_from = f (m, > grasp_hold; 0 = off): the point held is not the head's at that moment but
+the per-coordinate median of the head's points over every call since the TCP came within f of
+them (the current one included): the approach from f to grasp_hold, before the arm hides the
+object, votes, so one frame's jump neither starts nor ends the hold.
 
 The auxiliary heads' future depth / segmentation are not on this path; `last_aux` computes them
 for the last observation when it is read (deploy-sim shows them), and only when the checkpoint
@@ -56,7 +62,7 @@ class WAMPolicy:
     modalities = ("rgb",)  # what act() reads of the images (geosem_common/policy.py): the cameras' RGB
 
     def __init__(self, path, device: str = "cpu", steps: int | None = None, seed: int | None = None,
-                 compile: bool = False, grasp_hold: float = 0.0):
+                 compile: bool = False, grasp_hold: float = 0.0, grasp_hold_from: float = 0.0):
         self.path = str(path)
         self.device = torch.device(device)
         loaded = ckpt.load(Path(path), map_location="cpu")
@@ -99,6 +105,11 @@ class WAMPolicy:
         self.grasp_hold = float(grasp_hold)
         self._held: torch.Tensor | None = None  # (3,) the normalized grasp point held (grasp_hold)
         self._head_way: torch.Tensor | None = None  # (B, W) the head's own output in the last call
+        self.grasp_hold_from = float(grasp_hold_from)
+        self._approach: list[torch.Tensor] = []  # (3,) the head's points since the TCP came within grasp_hold_from
+        if self.grasp_hold_from and not self.grasp_hold_from > self.grasp_hold > 0:
+            raise ValueError(f"grasp_hold_from ({self.grasp_hold_from} m) must be beyond a grasp_hold > 0 "
+                             f"(got {self.grasp_hold} m)")
         if self.grasp_hold:
             self._hook_grasp_hold(compile)
         if compile:
@@ -111,7 +122,7 @@ class WAMPolicy:
         self._last_inputs = None
         self._last_aux = None
         self._phase.reset()
-        self._held, self._head_way = None, None
+        self._held, self._head_way, self._approach = None, None, []
         if seed is not None:
             self._gen = torch.Generator(device=self.device).manual_seed(int(seed))
 
@@ -204,16 +215,21 @@ class WAMPolicy:
         self.model.waypoints().register_forward_hook(hold)
 
     def _update_grasp_hold(self, observation: dict) -> None:
-        """After a call: release the held point once the gripper closes; hold the head's point once
-        the TCP is within grasp_hold of it horizontally with the gripper open."""
+        """After a call: release the held point once the gripper closes; hold the head's point (with
+        grasp_hold_from, the median of its points on the approach) once the TCP is within
+        grasp_hold of it horizontally with the gripper open."""
         opening = float(np.asarray(observation["gripper_opening"]).reshape(-1)[0])
         if opening < OPENING_OPEN:
-            self._held = None
+            self._held, self._approach = None, []
         elif self._held is None and self._head_way is not None:
-            grasp = self._grasp_metres(self._head_way)
+            grasp, point = self._grasp_metres(self._head_way), self._head_way[0, :3].clone()
             tcp = np.asarray(observation["ee_pos"], np.float64).reshape(-1)[:3]
-            if np.hypot(*(grasp[:2] - tcp[:2])) < self.grasp_hold:
-                self._held = self._head_way[0, :3].clone()
+            near = float(np.hypot(*(grasp[:2] - tcp[:2])))
+            if near < self.grasp_hold_from:
+                self._approach.append(point)
+            if near < self.grasp_hold:
+                self._held = torch.stack(self._approach).median(0).values if self._approach else point
+                self._approach = []
 
     def instruction_states(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, L, Dt), (1, L) token states of an instruction, encoded once and cached."""

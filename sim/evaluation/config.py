@@ -26,6 +26,7 @@ class EvalConfig:
     videos: int = 0  # mp4 of the first N episodes of every (policy, task, scene)
     threads: int | None = None  # torch/OpenMP threads per worker; None = the cores shared among workers
     grasp_hold: float = 0.0  # checkpoints: hold the grasp point within this many m of the TCP (WAMPolicy); 0 = off
+    grasp_hold_from: float = 0.0  # with grasp_hold: hold the median of the head's points since this many m (WAMPolicy)
 
     def __post_init__(self):
         self.tasks = tuple(t for name in self.tasks for t in task_list(name))  # a task set: its tasks
@@ -55,6 +56,9 @@ class EvalConfig:
             raise ValueError(f"threads ({self.threads}) must be >= 1")
         if self.grasp_hold < 0:
             raise ValueError(f"grasp_hold ({self.grasp_hold}) must be >= 0 m")
+        if self.grasp_hold_from and not self.grasp_hold_from > self.grasp_hold > 0:
+            raise ValueError(f"grasp_hold_from ({self.grasp_hold_from} m) must be beyond a grasp_hold > 0 "
+                             f"(got {self.grasp_hold} m)")
 
     def protocol(self) -> dict:
         """The settings two evaluations must share for their episodes to be pooled on resume."""
@@ -64,7 +68,12 @@ class EvalConfig:
             "resolution": self.resolution,
             "max_steps": self.max_steps,
             "grasp_hold": self.grasp_hold,
+            "grasp_hold_from": self.grasp_hold_from,
         }
+
+    def hold(self) -> dict:
+        """WAMPolicy's keyword arguments of the grasp hold."""
+        return {"grasp_hold": self.grasp_hold, "grasp_hold_from": self.grasp_hold_from}
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ _CONFIG_ON_DISK = {"scenes": "variants"}
 
 # What eval_info.json's "policies" section keeps of a policy when it has it ("variant": the model variant).
 # Protocol settings added later, and their value for a file written before they existed.
-PROTOCOL_DEFAULTS = {"grasp_hold": 0.0}
+PROTOCOL_DEFAULTS = {"grasp_hold": 0.0, "grasp_hold_from": 0.0}
 POLICY_FIELDS = ("chunk_size", "n_action_steps", "resolution", "variant", "preset", "step")
 
 
