@@ -12,6 +12,10 @@ faces at the close (a cube is grasped across two faces; a round object at any ya
 medians over the successes and the failures. A head that is right on the first frame but drifts as the arm
 approaches (the gripper hides the object from the third camera; the wrist view alone does not
 say where it is in the world) shows as a small first number and a large second one.
+
+Then the head's horizontal error against the TCP's horizontal distance from the object, over
+every control step before the first close, binned (the medians for successes and failures): the
+distance at which a drifting head leaves the object.
 """
 
 from __future__ import annotations
@@ -63,6 +67,24 @@ def face_yaw_error(env, obj: int, hand: np.ndarray) -> float | None:
     return float(np.degrees(face_angle(yaw_of(hand @ TOP_DOWN.T) - yaw_of(env.object_mat(obj)))))
 
 
+DISTANCE_BINS = (0.0, 0.03, 0.06, 0.10, 0.15, 0.25, np.inf)  # m, the TCP's horizontal distance from the object
+
+
+def print_by_distance(steps: list) -> None:
+    """The head's median horizontal error per bin of the TCP's distance, successes and failures."""
+    if not steps:
+        return
+    ok, dist, err = (np.array(c, dtype=float) for c in zip(*steps))
+    print("the head's horizontal error (median, cm) by the TCP's horizontal distance from the object, per control step:")
+    for want, name in ((1.0, "successes"), (0.0, "failures")):
+        cells = []
+        for lo, hi in zip(DISTANCE_BINS[:-1], DISTANCE_BINS[1:]):
+            sel = (ok == want) & (dist >= lo) & (dist < hi)
+            span = f"{lo * 100:.0f}-{hi * 100:.0f} cm" if np.isfinite(hi) else f">{lo * 100:.0f} cm"
+            cells.append(f"{span}: {np.median(err[sel]) * 100:.1f} ({sel.sum()})" if sel.any() else f"{span}: -")
+        print(f"  {name}: " + " | ".join(cells))
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run")
@@ -80,12 +102,13 @@ def main(argv=None) -> None:
         raise SystemExit(f"error: {args.eval_info} has no episode in scene {args.scene!r}")
     episodes = episodes[: args.seeds]
     env = make_env(episodes[0]["task"], args.scene, policy.resolution)
-    rows, yaws = [], []
+    rows, yaws, by_distance = [], [], []  # by_distance: (success, TCP's distance, head's error) per step
     for r in episodes:
         env.reset(r["seed"])
         target = env.object_pos(env.episode.goals[0].obj).copy()
         hook = _HeadAtClose(env, policy)
         ok = run_loop(env, r["seed"], policy, max_steps=args.limit, hooks=hook).success
+        by_distance += [(ok, np.linalg.norm((tcp - target)[:2]), np.linalg.norm((head - target)[:2])) for tcp, head in hook.trace]
         if hook.at_close is None:  # where the TCP came nearest the object, and where the head pointed then
             tcp, head = map(np.array, zip(*hook.trace))
             i = int(np.argmin(np.linalg.norm((tcp - target)[:, :2], axis=1)))
@@ -105,6 +128,7 @@ def main(argv=None) -> None:
         if yaw is not None:
             yaws.append((ok, abs(yaw)))
     table = np.array(rows, dtype=float).reshape(-1, 7)
+    print_by_distance(by_distance)
     for ok, name in ((1.0, "successes"), (0.0, "failures")):
         sel = table[table[:, 0] == ok]
         if len(sel):
