@@ -15,7 +15,10 @@ say where it is in the world) shows as a small first number and a large second o
 
 Then the head's horizontal error against the TCP's horizontal distance from the object, over
 every control step before the first close, binned (the medians for successes and failures): the
-distance at which a drifting head leaves the object.
+distance at which a drifting head leaves the object. For a head that triangulates its grasp
+point (`pixel_waypoint_rays`), per camera too: how far (pixels) that camera's image point lies from
+the object's projection, and the point's error were that camera's image point the true one, which
+says which camera's ray drifts.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from model.policy.policy import WAMPolicy  # noqa: E402
+from model.network.cameras import project, triangulate  # noqa: E402
 from model.network.waypoints import GRIPPER_CLOSED  # noqa: E402
 from sim.env import make_env  # noqa: E402
 from sim.experts import TOP_DOWN, face_angle, yaw_of  # noqa: E402
@@ -42,21 +46,45 @@ from sim.loop import LoopHooks, run_loop  # noqa: E402
 class _HeadAtClose(LoopHooks):
     """The head's grasp point (metres) on the first frame and at the first close, and the TCP then."""
 
-    def __init__(self, env, policy: WAMPolicy):
-        self.env, self.policy = env, policy
+    def __init__(self, env, policy: WAMPolicy, target: np.ndarray):
+        self.env, self.policy, self.target = env, policy, target
         self.first = self.at_close = self.tcp = self.command = self.hand = None
-        self.trace = []  # (TCP, the head's grasp point) per control step until the first close
+        self.trace = []  # (TCP, the head's grasp point, camera_errors or None) per control step until the first close
 
     def applying(self, step, obs, action):
         if self.at_close is not None:
             return
         (tcp, hand), point = self.env.tcp_pose(), self.policy.grasp_point(obs)  # one pathway pass per step
-        self.trace.append((tcp, point))
+        self.trace.append((tcp, point, camera_errors(self.policy, obs, self.target)))
         if self.first is None:
             self.first = point
         if action[9] >= GRIPPER_CLOSED:
             self.at_close, self.tcp, self.command = point, tcp, np.asarray(action[:3], float).copy()
             self.hand = hand
+
+
+def camera_errors(policy: WAMPolicy, obs: dict, target: np.ndarray) -> np.ndarray | None:
+    """For a triangulating head: (n, 2) per camera, its image point's distance (pixels) from the
+    target's projection, and the triangulated point's horizontal error (m) with that camera's image
+    point replaced by the projection; None for a head without rays."""
+    enc = policy.model.pixel_encoder
+    if enc.waypoint_head.rays is None:
+        return None
+    centre, half = (v[:3] for v in policy.stats.action_center_half())
+    x = policy.encode_observation(obs)
+    with torch.inference_mode():
+        keypoints = enc.encode(x["pixels"], instruction=x["context"]["instruction"], state=x["state"])[1]
+        cameras = enc.rig(x["state"])
+        uv = enc.waypoint_head.image_points(keypoints)  # (1, n, 2)
+        true_uv = project(torch.as_tensor((target - centre) / half, dtype=uv.dtype)[None, None], cameras)[0][:, :, 0]
+    px = (x["pixels"].shape[-2] - 1) / 2  # image coordinates span [-1, 1] over the first to the last pixel centre
+    out = []
+    for c in range(uv.shape[1]):
+        mixed = uv.clone()
+        mixed[:, c] = true_uv[:, c]
+        point = triangulate(mixed[:, :, None], cameras)[0, 0].double().numpy() * half + centre
+        out.append((float((uv[0, c] - true_uv[0, c]).norm()) * px, float(np.linalg.norm((point - target)[:2]))))
+    return np.array(out)
 
 
 def face_yaw_error(env, obj: int, hand: np.ndarray) -> float | None:
@@ -70,19 +98,33 @@ def face_yaw_error(env, obj: int, hand: np.ndarray) -> float | None:
 DISTANCE_BINS = (0.0, 0.03, 0.06, 0.10, 0.15, 0.25, np.inf)  # m, the TCP's horizontal distance from the object
 
 
-def print_by_distance(steps: list) -> None:
-    """The head's median horizontal error per bin of the TCP's distance, successes and failures."""
+def print_by_distance(steps: list, cameras: tuple[str, ...]) -> None:
+    """The head's median horizontal error per bin of the TCP's distance, successes and failures;
+    with per-camera errors, those too."""
     if not steps:
         return
-    ok, dist, err = (np.array(c, dtype=float) for c in zip(*steps))
-    print("the head's horizontal error (median, cm) by the TCP's horizontal distance from the object, per control step:")
+    ok, dist, err = (np.array(c, dtype=float) for c in list(zip(*steps))[:3])
+    per_camera = None if steps[0][3] is None else np.stack([s[3] for s in steps])  # (steps, n, 2)
+    print("the head's horizontal error (median, cm) by the TCP's horizontal distance from the object, per control step"
+          + ("; then per camera, its image point's error (px) and the point's error (cm) with that camera's "
+             "image point the true one" if per_camera is not None else "") + ":")
     for want, name in ((1.0, "successes"), (0.0, "failures")):
+        if not (ok == want).any():
+            print(f"  {name}: none")
+            continue
         cells = []
         for lo, hi in zip(DISTANCE_BINS[:-1], DISTANCE_BINS[1:]):
             sel = (ok == want) & (dist >= lo) & (dist < hi)
             span = f"{lo * 100:.0f}-{hi * 100:.0f} cm" if np.isfinite(hi) else f">{lo * 100:.0f} cm"
-            cells.append(f"{span}: {np.median(err[sel]) * 100:.1f} ({sel.sum()})" if sel.any() else f"{span}: -")
-        print(f"  {name}: " + " | ".join(cells))
+            if not sel.any():
+                cells.append(f"{span}: -")
+                continue
+            cell = f"{span}: {np.median(err[sel]) * 100:.1f} ({sel.sum()})"
+            if per_camera is not None:
+                med = np.median(per_camera[sel], axis=0)
+                cell += " [" + ", ".join(f"{c} {m[0]:.1f} px -> {m[1] * 100:.1f}" for c, m in zip(cameras, med)) + "]"
+            cells.append(cell)
+        print(f"  {name}:\n    " + "\n    ".join(cells))
 
 
 def main(argv=None) -> None:
@@ -106,11 +148,12 @@ def main(argv=None) -> None:
     for r in episodes:
         env.reset(r["seed"])
         target = env.object_pos(env.episode.goals[0].obj).copy()
-        hook = _HeadAtClose(env, policy)
+        hook = _HeadAtClose(env, policy, target)
         ok = run_loop(env, r["seed"], policy, max_steps=args.limit, hooks=hook).success
-        by_distance += [(ok, np.linalg.norm((tcp - target)[:2]), np.linalg.norm((head - target)[:2])) for tcp, head in hook.trace]
+        by_distance += [(ok, np.linalg.norm((tcp - target)[:2]), np.linalg.norm((head - target)[:2]), cams)
+                        for tcp, head, cams in hook.trace]
         if hook.at_close is None:  # where the TCP came nearest the object, and where the head pointed then
-            tcp, head = map(np.array, zip(*hook.trace))
+            tcp, head = (np.array(c) for c in list(zip(*hook.trace))[:2])
             i = int(np.argmin(np.linalg.norm((tcp - target)[:, :2], axis=1)))
             print(f"seed {r['seed']}: {'succeeded' if ok else 'failed'}, the gripper never closed; nearest the object "
                   f"(step {i}) the TCP was {np.linalg.norm((tcp[i] - target)[:2]) * 100:.1f} cm from it at "
@@ -128,7 +171,7 @@ def main(argv=None) -> None:
         if yaw is not None:
             yaws.append((ok, abs(yaw)))
     table = np.array(rows, dtype=float).reshape(-1, 7)
-    print_by_distance(by_distance)
+    print_by_distance(by_distance, policy.cameras)
     for ok, name in ((1.0, "successes"), (0.0, "failures")):
         sel = table[table[:, 0] == ok]
         if len(sel):
