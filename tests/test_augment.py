@@ -182,6 +182,22 @@ def test_sharp_textures_are_two_full_colours_and_off_they_draw_as_before():
     assert TrainConfig(augment_background=1.0, augment_background_sharp=0.5).augment.background_sharp == 0.5
 
 
+def test_flat_textures_are_one_uniform_colour_and_off_they_draw_as_before():
+    from model.training.augment import generator, random_textures
+    plain = random_textures(6, 16, 16, generator(0, 1), 8)
+    assert torch.equal(plain, random_textures(6, 16, 16, generator(0, 1), 8, flat=0.0))
+    for t in random_textures(6, 16, 16, generator(0, 1), 8, sharp=0.5, flat=1.0):  # every pixel one colour
+        assert len(torch.unique(t.flatten(1).T, dim=0)) == 1
+    some = random_textures(40, 16, 16, generator(0, 2), 8, flat=0.5)
+    kinds = [len(torch.unique(t.flatten(1).T, dim=0)) == 1 for t in some]
+    assert 0 < sum(kinds) < len(kinds)  # a share of them
+    colours = torch.stack([t[:, 0, 0] for t, k in zip(some, kinds) if k])
+    assert colours.std(0).min() > 0.1  # of colours drawn anew, not one colour
+    with pytest.raises(ValueError, match="augment_background_flat"):
+        AugmentSpec(background=1.0, background_flat=-0.1)
+    assert TrainConfig(augment_background=1.0, augment_background_flat=0.25).augment.background_flat == 0.25
+
+
 def test_camouflage_gives_the_background_an_object_pixels_colour_and_off_draws_as_before():
     from model.training.augment import camouflage_colors, generator, random_textures
     x = torch.rand(4, 3, 8, 8, generator=torch.Generator().manual_seed(0))

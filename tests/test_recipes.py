@@ -34,6 +34,7 @@ ADDED = {"model.pixel_backbone": "conv", "model.pixel_fuse": "none", "train.augm
          "train.augment_color_share": 1.0, "train.augment_conv": 0.0,
          "train.augment_background": 0.0, "train.augment_background_cells": 16, "train.augment_stream": False,
          "train.augment_background_sharp": 0.0, "train.augment_background_camouflage": 0.0,
+         "train.augment_background_flat": 0.0,
          "model.pixel_waypoint_rays": False, "model.pixel_fuse_grad": 1.0,
          "model.dense.depth_prior_offset": False, "model.pixel_seg": 0.0, "model.pixel_seg_gate": False,
          "model.state_height": "absolute", "model.suite": "geosem",

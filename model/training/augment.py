@@ -74,6 +74,7 @@ class AugmentSpec:
     background_camouflage: float = 0.0  # share of the textures with the objects' own colour as one of theirs
     recolor: float = 0.0  # share of the stream recoloured with its instruction (recolor.py; needs stream)
     experts: float = 0.0  # share of the action-only samples whose frame and latent the experts read augmented
+    background_flat: float = 0.0  # share of the textures that are one uniform colour (a plain mat of any colour)
 
     def __post_init__(self):
         if not (math.isfinite(self.color) and 0.0 <= self.color < 1.0):
@@ -87,7 +88,7 @@ class AugmentSpec:
         if self.experts > 0 and not self.stream:  # else the batch's pixels are augmented already, and again
             raise ValueError(f"augment_experts ({self.experts}) augments clean frames: it needs augment_stream=true")
         for name in ("color_share", "conv", "background", "background_sharp", "background_camouflage", "recolor",
-                     "experts"):
+                     "experts", "background_flat"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"augment_{name} ({v}) must be in [0, 1]")
@@ -147,18 +148,20 @@ def random_conv(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
 
 
 def random_textures(n: int, h: int, w: int, g: torch.Generator, max_cells: int = 16, sharp: float = 0.0,
-                    first: torch.Tensor | None = None) -> torch.Tensor:
+                    first: torch.Tensor | None = None, flat: float = 0.0) -> torch.Tensor:
     """(n, 3, h, w) in [0, 1]: per image two uniform colours blended by upsampled uniform noise on a
     grid of 1 to max_cells cells per side (uniform; bilinear or nearest, at random); a share
     `sharp` of them with the noise thresholded at a level in [0.25, 0.75] (two colours, hard-edged).
-    first: (n, 3), the first colour of the images where it is not NaN (drawn otherwise). With sharp
-    0 and no `first` the draws are those of before the options existed."""
+    first: (n, 3), the first colour of the images where it is not NaN (drawn otherwise). A share
+    `flat` of them is the first colour alone, uniform. With sharp and flat 0 and no `first` the
+    draws are those of before the options existed."""
     colors = torch.rand(n, 2, 3, generator=g)
     if first is not None:
         colors[:, 0] = torch.where(torch.isnan(first), colors[:, 0], first.to(colors))
     cells = torch.randint(1, max_cells + 1, (n, 2), generator=g)
     nearest = torch.rand(n, generator=g) < 0.5
     level = torch.where(torch.rand(n, generator=g) < sharp, 0.25 + 0.5 * torch.rand(n, generator=g), -1.0) if sharp > 0 else None
+    uniform = torch.rand(n, generator=g) < flat if flat > 0 else torch.zeros(n, dtype=torch.bool)
     out = []
     for i in range(n):
         grid = torch.rand(1, 1, int(cells[i, 0]), int(cells[i, 1]), generator=g)
@@ -166,6 +169,8 @@ def random_textures(n: int, h: int, w: int, g: torch.Generator, max_cells: int =
         t = F.interpolate(grid, size=(h, w), mode=mode, **({} if nearest[i] else {"align_corners": False}))[0]
         if level is not None and level[i] >= 0:  # thresholded after the upsampling: hard edges either way
             t = (t > level[i]).to(t.dtype)
+        if uniform[i]:
+            t = torch.zeros_like(t)
         out.append(colors[i, 0, :, None, None] + (colors[i, 1] - colors[i, 0])[:, None, None] * t)
     return torch.stack(out)
 
@@ -226,7 +231,7 @@ def augment_pixels(pixels: torch.Tensor, spec: AugmentSpec, seed: int, step: int
             first = camouflage_colors(out, _views(objects[:, None].to(torch.bool), cameras),
                                       spec.background_camouflage, g).cpu()
         out = torch.where(mask, random_textures(len(out), H, W // cameras, g, spec.background_cells,
-                                                spec.background_sharp, first).to(out), out)
+                                                spec.background_sharp, first, spec.background_flat).to(out), out)
     if spec.color > 0 and spec.color_share > 0:
         pick = _chosen(len(out), spec.color_share, g)
         jittered = photometric(out, spec.color, g)  # drawn for every image: the draws stay aligned

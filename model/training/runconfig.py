@@ -76,6 +76,7 @@ class TrainConfig:
     augment_background_cells: int = 16  # the random textures' finest grid, cells per side
     augment_background_sharp: float = 0.0  # share of the textures thresholded to two full colours
     augment_background_camouflage: float = 0.0  # share of the textures with the objects' own colour in them
+    augment_background_flat: float = 0.0  # share of the textures that are one uniform colour
     # True: the augmented pixels are a second stream beside the clean ones, read by the pathway's
     # waypoint loss only (SVEA); False: they replace the batch's pixels.
     augment_stream: bool = False
@@ -118,7 +119,8 @@ class TrainConfig:
         """The augmentation of the pixels (model/training/augment.py)."""
         return AugmentSpec(self.augment_color, self.augment_color_share, self.augment_conv, self.augment_background,
                            self.augment_background_cells, self.augment_stream, self.augment_background_sharp,
-                           self.augment_background_camouflage, self.augment_recolor, self.augment_experts)
+                           self.augment_background_camouflage, self.augment_recolor, self.augment_experts,
+                           self.augment_background_flat)
 
     def __post_init__(self):
         self.betas = tuple(float(b) for b in self.betas)
