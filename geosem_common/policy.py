@@ -119,6 +119,12 @@ def check_n_action_steps(n_action_steps: int | None, chunk_size: int) -> None:
         raise ValueError(f"n_action_steps ({n_action_steps}) must be in [1, chunk_size ({chunk_size})]")
 
 
+def check_grasp_hold_from(grasp_hold: float, grasp_hold_from: float) -> None:
+    """A ValueError unless grasp_hold_from (WAMPolicy's: 0 = off) lies beyond a grasp_hold > 0."""
+    if grasp_hold_from and not grasp_hold_from > grasp_hold > 0:
+        raise ValueError(f"grasp_hold_from ({grasp_hold_from} m) must be beyond a grasp_hold > 0 (got {grasp_hold} m)")
+
+
 def check_grasp_hold(grasp_hold: float, s) -> None:
     """A ValueError when a grasp hold (WAMPolicy's grasp_hold) is asked of a checkpoint whose
     experts read no grasp point; s: its checkpoint summary (model.training.checkpoint.summary)."""

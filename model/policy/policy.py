@@ -49,6 +49,7 @@ import numpy as np
 import torch
 
 from geosem_common import schema
+from geosem_common.policy import check_grasp_hold_from
 from model.training import checkpoint as ckpt
 from model.network.autoencoder import ImageAutoencoder
 from model.training.data import NormStats
@@ -107,9 +108,7 @@ class WAMPolicy:
         self._head_way: torch.Tensor | None = None  # (B, W) the head's own output in the last call
         self.grasp_hold_from = float(grasp_hold_from)
         self._approach: list[torch.Tensor] = []  # (3,) the head's points since the TCP came within grasp_hold_from
-        if self.grasp_hold_from and not self.grasp_hold_from > self.grasp_hold > 0:
-            raise ValueError(f"grasp_hold_from ({self.grasp_hold_from} m) must be beyond a grasp_hold > 0 "
-                             f"(got {self.grasp_hold} m)")
+        check_grasp_hold_from(self.grasp_hold, self.grasp_hold_from)
         if self.grasp_hold:
             self._hook_grasp_hold(compile)
         if compile:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
+from geosem_common.policy import check_grasp_hold_from
 from geosem_common.schema import DEFAULT_RESOLUTION
 from sim.env import check_resolution
 from sim.seeds import episode_seed
@@ -56,9 +57,7 @@ class EvalConfig:
             raise ValueError(f"threads ({self.threads}) must be >= 1")
         if self.grasp_hold < 0:
             raise ValueError(f"grasp_hold ({self.grasp_hold}) must be >= 0 m")
-        if self.grasp_hold_from and not self.grasp_hold_from > self.grasp_hold > 0:
-            raise ValueError(f"grasp_hold_from ({self.grasp_hold_from} m) must be beyond a grasp_hold > 0 "
-                             f"(got {self.grasp_hold} m)")
+        check_grasp_hold_from(self.grasp_hold, self.grasp_hold_from)
 
     def protocol(self) -> dict:
         """The settings two evaluations must share for their episodes to be pooled on resume."""
