@@ -63,6 +63,22 @@ class _HeadAtClose(LoopHooks):
             self.hand = hand
 
 
+def image_points(policy: WAMPolicy, obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """A triangulating head's (1, n, 2) image point of the grasp in each camera, and the (1, n, 3, 4)
+    cameras it triangulates through (bench/wrist_follow.py uses it too)."""
+    enc = policy.model.pixel_encoder
+    x = policy.encode_observation(obs)
+    with torch.inference_mode():
+        keypoints = enc.encode(x["pixels"], instruction=x["context"]["instruction"], state=x["state"])[1]
+        return enc.waypoint_head.image_points(keypoints), enc.rig(x["state"])
+
+
+def projection(policy: WAMPolicy, point: np.ndarray, cameras: torch.Tensor) -> torch.Tensor:
+    """(1, n, 2) where each camera sees a point given in metres (the action convention's frame)."""
+    centre, half = (v[:3] for v in policy.stats.action_center_half())
+    return project(torch.as_tensor((point - centre) / half, dtype=torch.float32)[None, None], cameras)[0][:, :, 0]
+
+
 def camera_errors(policy: WAMPolicy, obs: dict, target: np.ndarray) -> np.ndarray | None:
     """For a triangulating head: (n, 2) per camera, its image point's distance (pixels) from the
     target's projection, and the triangulated point's horizontal error (m) with that camera's image
@@ -71,13 +87,9 @@ def camera_errors(policy: WAMPolicy, obs: dict, target: np.ndarray) -> np.ndarra
     if enc.waypoint_head.rays is None:
         return None
     centre, half = (v[:3] for v in policy.stats.action_center_half())
-    x = policy.encode_observation(obs)
-    with torch.inference_mode():
-        keypoints = enc.encode(x["pixels"], instruction=x["context"]["instruction"], state=x["state"])[1]
-        cameras = enc.rig(x["state"])
-        uv = enc.waypoint_head.image_points(keypoints)  # (1, n, 2)
-        true_uv = project(torch.as_tensor((target - centre) / half, dtype=uv.dtype)[None, None], cameras)[0][:, :, 0]
-    px = (x["pixels"].shape[-2] - 1) / 2  # image coordinates span [-1, 1] over the first to the last pixel centre
+    uv, cameras = image_points(policy, obs)
+    true_uv = projection(policy, target, cameras)
+    px = (policy.model_cfg.image_size[0] - 1) / 2  # image coordinates span [-1, 1] over the first to the last pixel centre
     out = []
     for c in range(uv.shape[1]):
         mixed = uv.clone()

@@ -2,8 +2,8 @@
 
     python bench/wrist_follow.py RUN DATA.hdf5 [DATA.hdf5 ...] [--camera wrist] [--demos 20] [--shift 6]
 
-For every frame of the first demos whose TCP lies within 10 cm (horizontally) of the demo's grasp
-(the commanded position of its first close), binned by that distance: the camera's image point's
+For every frame of the first demos whose TCP lies within 10 cm (horizontally) of the grasp still
+ahead (the waypoint head's target, model/network/waypoints.py waypoint_targets), binned by that distance: the camera's image point's
 error against the grasp's projection (pixels), how far that projection lies from the image centre,
 and how far the image point moves when the camera's image is translated by --shift pixels (each
 of four directions, the border replicated), as a share of the shift: 1 for a point that follows the
@@ -27,20 +27,11 @@ import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from model.network.cameras import project  # noqa: E402
+from model.network.waypoints import waypoint_targets  # noqa: E402
 from model.policy.policy import WAMPolicy  # noqa: E402
+from waypoint_drift import image_points, projection  # noqa: E402
 
 BINS = ((0.0, 0.03), (0.03, 0.06), (0.06, 0.10))  # m, the TCP's horizontal distance from the grasp
-GRIPPER_CLOSE = 9  # the action column of the gripper command (>= 0.5 closes)
-
-
-def image_points(policy: WAMPolicy, obs: dict) -> tuple[np.ndarray, torch.Tensor]:
-    """(n, 2) each camera's image point of the grasp, and the (1, n, 3, 4) cameras."""
-    enc = policy.model.pixel_encoder
-    x = policy.encode_observation(obs)
-    with torch.inference_mode():
-        keypoints = enc.encode(x["pixels"], instruction=x["context"]["instruction"], state=x["state"])[1]
-        return enc.waypoint_head.image_points(keypoints)[0].numpy(), enc.rig(x["state"])
 
 
 def translated(image: np.ndarray, dx: int, dy: int) -> np.ndarray:
@@ -64,16 +55,16 @@ def main(argv=None) -> None:
     if args.camera not in policy.cameras:
         raise SystemExit(f"error: {args.run} reads the cameras {list(policy.cameras)}, not {args.camera!r}")
     c = policy.cameras.index(args.camera)
-    centre, half = (v[:3] for v in policy.stats.action_center_half())
+    px = (policy.model_cfg.image_size[0] - 1) / 2  # image coordinates span [-1, 1] over the pixel centres
     for path in args.data:
         rows = {b: [] for b in BINS}
         with h5py.File(path) as f:
             for name in list(f["data"].keys())[: args.demos]:
                 g = f["data"][name]
                 actions, ee = g["actions"][:], g["obs"]["ee_pos"][:]
-                close = int(np.argmax(actions[:, GRIPPER_CLOSE] >= 0.5))
-                grasp = actions[close, :3]
-                for i in range(close):
+                targets, ahead = waypoint_targets(actions, [0], [len(actions)])
+                for i in np.flatnonzero(ahead[:, 0]):
+                    grasp = targets[i, :3].astype(np.float64)
                     d = float(np.linalg.norm(ee[i, :2] - grasp[:2]))
                     b = next((b for b in BINS if b[0] <= d < b[1]), None)
                     if b is None:
@@ -81,15 +72,13 @@ def main(argv=None) -> None:
                     obs = {k: g["obs"][k][i] for k in g["obs"]}
                     obs["instruction"] = str(g.attrs["instruction"])
                     uv, cameras = image_points(policy, obs)
-                    true = project(torch.as_tensor((grasp - centre) / half, dtype=torch.float32)[None, None],
-                                   cameras)[0][0, c, 0].numpy()
-                    px = (obs[f"{args.camera}_rgb"].shape[1] - 1) / 2  # [-1, 1] spans the pixel centres
+                    uv, true = uv[0].numpy(), projection(policy, grasp, cameras)[0, c].numpy()
                     follows = []
                     for dx, dy in ((args.shift, 0), (-args.shift, 0), (0, args.shift), (0, -args.shift)):
                         moved = dict(obs)
                         moved[f"{args.camera}_rgb"] = translated(obs[f"{args.camera}_rgb"], dx, dy)
                         axis = 0 if dx else 1
-                        follows.append((image_points(policy, moved)[0][c, axis] - uv[c, axis]) * px / (dx or dy))
+                        follows.append((float(image_points(policy, moved)[0][0, c, axis]) - uv[c, axis]) * px / (dx or dy))
                     rows[b].append((np.linalg.norm(uv[c] - true) * px, np.linalg.norm(true) * px, np.mean(follows)))
         for (lo, hi), v in rows.items():
             if v:
