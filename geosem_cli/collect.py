@@ -64,6 +64,9 @@ def register(app: typer.Typer) -> None:
         resolution: int = typer.Option(DEFAULT_RESOLUTION, help="Square image size in pixels for both cameras."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
         append: bool = typer.Option(False, "--append", help="Add episodes to an existing output file."),
+        detour: float = typer.Option(0.0, "--detour", help="The expert arrives above the object up to this far "
+                                     "to its side (m) and descends diagonally to it: off-path views labelled with "
+                                     "its own grasp (sim/experts.py). 0: the straight approach."),
         list_: bool = typer.Option(False, "--list", help="List tasks and scenes and exit."),
     ) -> None:
         """Collect scripted-expert demonstrations (RGB, depth, semantics, state, actions) into HDF5."""
@@ -77,7 +80,7 @@ def register(app: typer.Typer) -> None:
                 raise UserError("--out is required: the dataset file to write, e.g. --out data/easy-pick.hdf5")
             mode = _check_output(out, overwrite, append)
             with as_user_error():
-                config = CollectConfig(task, episodes, out, scene, workers, seed, resolution, mode)
+                config = CollectConfig(task, episodes, out, scene, workers, seed, resolution, mode, detour=detour)
             config.workers = cap_workers(config.workers)
             summary = _run(config)
             if len(summary.per_task) > 1:

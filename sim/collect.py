@@ -21,8 +21,10 @@ from geosem_common.lifetime import raise_if_interrupted, watch_parent
 from geosem_common.outputs import DiskFull, free_space, human_bytes
 from geosem_common.schema import CAMERAS, DEFAULT_RESOLUTION
 from sim.env import check_resolution, make_env
+from sim.experts import check_detour
 from sim.recording import DatasetWriter, EpisodeRecord, record_episode
 from sim.seeds import episode_seed
+from sim.metaworld_suite import is_metaworld
 from sim.tasks import check_scene, check_task, suite_of_task, task_list
 
 
@@ -37,6 +39,7 @@ class CollectConfig:
     resolution: int = DEFAULT_RESOLUTION
     mode: str = "w"  # "w": new file (replaces at the end), "a": append to an existing one
     max_attempts: int | None = None  # default: 2 * episodes + 10
+    detour: float = 0.0  # the expert's approach detour (m; sim/experts.py): 0 the straight approach
 
     def __post_init__(self):
         self.out = Path(self.out)
@@ -48,6 +51,9 @@ class CollectConfig:
         if self.workers <= 0:
             raise ValueError(f"workers ({self.workers}) must be positive")
         check_resolution(self.resolution)
+        check_detour(self.detour)
+        if self.detour and any(is_metaworld(t) for t in task_list(self.task)):
+            raise ValueError("the approach detour is our experts' (sim/experts.py); Meta-World's experts take none")
         if self.mode not in ("w", "a"):
             raise ValueError(f"mode must be 'w' or 'a', got {self.mode!r}")
         if self.max_attempts is None:
@@ -76,14 +82,14 @@ class CollectSummary:
 _ENV = None
 
 
-def _init_worker(task: str, scene: str, resolution: int, parent_pid: int | None = None) -> None:
+def _init_worker(task: str, scene: str, resolution: int, detour: float = 0.0, parent_pid: int | None = None) -> None:
     if parent_pid is not None:
         watch_parent(parent_pid)  # a killed collection must not leave its workers running
         # Ctrl-C reaches the whole process group; the parent alone handles it and ends us.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ.setdefault("MUJOCO_GL", "egl")  # before the environment loads mujoco
     global _ENV
-    _ENV = make_env(task, scene, resolution)
+    _ENV = make_env(task, scene, resolution, expert_detour=detour)
 
 
 def _run_episode(index: int, base_seed: int) -> EpisodeRecord:
@@ -91,11 +97,11 @@ def _run_episode(index: int, base_seed: int) -> EpisodeRecord:
 
 
 # --- worker processes ----------------------------------------------------------------------------
-def _serve(conn, task: str, scene: str, resolution: int, base_seed: int, parent_pid: int) -> None:
+def _serve(conn, task: str, scene: str, resolution: int, detour: float, base_seed: int, parent_pid: int) -> None:
     """A worker: run each episode index received on `conn` and send back (index, record) or
     (index, exception); None or a closed pipe ends it."""
     try:
-        _init_worker(task, scene, resolution, parent_pid)
+        _init_worker(task, scene, resolution, detour, parent_pid)
     except Exception as e:  # noqa: BLE001 - reported by the parent as the collection's error
         conn.send((None, _picklable(e)))
         return
@@ -144,7 +150,7 @@ class _Workers:
             for _ in range(n):
                 conn, child = ctx.Pipe()
                 proc = ctx.Process(target=_serve, daemon=True, name="geosem-collect-worker",
-                                   args=(child, cfg.task, cfg.scene, cfg.resolution, cfg.seed, os.getpid()))
+                                   args=(child, cfg.task, cfg.scene, cfg.resolution, cfg.detour, cfg.seed, os.getpid()))
                 proc.start()
                 child.close()
                 self.procs.append(proc)
@@ -206,7 +212,7 @@ class _Workers:
 def _records(cfg: CollectConfig, start: int):
     """Yield (index, record) in index order from `start`, running ahead by a few episodes."""
     if cfg.workers == 1:
-        _init_worker(cfg.task, cfg.scene, cfg.resolution)
+        _init_worker(cfg.task, cfg.scene, cfg.resolution, cfg.detour)
         try:
             index = start
             while True:

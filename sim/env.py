@@ -18,7 +18,7 @@ from geosem_common.schema import (ACTION_DIM, CAMERAS, DEFAULT_RESOLUTION, GEOSE
                                   MAX_RESOLUTION, MIN_RESOLUTION)
 from sim import scene as S
 from sim.camera import CameraRig
-from sim.experts import make_expert
+from sim.experts import check_detour, make_expert
 from sim.robot import FINGER_MAX, HOME_QPOS, PandaKinematics, rot6d, rot6d_to_matrix
 from sim.metaworld_suite import is_metaworld
 from sim.tasks import TASKS, Episode, check_scene, check_task, inside_container, sample_episode
@@ -52,9 +52,12 @@ class EnvConfig:
     # Image modalities to render each step ("rgb", "depth", "seg", "instance"); extrinsics are
     # always included. Dropping depth/seg/instance skips the second render pass.
     modalities: tuple[str, ...] = ("rgb", "depth", "seg", "instance")
+    # The scripted expert's approach detour (m; sim/experts.py): 0 approaches straight from above.
+    expert_detour: float = 0.0
 
     def __post_init__(self):
         check_task(self.task)
+        check_detour(self.expert_detour)
         check_scene(self.scene)
         if is_metaworld(self.task) and self.scene != "base":
             raise ValueError(f"{self.task} has one scene, base (got {self.scene!r})")
@@ -279,9 +282,9 @@ class PandaEnv:
 
 def make_env(task: str, scene: str = "base", resolution: int = DEFAULT_RESOLUTION,
              cameras: tuple[str, ...] = CAMERAS,
-             modalities: tuple[str, ...] = ("rgb", "depth", "seg", "instance")):
+             modalities: tuple[str, ...] = ("rgb", "depth", "seg", "instance"), expert_detour: float = 0.0):
     """A PandaEnv for our tasks, a MetaWorldEnv (sim/metaworld_suite.py) for metaworld/<task>."""
-    config = EnvConfig(task, scene, resolution, tuple(cameras), tuple(modalities))
+    config = EnvConfig(task, scene, resolution, tuple(cameras), tuple(modalities), expert_detour)
     if is_metaworld(task):
         from sim.metaworld_suite import MetaWorldEnv
 

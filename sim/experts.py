@@ -23,6 +23,20 @@ TURN = 0.10  # rad per control step
 TOP_DOWN = np.diag([1.0, -1.0, -1.0])  # TCP z down, the Panda's home orientation
 APPROACH_HEIGHT = 0.10  # above an object's grasp point before descending
 CARRY_CLEARANCE = 0.08  # above the container rim while carrying
+# The approach detour (EnvConfig.expert_detour = R > 0, `geosem collect --detour R`): the expert
+# arrives at its approach height up to R to the side of the grasp point (uniform on the disk,
+# drawn from the episode's seed) and descends diagonally to DETOUR_END above it before the last
+# straight descent, so that the demos' frames, the wrist camera's above all, also show the object
+# off the straight path, labelled with the expert's own grasp (DART's off-path states, without
+# its noise in the executed actions). 0: the straight approach, the demos as before.
+DETOUR_END = 0.03  # m above the grasp point where the diagonal descent meets the straight one
+DETOUR_MAX = 0.15  # m: beyond this the approach leaves the table's workspace
+DETOUR_STREAM = 0xDE70  # the detour's random stream: the layout's own draws stay as they were
+
+
+def check_detour(detour: float) -> None:
+    if not 0.0 <= detour <= DETOUR_MAX:
+        raise ValueError(f"the expert's approach detour ({detour} m) must be in [0, {DETOUR_MAX}]")
 
 
 def rotz(a: float) -> np.ndarray:
@@ -108,11 +122,13 @@ class ScriptedExpert:
     def __init__(self, env, script):
         self.env = env
         self._script_fn = script
+        self.detour = float(getattr(env.config, "expert_detour", 0.0))
         self.reset()
 
     def reset(self) -> None:
         pos, rot = self.env.tcp_pose()
         self.pos, self.rot, self.grip = pos, rot, 0.0
+        self._rng = np.random.default_rng([self.env.episode.seed, DETOUR_STREAM]) if self.detour else None
         self._queue: Iterator[tuple[np.ndarray, np.ndarray, float]] = self._run()
 
     def _action(self) -> np.ndarray:
@@ -142,6 +158,27 @@ class ScriptedExpert:
         for _ in range(settle):
             yield pos, rot, grip
 
+    def detour_offset(self) -> np.ndarray:
+        """(2,) the next approach's horizontal offset from its target (m): zero without a detour."""
+        if self._rng is None:
+            return np.zeros(2)
+        r, a = self.detour * np.sqrt(self._rng.random()), 2 * np.pi * self._rng.random()
+        return r * np.array([np.cos(a), np.sin(a)])
+
+    def approach(self, target: np.ndarray, rot: np.ndarray, settle: int, refresh=None):
+        """From above `target` (3,), APPROACH_HEIGHT over it, down to it at SLOW; with a detour the
+        arrival point is offset (detour_offset) and the descent runs diagonally to DETOUR_END above
+        the target first. refresh() (optional) re-reads the target once the arm is above it (an
+        object nudged on the way); the target reached is returned."""
+        off = self.detour_offset()
+        high = np.asarray(target, np.float64) + [off[0], off[1], APPROACH_HEIGHT]
+        yield from self.move(high, rot, speed=FAST, grip=0.0, settle=1)
+        target = np.asarray(target if refresh is None else refresh(), np.float64)
+        if off.any():
+            yield from self.move(target + [0.0, 0.0, DETOUR_END], speed=SLOW)
+        yield from self.move(target, speed=SLOW, settle=settle)
+        return target
+
     def hold(self, steps: int, grip: float | None = None):
         grip = self.grip if grip is None else grip
         for _ in range(steps):
@@ -165,9 +202,9 @@ def pick_and_place(ex: ScriptedExpert, obj: int, container: int):
     grasp_z = p[2] - (0.006 if spec.kind == "cylinder" else 0.0)
     safe_z = max(ex.pos[2], env.episode.layout.mat_top + 0.18)
     yield from ex.move([ex.pos[0], ex.pos[1], safe_z], speed=FAST)
-    yield from ex.move([p[0], p[1], grasp_z + APPROACH_HEIGHT], rot, speed=FAST, grip=0.0, settle=1)
-    p = env.object_pos(obj)  # re-read: the object may have been nudged
-    yield from ex.move([p[0], p[1], grasp_z], speed=SLOW, settle=2)
+    # re-read above it: the object may have been nudged
+    p = yield from ex.approach([p[0], p[1], grasp_z], rot, settle=2,
+                               refresh=lambda: [*env.object_pos(obj)[:2], grasp_z])
     yield from ex.hold(4, grip=1.0)
     bowl = env.object_pos(container)
     carry_z = bowl[2] + S.BOWL_WALL_HEIGHT + CARRY_CLEARANCE + half
@@ -216,8 +253,7 @@ def script_pour(ex: ScriptedExpert, grasp_depth: float = POUR_GRASP_DEPTH, tilt:
     rot = rotz(np.pi / 2) @ TOP_DOWN  # joint 7 near -0.8 rad, far from its limits
     safe_z = max(ex.pos[2], ep.layout.mat_top + 0.2)
     yield from ex.move([ex.pos[0], ex.pos[1], safe_z])
-    yield from ex.move([cup[0], cup[1], grasp_z + APPROACH_HEIGHT], rot, grip=0.0, settle=1)
-    yield from ex.move([cup[0], cup[1], grasp_z], speed=SLOW, settle=2)
+    yield from ex.approach([cup[0], cup[1], grasp_z], rot, settle=2)
     yield from ex.hold(5, grip=1.0)
     rim = bowl_pos[2] + S.BOWL_WALL_HEIGHT
     pour_z = rim + POUR_HEIGHT

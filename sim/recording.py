@@ -77,6 +77,9 @@ def record_episode(env, seed: int, index: int = 0, base_seed: int = 0) -> Episod
         "episode_index": int(index),
         "base_seed": int(base_seed),
     }
+    detour = getattr(env.config, "expert_detour", 0.0)
+    if detour:  # the expert's approach detour (sim/experts.py); absent: the straight approach
+        attrs["expert_detour"] = float(detour)
     objects = getattr(env, "object_table", None)  # our scenes' layouts (not Meta-World's)
     if objects is not None:
         attrs["objects"] = json.dumps(objects())

@@ -122,13 +122,13 @@ class Ticks:
         return self()
 
 
-def state_only_env(task: str, scene: str = "base"):
+def state_only_env(task: str, scene: str = "base", expert_detour: float = 0.0):
     """An environment at 16 px whose cameras return a black frame without rendering: for tests of
     what reads the simulator state alone (the experts, the failure classifier), where rendering
     was half the time of an episode."""
     from sim.env import make_env
 
-    env = make_env(task, scene, 16, cameras=("third",), modalities=("rgb",))
+    env = make_env(task, scene, 16, cameras=("third",), modalities=("rgb",), expert_detour=expert_detour)
     black = np.zeros((16, 16, 3), np.uint8)
     env.rig.render = lambda data, name, rgb=True, maps=True: {"rgb": black.copy()}
     return env

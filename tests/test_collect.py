@@ -109,6 +109,13 @@ def test_cli_refuses_existing_output_unless_asked(cli, tmp_path):
     assert len(validate(out).episodes) == 1
 
 
+def test_cli_refuses_a_detour_out_of_range_or_for_meta_world(cli, tmp_path):
+    out = tmp_path / "d.hdf5"
+    assert "detour" in one_sentence_error(cli("easy-pick", "-n", 1, "--detour", 0.5, "--out", out))
+    assert "Meta-World" in one_sentence_error(cli("metaworld/reach-v3", "-n", 1, "--detour", 0.05, "--out", out))
+    assert not out.exists()
+
+
 def test_cli_lists_tasks_and_scenes(cli):
     result = cli("--list")
     assert result.exit_code == 0

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from fakes import state_only_env
+from sim.experts import APPROACH_HEIGHT
 from sim.seeds import episode_seed
 
 
@@ -102,3 +103,53 @@ def test_pour_success_counts_the_balls():
         assert env.balls_in_bowl() == ep.min_balls and env.success()
     finally:
         env.close()
+
+
+def expert_actions(task, seed, detour=0.0):
+    """(T, ACTION_DIM) the expert's actions over one episode, and whether it succeeded."""
+    env = state_only_env(task, expert_detour=detour)
+    try:
+        obs, ex, actions, done = env.reset(seed), None, [], False
+        ex = env.expert()
+        while not done:
+            actions.append(ex.act(obs)[0])
+            obs, done, info = env.step(actions[-1])
+        return np.stack(actions), info["success"]
+    finally:
+        env.close()
+
+
+def descent_offsets(actions):
+    """The horizontal distance (m) of each commanded TCP position below the first approach's
+    height from the first grasp's point, over the frames before that grasp closes."""
+    close = int(np.argmax(actions[:, 9] > 0.5))
+    grasp = actions[close, :3]
+    before = actions[:close, :3]
+    low = before[:, 2] < grasp[2] + APPROACH_HEIGHT - 1e-6
+    return np.linalg.norm(before[low, :2] - grasp[:2], axis=1), grasp
+
+
+@pytest.mark.parametrize("task", ["easy-pick", pytest.param("pick-pour", marks=pytest.mark.slow)])
+def test_the_detour_approaches_from_the_side_and_grasps_where_the_straight_expert_does(task):
+    seed = episode_seed(0, 0, "train")
+    straight, ok = expert_actions(task, seed)
+    assert ok
+    off, grasp = descent_offsets(straight)
+    assert off.max() < 1e-3  # without a detour the descent is straight down (the object may settle 0.1 mm)
+
+    detoured, ok = expert_actions(task, seed, detour=0.06)
+    assert ok, f"the {task} expert failed with a 6 cm detour"
+    again, _ = expert_actions(task, seed, detour=0.06)
+    np.testing.assert_array_equal(again, detoured)  # drawn from the episode's seed
+    off_d, grasp_d = descent_offsets(detoured)
+    assert 0.0 < off_d.max() <= 0.06 + 1e-9 and off_d[0] == off_d.max()  # off to the side, then closing in
+    np.testing.assert_allclose(grasp_d, grasp, atol=2e-3)  # the same grasp: the labels do not move
+    assert len(detoured) > len(straight)  # the diagonal descent takes steps of its own
+
+
+def test_the_detour_is_refused_outside_its_range():
+    from sim.experts import DETOUR_MAX
+
+    for bad in (-0.01, DETOUR_MAX + 0.01):
+        with pytest.raises(ValueError, match="detour"):
+            state_only_env("easy-pick", expert_detour=bad)
