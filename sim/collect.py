@@ -24,7 +24,6 @@ from sim.env import check_resolution, make_env
 from sim.experts import check_detour
 from sim.recording import DatasetWriter, EpisodeRecord, record_episode
 from sim.seeds import episode_seed
-from sim.metaworld_suite import is_metaworld
 from sim.tasks import check_scene, check_task, suite_of_task, task_list
 
 
@@ -51,9 +50,8 @@ class CollectConfig:
         if self.workers <= 0:
             raise ValueError(f"workers ({self.workers}) must be positive")
         check_resolution(self.resolution)
-        check_detour(self.detour)
-        if self.detour and any(is_metaworld(t) for t in task_list(self.task)):
-            raise ValueError("the approach detour is our experts' (sim/experts.py); Meta-World's experts take none")
+        for task in task_list(self.task):
+            check_detour(self.detour, task)
         if self.mode not in ("w", "a"):
             raise ValueError(f"mode must be 'w' or 'a', got {self.mode!r}")
         if self.max_attempts is None:

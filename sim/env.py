@@ -57,7 +57,7 @@ class EnvConfig:
 
     def __post_init__(self):
         check_task(self.task)
-        check_detour(self.expert_detour)
+        check_detour(self.expert_detour, self.task)
         check_scene(self.scene)
         if is_metaworld(self.task) and self.scene != "base":
             raise ValueError(f"{self.task} has one scene, base (got {self.scene!r})")

@@ -14,6 +14,7 @@ import numpy as np
 
 from geosem_common.schema import ACTION_DIM
 from sim import scene as S
+from sim.metaworld_suite import is_metaworld
 from sim.robot import rot6d
 
 # Motion limits of the scripted TCP: ~0.25 m/s in free space, slower near the objects, and
@@ -34,9 +35,12 @@ DETOUR_MAX = 0.15  # m: beyond this the approach leaves the table's workspace
 DETOUR_STREAM = 0xDE70  # the detour's random stream: the layout's own draws stay as they were
 
 
-def check_detour(detour: float) -> None:
+def check_detour(detour: float, task: str) -> None:
+    """A ValueError unless `detour` lies in [0, DETOUR_MAX], and is 0 for a Meta-World task."""
     if not 0.0 <= detour <= DETOUR_MAX:
         raise ValueError(f"the expert's approach detour ({detour} m) must be in [0, {DETOUR_MAX}]")
+    if detour and is_metaworld(task):
+        raise ValueError("the approach detour is our experts' (sim/experts.py); Meta-World's experts take none")
 
 
 def rotz(a: float) -> np.ndarray:

@@ -109,7 +109,7 @@ def expert_actions(task, seed, detour=0.0):
     """(T, ACTION_DIM) the expert's actions over one episode, and whether it succeeded."""
     env = state_only_env(task, expert_detour=detour)
     try:
-        obs, ex, actions, done = env.reset(seed), None, [], False
+        obs, actions, done = env.reset(seed), [], False
         ex = env.expert()
         while not done:
             actions.append(ex.act(obs)[0])
